@@ -1,0 +1,19 @@
+//! Pure kinematics of the hand (no I/O): joints, chains, couplings, range of motion, forward
+//! kinematics, Jacobians, inverse kinematics and workspace.
+
+pub mod chain;
+pub mod coupling;
+pub mod defaults;
+pub mod dh;
+pub mod fk;
+pub mod joint;
+pub mod model;
+pub mod rom;
+mod trig;
+
+pub use chain::{Chain, Frame, TipJacobian};
+pub use coupling::{Coupling, CouplingError, CouplingSet, Dependency, JointMap, Modality, ResolvedCoupling};
+pub use fk::{CoordinateJacobian, HandPose, MAX_COORDINATES};
+pub use joint::{Finger, JOINT_COUNT, JointAngles, JointId, UnknownName};
+pub use model::{CoordinateError, FingerGeometry, HandModel, HandModelBuilder, ModalityModel, ModelError, Side, ThumbGeometry};
+pub use rom::{Bound, BoundSide, CoordinateBounds, JointLimits, LimitKind, LimitSource, RomError, RomViolation};

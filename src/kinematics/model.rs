@@ -1,0 +1,572 @@
+//! The personalised hand model: geometry of five chains in the hand (Wrist) frame, limits and
+//! the resolved couplings of every modality. Immutable once built; share it by reference or `Arc`.
+
+use nalgebra::{Rotation3, Translation3, Vector3};
+
+use super::chain::{Chain, Frame, MAX_CHAIN};
+use super::coupling::{CouplingError, CouplingSet, Modality, ResolvedCoupling};
+use super::defaults;
+use super::dh::{chain_from_dh, table5_links};
+use super::joint::{Finger, JOINT_COUNT, JointAngles, JointId};
+use super::rom::{CoordinateBounds, JointLimits, RomError, RomViolation, check_coordinates, effective_bounds};
+
+/// Which hand. The seed model is a right hand; a left hand is its mirror image through the hand
+/// frame's sagittal plane (normal = the radio-ulnar z axis of the Wrist frame).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Side {
+    Right,
+    Left,
+}
+
+/// Normal of the mirror plane between a right and a left hand, in the hand frame.
+pub const SAGITTAL_NORMAL: Vector3<f64> = Vector3::new(0.0, 0.0, 1.0);
+
+/// A long finger's Table 4 parameters: joint-to-joint lengths L1..L4 (m), inclinations
+/// beta1..beta4 (rad).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FingerGeometry {
+    pub lengths: [f64; 4],
+    pub betas: [f64; 4],
+}
+
+/// Thumb geometry in the seed URDF's trapezium frame: offsets TMC_FE->TMC_AA, TMC_AA->MCP and
+/// MCP->IP (m), and the distal segment IP->tip (m) along the MCP->IP direction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ThumbGeometry {
+    pub offsets: [Vector3<f64>; 3],
+    pub distal: f64,
+}
+
+impl ThumbGeometry {
+    /// Metacarpal (TMC_AA->MCP), proximal (MCP->IP) and distal (IP->tip) lengths.
+    pub fn segment_lengths(&self) -> [f64; 3] {
+        [self.offsets[1].norm(), self.offsets[2].norm(), self.distal]
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ModelError {
+    #[error("{field} = {value} m: a length must be finite and positive")]
+    BadLength { field: String, value: f64 },
+    #[error("{field} = {value} rad: an inclination must be finite and within +/- pi/2")]
+    BadAngle { field: String, value: f64 },
+    #[error("{field} = {value}: a scale must be finite and positive")]
+    BadScale { field: String, value: f64 },
+    #[error("axis of {joint}: components must be finite")]
+    AxisNotFinite { joint: JointId },
+    #[error("axis of {joint}: norm {norm} is not within 1e-3 of 1")]
+    NonUnitAxis { joint: JointId, norm: f64 },
+    #[error("axis of {joint} points against the joint's default axis (dot product {dot}); flexion must stay positive, flip its sign")]
+    AxisAgainstDefault { joint: JointId, dot: f64 },
+    #[error("{field} of {joint}: [{lo}, {hi}] rad must be finite, ordered and within +/- pi")]
+    BadLimits {
+        field: &'static str,
+        joint: JointId,
+        lo: f64,
+        hi: f64,
+    },
+    #[error("{0} is the thumb: use the thumb geometry, not the long-finger parameters")]
+    NotALongFinger(Finger),
+    #[error("{modality} couplings: {source}")]
+    Coupling {
+        modality: Modality,
+        source: CouplingError,
+    },
+    #[error("{modality} range of motion: {source}")]
+    Rom { modality: Modality, source: RomError },
+}
+
+/// A modality of one model: its couplings, resolution and effective coordinate bounds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModalityModel {
+    modality: Modality,
+    set: CouplingSet,
+    resolved: ResolvedCoupling,
+    bounds: Vec<CoordinateBounds>,
+}
+
+/// `q` of the wrong length, or not finite.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CoordinateError {
+    #[error("q has {got} values; modality {modality} has {expected} independent coordinates")]
+    WrongLength {
+        modality: Modality,
+        expected: usize,
+        got: usize,
+    },
+    #[error(transparent)]
+    OutOfRange(#[from] RomViolation),
+}
+
+impl ModalityModel {
+    pub fn modality(&self) -> Modality {
+        self.modality
+    }
+
+    pub fn couplings(&self) -> &CouplingSet {
+        &self.set
+    }
+
+    pub fn resolved(&self) -> &ResolvedCoupling {
+        &self.resolved
+    }
+
+    pub fn coordinates(&self) -> &[JointId] {
+        self.resolved.coordinates()
+    }
+
+    pub fn bounds(&self) -> &[CoordinateBounds] {
+        &self.bounds
+    }
+
+    /// Every joint's range implied by the coordinate bounds (a frozen joint: its value).
+    pub fn joint_range(&self, joint: JointId) -> (f64, f64) {
+        let m = self.resolved.map(joint);
+        match m.coordinate {
+            None => (m.b, m.b),
+            Some(c) => {
+                let (x, y) = (
+                    m.a * self.bounds[c].lower.value + m.b,
+                    m.a * self.bounds[c].upper.value + m.b,
+                );
+                (x.min(y), x.max(y))
+            }
+        }
+    }
+
+    /// The centre of the effective range of every coordinate.
+    pub fn centre(&self) -> Vec<f64> {
+        self.bounds.iter().map(CoordinateBounds::centre).collect()
+    }
+
+    /// Checks length, finiteness and the effective bounds of `q`.
+    pub fn check(&self, q: &[f64]) -> Result<(), CoordinateError> {
+        if q.len() != self.bounds.len() {
+            return Err(CoordinateError::WrongLength {
+                modality: self.modality,
+                expected: self.bounds.len(),
+                got: q.len(),
+            });
+        }
+        check_coordinates(&self.bounds, q)?;
+        Ok(())
+    }
+
+    /// Clamps every coordinate into its effective bounds (NaN goes to the lower bound).
+    pub fn clamp(&self, q: &mut [f64]) {
+        for (v, b) in q.iter_mut().zip(&self.bounds) {
+            *v = if v.is_nan() {
+                b.lower.value
+            } else {
+                v.clamp(b.lower.value, b.upper.value)
+            };
+        }
+    }
+
+    /// `theta = A q + b` after checking `q`.
+    pub fn joint_angles(&self, q: &[f64]) -> Result<JointAngles, CoordinateError> {
+        self.check(q)?;
+        Ok(self.resolved.joint_angles(q))
+    }
+
+    /// Bit `k` set when coordinate `k` moves a joint of `finger`.
+    pub fn coordinates_of_finger(&self, finger: Finger) -> u32 {
+        finger
+            .joints()
+            .iter()
+            .filter_map(|j| self.resolved.map(*j).coordinate)
+            .fold(0, |mask, c| mask | (1 << c))
+    }
+}
+
+/// The hand model. Build it with [`HandModelBuilder`]; it never changes afterwards.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HandModel {
+    side: Side,
+    fingers: [FingerGeometry; 4],
+    thumb: ThumbGeometry,
+    palm_scale: f64,
+    axis_overrides: [Option<Vector3<f64>>; JOINT_COUNT],
+    limits: JointLimits,
+    chains: [Chain; 5],
+    modalities: [ModalityModel; 5],
+}
+
+impl HandModel {
+    /// The seed's median male right hand with the paper's presets.
+    pub fn default_median_male() -> HandModel {
+        HandModelBuilder::median_male()
+            .build()
+            .expect("the compiled default tables form a valid model")
+    }
+
+    pub fn builder() -> HandModelBuilder {
+        HandModelBuilder::median_male()
+    }
+
+    /// A builder holding this model's parameters, to derive a new version from it.
+    pub fn to_builder(&self) -> HandModelBuilder {
+        HandModelBuilder {
+            side: self.side,
+            fingers: self.fingers,
+            thumb: self.thumb,
+            palm_scale: self.palm_scale,
+            axis_overrides: self.axis_overrides,
+            anatomical: self.limits.anatomical,
+            safe: self.limits.safe,
+            couplings: self.modalities.clone().map(|m| m.set),
+        }
+    }
+
+    pub fn side(&self) -> Side {
+        self.side
+    }
+
+    pub fn finger_geometry(&self, finger: Finger) -> Option<&FingerGeometry> {
+        self.fingers.get(finger.index()).filter(|_| finger != Finger::Thumb)
+    }
+
+    pub fn thumb_geometry(&self) -> &ThumbGeometry {
+        &self.thumb
+    }
+
+    pub fn palm_scale(&self) -> f64 {
+        self.palm_scale
+    }
+
+    /// The identified axis of a joint, in the joint's neutral frame, when one replaced the default.
+    pub fn axis_override(&self, joint: JointId) -> Option<Vector3<f64>> {
+        self.axis_overrides[joint.index()]
+    }
+
+    pub fn limits(&self) -> &JointLimits {
+        &self.limits
+    }
+
+    pub fn chain(&self, finger: Finger) -> &Chain {
+        &self.chains[finger.index()]
+    }
+
+    pub fn modality(&self, modality: Modality) -> &ModalityModel {
+        &self.modalities[modality.index()]
+    }
+
+    /// Checks full joint angles against the anatomical and safe limits.
+    pub fn check_joint_angles(&self, theta: &JointAngles) -> Result<(), RomViolation> {
+        self.limits.check(theta)
+    }
+
+    /// Clamps full joint angles into the anatomical and safe limits.
+    pub fn clamp_joint_angles(&self, theta: &mut JointAngles) {
+        for j in JointId::ALL {
+            let (lo, hi) = self.limits.joint_range(j);
+            let v = theta.get(j);
+            theta.set(j, if v.is_nan() { lo.value } else { v.clamp(lo.value, hi.value) });
+        }
+    }
+
+    /// One chain's slice of the full joint angles.
+    #[inline]
+    pub(crate) fn chain_angles(theta: &JointAngles, finger: Finger) -> [f64; MAX_CHAIN] {
+        theta.of_finger(finger)
+    }
+}
+
+/// Validating builder for [`HandModel`]: every setter stores, `build` checks everything.
+#[derive(Debug, Clone)]
+pub struct HandModelBuilder {
+    side: Side,
+    fingers: [FingerGeometry; 4],
+    thumb: ThumbGeometry,
+    palm_scale: f64,
+    axis_overrides: [Option<Vector3<f64>>; JOINT_COUNT],
+    anatomical: [(f64, f64); JOINT_COUNT],
+    safe: [Option<(f64, f64)>; JOINT_COUNT],
+    couplings: [CouplingSet; 5],
+}
+
+impl HandModelBuilder {
+    /// The default tables: `default_fingers.csv`, `seed_urdf_joints.csv`, `joint_limits.csv`,
+    /// `couplings.csv`.
+    pub fn median_male() -> HandModelBuilder {
+        let fingers = defaults::DEFAULT_FINGERS.map(|row| FingerGeometry {
+            lengths: row.l_cm.map(|l| l / 100.0),
+            betas: row.beta_deg.map(f64::to_radians),
+        });
+        let offset = |name| Vector3::from(defaults::urdf_joint(name).origin_xyz);
+        let thumb = ThumbGeometry {
+            offsets: [offset("ThumbTMC_AA"), offset("ThumbMCP"), offset("ThumbIP")],
+            distal: defaults::THUMB_DISTAL_CM / 100.0,
+        };
+        let anatomical = defaults::JOINT_LIMITS
+            .map(|row| (row.anatomical_deg.0.to_radians(), row.anatomical_deg.1.to_radians()));
+        HandModelBuilder {
+            side: Side::Right,
+            fingers,
+            thumb,
+            palm_scale: 1.0,
+            axis_overrides: [None; JOINT_COUNT],
+            anatomical,
+            safe: [None; JOINT_COUNT],
+            couplings: Modality::ALL.map(CouplingSet::preset),
+        }
+    }
+
+    pub fn side(mut self, side: Side) -> Self {
+        self.side = side;
+        self
+    }
+
+    /// L1..L4 of a long finger, metres.
+    pub fn finger_lengths(mut self, finger: Finger, lengths: [f64; 4]) -> Result<Self, ModelError> {
+        self.long_finger(finger)?.lengths = lengths;
+        Ok(self)
+    }
+
+    /// beta1..beta4 of a long finger, radians.
+    pub fn finger_betas(mut self, finger: Finger, betas: [f64; 4]) -> Result<Self, ModelError> {
+        self.long_finger(finger)?.betas = betas;
+        Ok(self)
+    }
+
+    fn long_finger(&mut self, finger: Finger) -> Result<&mut FingerGeometry, ModelError> {
+        match finger {
+            Finger::Thumb => Err(ModelError::NotALongFinger(finger)),
+            f => Ok(&mut self.fingers[f.index()]),
+        }
+    }
+
+    /// Thumb metacarpal (TMC_AA->MCP), proximal (MCP->IP) and distal (IP->tip) lengths, metres;
+    /// directions stay those of the seed URDF (the TMC inter-axis offset scales with the
+    /// metacarpal).
+    pub fn thumb_segment_lengths(mut self, lengths: [f64; 3]) -> Result<Self, ModelError> {
+        for (name, v) in ["thumb metacarpal", "thumb proximal", "thumb distal"].iter().zip(lengths) {
+            check_length(name, v)?;
+        }
+        let [meta, prox, _] = self.thumb.segment_lengths();
+        let s_meta = lengths[0] / meta;
+        self.thumb.offsets[0] *= s_meta;
+        self.thumb.offsets[1] *= s_meta;
+        self.thumb.offsets[2] *= lengths[1] / prox;
+        self.thumb.distal = lengths[2];
+        Ok(self)
+    }
+
+    /// Scales where the chains sit in the palm (CMC and trapezium origins), for scaled hands.
+    pub fn palm_scale(mut self, scale: f64) -> Self {
+        self.palm_scale = scale;
+        self
+    }
+
+    /// Replaces a joint's axis with an identified one, given in the joint's neutral frame (the
+    /// default axis of a long-finger joint is +z there). Validated by `build`.
+    pub fn axis_override(mut self, joint: JointId, axis: [f64; 3]) -> Self {
+        self.axis_overrides[joint.index()] = Some(Vector3::from(axis));
+        self
+    }
+
+    pub fn clear_axis_override(mut self, joint: JointId) -> Self {
+        self.axis_overrides[joint.index()] = None;
+        self
+    }
+
+    pub fn anatomical_limits(mut self, joint: JointId, lo: f64, hi: f64) -> Self {
+        self.anatomical[joint.index()] = (lo, hi);
+        self
+    }
+
+    /// Patient safe limits set by the clinician (radians); `None` removes them.
+    pub fn safe_limits(mut self, joint: JointId, limits: Option<(f64, f64)>) -> Self {
+        self.safe[joint.index()] = limits;
+        self
+    }
+
+    pub fn couplings(mut self, modality: Modality, set: CouplingSet) -> Self {
+        self.couplings[modality.index()] = set;
+        self
+    }
+
+    pub fn build(self) -> Result<HandModel, ModelError> {
+        for (f, g) in Finger::LONG.iter().zip(&self.fingers) {
+            for (i, &l) in g.lengths.iter().enumerate() {
+                check_length(&format!("{f} L{}", i + 1), l)?;
+            }
+            for (i, &b) in g.betas.iter().enumerate() {
+                if !(b.is_finite() && b.abs() <= std::f64::consts::FRAC_PI_2) {
+                    return Err(ModelError::BadAngle {
+                        field: format!("{f} beta{}", i + 1),
+                        value: b,
+                    });
+                }
+            }
+        }
+        for (i, o) in self.thumb.offsets.iter().enumerate() {
+            check_length(&format!("thumb offset {}", i + 1), o.norm())?;
+        }
+        check_length("thumb distal", self.thumb.distal)?;
+        if !(self.palm_scale.is_finite() && self.palm_scale > 0.0) {
+            return Err(ModelError::BadScale {
+                field: "palm_scale".into(),
+                value: self.palm_scale,
+            });
+        }
+        for j in JointId::ALL {
+            let (lo, hi) = self.anatomical[j.index()];
+            check_limits("anatomical limits", j, lo, hi)?;
+            if let Some((lo, hi)) = self.safe[j.index()] {
+                check_limits("safe limits", j, lo, hi)?;
+            }
+        }
+
+        let mut chains = Finger::ALL.map(|f| default_chain(f, &self.fingers, &self.thumb, self.palm_scale));
+        let mut axis_overrides = [None; JOINT_COUNT];
+        for j in JointId::ALL {
+            let Some(axis) = self.axis_overrides[j.index()] else {
+                continue;
+            };
+            let unit = validate_axis(j, axis, default_local_axis(j))?;
+            let chain = &mut chains[j.finger().index()];
+            *chain = chain.with_local_axis(j.position_in_chain(), unit);
+            axis_overrides[j.index()] = Some(unit);
+        }
+        if self.side == Side::Left {
+            chains = chains.map(|c| c.mirrored(&SAGITTAL_NORMAL));
+        }
+
+        let limits = JointLimits {
+            anatomical: self.anatomical,
+            safe: self.safe,
+        };
+        let mut modalities = Vec::with_capacity(5);
+        for (modality, set) in Modality::ALL.into_iter().zip(self.couplings) {
+            let resolved = set
+                .resolve()
+                .map_err(|source| ModelError::Coupling { modality, source })?;
+            let bounds = effective_bounds(&resolved, &set, &limits)
+                .map_err(|source| ModelError::Rom { modality, source })?;
+            modalities.push(ModalityModel {
+                modality,
+                set,
+                resolved,
+                bounds,
+            });
+        }
+        let modalities: [ModalityModel; 5] = modalities
+            .try_into()
+            .expect("one entry per modality was pushed");
+        Ok(HandModel {
+            side: self.side,
+            fingers: self.fingers,
+            thumb: self.thumb,
+            palm_scale: self.palm_scale,
+            axis_overrides,
+            limits,
+            chains,
+            modalities,
+        })
+    }
+}
+
+fn check_length(field: &str, value: f64) -> Result<(), ModelError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(ModelError::BadLength {
+            field: field.to_owned(),
+            value,
+        })
+    }
+}
+
+fn check_limits(field: &'static str, joint: JointId, lo: f64, hi: f64) -> Result<(), ModelError> {
+    let pi = std::f64::consts::PI;
+    if lo.is_finite() && hi.is_finite() && lo <= hi && lo >= -pi && hi <= pi {
+        Ok(())
+    } else {
+        Err(ModelError::BadLimits { field, joint, lo, hi })
+    }
+}
+
+fn validate_axis(joint: JointId, axis: Vector3<f64>, default: Vector3<f64>) -> Result<Vector3<f64>, ModelError> {
+    if !axis.iter().all(|v| v.is_finite()) {
+        return Err(ModelError::AxisNotFinite { joint });
+    }
+    let norm = axis.norm();
+    if (norm - 1.0).abs() > 1e-3 {
+        return Err(ModelError::NonUnitAxis { joint, norm });
+    }
+    let unit = axis / norm;
+    let dot = unit.dot(&default);
+    if dot <= 0.0 {
+        return Err(ModelError::AxisAgainstDefault { joint, dot });
+    }
+    Ok(unit)
+}
+
+/// The default axis of a joint in its neutral frame: +z for the DH chains, the URDF axis for the
+/// thumb (whose joint frames keep the trapezium orientation).
+pub fn default_local_axis(joint: JointId) -> Vector3<f64> {
+    match joint.finger() {
+        Finger::Thumb => Vector3::from(defaults::urdf_joint(joint.name()).axis).normalize(),
+        _ => Vector3::z(),
+    }
+}
+
+fn urdf_origin(name: &str, palm_scale: f64) -> Frame {
+    let row = defaults::urdf_joint(name);
+    let [r, p, y] = row.origin_rpy;
+    Frame::from_parts(
+        Translation3::from(Vector3::from(row.origin_xyz) * palm_scale),
+        Rotation3::from_euler_angles(r, p, y),
+    )
+}
+
+/// The DH base of a long finger in the hand frame (DESIGN.md section 3): z along the URDF FE axis,
+/// origin the point of the CMC axis line nearest the URDF MCP centre, x towards that centre
+/// rotated by +beta1 about z.
+pub fn finger_base(finger: Finger, beta1: f64, palm_scale: f64) -> Frame {
+    let cmc_name = finger.joints()[0].name();
+    let mcp_name = finger.joints()[1].name();
+    let cmc = urdf_origin(cmc_name, palm_scale);
+    let axis = cmc.rotation * Vector3::from(defaults::urdf_joint(cmc_name).axis).normalize();
+    let mcp_centre = cmc * nalgebra::Point3::from(Vector3::from(defaults::urdf_joint(mcp_name).origin_xyz) * palm_scale);
+    let p_cmc = cmc.translation.vector;
+    let origin = p_cmc + axis * axis.dot(&(mcp_centre.coords - p_cmc));
+    let x0 = (mcp_centre.coords - origin).normalize();
+    let y0 = axis.cross(&x0);
+    let r0 = Rotation3::from_basis_unchecked(&[x0, y0, axis]);
+    Frame::from_parts(
+        Translation3::from(origin),
+        r0 * Rotation3::from_axis_angle(&Vector3::z_axis(), beta1),
+    )
+}
+
+fn default_chain(finger: Finger, fingers: &[FingerGeometry; 4], thumb: &ThumbGeometry, palm_scale: f64) -> Chain {
+    match finger {
+        Finger::Thumb => thumb_chain(thumb, palm_scale),
+        f => {
+            let g = &fingers[f.index()];
+            let (links, tip) = table5_links(g.lengths, g.betas);
+            chain_from_dh(&finger_base(f, g.betas[0], palm_scale), &links, &tip)
+        }
+    }
+}
+
+/// The thumb from the seed URDF: trapezium frame, joint origins along the offsets, tip beyond IP.
+fn thumb_chain(thumb: &ThumbGeometry, palm_scale: f64) -> Chain {
+    let trapezium = urdf_origin("trapezium", palm_scale);
+    let rot = trapezium.rotation;
+    let mut neutral = [trapezium; 4];
+    let mut at = trapezium.translation.vector;
+    for (i, o) in thumb.offsets.iter().enumerate() {
+        at += rot * o;
+        neutral[i + 1] = Frame::from_parts(Translation3::from(at), rot);
+    }
+    let tip = at + rot * thumb.offsets[2].normalize() * thumb.distal;
+    let axes = Finger::Thumb.joints().iter().map(|j| default_local_axis(*j));
+    let mut local = [Vector3::z(); 4];
+    for (slot, a) in local.iter_mut().zip(axes) {
+        *slot = a;
+    }
+    Chain::from_neutral(&neutral, &local, Frame::from_parts(Translation3::from(tip), rot))
+}
