@@ -6,9 +6,12 @@ pub mod coupling;
 pub mod defaults;
 pub mod dh;
 pub mod fk;
+pub mod grid;
 pub mod joint;
 pub mod model;
 pub mod rom;
+pub mod so3;
+pub mod ik;
 mod trig;
 
 pub use chain::{Chain, Frame, TipJacobian};
@@ -17,3 +20,4 @@ pub use fk::{CoordinateJacobian, HandPose, MAX_COORDINATES};
 pub use joint::{Finger, JOINT_COUNT, JointAngles, JointId, UnknownName};
 pub use model::{CoordinateError, FingerGeometry, HandModel, HandModelBuilder, ModalityModel, ModelError, Side, ThumbGeometry};
 pub use rom::{Bound, BoundSide, CoordinateBounds, JointLimits, LimitKind, LimitSource, RomError, RomViolation};
+pub use ik::{IkError, IkOptions, IkSolution, IkStatus, IkTarget};
