@@ -396,7 +396,10 @@ impl<'a> Problem<'a> {
     fn solve_sized<const M: usize>(&self, base: &[f64; N], o: &IkOptions) -> IkSolution {
         let mut best_q = *base;
         let mut best = Eval::<M>::new();
-        self.evaluate(base, false, &mut best);
+        if self.nfree == 0 {
+            // Nothing can move: report how far the fixed pose is from the targets.
+            self.evaluate(base, false, &mut best);
+        }
         let mut iterations = 0u32;
         let mut starts = 0u32;
         let mut x = [0.0; M];
@@ -494,21 +497,11 @@ impl<'a> Problem<'a> {
                 mu *= 10.0;
                 continue;
             }
-            // Cap the step at a quarter of each variable's range: ill-conditioned (near-straight)
-            // poses otherwise throw the step across the valley onto a bound.
-            let mut shrink = 1.0f64;
-            for i in 0..na {
-                let v = active[i];
-                let cap = 0.25 * (self.upper[v] - self.lower[v]);
-                if b[i].abs() > cap {
-                    shrink = shrink.min(cap / b[i].abs());
-                }
-            }
             let mut xn = *x;
             let mut step = 0.0f64;
             for i in 0..na {
                 let v = active[i];
-                xn[v] = (x[v] + shrink * b[i]).clamp(self.lower[v], self.upper[v]);
+                xn[v] = (x[v] + b[i]).clamp(self.lower[v], self.upper[v]);
                 step = step.max((xn[v] - x[v]).abs());
             }
             // Gain ratio of the step actually taken (after capping and clamping) against the
@@ -528,7 +521,7 @@ impl<'a> Problem<'a> {
                 *x = xn;
                 *q = qn;
                 std::mem::swap(cur, trial);
-                mu *= (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
+                mu *= if rho > 0.75 { 0.1 } else { (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0) };
                 mu = mu.max(1e-12);
                 nu = 2.0;
                 stalls = if actual < 1e-10 * cur.cost.max(1e-300) { stalls + 1 } else { 0 };
@@ -620,3 +613,5 @@ fn cholesky_solve<const M: usize>(a: &mut [[f64; M]; M], b: &mut [f64; M], n: us
     }
     true
 }
+
+
