@@ -86,6 +86,8 @@ struct UrdfJoint {
 /// Origins of `seed_urdf_joints.csv` for the chain checks (a copy kept with the test, so the test
 /// does not read the compiled table it checks).
 fn urdf(name: &str) -> UrdfJoint {
+    // The URDF prints truncated pi and -pi/2.
+    #[allow(clippy::approx_constant)]
     const W: [f64; 3] = [3.14159, -1.57079, 3.14159];
     const Z: [f64; 3] = [0.0; 3];
     let (xyz, rpy) = match name {

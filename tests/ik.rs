@@ -203,3 +203,44 @@ fn bad_requests_are_typed_errors() {
     };
     assert!(matches!(model.inverse(Modality::Circular, &[t], None, &bad), Err(IkError::BadOption { .. })));
 }
+
+mod never_outside_rom {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+        /// Any finite target, any finger set, any seed: the answer is finite and inside the
+        /// effective bounds.
+        #[test]
+        fn answers_stay_within_the_effective_rom(
+            x in -0.3f64..0.3, y in -0.3f64..0.3, z in -0.3f64..0.3,
+            fingers in 1u8..32,
+            seed_t in proptest::collection::vec(-0.5f64..1.5, 9),
+            modality in 0usize..5,
+            with_seed in any::<bool>(),
+        ) {
+            let model = HandModel::default_median_male();
+            let modality = Modality::ALL[modality];
+            let m = model.modality(modality);
+            let targets: Vec<IkTarget> = Finger::ALL
+                .into_iter()
+                .filter(|f| fingers & (1 << f.index()) != 0)
+                .map(|f| IkTarget::position(f, Vector3::new(x, y + 0.01 * f.index() as f64, z)))
+                .collect();
+            let seed: Vec<f64> = m
+                .bounds()
+                .iter()
+                .zip(&seed_t)
+                .map(|(b, t)| b.lower.value + t * (b.upper.value - b.lower.value))
+                .collect();
+            let s = model
+                .inverse(modality, &targets, with_seed.then_some(&seed[..]), &IkOptions { max_iterations: 60, ..IkOptions::default() })
+                .unwrap();
+            prop_assert!(s.q().iter().all(|v| v.is_finite()));
+            prop_assert!(s.position_residual.is_finite());
+            prop_assert!(m.check(s.q()).is_ok());
+            prop_assert!(model.check_joint_angles(&s.theta).is_ok());
+        }
+    }
+}

@@ -310,13 +310,14 @@ impl ResolvedCoupling {
         }
     }
 
-    /// `theta = A q + b`. `q` must have one value per coordinate (callers check the length).
+    /// `theta = A q + b`. `q` should hold one value per coordinate (`ModalityModel::joint_angles`
+    /// checks); a missing value gives NaN for the joints it drives rather than a panic.
     #[inline]
     pub fn joint_angles(&self, q: &[f64]) -> JointAngles {
         let mut theta = [0.0; JOINT_COUNT];
         for (t, m) in theta.iter_mut().zip(&self.maps) {
             *t = match m.coordinate {
-                Some(c) => m.a * q[c] + m.b,
+                Some(c) => m.a * q.get(c).copied().unwrap_or(f64::NAN) + m.b,
                 None => m.b,
             };
         }

@@ -47,6 +47,8 @@ pub struct UrdfJointRow {
     pub axis: [f64; 3],
 }
 
+// The URDF prints these truncated values of pi and -pi/2; the model reproduces the URDF as printed.
+#[allow(clippy::approx_constant)]
 const WRIST_RPY: [f64; 3] = [3.14159, -1.57079, 3.14159];
 const NO_RPY: [f64; 3] = [0.0, 0.0, 0.0];
 

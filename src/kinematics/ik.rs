@@ -4,6 +4,9 @@
 //! a fixed low-discrepancy set. Answers never leave the effective bounds and are never NaN.
 //! Fixed-size buffers only: a solve does not allocate.
 
+// Dense linear algebra over several parallel fixed-size arrays reads best with index loops.
+#![allow(clippy::needless_range_loop)]
+
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
 use super::chain::MAX_CHAIN;
@@ -126,6 +129,8 @@ struct Prepared {
     orientation: Option<Matrix3<f64>>,
     /// For each chain joint: slot in `cols` and the coupling slope (slot `u8::MAX` = fixed).
     joint_slot: [(u8, f64); MAX_CHAIN],
+    /// For each chain joint: `theta = a * q[coordinate] + b` (coordinate `usize::MAX` = frozen).
+    joint_map: [(usize, f64, f64); MAX_CHAIN],
     cols: [u8; MAX_CHAIN],
     ncols: usize,
 }
@@ -259,6 +264,7 @@ impl<'a> Problem<'a> {
             position: Vector3::zeros(),
             orientation: None,
             joint_slot: [(u8::MAX, 0.0); MAX_CHAIN],
+            joint_map: [(usize::MAX, 0.0, 0.0); MAX_CHAIN],
             cols: [0; MAX_CHAIN],
             ncols: 0,
         }; 5];
@@ -268,6 +274,7 @@ impl<'a> Problem<'a> {
             p.orientation = t.orientation.map(|r| *r.matrix());
             for (i, j) in t.finger.joints().iter().enumerate() {
                 let map = resolved.map(*j);
+                p.joint_map[i] = (map.coordinate.unwrap_or(usize::MAX), map.a, map.b);
                 let Some(c) = map.coordinate else { continue };
                 if free_of[c] == u8::MAX {
                     free_of[c] = nfree as u8;
@@ -312,7 +319,6 @@ impl<'a> Problem<'a> {
 
     /// Cost, residual maxima and (when asked) gradient and Gauss-Newton matrix at `q`.
     fn evaluate<const M: usize>(&self, q: &[f64; N], with_derivatives: bool, e: &mut Eval<M>) {
-        let theta = self.theta(q);
         e.cost = 0.0;
         e.max_position = 0.0;
         e.max_orientation = 0.0;
@@ -323,7 +329,12 @@ impl<'a> Problem<'a> {
             }
         }
         for t in &self.targets[..self.ntargets] {
-            let tj = self.model.tip_jacobian(t.finger, &theta);
+            // Only this chain's angles: theta = a q + b joint by joint.
+            let mut chain_theta = [0.0; MAX_CHAIN];
+            for (th, &(c, a, b)) in chain_theta.iter_mut().zip(&t.joint_map) {
+                *th = if c == usize::MAX { b } else { a * q[c] + b };
+            }
+            let tj = self.model.chain(t.finger).tip_jacobian(&chain_theta);
             let rp = tj.tip.translation.vector - t.position;
             e.max_position = e.max_position.max(rp.norm());
             let mut r = [0.0; 6];
@@ -584,7 +595,7 @@ fn cholesky_solve<const M: usize>(a: &mut [[f64; M]; M], b: &mut [f64; M], n: us
         for k in 0..j {
             d -= a[j][k] * a[j][k];
         }
-        if !(d > 0.0) || !d.is_finite() {
+        if d.is_nan() || d <= 0.0 || !d.is_finite() {
             return false;
         }
         let d = d.sqrt();

@@ -12,6 +12,7 @@ pub mod model;
 pub mod rom;
 pub mod so3;
 pub mod ik;
+pub mod workspace;
 mod trig;
 
 pub use chain::{Chain, Frame, TipJacobian};
@@ -21,3 +22,4 @@ pub use joint::{Finger, JOINT_COUNT, JointAngles, JointId, UnknownName};
 pub use model::{CoordinateError, FingerGeometry, HandModel, HandModelBuilder, ModalityModel, ModelError, Side, ThumbGeometry};
 pub use rom::{Bound, BoundSide, CoordinateBounds, JointLimits, LimitKind, LimitSource, RomError, RomViolation};
 pub use ik::{IkError, IkOptions, IkSolution, IkStatus, IkTarget};
+pub use workspace::{BoundingBox, DEFAULT_MAX_SAMPLES, GridAxis, SampledWorkspace, WorkspaceError, WorkspaceOptions, WorkspacePoint, sample_workspace};

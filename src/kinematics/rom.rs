@@ -107,11 +107,14 @@ impl JointLimits {
     }
 }
 
+/// Intersects a joint's own layers, applied anatomical, then modality, then safe: on a tie the
+/// later, more specific layer is named (a clinician learns more from "modality limit" than from
+/// the anatomical envelope it coincides with).
 fn tighten(range: &mut (Bound, Bound), lo: f64, hi: f64, source: LimitSource) {
-    if lo > range.0.value {
+    if lo >= range.0.value {
         range.0 = Bound { value: lo, source };
     }
-    if hi < range.1.value {
+    if hi <= range.1.value {
         range.1 = Bound { value: hi, source };
     }
 }

@@ -1,0 +1,158 @@
+//! The `handmodel` binary, run as a user would.
+
+use std::process::{Command, Output};
+
+use handmodel::kinematics::{Finger, HandModel, JointAngles, JointId, Modality};
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_handmodel"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// The three numbers after `key` in `text` (`key` ends just before a `[`).
+fn numbers_after(text: &str, key: &str) -> [f64; 3] {
+    let start = text.find(key).unwrap_or_else(|| panic!("{key:?} not in {text}")) + key.len();
+    let rest = &text[start..];
+    let open = rest.find('[').expect("a list follows");
+    let close = rest.find(']').expect("the list closes");
+    let values: Vec<f64> = rest[open + 1..close]
+        .split(',')
+        .map(|v| v.trim().parse().expect("a number"))
+        .collect();
+    values.try_into().expect("three numbers")
+}
+
+#[test]
+fn fk_at_neutral_prints_the_index_tip() {
+    let model = HandModel::default_median_male();
+    let tip = model.tip_position(Finger::Index, &JointAngles::ZERO);
+
+    let out = run(&["fk"]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let text = stdout(&out);
+    let line = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("Index "))
+        .expect("an index line");
+    let mm = numbers_after(line, "Index");
+    for k in 0..3 {
+        assert!((mm[k] - tip[k] * 1e3).abs() < 6e-4, "{line} vs {tip:?} m");
+    }
+    assert!(line.contains(&format!("{:.6}", tip.x)), "metres too: {line}");
+
+    // The JSON form carries full precision, in metres.
+    let out = run(&["fk", "--json", "--frames"]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let json = stdout(&out);
+    assert!(json.trim_start().starts_with('{') && json.trim_end().ends_with('}'));
+    let tips = &json[json.find("\"tips\"").expect("tips")..];
+    let m = numbers_after(tips, "\"Index\":{\"position_m\":");
+    for k in 0..3 {
+        assert!((m[k] - tip[k]).abs() < 1e-15, "{m:?} vs {tip:?}");
+    }
+    assert!(json.contains("\"joints\":{\"IndexCMC\":"));
+}
+
+#[test]
+fn fk_of_a_modality_uses_the_coordinates_and_the_centre() {
+    let model = HandModel::default_median_male();
+    let m = model.modality(Modality::Circular);
+    let mut q = m.centre();
+    q[m.resolved().coordinate_index(JointId::IndexMCP_FE).unwrap()] = 45f64.to_radians();
+    let tip = model.tip_position(Finger::Index, &m.joint_angles(&q).unwrap());
+
+    let out = run(&["fk", "--modality", "circular", "--q", "IndexMCP_FE=45", "--json"]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let json = stdout(&out);
+    let tips = &json[json.find("\"tips\"").expect("tips")..];
+    let got = numbers_after(tips, "\"Index\":{\"position_m\":");
+    for k in 0..3 {
+        assert!((got[k] - tip[k]).abs() < 1e-12, "{got:?} vs {tip:?}");
+    }
+}
+
+#[test]
+fn out_of_range_input_exits_with_2_and_names_the_joint() {
+    let out = run(&["fk", "--modality", "circular", "--q", "IndexMCP_FE=100"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = stderr(&out);
+    assert!(
+        err.contains("IndexMCP_FE") && err.contains("100.000 deg") && err.contains("90.000 deg"),
+        "{err}"
+    );
+    assert!(stdout(&out).is_empty());
+
+    // Clamping is opt-in.
+    let out = run(&["fk", "--modality", "circular", "--q", "IndexMCP_FE=100", "--clamp"]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    assert!(stdout(&out).contains("IndexMCP_FE=90.000"));
+
+    // Full joint angles are checked against the anatomical limits.
+    let out = run(&["fk", "--joint", "IndexPIP=95"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("IndexPIP"), "{}", stderr(&out));
+
+    // A dependent joint is not a coordinate; an unknown name is rejected; neither panics.
+    let out = run(&["fk", "--q", "IndexPIP=10"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("not an independent coordinate"),
+        "{}",
+        stderr(&out)
+    );
+    let out = run(&["fk", "--q", "IndexKnuckle=10"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("IndexKnuckle"), "{}", stderr(&out));
+    assert!(!stderr(&out).contains("panicked"));
+}
+
+#[test]
+fn ik_converges_for_a_reachable_target() {
+    let model = HandModel::default_median_male();
+    let m = model.modality(Modality::Circular);
+    let mut q = m.centre();
+    q[0] = 30f64.to_radians(); // IndexMCP_FE
+    q[1] = 8f64.to_radians(); // IndexMCP_AA
+    let tip = model.tip_position(Finger::Index, &m.joint_angles(&q).unwrap()) * 1e3;
+    let target = format!("{:.9},{:.9},{:.9}", tip.x, tip.y, tip.z);
+
+    let out = run(&["ik", "--finger", "index", "--target", &target, "--tolerance", "1e-6"]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(text.starts_with("status: Converged"), "{text}");
+    assert!(text.contains("IndexMCP_FE") && text.contains("IndexDIP"), "{text}");
+    assert!(text.contains("residual:") && text.contains("iterations:"), "{text}");
+
+    // Far out of reach: the closest pose, not an error.
+    let out = run(&["ik", "--finger", "index", "--target", "0.5,0,0", "--metres"]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    assert!(stdout(&out).starts_with("status: BestEffort"));
+
+    let out = run(&["ik", "--finger", "index", "--target", "1,2"]);
+    assert_eq!(out.status.code(), Some(2));
+}
+
+#[test]
+fn workspace_of_the_index_tip_has_the_papers_sample_count() {
+    let out = run(&["workspace", "--finger", "index"]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(text.contains("samples: 50096"), "{text}");
+    assert!(text.contains("cm^3"), "{text}");
+
+    let out = run(&["workspace", "--finger", "index", "--step-deg", "0"]);
+    assert_eq!(out.status.code(), Some(2));
+    let out = run(&["workspace", "--finger", "index", "--point", "MiddlePIP"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("MiddlePIP"));
+}
