@@ -16,7 +16,24 @@ fn dh_4x4_tip(links: &[DhLink; 5], tip: &DhLink, theta: &[f64; 5]) -> Matrix4<f6
     let t = |l: &DhLink, q: f64| {
         let (st, ct) = (q + l.offset).sin_cos();
         let (sa, ca) = l.alpha.sin_cos();
-        Matrix4::new(ct, -st, 0.0, l.a, st * ca, ct * ca, -sa, -l.d * sa, st * sa, ct * sa, ca, l.d * ca, 0.0, 0.0, 0.0, 1.0)
+        Matrix4::new(
+            ct,
+            -st,
+            0.0,
+            l.a,
+            st * ca,
+            ct * ca,
+            -sa,
+            -l.d * sa,
+            st * sa,
+            ct * sa,
+            ca,
+            l.d * ca,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        )
     };
     let mut m: Matrix4<f64> = Matrix4::identity();
     for (l, &q) in links.iter().zip(theta) {
@@ -28,14 +45,20 @@ fn dh_4x4_tip(links: &[DhLink; 5], tip: &DhLink, theta: &[f64; 5]) -> Matrix4<f6
 fn sample_angles(model: &HandModel, n: usize) -> Vec<JointAngles> {
     let m = model.modality(Modality::Circular);
     (0..n)
-        .map(|i| m.joint_angles(&paper_grid_q(model, (i * 7919) % PAPER_GRID_LEN)).expect("grid is in ROM"))
+        .map(|i| {
+            m.joint_angles(&paper_grid_q(model, (i * 7919) % PAPER_GRID_LEN))
+                .expect("grid is in ROM")
+        })
         .collect()
 }
 
 fn fk(c: &mut Criterion) {
     let model = HandModel::default_median_male();
     let poses = sample_angles(&model, 1024);
-    let (links, tip) = table5_links([0.0634, 0.0426, 0.0251, 0.0180], [2f64, 0.0, 7.0, -3.0].map(f64::to_radians));
+    let (links, tip) = table5_links(
+        [0.0634, 0.0426, 0.0251, 0.0180],
+        [2f64, 0.0, 7.0, -3.0].map(f64::to_radians),
+    );
     let mut g = c.benchmark_group("fk");
     let mut i = 0;
     g.bench_function("baseline_six_4x4_dh_products", |b| {
@@ -71,7 +94,8 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-/// All 64,000 grid targets, one timed solve each: counts, median and p99.
+/// All 64,000 grid targets: a timed pass (one solve each, default options), then the accuracy
+/// passes (tight tolerance, seeded, full pose): counts, median and p99.
 fn ik_grid_report() {
     let model = HandModel::default_median_male();
     let m = model.modality(Modality::Circular);
@@ -80,54 +104,99 @@ fn ik_grid_report() {
         position_tolerance: 1e-12,
         ..default
     };
+    let truth: Vec<(Vec<f64>, JointAngles)> = (0..PAPER_GRID_LEN)
+        .map(|i| {
+            let q = paper_grid_q(&model, i);
+            let theta = m.joint_angles(&q).expect("grid is in ROM");
+            (q, theta)
+        })
+        .collect();
+    let tips: Vec<_> = truth
+        .iter()
+        .map(|(_, theta)| model.forward(theta).tips[Finger::Index.index()])
+        .collect();
+
     let mut times = Vec::with_capacity(PAPER_GRID_LEN);
-    let (mut reached, mut recovered, mut second, mut tracked, mut pose_recovered) = (0, 0, 0, 0, 0);
-    let index_error = |a: &JointAngles, b: &JointAngles| {
-        Finger::Index.joints().iter().map(|j| (a.get(*j) - b.get(*j)).abs()).fold(0.0, f64::max)
-    };
-    let one_hundredth = 0.01f64.to_radians();
-    for i in 0..PAPER_GRID_LEN {
-        let q = paper_grid_q(&model, i);
-        let theta = m.joint_angles(&q).expect("grid is in ROM");
-        let tip = model.forward(&theta).tips[Finger::Index.index()];
+    let mut reached = 0;
+    for tip in &tips {
         let targets = [IkTarget::position(Finger::Index, tip.translation.vector)];
         let t0 = Instant::now();
         let s = model.inverse(Modality::Circular, black_box(&targets), None, &default);
-        let dt = t0.elapsed().as_nanos() as f64;
-        times.push(dt);
+        times.push(t0.elapsed().as_nanos() as f64);
         let s = s.expect("valid request");
         if s.status == IkStatus::Converged && s.position_residual < 1e-6 {
             reached += 1;
         }
-        let s = model.inverse(Modality::Circular, &targets, None, &tight).expect("valid request");
-        if index_error(&s.theta, &theta) < one_hundredth {
+    }
+
+    let (mut recovered, mut second, mut tracked, mut pose_recovered) = (0, 0, 0, 0);
+    let index_error = |a: &JointAngles, b: &JointAngles| {
+        Finger::Index
+            .joints()
+            .iter()
+            .map(|j| (a.get(*j) - b.get(*j)).abs())
+            .fold(0.0, f64::max)
+    };
+    let one_hundredth = 0.01f64.to_radians();
+    for (i, ((q, theta), tip)) in truth.iter().zip(&tips).enumerate() {
+        let targets = [IkTarget::position(Finger::Index, tip.translation.vector)];
+        let s = model
+            .inverse(Modality::Circular, &targets, None, &tight)
+            .expect("valid request");
+        if index_error(&s.theta, theta) < one_hundredth {
             recovered += 1;
         } else if s.position_residual < 1e-10 {
             second += 1;
         }
+        // A seed within 0.5 deg of the truth (tracking sample by sample).
         let mut seed = q.clone();
         for (k, v) in seed.iter_mut().enumerate() {
-            *v += if (i + k) % 2 == 0 { 0.5 } else { -0.5 } * 0.99f64.to_radians() / 2.0;
+            *v += if (i + k) % 2 == 0 { 0.49 } else { -0.49 } * 1f64.to_radians();
         }
         m.clamp(&mut seed);
-        let s = model.inverse(Modality::Circular, &targets, Some(&seed), &tight).expect("valid request");
-        if s.position_residual < 1e-10 && index_error(&s.theta, &theta) < one_hundredth {
+        let s = model
+            .inverse(Modality::Circular, &targets, Some(&seed), &tight)
+            .expect("valid request");
+        if s.position_residual < 1e-10 && index_error(&s.theta, theta) < one_hundredth {
             tracked += 1;
         }
         let pose = [IkTarget::pose(Finger::Index, tip.translation.vector, tip.rotation)];
-        let s = model.inverse(Modality::Circular, &pose, None, &tight).expect("valid request");
-        if index_error(&s.theta, &theta) < one_hundredth {
+        let s = model
+            .inverse(Modality::Circular, &pose, None, &tight)
+            .expect("valid request");
+        if index_error(&s.theta, theta) < one_hundredth {
             pose_recovered += 1;
         }
     }
     times.sort_by(f64::total_cmp);
     let n = PAPER_GRID_LEN as f64;
-    println!("ik/index_grid: {PAPER_GRID_LEN} targets (position only, default seeding, tolerance {} m)", default.position_tolerance);
-    println!("  tip residual < 1e-6 m: {reached} ({:.3} %)", 100.0 * reached as f64 / n);
-    println!("  joints recovered (0.01 deg, residual < 1e-10 m): {recovered} ({:.3} %); second exact solutions: {second}; other misses: {}", 100.0 * recovered as f64 / n, PAPER_GRID_LEN - recovered - second);
-    println!("  seeded within 0.5 deg: recovered {tracked} ({:.3} %)", 100.0 * tracked as f64 / n);
-    println!("  full pose: recovered {pose_recovered} ({:.3} %)", 100.0 * pose_recovered as f64 / n);
-    println!("  solve time: median {:.0} ns, p99 {:.0} ns, max {:.0} ns", percentile(&times, 0.5), percentile(&times, 0.99), times[times.len() - 1]);
+    println!(
+        "ik/index_grid: {PAPER_GRID_LEN} targets (position only, default seeding, tolerance {} m)",
+        default.position_tolerance
+    );
+    println!(
+        "  tip residual < 1e-6 m: {reached} ({:.3} %)",
+        100.0 * reached as f64 / n
+    );
+    println!(
+        "  solve time: median {:.0} ns, p99 {:.0} ns, max {:.0} ns",
+        percentile(&times, 0.5),
+        percentile(&times, 0.99),
+        times[times.len() - 1]
+    );
+    println!(
+        "  joints recovered (0.01 deg, tolerance 1e-12 m): {recovered} ({:.3} %); second exact solutions (residual < 1e-10 m): {second}; other misses: {}",
+        100.0 * recovered as f64 / n,
+        PAPER_GRID_LEN - recovered - second
+    );
+    println!(
+        "  seeded within 0.5 deg: recovered {tracked} ({:.3} %)",
+        100.0 * tracked as f64 / n
+    );
+    println!(
+        "  full pose: recovered {pose_recovered} ({:.3} %)",
+        100.0 * pose_recovered as f64 / n
+    );
 }
 
 struct Rng(u64);
@@ -151,11 +220,17 @@ fn whole_hand_report() {
         let mut times = Vec::with_capacity(cases);
         let mut reached = 0;
         for _ in 0..cases {
-            let q: Vec<f64> = m.bounds().iter().map(|b| b.lower.value + rng.next() * (b.upper.value - b.lower.value)).collect();
+            let q: Vec<f64> = m
+                .bounds()
+                .iter()
+                .map(|b| b.lower.value + rng.next() * (b.upper.value - b.lower.value))
+                .collect();
             let theta = m.joint_angles(&q).expect("in ROM");
             let targets = Finger::ALL.map(|f| IkTarget::position(f, model.tip_position(f, &theta)));
             let t0 = Instant::now();
-            let s = model.inverse(modality, black_box(&targets), None, &IkOptions::default()).expect("valid request");
+            let s = model
+                .inverse(modality, black_box(&targets), None, &IkOptions::default())
+                .expect("valid request");
             times.push(t0.elapsed().as_nanos() as f64);
             if s.position_residual < 1e-6 {
                 reached += 1;
@@ -176,7 +251,9 @@ fn ik(c: &mut Criterion) {
     let m = model.modality(Modality::Circular);
     let targets: Vec<_> = (0..1024)
         .map(|i| {
-            let theta = m.joint_angles(&paper_grid_q(&model, (i * 7919) % PAPER_GRID_LEN)).expect("in ROM");
+            let theta = m
+                .joint_angles(&paper_grid_q(&model, (i * 7919) % PAPER_GRID_LEN))
+                .expect("in ROM");
             IkTarget::position(Finger::Index, model.tip_position(Finger::Index, &theta))
         })
         .collect();
@@ -193,7 +270,10 @@ criterion_group!(benches, fk, ik);
 
 fn main() {
     benches();
-    ik_grid_report();
-    whole_hand_report();
+    // The grid and whole-hand reports take about a minute; HANDMODEL_BENCH_REPORTS=0 skips them.
+    if std::env::var("HANDMODEL_BENCH_REPORTS").as_deref() != Ok("0") {
+        ik_grid_report();
+        whole_hand_report();
+    }
     Criterion::default().configure_from_args().final_summary();
 }

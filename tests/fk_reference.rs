@@ -10,8 +10,14 @@ const INDEX_FK_VECTORS: [([f64; 5], [f64; 3]); 7] = [
     ([0.0, 90.0, 0.0, 67.5, 45.0], [2.453050, 4.044466, 0.0]),
     ([5.0, 45.0, 10.0, 30.0, 15.0], [9.105516, 7.700579, 1.292894]),
     ([2.0, 30.0, -12.0, 22.5, 15.0], [11.726863, 5.914527, -1.620196]),
-    ([1.0001, 46.000325, 3.0001, 34.50024375, 23.0001625], [8.986454, 7.126066, 0.366298]),
-    ([3.0001, 30.000325, 12.0001, 22.50024375, 15.0001625], [11.621786, 6.118346, 1.620207]),
+    (
+        [1.0001, 46.000325, 3.0001, 34.50024375, 23.0001625],
+        [8.986454, 7.126066, 0.366298],
+    ),
+    (
+        [3.0001, 30.000325, 12.0001, 22.50024375, 15.0001625],
+        [11.621786, 6.118346, 1.620207],
+    ),
     ([0.0, -10.0, 15.0, 0.0, 0.0], [14.501113, -1.515689, 2.212102]),
 ];
 
@@ -32,7 +38,10 @@ fn index_chain_matches_every_reference_vector_to_1e6_cm() {
     for (angles, expected_cm) in INDEX_FK_VECTORS {
         let p = chain.tip_position(&deg5(angles)) * 100.0;
         let e = Vector3::from(expected_cm);
-        assert!((p - e).amax() < 1e-6, "angles {angles:?}: got {p:?} cm, expected {e:?} cm");
+        assert!(
+            (p - e).amax() < 1e-6,
+            "angles {angles:?}: got {p:?} cm, expected {e:?} cm"
+        );
         let mut frames = [Frame::identity(); 5];
         let tip_frame = chain.frames(&deg5(angles), &mut frames);
         assert!((tip_frame.translation.vector * 100.0 - e).amax() < 1e-6);
@@ -137,7 +146,10 @@ fn default_model_sits_on_the_seed_urdf_at_neutral() {
     let model = HandModel::default_median_male();
     let pose = model.forward(&JointAngles::ZERO);
     for f in Finger::LONG {
-        let names: Vec<String> = ["CMC", "MCP_FE", "PIP", "DIP"].iter().map(|s| format!("{f}{s}")).collect();
+        let names: Vec<String> = ["CMC", "MCP_FE", "PIP", "DIP"]
+            .iter()
+            .map(|s| format!("{f}{s}"))
+            .collect();
         let names: Vec<&str> = names.iter().map(String::as_str).collect();
         let centres = urdf_centres(&names);
         let joints = f.joints();
@@ -188,7 +200,10 @@ fn a_left_hand_is_the_mirror_of_the_right() {
     // Flexion stays positive: flexing moves both index tips towards the palm alike.
     let mut theta = JointAngles::ZERO;
     theta.set(JointId::IndexMCP_FE, 1.0);
-    let (tr, tl) = (right.tip_position(Finger::Index, &theta), left.tip_position(Finger::Index, &theta));
+    let (tr, tl) = (
+        right.tip_position(Finger::Index, &theta),
+        left.tip_position(Finger::Index, &theta),
+    );
     assert!((tr.x - tl.x).abs() < 1e-12 && (tr.y - tl.y).abs() < 1e-12 && (tr.z + tl.z).abs() < 1e-12);
     let _ = Point3::<f64>::origin();
 }

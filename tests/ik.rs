@@ -37,7 +37,9 @@ fn position_ik_reaches_every_grid_target_and_misses_only_second_solutions() {
         let target = model.tip_position(Finger::Index, &theta);
         let targets = [IkTarget::position(Finger::Index, target)];
         // Default options: success means a tip residual below 1e-6 m.
-        let s = model.inverse(Modality::Circular, &targets, None, &IkOptions::default()).unwrap();
+        let s = model
+            .inverse(Modality::Circular, &targets, None, &IkOptions::default())
+            .unwrap();
         assert_eq!(s.status, IkStatus::Converged, "grid point {i}");
         assert!(s.position_residual < 1e-6, "grid point {i}: {}", s.position_residual);
         m.check(s.q()).unwrap();
@@ -57,7 +59,10 @@ fn position_ik_reaches_every_grid_target_and_misses_only_second_solutions() {
         }
     }
     let rate = recovered as f64 / total as f64;
-    println!("grid subsample: {total} targets, {recovered} recovered ({:.2} %), {second} second exact solutions", 100.0 * rate);
+    println!(
+        "grid subsample: {total} targets, {recovered} recovered ({:.2} %), {second} second exact solutions",
+        100.0 * rate
+    );
     assert_eq!(total, 1000);
     assert!(rate > 0.97, "recovery {rate}");
 }
@@ -78,11 +83,20 @@ fn position_ik_seeded_near_the_truth_recovers_every_grid_pose() {
         }
         m.clamp(&mut seed);
         let s = model
-            .inverse(Modality::Circular, &[IkTarget::position(Finger::Index, target)], Some(&seed), &tight())
+            .inverse(
+                Modality::Circular,
+                &[IkTarget::position(Finger::Index, target)],
+                Some(&seed),
+                &tight(),
+            )
             .unwrap();
         assert!(s.position_residual < 1e-10, "grid point {i}");
         let err = index_joint_error(&s.theta, &theta);
-        assert!(err < 0.01f64.to_radians(), "grid point {i}: joint error {} deg", err.to_degrees());
+        assert!(
+            err < 0.01f64.to_radians(),
+            "grid point {i}: joint error {} deg",
+            err.to_degrees()
+        );
     }
 }
 
@@ -98,7 +112,11 @@ fn full_pose_ik_recovers_every_grid_pose() {
         let s = model.inverse(Modality::Circular, &[target], None, &tight()).unwrap();
         assert_eq!(s.status, IkStatus::Converged, "grid point {i}");
         let err = index_joint_error(&s.theta, &theta);
-        assert!(err < 0.01f64.to_radians(), "grid point {i}: joint error {} deg", err.to_degrees());
+        assert!(
+            err < 0.01f64.to_radians(),
+            "grid point {i}: joint error {} deg",
+            err.to_degrees()
+        );
     }
 }
 
@@ -137,7 +155,10 @@ fn whole_hand_ik_reaches_five_fingertips() {
             }
         }
         let rate = reached as f64 / cases as f64;
-        println!("whole-hand {modality}: {reached}/{cases} reached ({:.1} %)", 100.0 * rate);
+        println!(
+            "whole-hand {modality}: {reached}/{cases} reached ({:.1} %)",
+            100.0 * rate
+        );
         assert!(rate >= 0.995, "{modality}: {rate}");
     }
 }
@@ -153,7 +174,12 @@ fn unreachable_targets_give_the_closest_pose_within_rom() {
         Vector3::new(-0.02, -0.17, 0.05),
     ] {
         let s = model
-            .inverse(Modality::Circular, &[IkTarget::position(Finger::Index, target)], None, &IkOptions::default())
+            .inverse(
+                Modality::Circular,
+                &[IkTarget::position(Finger::Index, target)],
+                None,
+                &IkOptions::default(),
+            )
             .unwrap();
         assert_eq!(s.status, IkStatus::BestEffort);
         m.check(s.q()).unwrap();
@@ -176,7 +202,11 @@ fn unreachable_targets_give_the_closest_pose_within_rom() {
                 }
             }
         }
-        assert!(s.position_residual <= closest + 1e-4, "{target:?}: {} vs sampled {closest}", s.position_residual);
+        assert!(
+            s.position_residual <= closest + 1e-4,
+            "{target:?}: {} vs sampled {closest}",
+            s.position_residual
+        );
     }
 }
 
@@ -185,7 +215,10 @@ fn bad_requests_are_typed_errors() {
     let model = HandModel::default_median_male();
     let o = IkOptions::default();
     let t = IkTarget::position(Finger::Index, Vector3::new(0.0, -0.15, 0.01));
-    assert_eq!(model.inverse(Modality::Circular, &[], None, &o), Err(IkError::NoTargets));
+    assert_eq!(
+        model.inverse(Modality::Circular, &[], None, &o),
+        Err(IkError::NoTargets)
+    );
     assert_eq!(
         model.inverse(Modality::Circular, &[t, t], None, &o),
         Err(IkError::DuplicateFinger(Finger::Index))
@@ -195,13 +228,22 @@ fn bad_requests_are_typed_errors() {
         model.inverse(Modality::Circular, &[nan], None, &o),
         Err(IkError::NonFiniteTarget(Finger::Index))
     );
-    assert!(matches!(model.inverse(Modality::Circular, &[t], Some(&[0.0; 3]), &o), Err(IkError::BadSeed(_))));
-    assert!(matches!(model.inverse(Modality::Circular, &[t], Some(&[f64::NAN; 9]), &o), Err(IkError::BadSeed(_))));
+    assert!(matches!(
+        model.inverse(Modality::Circular, &[t], Some(&[0.0; 3]), &o),
+        Err(IkError::BadSeed(_))
+    ));
+    assert!(matches!(
+        model.inverse(Modality::Circular, &[t], Some(&[f64::NAN; 9]), &o),
+        Err(IkError::BadSeed(_))
+    ));
     let bad = IkOptions {
         position_tolerance: -1.0,
         ..o
     };
-    assert!(matches!(model.inverse(Modality::Circular, &[t], None, &bad), Err(IkError::BadOption { .. })));
+    assert!(matches!(
+        model.inverse(Modality::Circular, &[t], None, &bad),
+        Err(IkError::BadOption { .. })
+    ));
 }
 
 mod never_outside_rom {

@@ -738,3 +738,23 @@ fn violation_display_matches_its_fields() {
     );
     assert!(msg.contains("anatomical limit of ThumbIP"), "{msg}");
 }
+
+/// On a tie the more specific layer is named: safe over modality over anatomical.
+#[test]
+fn ties_name_the_most_specific_layer() {
+    use handmodel::kinematics::{HandModel, JointId, LimitKind, Modality};
+    let plain = HandModel::default_median_male();
+    let fe = plain.modality(Modality::Circular).bounds()[0];
+    assert_eq!(fe.coordinate, JointId::IndexMCP_FE);
+    // 90 deg is both the anatomical and the modality upper bound.
+    assert_eq!(fe.upper.source.kind, LimitKind::Modality);
+    let fifteen = 15f64.to_radians();
+    let safe = HandModel::builder()
+        .safe_limits(JointId::IndexMCP_AA, Some((-fifteen, fifteen)))
+        .build()
+        .unwrap();
+    let aa = safe.modality(Modality::Circular).bounds()[1];
+    assert_eq!(aa.coordinate, JointId::IndexMCP_AA);
+    assert_eq!(aa.lower.source.kind, LimitKind::Safe);
+    assert_eq!(aa.upper.source.kind, LimitKind::Safe);
+}

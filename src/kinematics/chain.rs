@@ -8,8 +8,6 @@
 
 use nalgebra::{Matrix3, Rotation3, Translation3, Vector3};
 
-use super::trig::sin_cos;
-
 /// A rigid transform with a rotation matrix, e.g. `hand_T_tip`.
 pub type Frame = nalgebra::IsometryMatrix3<f64>;
 
@@ -39,7 +37,7 @@ impl Screw {
     /// Rodrigues' formula for the rotation and `(I - R) q` for the translation.
     #[inline(always)]
     fn exp(&self, theta: f64) -> (Matrix3<f64>, Vector3<f64>) {
-        let (s, c) = sin_cos(theta);
+        let (s, c) = theta.sin_cos();
         let v = 1.0 - c;
         let [x, y, z] = [self.omega.x, self.omega.y, self.omega.z];
         let (xs, ys, zs) = (x * s, y * s, z * s);
@@ -62,7 +60,7 @@ impl Screw {
     /// Rotates a point about this screw's axis line.
     #[inline(always)]
     fn apply(&self, theta: f64, p: Vector3<f64>) -> Vector3<f64> {
-        let (s, c) = sin_cos(theta);
+        let (s, c) = theta.sin_cos();
         let d = p - self.point;
         let o = self.omega;
         self.point + d * c + o.cross(&d) * s + o * (o.dot(&d) * (1.0 - c))

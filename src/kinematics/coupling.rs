@@ -94,7 +94,7 @@ pub enum CouplingError {
     Cycle(JointId),
     #[error("coupling of {child}: K = {k} and B = {b} must be finite, |K| <= 10 and |B| <= pi")]
     BadCoefficient { child: JointId, k: f64, b: f64 },
-    #[error("coordinate bounds of {joint}: [{lo}, {hi}] rad must be finite and ordered")]
+    #[error("coordinate bounds of {joint}: [{lo}, {hi}] rad must be finite, ordered and within +/- pi")]
     BadCoordinateBounds { joint: JointId, lo: f64, hi: f64 },
 }
 
@@ -134,9 +134,7 @@ impl CouplingSet {
     pub fn custom(couplings: Vec<Coupling>) -> CouplingSet {
         let mut coordinate_bounds = [None; JOINT_COUNT];
         for row in &defaults::JOINT_LIMITS {
-            coordinate_bounds[row.joint.index()] = row
-                .modality_deg
-                .map(|(lo, hi)| (lo.to_radians(), hi.to_radians()));
+            coordinate_bounds[row.joint.index()] = row.modality_deg.map(|(lo, hi)| (lo.to_radians(), hi.to_radians()));
         }
         CouplingSet {
             couplings,
@@ -183,7 +181,11 @@ impl CouplingSet {
     pub fn resolve(&self) -> Result<ResolvedCoupling, CouplingError> {
         for (j, bounds) in JointId::ALL.iter().zip(&self.coordinate_bounds) {
             if let Some((lo, hi)) = *bounds
-                && !(lo.is_finite() && hi.is_finite() && lo <= hi)
+                && !(lo.is_finite()
+                    && hi.is_finite()
+                    && lo <= hi
+                    && lo >= -std::f64::consts::PI
+                    && hi <= std::f64::consts::PI)
             {
                 return Err(CouplingError::BadCoordinateBounds { joint: *j, lo, hi });
             }
@@ -349,14 +351,31 @@ mod tests {
         let circular = CouplingSet::preset(Modality::Circular).resolve().unwrap();
         assert_eq!(
             circular.coordinates(),
-            &[IndexMCP_FE, IndexMCP_AA, MiddleMCP_FE, RingMCP_FE, LittleCMC, LittleMCP_FE, LittleMCP_AA, ThumbTMC_AA, ThumbMCP]
+            &[
+                IndexMCP_FE,
+                IndexMCP_AA,
+                MiddleMCP_FE,
+                RingMCP_FE,
+                LittleCMC,
+                LittleMCP_FE,
+                LittleMCP_AA,
+                ThumbTMC_AA,
+                ThumbMCP
+            ]
         );
         let index = CouplingSet::preset(Modality::IndexExercise).resolve().unwrap();
         assert_eq!(index.coordinates().len(), 7);
         let middle = CouplingSet::preset(Modality::MiddleExercise).resolve().unwrap();
         assert_eq!(
             middle.coordinates(),
-            &[MiddleMCP_FE, LittleCMC, LittleMCP_FE, LittleMCP_AA, ThumbTMC_AA, ThumbMCP]
+            &[
+                MiddleMCP_FE,
+                LittleCMC,
+                LittleMCP_FE,
+                LittleMCP_AA,
+                ThumbTMC_AA,
+                ThumbMCP
+            ]
         );
         assert_eq!(middle.dependency(IndexMCP_FE), Dependency::Frozen { value: 0.0 });
         // Middle AA follows the frozen index AA, so it is frozen too.
@@ -384,7 +403,12 @@ mod tests {
 
     #[test]
     fn bad_sets_are_rejected() {
-        let c = |child, parent, k| Coupling { child, parent, k, b: 0.0 };
+        let c = |child, parent, k| Coupling {
+            child,
+            parent,
+            k,
+            b: 0.0,
+        };
         assert_eq!(
             CouplingSet::custom(vec![c(IndexPIP, IndexPIP, 1.0)]).resolve(),
             Err(CouplingError::SelfCoupling(IndexPIP))
@@ -394,7 +418,12 @@ mod tests {
             Err(CouplingError::TwoParents { child: IndexPIP, .. })
         ));
         assert!(matches!(
-            CouplingSet::custom(vec![c(IndexPIP, IndexDIP, 1.0), c(IndexDIP, IndexMCP_FE, 1.0), c(IndexMCP_FE, IndexPIP, 1.0)]).resolve(),
+            CouplingSet::custom(vec![
+                c(IndexPIP, IndexDIP, 1.0),
+                c(IndexDIP, IndexMCP_FE, 1.0),
+                c(IndexMCP_FE, IndexPIP, 1.0)
+            ])
+            .resolve(),
             Err(CouplingError::Cycle(_))
         ));
         assert!(matches!(

@@ -68,31 +68,181 @@ macro_rules! urdf {
 pub const SEED_URDF_SOURCE: &str = "seed URDF hand9dof.urdf (shared/reference/seed_urdf_joints.csv)";
 
 pub const SEED_URDF_JOINTS: [UrdfJointRow; 25] = [
-    urdf!("IndexCMC", "Wrist", [0.00018, -0.01917, 0.01305], WRIST_RPY, [0.988, 0.153, 0.008]),
-    urdf!("IndexMCP_FE", "IndexCMC", [0.00912, -0.06174, 0.01116], NO_RPY, [0.988, 0.153, 0.008]),
-    urdf!("IndexMCP_AA", "IndexMCP_FE", [0.0, 0.0, 0.0], NO_RPY, [-0.03, 0.14099, 0.99]),
-    urdf!("IndexPIP", "IndexMCP_AA", [0.00751, -0.04127, 0.00732], NO_RPY, [0.988, 0.153, 0.008]),
-    urdf!("IndexDIP", "IndexPIP", [0.00333, -0.02488, 0.00122], NO_RPY, [0.988, 0.153, 0.008]),
-    urdf!("MiddleCMC", "Wrist", [-0.00246, -0.01533, 0.00385], WRIST_RPY, [0.98, 0.052, 0.194]),
-    urdf!("MiddleMCP_FE", "MiddleCMC", [0.00085, -0.06524, 0.00901], NO_RPY, [0.98, 0.052, 0.194]),
-    urdf!("MiddleMCP_AA", "MiddleMCP_FE", [0.0, 0.0, 0.0], NO_RPY, [-0.198, 0.082, 0.977]),
-    urdf!("MiddlePIP", "MiddleMCP_AA", [0.00165, -0.04421, 0.00623], NO_RPY, [0.98, 0.052, 0.194]),
-    urdf!("MiddleDIP", "MiddlePIP", [0.00136, -0.02904, 0.00195], NO_RPY, [0.98, 0.052, 0.194]),
-    urdf!("RingCMC", "Wrist", [-0.00157, -0.01755, -0.00636], WRIST_RPY, [0.949, -0.07, 0.309]),
-    urdf!("RingMCP_FE", "RingCMC", [-0.00351, -0.06171, 0.00408], NO_RPY, [0.949, -0.07, 0.309]),
-    urdf!("RingMCP_AA", "RingMCP_FE", [0.0, 0.0, 0.0], NO_RPY, [-0.305, 0.063, 0.95]),
-    urdf!("RingPIP", "RingMCP_AA", [-0.00352, -0.04025, 0.00134], NO_RPY, [0.949, -0.07, 0.309]),
-    urdf!("RingDIP", "RingPIP", [-0.00231, -0.02478, 0.00056], NO_RPY, [0.949, -0.07, 0.309]),
-    urdf!("LittleCMC", "Wrist", [-0.00157, -0.01755, -0.01315], WRIST_RPY, [0.898, -0.157, 0.412]),
-    urdf!("LittleMCP_FE", "LittleCMC", [-0.00635, -0.05361, -0.00496], NO_RPY, [0.898, -0.157, 0.412]),
-    urdf!("LittleMCP_AA", "LittleMCP_FE", [0.0, 0.0, 0.0], NO_RPY, [-0.422, -0.037, 0.906]),
-    urdf!("LittlePIP", "LittleMCP_AA", [-0.00527, -0.03556, -0.00287], NO_RPY, [0.898, -0.157, 0.412]),
-    urdf!("LittleDIP", "LittlePIP", [-0.00287, -0.02067, -0.00224], NO_RPY, [0.898, -0.157, 0.412]),
-    urdf!("trapezium", "Wrist", [0.00798, -0.01962, 0.01927], WRIST_RPY, [0.0, 0.0, 1.0]),
-    urdf!("ThumbTMC_FE", "trapezium", [0.0, 0.0, 0.0], NO_RPY, [0.028, 0.407, -0.913]),
-    urdf!("ThumbTMC_AA", "ThumbTMC_FE", [0.00588, -0.00192, -0.00469], NO_RPY, [-0.496, 0.731, -0.468]),
-    urdf!("ThumbMCP", "ThumbTMC_AA", [0.01781, -0.03267, -0.0105], NO_RPY, [0.028, 0.407, -0.913]),
-    urdf!("ThumbIP", "ThumbMCP", [0.014, -0.0259, -0.0101], NO_RPY, [0.028, 0.407, -0.913]),
+    urdf!(
+        "IndexCMC",
+        "Wrist",
+        [0.00018, -0.01917, 0.01305],
+        WRIST_RPY,
+        [0.988, 0.153, 0.008]
+    ),
+    urdf!(
+        "IndexMCP_FE",
+        "IndexCMC",
+        [0.00912, -0.06174, 0.01116],
+        NO_RPY,
+        [0.988, 0.153, 0.008]
+    ),
+    urdf!(
+        "IndexMCP_AA",
+        "IndexMCP_FE",
+        [0.0, 0.0, 0.0],
+        NO_RPY,
+        [-0.03, 0.14099, 0.99]
+    ),
+    urdf!(
+        "IndexPIP",
+        "IndexMCP_AA",
+        [0.00751, -0.04127, 0.00732],
+        NO_RPY,
+        [0.988, 0.153, 0.008]
+    ),
+    urdf!(
+        "IndexDIP",
+        "IndexPIP",
+        [0.00333, -0.02488, 0.00122],
+        NO_RPY,
+        [0.988, 0.153, 0.008]
+    ),
+    urdf!(
+        "MiddleCMC",
+        "Wrist",
+        [-0.00246, -0.01533, 0.00385],
+        WRIST_RPY,
+        [0.98, 0.052, 0.194]
+    ),
+    urdf!(
+        "MiddleMCP_FE",
+        "MiddleCMC",
+        [0.00085, -0.06524, 0.00901],
+        NO_RPY,
+        [0.98, 0.052, 0.194]
+    ),
+    urdf!(
+        "MiddleMCP_AA",
+        "MiddleMCP_FE",
+        [0.0, 0.0, 0.0],
+        NO_RPY,
+        [-0.198, 0.082, 0.977]
+    ),
+    urdf!(
+        "MiddlePIP",
+        "MiddleMCP_AA",
+        [0.00165, -0.04421, 0.00623],
+        NO_RPY,
+        [0.98, 0.052, 0.194]
+    ),
+    urdf!(
+        "MiddleDIP",
+        "MiddlePIP",
+        [0.00136, -0.02904, 0.00195],
+        NO_RPY,
+        [0.98, 0.052, 0.194]
+    ),
+    urdf!(
+        "RingCMC",
+        "Wrist",
+        [-0.00157, -0.01755, -0.00636],
+        WRIST_RPY,
+        [0.949, -0.07, 0.309]
+    ),
+    urdf!(
+        "RingMCP_FE",
+        "RingCMC",
+        [-0.00351, -0.06171, 0.00408],
+        NO_RPY,
+        [0.949, -0.07, 0.309]
+    ),
+    urdf!(
+        "RingMCP_AA",
+        "RingMCP_FE",
+        [0.0, 0.0, 0.0],
+        NO_RPY,
+        [-0.305, 0.063, 0.95]
+    ),
+    urdf!(
+        "RingPIP",
+        "RingMCP_AA",
+        [-0.00352, -0.04025, 0.00134],
+        NO_RPY,
+        [0.949, -0.07, 0.309]
+    ),
+    urdf!(
+        "RingDIP",
+        "RingPIP",
+        [-0.00231, -0.02478, 0.00056],
+        NO_RPY,
+        [0.949, -0.07, 0.309]
+    ),
+    urdf!(
+        "LittleCMC",
+        "Wrist",
+        [-0.00157, -0.01755, -0.01315],
+        WRIST_RPY,
+        [0.898, -0.157, 0.412]
+    ),
+    urdf!(
+        "LittleMCP_FE",
+        "LittleCMC",
+        [-0.00635, -0.05361, -0.00496],
+        NO_RPY,
+        [0.898, -0.157, 0.412]
+    ),
+    urdf!(
+        "LittleMCP_AA",
+        "LittleMCP_FE",
+        [0.0, 0.0, 0.0],
+        NO_RPY,
+        [-0.422, -0.037, 0.906]
+    ),
+    urdf!(
+        "LittlePIP",
+        "LittleMCP_AA",
+        [-0.00527, -0.03556, -0.00287],
+        NO_RPY,
+        [0.898, -0.157, 0.412]
+    ),
+    urdf!(
+        "LittleDIP",
+        "LittlePIP",
+        [-0.00287, -0.02067, -0.00224],
+        NO_RPY,
+        [0.898, -0.157, 0.412]
+    ),
+    urdf!(
+        "trapezium",
+        "Wrist",
+        [0.00798, -0.01962, 0.01927],
+        WRIST_RPY,
+        [0.0, 0.0, 1.0]
+    ),
+    urdf!(
+        "ThumbTMC_FE",
+        "trapezium",
+        [0.0, 0.0, 0.0],
+        NO_RPY,
+        [0.028, 0.407, -0.913]
+    ),
+    urdf!(
+        "ThumbTMC_AA",
+        "ThumbTMC_FE",
+        [0.00588, -0.00192, -0.00469],
+        NO_RPY,
+        [-0.496, 0.731, -0.468]
+    ),
+    urdf!(
+        "ThumbMCP",
+        "ThumbTMC_AA",
+        [0.01781, -0.03267, -0.0105],
+        NO_RPY,
+        [0.028, 0.407, -0.913]
+    ),
+    urdf!(
+        "ThumbIP",
+        "ThumbMCP",
+        [0.014, -0.0259, -0.0101],
+        NO_RPY,
+        [0.028, 0.407, -0.913]
+    ),
 ];
 
 pub fn urdf_joint(name: &str) -> &'static UrdfJointRow {
@@ -140,29 +290,190 @@ macro_rules! limit {
 
 /// In [`JointId`] order.
 pub const JOINT_LIMITS: [LimitRow; 24] = [
-    limit!(IndexCMC, 0.0, 5.0, "paper Table 3 (= seed URDF)", None, "dependent (Table 3)"),
-    limit!(IndexMCP_FE, -30.0, 90.0, "paper Table 1: LB -10 plus LBD -20", (-10.0, 90.0), "paper Table 1 (independent)"),
-    limit!(IndexMCP_AA, -30.0, 30.0, "paper Table 2: bounds -15/15 plus deficits -15/15", (-15.0, 15.0), "paper Table 2 (independent)"),
-    limit!(IndexPIP, -7.5, 92.5, "paper Table 1: circular LB -7.5; UB 67.5 plus UBD 25", None, "dependent (Table 1)"),
-    limit!(IndexDIP, -5.0, 80.0, "paper Table 1: circular LB -5; UB 45 plus UBD 35", None, "dependent (Table 1)"),
-    limit!(MiddleCMC, 0.0, 5.0, "paper Table 3 (= seed URDF)", None, "dependent (Table 3)"),
-    limit!(MiddleMCP_FE, -30.0, 90.0, "paper Table 1: LB -10 plus LBD -20", (-10.0, 90.0), "paper Table 1 (independent)"),
-    limit!(MiddleMCP_AA, -20.0, 20.0, "paper Table 2: bounds -3/3 plus deficits -17/17", None, "dependent (Table 2)"),
-    limit!(MiddlePIP, -7.5, 92.5, "paper Table 1 (as index)", None, "dependent (Table 1)"),
-    limit!(MiddleDIP, -5.0, 80.0, "paper Table 1 (as index)", None, "dependent (Table 1)"),
-    limit!(RingCMC, 0.0, 10.0, "paper Table 3 (= seed URDF)", None, "dependent (Table 3)"),
-    limit!(RingMCP_FE, -30.0, 90.0, "paper Table 1: LB -10 plus LBD -20", (-10.0, 90.0), "paper Table 1 (independent)"),
-    limit!(RingMCP_AA, -22.5, 22.5, "paper Table 2: bounds -7.5/7.5 plus deficits -15/15", None, "dependent (Table 2)"),
-    limit!(RingPIP, -7.5, 92.5, "paper Table 1 (as index)", None, "dependent (Table 1)"),
-    limit!(RingDIP, -5.0, 80.0, "paper Table 1 (as index)", None, "dependent (Table 1)"),
-    limit!(LittleCMC, 0.0, 15.0, "paper Table 3 (= seed URDF)", (0.0, 15.0), "paper Table 3 (independent)"),
-    limit!(LittleMCP_FE, -30.0, 90.0, "paper Table 1: LB -10 plus LBD -20", (-10.0, 90.0), "paper Table 1 (independent)"),
-    limit!(LittleMCP_AA, -25.0, 25.0, "paper Table 2: bounds -15/15 plus deficits -10/10", (-15.0, 15.0), "paper Table 2 (independent)"),
-    limit!(LittlePIP, -7.5, 92.5, "paper Table 1 (as index)", None, "dependent (Table 1)"),
-    limit!(LittleDIP, -5.0, 80.0, "paper Table 1 (as index)", None, "dependent (Table 1)"),
-    limit!(ThumbTMC_FE, -45.0, 30.0, "paper Table 1: UB 26.5 plus UBD 3.5 (= seed URDF)", None, "dependent (Table 1)"),
-    limit!(ThumbTMC_AA, -25.0, 25.0, "seed URDF", (-25.0, 25.0), "seed URDF (independent; the paper gives no table)"),
-    limit!(ThumbMCP, 0.0, 75.0, "paper Table 1: UB 65 plus UBD 10", (0.0, 65.0), "paper Table 1 (independent)"),
+    limit!(
+        IndexCMC,
+        0.0,
+        5.0,
+        "paper Table 3 (= seed URDF)",
+        None,
+        "dependent (Table 3)"
+    ),
+    limit!(
+        IndexMCP_FE,
+        -30.0,
+        90.0,
+        "paper Table 1: LB -10 plus LBD -20",
+        (-10.0, 90.0),
+        "paper Table 1 (independent)"
+    ),
+    limit!(
+        IndexMCP_AA,
+        -30.0,
+        30.0,
+        "paper Table 2: bounds -15/15 plus deficits -15/15",
+        (-15.0, 15.0),
+        "paper Table 2 (independent)"
+    ),
+    limit!(
+        IndexPIP,
+        -7.5,
+        92.5,
+        "paper Table 1: circular LB -7.5; UB 67.5 plus UBD 25",
+        None,
+        "dependent (Table 1)"
+    ),
+    limit!(
+        IndexDIP,
+        -5.0,
+        80.0,
+        "paper Table 1: circular LB -5; UB 45 plus UBD 35",
+        None,
+        "dependent (Table 1)"
+    ),
+    limit!(
+        MiddleCMC,
+        0.0,
+        5.0,
+        "paper Table 3 (= seed URDF)",
+        None,
+        "dependent (Table 3)"
+    ),
+    limit!(
+        MiddleMCP_FE,
+        -30.0,
+        90.0,
+        "paper Table 1: LB -10 plus LBD -20",
+        (-10.0, 90.0),
+        "paper Table 1 (independent)"
+    ),
+    limit!(
+        MiddleMCP_AA,
+        -20.0,
+        20.0,
+        "paper Table 2: bounds -3/3 plus deficits -17/17",
+        None,
+        "dependent (Table 2)"
+    ),
+    limit!(
+        MiddlePIP,
+        -7.5,
+        92.5,
+        "paper Table 1 (as index)",
+        None,
+        "dependent (Table 1)"
+    ),
+    limit!(
+        MiddleDIP,
+        -5.0,
+        80.0,
+        "paper Table 1 (as index)",
+        None,
+        "dependent (Table 1)"
+    ),
+    limit!(
+        RingCMC,
+        0.0,
+        10.0,
+        "paper Table 3 (= seed URDF)",
+        None,
+        "dependent (Table 3)"
+    ),
+    limit!(
+        RingMCP_FE,
+        -30.0,
+        90.0,
+        "paper Table 1: LB -10 plus LBD -20",
+        (-10.0, 90.0),
+        "paper Table 1 (independent)"
+    ),
+    limit!(
+        RingMCP_AA,
+        -22.5,
+        22.5,
+        "paper Table 2: bounds -7.5/7.5 plus deficits -15/15",
+        None,
+        "dependent (Table 2)"
+    ),
+    limit!(
+        RingPIP,
+        -7.5,
+        92.5,
+        "paper Table 1 (as index)",
+        None,
+        "dependent (Table 1)"
+    ),
+    limit!(
+        RingDIP,
+        -5.0,
+        80.0,
+        "paper Table 1 (as index)",
+        None,
+        "dependent (Table 1)"
+    ),
+    limit!(
+        LittleCMC,
+        0.0,
+        15.0,
+        "paper Table 3 (= seed URDF)",
+        (0.0, 15.0),
+        "paper Table 3 (independent)"
+    ),
+    limit!(
+        LittleMCP_FE,
+        -30.0,
+        90.0,
+        "paper Table 1: LB -10 plus LBD -20",
+        (-10.0, 90.0),
+        "paper Table 1 (independent)"
+    ),
+    limit!(
+        LittleMCP_AA,
+        -25.0,
+        25.0,
+        "paper Table 2: bounds -15/15 plus deficits -10/10",
+        (-15.0, 15.0),
+        "paper Table 2 (independent)"
+    ),
+    limit!(
+        LittlePIP,
+        -7.5,
+        92.5,
+        "paper Table 1 (as index)",
+        None,
+        "dependent (Table 1)"
+    ),
+    limit!(
+        LittleDIP,
+        -5.0,
+        80.0,
+        "paper Table 1 (as index)",
+        None,
+        "dependent (Table 1)"
+    ),
+    limit!(
+        ThumbTMC_FE,
+        -45.0,
+        30.0,
+        "paper Table 1: UB 26.5 plus UBD 3.5 (= seed URDF)",
+        None,
+        "dependent (Table 1)"
+    ),
+    limit!(
+        ThumbTMC_AA,
+        -25.0,
+        25.0,
+        "seed URDF",
+        (-25.0, 25.0),
+        "seed URDF (independent; the paper gives no table)"
+    ),
+    limit!(
+        ThumbMCP,
+        0.0,
+        75.0,
+        "paper Table 1: UB 65 plus UBD 10",
+        (0.0, 65.0),
+        "paper Table 1 (independent)"
+    ),
     limit!(ThumbIP, -10.0, 85.0, "seed URDF", None, "dependent (Table 1)"),
 ];
 

@@ -22,10 +22,7 @@ impl DhLink {
             Translation3::identity(),
             Rotation3::from_axis_angle(&Vector3::x_axis(), self.alpha),
         );
-        let trans = Frame::from_parts(
-            Translation3::new(self.a, 0.0, self.d),
-            Rotation3::identity(),
-        );
+        let trans = Frame::from_parts(Translation3::new(self.a, 0.0, self.d), Rotation3::identity());
         let rot_z = Frame::from_parts(
             Translation3::identity(),
             Rotation3::from_axis_angle(&Vector3::z_axis(), theta + self.offset),

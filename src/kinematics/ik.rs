@@ -227,12 +227,14 @@ fn validate(m: &ModalityModel, targets: &[IkTarget], seed: Option<&[f64]>, o: &I
             }));
         }
         if let Some((i, v)) = s.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(IkError::BadSeed(CoordinateError::OutOfRange(super::rom::RomViolation {
-                joint: m.coordinates()[i],
-                value: *v,
-                limit: m.bounds()[i].lower,
-                side: super::rom::BoundSide::NotFinite,
-            })));
+            return Err(IkError::BadSeed(CoordinateError::OutOfRange(
+                super::rom::RomViolation {
+                    joint: m.coordinates()[i],
+                    value: *v,
+                    limit: m.bounds()[i].lower,
+                    side: super::rom::BoundSide::NotFinite,
+                },
+            )));
         }
     }
     for (field, value) in [
@@ -314,7 +316,9 @@ impl<'a> Problem<'a> {
     }
 
     fn theta(&self, q: &[f64; N]) -> JointAngles {
-        self.modality.resolved().joint_angles(&q[..self.modality.bounds().len()])
+        self.modality
+            .resolved()
+            .joint_angles(&q[..self.modality.bounds().len()])
     }
 
     /// Cost, residual maxima and (when asked) gradient and Gauss-Newton matrix at `q`.
@@ -532,10 +536,18 @@ impl<'a> Problem<'a> {
                 *x = xn;
                 *q = qn;
                 std::mem::swap(cur, trial);
-                mu *= if rho > 0.75 { 0.1 } else { (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0) };
+                mu *= if rho > 0.75 {
+                    0.1
+                } else {
+                    (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0)
+                };
                 mu = mu.max(1e-12);
                 nu = 2.0;
-                stalls = if actual < 1e-10 * cur.cost.max(1e-300) { stalls + 1 } else { 0 };
+                stalls = if actual < 1e-10 * cur.cost.max(1e-300) {
+                    stalls + 1
+                } else {
+                    0
+                };
             } else {
                 mu *= nu;
                 nu *= 2.0;
@@ -548,7 +560,14 @@ impl<'a> Problem<'a> {
         used
     }
 
-    fn answer<const M: usize>(&self, q: [f64; N], e: &Eval<M>, o: &IkOptions, iterations: u32, starts: u32) -> IkSolution {
+    fn answer<const M: usize>(
+        &self,
+        q: [f64; N],
+        e: &Eval<M>,
+        o: &IkOptions,
+        iterations: u32,
+        starts: u32,
+    ) -> IkSolution {
         let len = self.modality.bounds().len();
         let (mut at_lower, mut at_upper) = (0u32, 0u32);
         for (k, b) in self.modality.bounds().iter().enumerate() {
@@ -581,15 +600,24 @@ impl<'a> Problem<'a> {
 /// A deterministic low-discrepancy point in (0, 1) for restart `start` and variable `v`
 /// (additive recurrence with the generalised golden ratio, offset away from the centre).
 fn seed_fraction(start: u32, v: usize) -> f64 {
-    const ALPHA: [f64; 4] = [0.754_877_666_246_692_7, 0.569_840_290_998_053_3, 0.430_159_709_001_946_7, 0.245_122_333_753_307_3];
+    const ALPHA: [f64; 4] = [
+        0.754_877_666_246_692_7,
+        0.569_840_290_998_053_3,
+        0.430_159_709_001_946_7,
+        0.245_122_333_753_307_3,
+    ];
     let a = ALPHA[v % 4] + 0.1 * (v / 4) as f64;
     let t = (0.5 + a * start as f64).fract();
     0.05 + 0.9 * t
 }
 
 /// Solves `a x = b` in place for the leading `n x n` block (symmetric positive definite);
-/// false when the factorisation breaks down.
+/// false when the factorisation breaks down. Up to 3 x 3 (a single finger's usual problem) by
+/// cofactors, which needs one division instead of Cholesky's chain of square roots.
 fn cholesky_solve<const M: usize>(a: &mut [[f64; M]; M], b: &mut [f64; M], n: usize) -> bool {
+    if n <= 3 {
+        return small_solve(a, b, n);
+    }
     for j in 0..n {
         let mut d = a[j][j];
         for k in 0..j {
@@ -600,12 +628,13 @@ fn cholesky_solve<const M: usize>(a: &mut [[f64; M]; M], b: &mut [f64; M], n: us
         }
         let d = d.sqrt();
         a[j][j] = d;
+        let inv = 1.0 / d;
         for i in j + 1..n {
             let mut s = a[i][j];
             for k in 0..j {
                 s -= a[i][k] * a[j][k];
             }
-            a[i][j] = s / d;
+            a[i][j] = s * inv;
         }
     }
     for i in 0..n {
@@ -625,4 +654,87 @@ fn cholesky_solve<const M: usize>(a: &mut [[f64; M]; M], b: &mut [f64; M], n: us
     true
 }
 
+/// Symmetric positive definite solve of size 1 to 3 by the adjugate.
+fn small_solve<const M: usize>(a: &[[f64; M]; M], b: &mut [f64; M], n: usize) -> bool {
+    // Positive definite: every leading minor positive (Sylvester), checked relative to the scale.
+    let ok = |minor: f64, scale: f64| minor.is_finite() && minor > 1e-300 * scale.max(1.0);
+    match n {
+        0 => true,
+        1 => {
+            if !ok(a[0][0], 1.0) {
+                return false;
+            }
+            b[0] /= a[0][0];
+            true
+        }
+        2 => {
+            let det = a[0][0] * a[1][1] - a[0][1] * a[1][0];
+            if !ok(a[0][0], 1.0) || !ok(det, a[0][0] * a[1][1]) {
+                return false;
+            }
+            let inv = 1.0 / det;
+            let (x, y) = (b[0], b[1]);
+            b[0] = (a[1][1] * x - a[0][1] * y) * inv;
+            b[1] = (a[0][0] * y - a[1][0] * x) * inv;
+            true
+        }
+        _ => {
+            let c00 = a[1][1] * a[2][2] - a[1][2] * a[2][1];
+            let c01 = a[1][2] * a[2][0] - a[1][0] * a[2][2];
+            let c02 = a[1][0] * a[2][1] - a[1][1] * a[2][0];
+            let det = a[0][0] * c00 + a[0][1] * c01 + a[0][2] * c02;
+            let m2 = a[0][0] * a[1][1] - a[0][1] * a[1][0];
+            if !ok(a[0][0], 1.0) || !ok(m2, a[0][0] * a[1][1]) || !ok(det, a[0][0] * a[1][1] * a[2][2]) {
+                return false;
+            }
+            let c11 = a[0][0] * a[2][2] - a[0][2] * a[2][0];
+            let c12 = a[0][1] * a[2][0] - a[0][0] * a[2][1];
+            let c22 = a[0][0] * a[1][1] - a[0][1] * a[1][0];
+            let inv = 1.0 / det;
+            let (x, y, z) = (b[0], b[1], b[2]);
+            // The adjugate of a symmetric matrix is symmetric: (adj)_ij = C_ji.
+            b[0] = (c00 * x + c01 * y + c02 * z) * inv;
+            b[1] = (c01 * x + c11 * y + c12 * z) * inv;
+            b[2] = (c02 * x + c12 * y + c22 * z) * inv;
+            true
+        }
+    }
+}
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_and_cholesky_solves_agree() {
+        for n in 1..=6 {
+            // A = L L^T + I with a fixed L: symmetric positive definite.
+            let mut a = [[0.0; 6]; 6];
+            for i in 0..n {
+                for j in 0..n {
+                    let l = |r: usize, c: usize| {
+                        if c <= r {
+                            1.0 + (r * 7 + c * 3) as f64 * 0.1
+                        } else {
+                            0.0
+                        }
+                    };
+                    a[i][j] = (0..n).map(|k| l(i, k) * l(j, k)).sum::<f64>() + if i == j { 1.0 } else { 0.0 };
+                }
+            }
+            let x: Vec<f64> = (0..n).map(|i| 0.5 - i as f64).collect();
+            let mut b = [0.0; 6];
+            for i in 0..n {
+                b[i] = (0..n).map(|k| a[i][k] * x[k]).sum();
+            }
+            let mut work = a;
+            assert!(cholesky_solve(&mut work, &mut b, n));
+            for i in 0..n {
+                assert!((b[i] - x[i]).abs() < 1e-10, "n {n}: {:?} vs {x:?}", &b[..n]);
+            }
+        }
+        let mut singular = [[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let mut b = [1.0; 3];
+        assert!(!cholesky_solve(&mut singular, &mut b, 3));
+    }
+}

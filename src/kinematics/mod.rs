@@ -7,19 +7,23 @@ pub mod defaults;
 pub mod dh;
 pub mod fk;
 pub mod grid;
+pub mod ik;
 pub mod joint;
 pub mod model;
 pub mod rom;
 pub mod so3;
-pub mod ik;
 pub mod workspace;
-mod trig;
 
 pub use chain::{Chain, Frame, TipJacobian};
 pub use coupling::{Coupling, CouplingError, CouplingSet, Dependency, JointMap, Modality, ResolvedCoupling};
 pub use fk::{CoordinateJacobian, HandPose, MAX_COORDINATES};
-pub use joint::{Finger, JOINT_COUNT, JointAngles, JointId, UnknownName};
-pub use model::{CoordinateError, FingerGeometry, HandModel, HandModelBuilder, ModalityModel, ModelError, Side, ThumbGeometry};
-pub use rom::{Bound, BoundSide, CoordinateBounds, JointLimits, LimitKind, LimitSource, RomError, RomViolation};
 pub use ik::{IkError, IkOptions, IkSolution, IkStatus, IkTarget};
-pub use workspace::{BoundingBox, DEFAULT_MAX_SAMPLES, GridAxis, SampledWorkspace, WorkspaceError, WorkspaceOptions, WorkspacePoint, sample_workspace};
+pub use joint::{Finger, JOINT_COUNT, JointAngles, JointId, UnknownName};
+pub use model::{
+    CoordinateError, FingerGeometry, HandModel, HandModelBuilder, ModalityModel, ModelError, Side, ThumbGeometry,
+};
+pub use rom::{Bound, BoundSide, CoordinateBounds, JointLimits, LimitKind, LimitSource, RomError, RomViolation};
+pub use workspace::{
+    BoundingBox, DEFAULT_MAX_SAMPLES, GridAxis, SampledWorkspace, WorkspaceError, WorkspaceOptions, WorkspacePoint,
+    sample_workspace,
+};

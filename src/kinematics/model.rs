@@ -56,7 +56,9 @@ pub enum ModelError {
     AxisNotFinite { joint: JointId },
     #[error("axis of {joint}: norm {norm} is not within 1e-3 of 1")]
     NonUnitAxis { joint: JointId, norm: f64 },
-    #[error("axis of {joint} points against the joint's default axis (dot product {dot}); flexion must stay positive, flip its sign")]
+    #[error(
+        "axis of {joint} points against the joint's default axis (dot product {dot}); flexion must stay positive, flip its sign"
+    )]
     AxisAgainstDefault { joint: JointId, dot: f64 },
     #[error("{field} of {joint}: [{lo}, {hi}] rad must be finite, ordered and within +/- pi")]
     BadLimits {
@@ -68,10 +70,7 @@ pub enum ModelError {
     #[error("{0} is the thumb: use the thumb geometry, not the long-finger parameters")]
     NotALongFinger(Finger),
     #[error("{modality} couplings: {source}")]
-    Coupling {
-        modality: Modality,
-        source: CouplingError,
-    },
+    Coupling { modality: Modality, source: CouplingError },
     #[error("{modality} range of motion: {source}")]
     Rom { modality: Modality, source: RomError },
 }
@@ -261,7 +260,14 @@ impl HandModel {
         for j in JointId::ALL {
             let (lo, hi) = self.limits.joint_range(j);
             let v = theta.get(j);
-            theta.set(j, if v.is_nan() { lo.value } else { v.clamp(lo.value, hi.value) });
+            theta.set(
+                j,
+                if v.is_nan() {
+                    lo.value
+                } else {
+                    v.clamp(lo.value, hi.value)
+                },
+            );
         }
     }
 
@@ -298,8 +304,8 @@ impl HandModelBuilder {
             offsets: [offset("ThumbTMC_AA"), offset("ThumbMCP"), offset("ThumbIP")],
             distal: defaults::THUMB_DISTAL_CM / 100.0,
         };
-        let anatomical = defaults::JOINT_LIMITS
-            .map(|row| (row.anatomical_deg.0.to_radians(), row.anatomical_deg.1.to_radians()));
+        let anatomical =
+            defaults::JOINT_LIMITS.map(|row| (row.anatomical_deg.0.to_radians(), row.anatomical_deg.1.to_radians()));
         HandModelBuilder {
             side: Side::Right,
             fingers,
@@ -340,7 +346,10 @@ impl HandModelBuilder {
     /// directions stay those of the seed URDF (the TMC inter-axis offset scales with the
     /// metacarpal).
     pub fn thumb_segment_lengths(mut self, lengths: [f64; 3]) -> Result<Self, ModelError> {
-        for (name, v) in ["thumb metacarpal", "thumb proximal", "thumb distal"].iter().zip(lengths) {
+        for (name, v) in ["thumb metacarpal", "thumb proximal", "thumb distal"]
+            .iter()
+            .zip(lengths)
+        {
             check_length(name, v)?;
         }
         let [meta, prox, _] = self.thumb.segment_lengths();
@@ -442,8 +451,8 @@ impl HandModelBuilder {
             let resolved = set
                 .resolve()
                 .map_err(|source| ModelError::Coupling { modality, source })?;
-            let bounds = effective_bounds(&resolved, &set, &limits)
-                .map_err(|source| ModelError::Rom { modality, source })?;
+            let bounds =
+                effective_bounds(&resolved, &set, &limits).map_err(|source| ModelError::Rom { modality, source })?;
             modalities.push(ModalityModel {
                 modality,
                 set,
@@ -451,9 +460,7 @@ impl HandModelBuilder {
                 bounds,
             });
         }
-        let modalities: [ModalityModel; 5] = modalities
-            .try_into()
-            .expect("one entry per modality was pushed");
+        let modalities: [ModalityModel; 5] = modalities.try_into().expect("one entry per modality was pushed");
         Ok(HandModel {
             side: self.side,
             fingers: self.fingers,
@@ -529,7 +536,8 @@ pub fn finger_base(finger: Finger, beta1: f64, palm_scale: f64) -> Frame {
     let mcp_name = finger.joints()[1].name();
     let cmc = urdf_origin(cmc_name, palm_scale);
     let axis = cmc.rotation * Vector3::from(defaults::urdf_joint(cmc_name).axis).normalize();
-    let mcp_centre = cmc * nalgebra::Point3::from(Vector3::from(defaults::urdf_joint(mcp_name).origin_xyz) * palm_scale);
+    let mcp_centre =
+        cmc * nalgebra::Point3::from(Vector3::from(defaults::urdf_joint(mcp_name).origin_xyz) * palm_scale);
     let p_cmc = cmc.translation.vector;
     let origin = p_cmc + axis * axis.dot(&(mcp_centre.coords - p_cmc));
     let x0 = (mcp_centre.coords - origin).normalize();

@@ -187,7 +187,12 @@ impl fmt::Display for RomViolation {
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum RomError {
     #[error("{joint} is frozen at {value} rad, outside its range [{lo}, {hi}] rad")]
-    FrozenOutsideLimits { joint: JointId, value: f64, lo: f64, hi: f64 },
+    FrozenOutsideLimits {
+        joint: JointId,
+        value: f64,
+        lo: f64,
+        hi: f64,
+    },
     #[error("the limits leave no range for {coordinate}: lower bound {} ({}) exceeds upper bound {} ({})", lower.value, lower.source, upper.value, upper.source)]
     EmptyRange {
         coordinate: JointId,
@@ -208,10 +213,32 @@ pub fn effective_bounds(
         .coordinates()
         .iter()
         .map(|&j| {
-            let mut range = limits.joint_range(j);
+            // Layers in order anatomical, modality, safe, so that a tie names the later one.
+            let (lo, hi) = limits.anatomical[j.index()];
+            let anatomical = LimitSource {
+                kind: LimitKind::Anatomical,
+                joint: j,
+            };
+            let mut range = (
+                Bound {
+                    value: lo,
+                    source: anatomical,
+                },
+                Bound {
+                    value: hi,
+                    source: anatomical,
+                },
+            );
             if let Some((lo, hi)) = set.coordinate_bounds(j) {
                 let source = LimitSource {
                     kind: LimitKind::Modality,
+                    joint: j,
+                };
+                tighten(&mut range, lo, hi, source);
+            }
+            if let Some((lo, hi)) = limits.safe[j.index()] {
+                let source = LimitSource {
+                    kind: LimitKind::Safe,
                     joint: j,
                 };
                 tighten(&mut range, lo, hi, source);
@@ -242,10 +269,16 @@ pub fn effective_bounds(
                 }
                 let range = &mut ranges[coordinate];
                 if plo > range.0.value {
-                    range.0 = Bound { value: plo, source: slo };
+                    range.0 = Bound {
+                        value: plo,
+                        source: slo,
+                    };
                 }
                 if phi < range.1.value {
-                    range.1 = Bound { value: phi, source: shi };
+                    range.1 = Bound {
+                        value: phi,
+                        source: shi,
+                    };
                 }
             }
         }
