@@ -11,6 +11,10 @@ use handmodel::kinematics::grid::{PAPER_GRID_LEN, paper_grid_q};
 use handmodel::kinematics::{Finger, HandModel, HandPose, IkOptions, IkStatus, IkTarget, JointAngles, Modality};
 use nalgebra::Matrix4;
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+use common::SplitMix64;
+
 /// Baseline: the paper's modified-DH chain as six plain 4x4 products (what Eigen-style code does).
 fn dh_4x4_tip(links: &[DhLink; 5], tip: &DhLink, theta: &[f64; 5]) -> Matrix4<f64> {
     let t = |l: &DhLink, q: f64| {
@@ -199,21 +203,10 @@ fn ik_grid_report() {
     );
 }
 
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
-
 /// 10,000 whole-hand cases per grasp: success rate, median and p99.
 fn whole_hand_report() {
     let model = HandModel::default_median_male();
-    let mut rng = Rng(7);
+    let mut rng = SplitMix64(7);
     for modality in [Modality::Circular, Modality::Prismatic] {
         let m = model.modality(modality);
         let cases = 10_000;
@@ -223,7 +216,7 @@ fn whole_hand_report() {
             let q: Vec<f64> = m
                 .bounds()
                 .iter()
-                .map(|b| b.lower.value + rng.next() * (b.upper.value - b.lower.value))
+                .map(|b| b.lower.value + rng.unit() * (b.upper.value - b.lower.value))
                 .collect();
             let theta = m.joint_angles(&q).expect("in ROM");
             let targets = Finger::ALL.map(|f| IkTarget::position(f, model.tip_position(f, &theta)));

@@ -16,6 +16,9 @@ use handmodel::kinematics::{
 };
 use nalgebra::Vector3;
 
+mod common;
+use common::SplitMix64;
+
 struct CountingAllocator;
 
 thread_local! {
@@ -71,19 +74,6 @@ fn count_allocations<R>(f: impl FnOnce() -> R) -> (u64, R) {
 
 const CALLS: usize = 1000;
 
-/// splitmix64: a small deterministic RNG for the inputs.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next_f64(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-}
-
 /// The models measured: the default right hand and a left hand with identified axes.
 fn models() -> [HandModel; 2] {
     let tilt = |d: Vector3<f64>| {
@@ -115,7 +105,7 @@ fn inputs(model: &HandModel, seed: u64) -> Inputs {
                 .modality(m)
                 .bounds()
                 .iter()
-                .map(|b| b.lower.value + (b.upper.value - b.lower.value) * rng.next_f64())
+                .map(|b| b.lower.value + (b.upper.value - b.lower.value) * rng.unit())
                 .collect();
             (m, q)
         })
@@ -279,7 +269,7 @@ fn single_fingertip_inverse_does_not_allocate() {
                 let q: Vec<f64> = circular
                     .bounds()
                     .iter()
-                    .map(|b| b.lower.value + (b.upper.value - b.lower.value) * rng.next_f64())
+                    .map(|b| b.lower.value + (b.upper.value - b.lower.value) * rng.unit())
                     .collect();
                 let f = if i % 2 == 0 { Finger::Index } else { finger(i / 2) };
                 let theta = circular.joint_angles(&q).unwrap();

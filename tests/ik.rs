@@ -5,6 +5,9 @@ use handmodel::kinematics::grid::{PAPER_GRID_LEN, paper_grid_q};
 use handmodel::kinematics::{Finger, HandModel, IkError, IkOptions, IkStatus, IkTarget, JointAngles, Modality};
 use nalgebra::Vector3;
 
+mod common;
+use common::SplitMix64;
+
 /// A tight tolerance, so that recovery is judged on converged solutions (< 1e-10 m).
 fn tight() -> IkOptions {
     IkOptions {
@@ -120,22 +123,10 @@ fn full_pose_ik_recovers_every_grid_pose() {
     }
 }
 
-/// splitmix64: a small deterministic generator for seeded cases.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
-
 #[test]
 fn whole_hand_ik_reaches_five_fingertips() {
     let model = HandModel::default_median_male();
-    let mut rng = Rng(2024);
+    let mut rng = SplitMix64(2024);
     for modality in [Modality::Circular, Modality::Prismatic] {
         let m = model.modality(modality);
         let cases = 500;
@@ -144,7 +135,7 @@ fn whole_hand_ik_reaches_five_fingertips() {
             let q: Vec<f64> = m
                 .bounds()
                 .iter()
-                .map(|b| b.lower.value + rng.next() * (b.upper.value - b.lower.value))
+                .map(|b| b.lower.value + rng.unit() * (b.upper.value - b.lower.value))
                 .collect();
             let theta = m.joint_angles(&q).unwrap();
             let targets = Finger::ALL.map(|f| IkTarget::position(f, model.tip_position(f, &theta)));

@@ -14,31 +14,12 @@ use handmodel::kinematics::{
 };
 use nalgebra::{Matrix3, Vector3};
 
+mod common;
+use common::SplitMix64;
+
 const POSES: usize = 1000;
 const H: f64 = 1e-6;
 const TOLERANCE: f64 = 1e-6;
-
-/// splitmix64 (Steele, Lea & Flood 2014): small, seeded, deterministic.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.unit()
-    }
-}
 
 /// A unit vector `tilt_deg` away from the unit vector `d`, in the direction `azimuth_deg` around it.
 fn tilted(d: Vector3<f64>, tilt_deg: f64, azimuth_deg: f64) -> [f64; 3] {

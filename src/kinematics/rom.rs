@@ -70,30 +70,31 @@ pub struct JointLimits {
 }
 
 impl JointLimits {
-    /// The tightest interval of one joint over the anatomical and safe layers.
-    pub fn joint_range(&self, j: JointId) -> (Bound, Bound) {
+    /// The anatomical envelope of one joint.
+    pub fn anatomical_range(&self, j: JointId) -> (Bound, Bound) {
         let (lo, hi) = self.anatomical[j.index()];
-        let anat = LimitSource {
+        let source = LimitSource {
             kind: LimitKind::Anatomical,
             joint: j,
         };
-        let mut range = (
-            Bound {
-                value: lo,
-                source: anat,
-            },
-            Bound {
-                value: hi,
-                source: anat,
-            },
-        );
-        if let Some((slo, shi)) = self.safe[j.index()] {
-            let safe = LimitSource {
+        (Bound { value: lo, source }, Bound { value: hi, source })
+    }
+
+    /// Narrows `range` by the joint's safe limits, when it has any.
+    fn apply_safe(&self, j: JointId, range: &mut (Bound, Bound)) {
+        if let Some((lo, hi)) = self.safe[j.index()] {
+            let source = LimitSource {
                 kind: LimitKind::Safe,
                 joint: j,
             };
-            tighten(&mut range, slo, shi, safe);
+            tighten(range, lo, hi, source);
         }
+    }
+
+    /// The tightest interval of one joint over the anatomical and safe layers.
+    pub fn joint_range(&self, j: JointId) -> (Bound, Bound) {
+        let mut range = self.anatomical_range(j);
+        self.apply_safe(j, &mut range);
         range
     }
 
@@ -214,21 +215,7 @@ pub fn effective_bounds(
         .iter()
         .map(|&j| {
             // Layers in order anatomical, modality, safe, so that a tie names the later one.
-            let (lo, hi) = limits.anatomical[j.index()];
-            let anatomical = LimitSource {
-                kind: LimitKind::Anatomical,
-                joint: j,
-            };
-            let mut range = (
-                Bound {
-                    value: lo,
-                    source: anatomical,
-                },
-                Bound {
-                    value: hi,
-                    source: anatomical,
-                },
-            );
+            let mut range = limits.anatomical_range(j);
             if let Some((lo, hi)) = set.coordinate_bounds(j) {
                 let source = LimitSource {
                     kind: LimitKind::Modality,
@@ -236,13 +223,7 @@ pub fn effective_bounds(
                 };
                 tighten(&mut range, lo, hi, source);
             }
-            if let Some((lo, hi)) = limits.safe[j.index()] {
-                let source = LimitSource {
-                    kind: LimitKind::Safe,
-                    joint: j,
-                };
-                tighten(&mut range, lo, hi, source);
-            }
+            limits.apply_safe(j, &mut range);
             range
         })
         .collect();
