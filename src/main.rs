@@ -35,6 +35,8 @@ enum Command {
     Ik(IkArgs),
     /// Sampled reachable workspace of one finger point (seed paper, figure 6).
     Workspace(WorkspaceArgs),
+    /// Run the gRPC service (creates and migrates the database on first start).
+    Serve(handmodel::config::ServeConfig),
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -159,12 +161,37 @@ fn input(msg: impl ToString) -> CliError {
     CliError::Input(msg.to_string())
 }
 
+/// Runs the service until SIGINT/SIGTERM.
+fn serve(config: handmodel::config::ServeConfig) -> ExitCode {
+    handmodel::telemetry::init(config.log_format, &config.log_level);
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: cannot start the runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    let result = runtime.block_on(async {
+        let app = handmodel::startup::Application::build(config.clone()).await?;
+        tracing::info!(addr = %app.addr, database = %config.database.display(), "serving handmodel.v1");
+        app.run_until(handmodel::startup::shutdown_signal()).await
+    });
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Fk(a) => run_fk(&a),
         Command::Ik(a) => run_ik(&a),
         Command::Workspace(a) => run_workspace(&a),
+        Command::Serve(config) => return serve(config),
     };
     match result {
         Ok(out) => {

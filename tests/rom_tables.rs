@@ -652,20 +652,12 @@ fn a_frozen_joint_must_sit_inside_its_limits() {
     let set = CouplingSet::custom(vec![c(IndexPIP, IndexMCP_FE, 0.0, deg(30.0))]);
     let m = build_ok(HandModel::builder().couplings(Modality::Circular, set));
     assert_range(&m, Modality::Circular, IndexPIP, (30.0, 30.0));
-    // A safe limit can make a preset's frozen joint invalid: the middle exercise holds the index
-    // MCP at 0, outside safe limits [10, 40] deg.
-    match build_err(HandModel::builder().safe_limits(IndexMCP_FE, Some((deg(10.0), deg(40.0))))) {
-        ModelError::Rom {
-            modality: Modality::MiddleExercise,
-            source:
-                RomError::FrozenOutsideLimits {
-                    joint: IndexMCP_FE,
-                    value,
-                    ..
-                },
-        } => assert_eq!(value, 0.0),
-        e => panic!("expected FrozenOutsideLimits in middle_exercise, got {e:?}"),
-    }
+    // Safe limits do not apply to a frozen joint: the middle exercise holds the index MCP at 0
+    // even when the clinician's safe range is [10, 40] deg (a contracture), and the model builds;
+    // in the modalities where the joint moves, the safe range binds.
+    let m = build_ok(HandModel::builder().safe_limits(IndexMCP_FE, Some((deg(10.0), deg(40.0)))));
+    assert_range(&m, Modality::MiddleExercise, IndexMCP_FE, (0.0, 0.0));
+    assert_range(&m, Modality::Circular, IndexMCP_FE, (10.0, 40.0));
 }
 
 #[test]

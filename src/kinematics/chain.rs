@@ -117,6 +117,11 @@ impl Chain {
         (self.screws[i].omega, self.screws[i].point)
     }
 
+    /// Joint `i`'s axis in its own neutral frame (what a URDF `<axis>` holds).
+    pub fn local_axis(&self, i: usize) -> Vector3<f64> {
+        self.neutral[i].rotation.inverse() * self.screws[i].omega
+    }
+
     pub fn neutral_frame(&self, i: usize) -> Frame {
         self.neutral[i]
     }

@@ -8,7 +8,8 @@ use super::defaults::{self, CouplingRow};
 use super::joint::{JOINT_COUNT, JointAngles, JointId, UnknownName};
 
 /// The rehabilitation modalities of the paper, each a preset coupling set.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Modality {
     Circular,
     Prismatic,

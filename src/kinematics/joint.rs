@@ -4,7 +4,7 @@ use std::fmt;
 use std::str::FromStr;
 
 /// The five digits. The order is the order of the fingertips in every output.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 pub enum Finger {
     Index,
     Middle,
@@ -87,7 +87,7 @@ macro_rules! joints {
     ($($name:ident => $finger:ident, $pos:expr;)*) => {
         /// The 24 joints, named as in the seed model; the discriminant indexes joint arrays.
         #[allow(non_camel_case_types)]
-        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
         pub enum JointId { $($name),* }
 
         impl JointId {

@@ -12,6 +12,7 @@ pub mod joint;
 pub mod model;
 pub mod rom;
 pub mod so3;
+pub mod urdf;
 pub mod workspace;
 
 pub use chain::{Chain, Frame, TipJacobian};

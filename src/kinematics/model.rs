@@ -12,7 +12,8 @@ use super::rom::{CoordinateBounds, JointLimits, RomError, RomViolation, check_co
 
 /// Which hand. The seed model is a right hand; a left hand is its mirror image through the hand
 /// frame's sagittal plane (normal = the radio-ulnar z axis of the Wrist frame).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Side {
     Right,
     Left,

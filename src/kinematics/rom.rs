@@ -232,6 +232,10 @@ pub fn effective_bounds(
         match resolved.dependency(j) {
             Dependency::Independent { .. } => {}
             Dependency::Frozen { value } => {
+                // A frozen joint is held, not commanded: it must lie inside the anatomical
+                // envelope, but a patient's safe limits (a contracture that keeps a joint from
+                // reaching 0, say) must not make the whole model unbuildable.
+                let (lo, hi) = limits.anatomical_range(j);
                 if value < lo.value || value > hi.value {
                     return Err(RomError::FrozenOutsideLimits {
                         joint: j,

@@ -1,0 +1,133 @@
+//! The one place where domain, core and store errors become gRPC statuses. Every status
+//! carries a `google.rpc.ErrorInfo` with a machine-readable reason (DESIGN.md section 7), and
+//! field errors a `BadRequest` violation naming the field.
+
+use std::collections::HashMap;
+
+use tonic::{Code, Status};
+use tonic_types::{ErrorDetails, StatusExt};
+
+use crate::domain::FieldError;
+use crate::kinematics::{BoundSide, RomViolation};
+use crate::store::StoreError;
+
+/// `ErrorInfo.domain` of every error this service produces.
+pub const ERROR_DOMAIN: &str = "handmodel.v1";
+
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// A malformed field.
+    #[error(transparent)]
+    Field(#[from] FieldError),
+    /// A joint value outside the range of motion.
+    #[error("{field}: {violation}")]
+    OutOfRom { field: String, violation: RomViolation },
+    /// A limit of the server (batch size, sample count, ...).
+    #[error("{field}: {reason}")]
+    Limit { field: String, reason: String },
+    #[error("page_token: not a token this server issued for this list")]
+    BadPageToken,
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// A stored model that no longer builds (a bug or corruption, never the caller's fault).
+    #[error("stored model cannot be built: {0}")]
+    CorruptModel(String),
+}
+
+impl ApiError {
+    pub fn field(field: impl Into<String>, code: &'static str, reason: impl Into<String>) -> ApiError {
+        ApiError::Field(FieldError::new(field, code, reason))
+    }
+}
+
+fn status(code: Code, reason: &str, message: String, metadata: HashMap<String, String>, field: Option<&str>) -> Status {
+    let mut details = ErrorDetails::with_error_info(reason, ERROR_DOMAIN, metadata);
+    if let Some(f) = field {
+        details.add_bad_request_violation(f, message.clone());
+    }
+    Status::with_error_details(code, message, details)
+}
+
+impl From<ApiError> for Status {
+    fn from(e: ApiError) -> Status {
+        let message = e.to_string();
+        let none = HashMap::new;
+        match e {
+            ApiError::Field(f) => {
+                let meta = HashMap::from([("field".to_owned(), f.field.clone())]);
+                status(Code::InvalidArgument, f.code, message, meta, Some(&f.field))
+            }
+            ApiError::OutOfRom { field, violation } => {
+                let meta = HashMap::from([
+                    ("field".to_owned(), field.clone()),
+                    ("joint".to_owned(), violation.joint.name().to_owned()),
+                    ("value_rad".to_owned(), violation.value.to_string()),
+                    ("limit_rad".to_owned(), violation.limit.value.to_string()),
+                    ("limit_kind".to_owned(), violation.limit.source.kind.name().to_owned()),
+                    ("limit_joint".to_owned(), violation.limit.source.joint.name().to_owned()),
+                ]);
+                match violation.side {
+                    // NaN or infinity is malformed input, not a position outside the ROM.
+                    BoundSide::NotFinite => {
+                        status(Code::InvalidArgument, "VALUE_NOT_FINITE", message, meta, Some(&field))
+                    }
+                    BoundSide::Lower | BoundSide::Upper => {
+                        status(Code::OutOfRange, "JOINT_OUT_OF_ROM", message, meta, Some(&field))
+                    }
+                }
+            }
+            ApiError::Limit { field, .. } => {
+                let meta = HashMap::from([("field".to_owned(), field.clone())]);
+                status(Code::ResourceExhausted, "LIMIT_EXCEEDED", message, meta, Some(&field))
+            }
+            ApiError::BadPageToken => status(
+                Code::InvalidArgument,
+                "PAGE_TOKEN_INVALID",
+                message,
+                none(),
+                Some("page_token"),
+            ),
+            ApiError::Store(s) => match s {
+                StoreError::PatientNotFound(_) => status(Code::NotFound, "PATIENT_NOT_FOUND", message, none(), None),
+                StoreError::ModelVersionNotFound { .. } => {
+                    status(Code::NotFound, "MODEL_VERSION_NOT_FOUND", message, none(), None)
+                }
+                StoreError::NoModelForSide { .. } => status(Code::NotFound, "NO_MODEL_FOR_SIDE", message, none(), None),
+                StoreError::EtagMismatch { current } => {
+                    let meta = HashMap::from([("current_etag".to_owned(), current)]);
+                    status(Code::Aborted, "ETAG_MISMATCH", message, meta, Some("etag"))
+                }
+                StoreError::RequestIdReused(_) => status(
+                    Code::AlreadyExists,
+                    "REQUEST_ID_REUSED",
+                    message,
+                    none(),
+                    Some("request_id"),
+                ),
+                // Internal failures: log the detail, tell the caller only that it failed.
+                StoreError::Corrupt(_) | StoreError::Database(_) | StoreError::Migration(_) => {
+                    tracing::error!(error = %message, "store failure");
+                    status(
+                        Code::Internal,
+                        "STORE_FAILURE",
+                        "internal storage error".to_owned(),
+                        none(),
+                        None,
+                    )
+                }
+            },
+            ApiError::CorruptModel(_) => {
+                tracing::error!(error = %message, "stored model does not build");
+                status(
+                    Code::Internal,
+                    "MODEL_CORRUPT",
+                    "internal error: stored model".to_owned(),
+                    none(),
+                    None,
+                )
+            }
+        }
+    }
+}
+
+pub type ApiResult<T> = Result<T, ApiError>;

@@ -1,0 +1,584 @@
+//! `KinematicsService`: FK, IK, their batch forms (answers streamed in chunks) and workspace.
+
+use std::pin::Pin;
+use std::sync::Arc;
+
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+
+use super::cache::LoadedModel;
+use super::convert::{
+    finger, finger_to_proto, joint, joint_to_proto, modality, pose_to_proto, quaternion, vector, vector_to_proto,
+};
+use super::error::{ApiError, ApiResult};
+use super::models::resolve_model;
+use super::{AppState, rpc};
+use crate::kinematics::workspace::{WorkspaceError, WorkspaceOptions, WorkspacePoint, sample_workspace};
+use crate::kinematics::{
+    Finger, HandModel, IkOptions, IkSolution, IkStatus, IkTarget, JOINT_COUNT, JointAngles, JointId, Modality,
+    ModalityModel,
+};
+use crate::proto;
+use crate::proto::kinematics_service_server::KinematicsService;
+
+/// IK targets farther than this from the hand origin are malformed, not merely unreachable.
+pub const MAX_TARGET_DISTANCE_M: f64 = 1.0;
+/// Largest IK iteration budget a request may ask for.
+pub const MAX_IK_ITERATIONS: u32 = 10_000;
+
+pub struct Kinematics {
+    pub state: Arc<AppState>,
+}
+
+type ResultStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+/// A validated FK input: full joint angles plus what to echo back.
+struct FkInput {
+    q: Option<Vec<f64>>,
+    theta: JointAngles,
+    clamped: Vec<proto::Clamped>,
+}
+
+fn joint_values(field: &str, values: &[proto::JointValue]) -> ApiResult<Vec<(JointId, f64)>> {
+    let mut seen = [false; JOINT_COUNT];
+    values
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let f = format!("{field}[{i}]");
+            let j = joint(&format!("{f}.joint"), v.joint)?;
+            if std::mem::replace(&mut seen[j.index()], true) {
+                return Err(ApiError::field(&f, "JOINT_DUPLICATE", format!("{j} is given twice")));
+            }
+            if !v.value_rad.is_finite() {
+                return Err(ApiError::field(
+                    format!("{f}.value_rad"),
+                    "VALUE_NOT_FINITE",
+                    format!("{j} = {} is not a finite angle", v.value_rad),
+                ));
+            }
+            Ok((j, v.value_rad))
+        })
+        .collect()
+}
+
+/// Coordinates by joint; unlisted ones at the centre of their effective range.
+fn coordinates(m: &ModalityModel, field: &str, values: &[proto::JointValue]) -> ApiResult<Vec<f64>> {
+    let mut q = m.centre();
+    for (i, (j, v)) in joint_values(field, values)?.into_iter().enumerate() {
+        let k = m.resolved().coordinate_index(j).ok_or_else(|| {
+            let names: Vec<&str> = m.coordinates().iter().map(|c| c.name()).collect();
+            ApiError::field(
+                format!("{field}[{i}].joint"),
+                "NOT_A_COORDINATE",
+                format!(
+                    "{j} is not an independent coordinate of {} (they are: {})",
+                    m.modality(),
+                    names.join(", ")
+                ),
+            )
+        })?;
+        q[k] = v;
+    }
+    Ok(q)
+}
+
+fn fk_input(
+    model: &HandModel,
+    m: &ModalityModel,
+    field: &str,
+    input: Option<&proto::PoseInput>,
+    clamp: bool,
+) -> ApiResult<FkInput> {
+    use proto::pose_input::Angles;
+    let angles = input
+        .and_then(|i| i.angles.as_ref())
+        .ok_or_else(|| ApiError::field(field, "FIELD_REQUIRED", "q or joints is required"))?;
+    match angles {
+        Angles::Q(c) => {
+            let field = format!("{field}.q.values");
+            let mut q = coordinates(m, &field, &c.values)?;
+            let mut clamped = Vec::new();
+            if let Err(violation) = crate::kinematics::rom::check_coordinates(m.bounds(), &q) {
+                if !clamp {
+                    return Err(ApiError::OutOfRom { field, violation });
+                }
+                let before = q.clone();
+                m.clamp(&mut q);
+                for ((c, a), b) in m.coordinates().iter().zip(&before).zip(&q) {
+                    if a != b {
+                        clamped.push(proto::Clamped {
+                            joint: joint_to_proto(*c),
+                            requested_rad: *a,
+                            used_rad: *b,
+                        });
+                    }
+                }
+            }
+            let theta = m.resolved().joint_angles(&q);
+            Ok(FkInput {
+                q: Some(q),
+                theta,
+                clamped,
+            })
+        }
+        Angles::Joints(a) => {
+            let field = format!("{field}.joints.values");
+            let mut theta = JointAngles::ZERO;
+            for (j, v) in joint_values(&field, &a.values)? {
+                theta.set(j, v);
+            }
+            let mut clamped = Vec::new();
+            if let Err(violation) = model.check_joint_angles(&theta) {
+                if !clamp {
+                    return Err(ApiError::OutOfRom { field, violation });
+                }
+                let before = theta;
+                model.clamp_joint_angles(&mut theta);
+                for j in JointId::ALL {
+                    if before.get(j) != theta.get(j) {
+                        clamped.push(proto::Clamped {
+                            joint: joint_to_proto(j),
+                            requested_rad: before.get(j),
+                            used_rad: theta.get(j),
+                        });
+                    }
+                }
+            }
+            Ok(FkInput {
+                q: None,
+                theta,
+                clamped,
+            })
+        }
+    }
+}
+
+fn values(joints: impl IntoIterator<Item = (JointId, f64)>) -> Vec<proto::JointValue> {
+    joints
+        .into_iter()
+        .map(|(j, v)| proto::JointValue {
+            joint: joint_to_proto(j),
+            value_rad: v,
+        })
+        .collect()
+}
+
+fn fk_answer(
+    model: &HandModel,
+    m: &ModalityModel,
+    version: &str,
+    input: FkInput,
+    frames: bool,
+) -> proto::ForwardKinematicsResponse {
+    let pose = model.forward(&input.theta);
+    proto::ForwardKinematicsResponse {
+        model_version: version.to_owned(),
+        q: input
+            .q
+            .map(|q| values(m.coordinates().iter().copied().zip(q)))
+            .unwrap_or_default(),
+        joint_angles: values(JointId::ALL.iter().map(|j| (*j, input.theta.get(*j)))),
+        joint_frames: if frames {
+            JointId::ALL
+                .iter()
+                .map(|j| proto::JointFrame {
+                    joint: joint_to_proto(*j),
+                    pose: Some(pose_to_proto(pose.joint(*j))),
+                })
+                .collect()
+        } else {
+            Vec::new()
+        },
+        tips: Finger::ALL
+            .iter()
+            .map(|f| proto::Fingertip {
+                finger: finger_to_proto(*f),
+                pose: Some(pose_to_proto(pose.tip(*f))),
+            })
+            .collect(),
+        clamped: input.clamped,
+    }
+}
+
+/// A validated IK problem.
+struct IkInput {
+    targets: Vec<IkTarget>,
+    seed: Option<Vec<f64>>,
+}
+
+fn ik_input(m: &ModalityModel, field: &str, p: Option<&proto::IkProblem>) -> ApiResult<IkInput> {
+    let p = p.ok_or_else(|| ApiError::field(field, "FIELD_REQUIRED", "is required"))?;
+    if p.targets.is_empty() {
+        return Err(ApiError::field(
+            format!("{field}.targets"),
+            "FIELD_REQUIRED",
+            "at least one target is required",
+        ));
+    }
+    let mut seen = [false; 5];
+    let mut targets = Vec::with_capacity(p.targets.len());
+    for (i, t) in p.targets.iter().enumerate() {
+        let f = format!("{field}.targets[{i}]");
+        let finger = finger(&format!("{f}.finger"), t.finger)?;
+        if std::mem::replace(&mut seen[finger.index()], true) {
+            return Err(ApiError::field(
+                &f,
+                "FINGER_DUPLICATE",
+                format!("{finger} is targeted twice"),
+            ));
+        }
+        let position = vector(&format!("{f}.position"), t.position.as_ref())?;
+        if position.norm() > MAX_TARGET_DISTANCE_M {
+            return Err(ApiError::field(
+                format!("{f}.position"),
+                "TARGET_TOO_FAR",
+                format!(
+                    "{:.3} m from the hand origin; targets must lie within {MAX_TARGET_DISTANCE_M} m",
+                    position.norm()
+                ),
+            ));
+        }
+        let orientation = t
+            .orientation
+            .as_ref()
+            .map(|q| quaternion(&format!("{f}.orientation"), q))
+            .transpose()?;
+        targets.push(IkTarget {
+            finger,
+            position,
+            orientation,
+        });
+    }
+    let seed = if p.seed.is_empty() {
+        None
+    } else {
+        // A seed is a hint: values outside the range are pulled inside.
+        let mut q = coordinates(m, &format!("{field}.seed"), &p.seed)?;
+        m.clamp(&mut q);
+        Some(q)
+    };
+    Ok(IkInput { targets, seed })
+}
+
+fn ik_options(o: Option<&proto::IkOptions>) -> ApiResult<IkOptions> {
+    let mut out = IkOptions::default();
+    let Some(o) = o else { return Ok(out) };
+    let positive = |field: &str, v: f64, default: f64| -> ApiResult<f64> {
+        if v == 0.0 {
+            Ok(default)
+        } else if v.is_finite() && v > 0.0 {
+            Ok(v)
+        } else {
+            Err(ApiError::field(
+                field,
+                "OPTION_INVALID",
+                format!("{v} must be finite and positive (0 for the default)"),
+            ))
+        }
+    };
+    out.position_tolerance = positive(
+        "options.position_tolerance_m",
+        o.position_tolerance_m,
+        out.position_tolerance,
+    )?;
+    out.orientation_tolerance = positive(
+        "options.orientation_tolerance_rad",
+        o.orientation_tolerance_rad,
+        out.orientation_tolerance,
+    )?;
+    out.orientation_weight = positive(
+        "options.orientation_weight_m_per_rad",
+        o.orientation_weight_m_per_rad,
+        out.orientation_weight,
+    )?;
+    match o.max_iterations {
+        0 => {}
+        n if n <= MAX_IK_ITERATIONS => out.max_iterations = n,
+        n => {
+            return Err(ApiError::field(
+                "options.max_iterations",
+                "OPTION_INVALID",
+                format!("{n} is over the limit of {MAX_IK_ITERATIONS}"),
+            ));
+        }
+    }
+    Ok(out)
+}
+
+fn ik_answer(
+    model: &HandModel,
+    m: &ModalityModel,
+    version: &str,
+    targets: &[IkTarget],
+    s: &IkSolution,
+) -> proto::InverseKinematicsResponse {
+    let coords = m.coordinates();
+    let bits = |mask: u32| {
+        coords
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| mask & (1 << k) != 0)
+            .map(|(_, j)| joint_to_proto(*j))
+            .collect()
+    };
+    let pose = model.forward(&s.theta);
+    proto::InverseKinematicsResponse {
+        model_version: version.to_owned(),
+        status: match s.status {
+            IkStatus::Converged => proto::IkStatus::Converged as i32,
+            IkStatus::BestEffort => proto::IkStatus::BestEffort as i32,
+        },
+        q: values(coords.iter().copied().zip(s.q().iter().copied())),
+        joint_angles: values(JointId::ALL.iter().map(|j| (*j, s.theta.get(*j)))),
+        position_residual_m: s.position_residual,
+        orientation_residual_rad: s.orientation_residual,
+        iterations: s.iterations,
+        at_lower_bound: bits(s.at_lower),
+        at_upper_bound: bits(s.at_upper),
+        tips: targets
+            .iter()
+            .map(|t| proto::Fingertip {
+                finger: finger_to_proto(t.finger),
+                pose: Some(pose_to_proto(pose.tip(t.finger))),
+            })
+            .collect(),
+    }
+}
+
+fn solve(model: &HandModel, modality: Modality, input: &IkInput, options: &IkOptions) -> ApiResult<IkSolution> {
+    // The inputs are validated above, so the core can only refuse what we let through by mistake.
+    model
+        .inverse(modality, &input.targets, input.seed.as_deref(), options)
+        .map_err(|e| ApiError::field("problem", "IK_INVALID", e.to_string()))
+}
+
+fn check_batch(state: &AppState, field: &str, n: usize) -> ApiResult<()> {
+    if n == 0 {
+        return Err(ApiError::field(field, "FIELD_REQUIRED", "the batch is empty"));
+    }
+    if n > state.limits.max_batch {
+        return Err(ApiError::Limit {
+            field: field.to_owned(),
+            reason: format!("{n} items; a batch holds at most {}", state.limits.max_batch),
+        });
+    }
+    Ok(())
+}
+
+/// Streams `results` in chunks of `chunk`, computed on a blocking thread so the async workers
+/// stay free; the channel bounds how far computation runs ahead of the client.
+fn stream_chunks<T, R, F>(n: usize, chunk: usize, mut compute: F, wrap: fn(u32, Vec<R>) -> T) -> ResultStream<T>
+where
+    T: Send + 'static,
+    R: Send + 'static,
+    F: FnMut(usize) -> R + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tokio::task::spawn_blocking(move || {
+        let mut offset = 0;
+        while offset < n {
+            let end = (offset + chunk).min(n);
+            let results: Vec<R> = (offset..end).map(&mut compute).collect();
+            if tx.blocking_send(Ok(wrap(offset as u32, results))).is_err() {
+                return; // the client went away
+            }
+            offset = end;
+        }
+    });
+    Box::pin(ReceiverStream::new(rx))
+}
+
+#[tonic::async_trait]
+impl KinematicsService for Kinematics {
+    async fn forward_kinematics(
+        &self,
+        req: Request<proto::ForwardKinematicsRequest>,
+    ) -> Result<Response<proto::ForwardKinematicsResponse>, Status> {
+        rpc("ForwardKinematics", async {
+            let r = req.into_inner();
+            let modality = modality("modality", r.modality)?;
+            let (loaded, version) = resolve_model(&self.state, "model", r.model.as_ref()).await?;
+            let LoadedModel { model, .. } = &*loaded;
+            let m = model.modality(modality);
+            let input = fk_input(model, m, "input", r.input.as_ref(), r.clamp)?;
+            Ok(fk_answer(model, m, &version, input, r.include_joint_frames))
+        })
+        .await
+    }
+
+    async fn inverse_kinematics(
+        &self,
+        req: Request<proto::InverseKinematicsRequest>,
+    ) -> Result<Response<proto::InverseKinematicsResponse>, Status> {
+        rpc("InverseKinematics", async {
+            let r = req.into_inner();
+            let modality = modality("modality", r.modality)?;
+            let (loaded, version) = resolve_model(&self.state, "model", r.model.as_ref()).await?;
+            let model = &loaded.model;
+            let m = model.modality(modality);
+            let input = ik_input(m, "problem", r.problem.as_ref())?;
+            let options = ik_options(r.options.as_ref())?;
+            let s = solve(model, modality, &input, &options)?;
+            Ok(ik_answer(model, m, &version, &input.targets, &s))
+        })
+        .await
+    }
+
+    type BatchForwardKinematicsStream = ResultStream<proto::BatchForwardKinematicsResponse>;
+
+    async fn batch_forward_kinematics(
+        &self,
+        req: Request<proto::BatchForwardKinematicsRequest>,
+    ) -> Result<Response<Self::BatchForwardKinematicsStream>, Status> {
+        rpc("BatchForwardKinematics", async {
+            let r = req.into_inner();
+            check_batch(&self.state, "inputs", r.inputs.len())?;
+            let modality = modality("modality", r.modality)?;
+            let (loaded, version) = resolve_model(&self.state, "model", r.model.as_ref()).await?;
+            let model = &loaded.model;
+            let m = model.modality(modality);
+            // Validate everything before answering anything.
+            let mut inputs: Vec<Option<FkInput>> = r
+                .inputs
+                .iter()
+                .enumerate()
+                .map(|(i, p)| fk_input(model, m, &format!("inputs[{i}]"), Some(p), r.clamp).map(Some))
+                .collect::<ApiResult<_>>()?;
+            let frames = r.include_joint_frames;
+            let n = inputs.len();
+            let stream = stream_chunks(
+                n,
+                self.state.limits.stream_chunk,
+                move |i| {
+                    let model = &loaded.model;
+                    let input = inputs[i].take().unwrap_or(FkInput {
+                        q: None,
+                        theta: JointAngles::ZERO,
+                        clamped: Vec::new(),
+                    });
+                    fk_answer(model, model.modality(modality), &version, input, frames)
+                },
+                |offset, results| proto::BatchForwardKinematicsResponse { offset, results },
+            );
+            Ok(stream)
+        })
+        .await
+    }
+
+    type BatchInverseKinematicsStream = ResultStream<proto::BatchInverseKinematicsResponse>;
+
+    async fn batch_inverse_kinematics(
+        &self,
+        req: Request<proto::BatchInverseKinematicsRequest>,
+    ) -> Result<Response<Self::BatchInverseKinematicsStream>, Status> {
+        rpc("BatchInverseKinematics", async {
+            let r = req.into_inner();
+            check_batch(&self.state, "problems", r.problems.len())?;
+            let modality = modality("modality", r.modality)?;
+            let (loaded, version) = resolve_model(&self.state, "model", r.model.as_ref()).await?;
+            let model = &loaded.model;
+            let m = model.modality(modality);
+            let problems: Vec<IkInput> = r
+                .problems
+                .iter()
+                .enumerate()
+                .map(|(i, p)| ik_input(m, &format!("problems[{i}]"), Some(p)))
+                .collect::<ApiResult<_>>()?;
+            let options = ik_options(r.options.as_ref())?;
+            let n = problems.len();
+            let stream = stream_chunks(
+                n,
+                self.state.limits.stream_chunk,
+                move |i| {
+                    let model = &loaded.model;
+                    let m = model.modality(modality);
+                    let p = &problems[i];
+                    match model.inverse(modality, &p.targets, p.seed.as_deref(), &options) {
+                        Ok(s) => ik_answer(model, m, &version, &p.targets, &s),
+                        // Unreachable after validation; answer an empty result rather than panic.
+                        Err(_) => proto::InverseKinematicsResponse::default(),
+                    }
+                },
+                |offset, results| proto::BatchInverseKinematicsResponse { offset, results },
+            );
+            Ok(stream)
+        })
+        .await
+    }
+
+    type WorkspaceStream = ResultStream<proto::WorkspaceResponse>;
+
+    async fn workspace(
+        &self,
+        req: Request<proto::WorkspaceRequest>,
+    ) -> Result<Response<Self::WorkspaceStream>, Status> {
+        rpc("Workspace", async {
+            let r = req.into_inner();
+            let modality = modality("modality", r.modality)?;
+            let finger = finger("finger", r.finger)?;
+            let point = match r.joint {
+                0 => WorkspacePoint::Tip,
+                j => WorkspacePoint::Joint(joint("joint", j)?),
+            };
+            let (loaded, _) = resolve_model(&self.state, "model", r.model.as_ref()).await?;
+            let options = WorkspaceOptions {
+                step: if r.step_rad == 0.0 {
+                    1f64.to_radians()
+                } else {
+                    r.step_rad
+                },
+                voxel_edge: if r.voxel_edge_m == 0.0 { 1e-3 } else { r.voxel_edge_m },
+                max_samples: self.state.limits.max_workspace_samples,
+            };
+            let max_samples = options.max_samples;
+            let ws =
+                tokio::task::spawn_blocking(move || sample_workspace(&loaded.model, modality, finger, point, &options))
+                    .await
+                    .map_err(|e| ApiError::CorruptModel(format!("workspace task failed: {e}")))?
+                    .map_err(|e| match e {
+                        WorkspaceError::BadStep { .. } => ApiError::field("step_rad", "STEP_INVALID", e.to_string()),
+                        WorkspaceError::BadVoxelEdge { .. } | WorkspaceError::VoxelGridTooFine { .. } => {
+                            ApiError::field("voxel_edge_m", "VOXEL_EDGE_INVALID", e.to_string())
+                        }
+                        WorkspaceError::JointNotInFinger { .. } => {
+                            ApiError::field("joint", "JOINT_NOT_IN_FINGER", e.to_string())
+                        }
+                        WorkspaceError::TooManySamples { .. } => ApiError::Limit {
+                            field: "step_rad".to_owned(),
+                            reason: format!("{e} (limit {max_samples})"),
+                        },
+                    })?;
+            let summary = proto::WorkspaceSummary {
+                sample_count: ws.sample_count() as u64,
+                min: Some(vector_to_proto(&ws.bounding_box.min)),
+                max: Some(vector_to_proto(&ws.bounding_box.max)),
+                volume_m3: ws.volume,
+                occupied_voxels: ws.occupied_voxels as u64,
+                voxel_edge_m: ws.voxel_edge,
+            };
+            let points = Arc::new(ws.points);
+            let chunk = self.state.limits.stream_chunk * 10;
+            let n = points.len().div_ceil(chunk).max(1);
+            let mut summary = Some(summary);
+            let stream = stream_chunks(
+                n,
+                1,
+                move |c| {
+                    let end = ((c + 1) * chunk).min(points.len());
+                    (
+                        summary.take(),
+                        points[c * chunk..end].iter().map(vector_to_proto).collect::<Vec<_>>(),
+                    )
+                },
+                |_, mut parts| {
+                    let (summary, points) = parts.pop().unwrap_or((None, Vec::new()));
+                    proto::WorkspaceResponse { summary, points }
+                },
+            );
+            Ok(stream)
+        })
+        .await
+    }
+}

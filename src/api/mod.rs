@@ -1,0 +1,78 @@
+//! The tonic services: validate -> convert -> call core/store -> convert back. Proto types
+//! stay in this layer.
+
+pub mod cache;
+pub mod convert;
+pub mod error;
+pub mod kinematics;
+pub mod models;
+pub mod oversize;
+pub mod page_token;
+pub mod patients;
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Instant;
+
+use tonic::{Response, Status};
+use tracing::Instrument;
+
+use crate::domain::PatientId;
+use crate::store::{ModelRepository, PatientRepository};
+use cache::ModelCache;
+use error::ApiResult;
+use page_token::PageTokens;
+
+/// Server limits (configuration; defaults in `config`).
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// Items in one batch request.
+    pub max_batch: usize,
+    /// Samples of one workspace request.
+    pub max_workspace_samples: usize,
+    /// Results per streamed batch message.
+    pub stream_chunk: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_batch: 100_000,
+            max_workspace_samples: 2_000_000,
+            stream_chunk: 1_000,
+        }
+    }
+}
+
+/// What every service shares.
+pub struct AppState {
+    pub patients: Arc<dyn PatientRepository>,
+    pub models: Arc<dyn ModelRepository>,
+    pub cache: ModelCache,
+    pub tokens: PageTokens,
+    pub limits: Limits,
+}
+
+/// Runs one RPC inside a span with its method and (once known) the opaque patient id, and
+/// records the status and latency when it ends. Successful calls are logged at debug level
+/// (a log line per call would cost more than the kinematics); failures at info.
+pub async fn rpc<T, Fut>(method: &'static str, body: Fut) -> Result<Response<T>, Status>
+where
+    Fut: Future<Output = ApiResult<T>>,
+{
+    let span = tracing::info_span!("rpc", method, patient = tracing::field::Empty);
+    let start = Instant::now();
+    let result = body.instrument(span.clone()).await.map_err(Status::from);
+    let latency_us = start.elapsed().as_micros() as u64;
+    let _entered = span.enter();
+    match &result {
+        Ok(_) => tracing::debug!(status = "OK", latency_us, "rpc"),
+        Err(s) => tracing::info!(status = ?s.code(), latency_us, "rpc"),
+    }
+    result.map(Response::new)
+}
+
+/// Adds the opaque patient id to the current RPC span (never a clinic reference).
+pub fn record_patient(patient: &PatientId) {
+    tracing::Span::current().record("patient", tracing::field::display(patient));
+}

@@ -1,0 +1,290 @@
+//! `ModelService`, and loading a model for the kinematics calls (cache first).
+
+use std::sync::Arc;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use tonic::{Request, Response, Status};
+
+use super::cache::LoadedModel;
+use super::convert::{modality, model_spec, model_spec_to_proto, optional_side, side, side_to_proto, timestamp};
+use super::error::{ApiError, ApiResult};
+use super::patients::page_size;
+use super::{AppState, record_patient, rpc};
+use crate::calibration::scaling::{build_model, coefficients_source};
+use crate::domain::{ModelSpec, ModelVersionName, PatientId, Provenance, RequestId};
+use crate::proto;
+use crate::proto::model_service_server::ModelService;
+use crate::store::{ModelVersionRecord, NewModelVersion, StoreError};
+
+pub struct Models {
+    pub state: Arc<AppState>,
+}
+
+/// Free-text provenance fields are bounded (they are for "who/what changed it", not notes).
+const MAX_PROVENANCE_TEXT: usize = 200;
+
+fn decode_record(r: &ModelVersionRecord) -> ApiResult<(ModelSpec, Provenance)> {
+    let spec: ModelSpec = serde_json::from_str(&r.spec_json).map_err(|e| StoreError::Corrupt(format!("spec: {e}")))?;
+    let prov: Provenance =
+        serde_json::from_str(&r.provenance_json).map_err(|e| StoreError::Corrupt(format!("provenance: {e}")))?;
+    Ok((spec, prov))
+}
+
+fn version_to_proto(r: &ModelVersionRecord) -> ApiResult<proto::ModelVersion> {
+    let (spec, p) = decode_record(r)?;
+    let name = ModelVersionName {
+        patient: PatientId(r.patient_id),
+        version: r.version,
+    };
+    Ok(proto::ModelVersion {
+        name: name.name(),
+        version: r.version,
+        side: side_to_proto(Some(r.side)),
+        spec: Some(model_spec_to_proto(&spec)),
+        provenance: Some(proto::Provenance {
+            scaling_method: p.scaling_method.name().to_owned(),
+            coefficients: p.coefficients,
+            segments: p
+                .segments
+                .iter()
+                .map(|s| proto::SegmentLength {
+                    finger: super::convert::finger_to_proto(s.finger),
+                    segment: s.segment,
+                    length_m: s.length_m,
+                    source: s.source.clone(),
+                })
+                .collect(),
+            changed_by: p.changed_by,
+            reason: p.reason,
+            create_time: Some(timestamp(p.created_at)),
+        }),
+    })
+}
+
+/// Builds a stored version (versions are immutable, so a cached build stays right).
+fn load_record(r: &ModelVersionRecord) -> ApiResult<Arc<LoadedModel>> {
+    let (spec, _) = decode_record(r)?;
+    let (model, _) = build_model(&spec).map_err(|e| ApiError::CorruptModel(e.to_string()))?;
+    Ok(Arc::new(LoadedModel {
+        patient: PatientId(r.patient_id),
+        version: r.version,
+        spec,
+        model,
+    }))
+}
+
+/// A stored version's model: from the cache, else from the store (then cached).
+pub async fn load_version(state: &AppState, name: ModelVersionName) -> ApiResult<Arc<LoadedModel>> {
+    if let Some(m) = state.cache.get(name.patient, name.version) {
+        return Ok(m);
+    }
+    let record = state.models.get_model_version(name.patient.0, name.version).await?;
+    let loaded = load_record(&record)?;
+    state.cache.insert(loaded.clone());
+    Ok(loaded)
+}
+
+/// The model a kinematics request names, and the version name to report ("" when inline).
+pub async fn resolve_model(
+    state: &AppState,
+    field: &str,
+    r: Option<&proto::ModelRef>,
+) -> ApiResult<(Arc<LoadedModel>, String)> {
+    use proto::model_ref::Source;
+    let source = r
+        .and_then(|r| r.source.as_ref())
+        .ok_or_else(|| ApiError::field(field, "FIELD_REQUIRED", "a version, latest or inline_spec is required"))?;
+    match source {
+        Source::Version(name) => {
+            let name = ModelVersionName::parse(&format!("{field}.version"), name)?;
+            record_patient(&name.patient);
+            Ok((load_version(state, name).await?, name.name()))
+        }
+        Source::Latest(latest) => {
+            let patient = PatientId::parse_name(&format!("{field}.latest.patient"), &latest.patient)?;
+            record_patient(&patient);
+            let side = side(&format!("{field}.latest.side"), latest.side)?;
+            let record = state.models.latest_model_version(patient.0, side).await?;
+            let name = ModelVersionName {
+                patient,
+                version: record.version,
+            };
+            let loaded = match state.cache.get(patient, record.version) {
+                Some(m) => m,
+                None => {
+                    let m = load_record(&record)?;
+                    state.cache.insert(m.clone());
+                    m
+                }
+            };
+            Ok((loaded, name.name()))
+        }
+        Source::InlineSpec(spec) => {
+            let spec = model_spec(&format!("{field}.inline_spec"), Some(spec))?;
+            let (model, _) = build_model(&spec).map_err(|e| e.within(&format!("{field}.inline_spec.")))?;
+            Ok((
+                Arc::new(LoadedModel {
+                    patient: PatientId(uuid::Uuid::nil()),
+                    version: 0,
+                    spec,
+                    model,
+                }),
+                String::new(),
+            ))
+        }
+    }
+}
+
+fn bounded_text(field: &str, s: String) -> ApiResult<String> {
+    if s.len() > MAX_PROVENANCE_TEXT {
+        return Err(ApiError::field(
+            field,
+            "TEXT_TOO_LONG",
+            format!("{} bytes; at most {MAX_PROVENANCE_TEXT}", s.len()),
+        ));
+    }
+    Ok(s)
+}
+
+fn now_micros() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_micros() as i64)
+        .unwrap_or(0)
+}
+
+#[tonic::async_trait]
+impl ModelService for Models {
+    async fn create_model_version(
+        &self,
+        req: Request<proto::CreateModelVersionRequest>,
+    ) -> Result<Response<proto::ModelVersion>, Status> {
+        rpc("CreateModelVersion", async {
+            let proto::CreateModelVersionRequest {
+                parent,
+                request_id,
+                spec,
+                changed_by,
+                reason,
+            } = req.into_inner();
+            let patient = PatientId::parse_name("parent", &parent)?;
+            record_patient(&patient);
+            let request_id = RequestId::parse_optional("request_id", &request_id)?;
+            let spec = model_spec("spec", spec.as_ref())?;
+            let changed_by = bounded_text("changed_by", changed_by)?;
+            let reason = bounded_text("reason", reason)?;
+            let (_, segments) = build_model(&spec).map_err(|e| e.within("spec."))?;
+            let provenance = Provenance {
+                scaling_method: spec.scaling_method,
+                coefficients: coefficients_source(spec.scaling_method).to_owned(),
+                segments,
+                changed_by,
+                reason,
+                created_at: now_micros(),
+            };
+            let new = NewModelVersion {
+                side: spec.side,
+                spec_json: serde_json::to_string(&spec).map_err(|e| StoreError::Corrupt(e.to_string()))?,
+                provenance_json: serde_json::to_string(&provenance).map_err(|e| StoreError::Corrupt(e.to_string()))?,
+            };
+            let created = self
+                .state
+                .models
+                .create_model_version(patient.0, new, request_id.map(|r| r.0))
+                .await?;
+            version_to_proto(&created.record)
+        })
+        .await
+    }
+
+    async fn get_model_version(
+        &self,
+        req: Request<proto::GetModelVersionRequest>,
+    ) -> Result<Response<proto::ModelVersion>, Status> {
+        rpc("GetModelVersion", async {
+            let name = ModelVersionName::parse("name", &req.get_ref().name)?;
+            record_patient(&name.patient);
+            version_to_proto(
+                &self
+                    .state
+                    .models
+                    .get_model_version(name.patient.0, name.version)
+                    .await?,
+            )
+        })
+        .await
+    }
+
+    async fn get_latest_model_version(
+        &self,
+        req: Request<proto::GetLatestModelVersionRequest>,
+    ) -> Result<Response<proto::ModelVersion>, Status> {
+        rpc("GetLatestModelVersion", async {
+            let patient = PatientId::parse_name("parent", &req.get_ref().parent)?;
+            record_patient(&patient);
+            let side = side("side", req.get_ref().side)?;
+            version_to_proto(&self.state.models.latest_model_version(patient.0, side).await?)
+        })
+        .await
+    }
+
+    async fn list_model_versions(
+        &self,
+        req: Request<proto::ListModelVersionsRequest>,
+    ) -> Result<Response<proto::ListModelVersionsResponse>, Status> {
+        rpc("ListModelVersions", async {
+            let proto::ListModelVersionsRequest {
+                parent,
+                side,
+                page_size: size,
+                page_token,
+            } = req.into_inner();
+            let patient = PatientId::parse_name("parent", &parent)?;
+            record_patient(&patient);
+            let side = optional_side("side", side)?;
+            let limit = page_size("page_size", size)?;
+            // The token is bound to this patient and side filter.
+            let scope = format!("models:{}:{}", patient, side_to_proto(side));
+            let before = if page_token.is_empty() {
+                None
+            } else {
+                let payload = self.state.tokens.decode(&scope, &page_token)?;
+                Some(payload.parse::<u32>().map_err(|_| ApiError::BadPageToken)?)
+            };
+            let mut rows = self
+                .state
+                .models
+                .list_model_versions(patient.0, side, before, limit + 1)
+                .await?;
+            let more = rows.len() > limit as usize;
+            rows.truncate(limit as usize);
+            let next_page_token = match (more, rows.last()) {
+                (true, Some(last)) => self.state.tokens.encode(&scope, &last.version.to_string()),
+                _ => String::new(),
+            };
+            Ok(proto::ListModelVersionsResponse {
+                versions: rows.iter().map(version_to_proto).collect::<ApiResult<_>>()?,
+                next_page_token,
+            })
+        })
+        .await
+    }
+
+    async fn export_urdf(
+        &self,
+        req: Request<proto::ExportUrdfRequest>,
+    ) -> Result<Response<proto::ExportUrdfResponse>, Status> {
+        rpc("ExportUrdf", async {
+            let proto::ExportUrdfRequest { name, modality: m } = req.into_inner();
+            let version = ModelVersionName::parse("name", &name)?;
+            record_patient(&version.patient);
+            let modality = modality("modality", m)?;
+            let loaded = load_version(&self.state, version).await?;
+            let robot = format!("handmodel_{}_v{}", version.patient, version.version);
+            Ok(proto::ExportUrdfResponse {
+                urdf: crate::kinematics::urdf::export_urdf(&loaded.model, modality, &robot),
+            })
+        })
+        .await
+    }
+}

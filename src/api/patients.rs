@@ -1,0 +1,190 @@
+//! `PatientService`.
+
+use std::sync::Arc;
+
+use prost_types::FieldMask;
+use tonic::{Request, Response, Status};
+
+use super::convert::{optional_side, side_to_proto, timestamp};
+use super::error::{ApiError, ApiResult};
+use super::{AppState, record_patient, rpc};
+use crate::domain::{ClinicReference, PatientId, RequestId};
+use crate::proto;
+use crate::proto::patient_service_server::PatientService;
+use crate::store::{NewPatient, PatientCursor, PatientPatch, PatientRecord};
+
+pub struct Patients {
+    pub state: Arc<AppState>,
+}
+
+pub fn patient_to_proto(r: &PatientRecord) -> proto::Patient {
+    proto::Patient {
+        name: PatientId(r.id).name(),
+        clinic_reference: r.clinic_reference.clone(),
+        dominant_side: side_to_proto(r.dominant_side),
+        create_time: Some(timestamp(r.created_at)),
+        update_time: Some(timestamp(r.updated_at)),
+        etag: r.revision.to_string(),
+    }
+}
+
+/// 0 means the default; otherwise 1..=1000.
+pub fn page_size(field: &str, v: i32) -> ApiResult<u32> {
+    match v {
+        0 => Ok(100),
+        1..=1000 => Ok(v as u32),
+        _ => Err(ApiError::field(
+            field,
+            "PAGE_SIZE_INVALID",
+            format!("{v} is not within 1-1000"),
+        )),
+    }
+}
+
+fn parse_etag(field: &str, etag: &str) -> ApiResult<u64> {
+    etag.parse().map_err(|_| {
+        ApiError::field(
+            field,
+            "ETAG_INVALID",
+            format!("{etag:?} is not an etag this service issued"),
+        )
+    })
+}
+
+const PATIENTS_SCOPE: &str = "patients";
+
+#[tonic::async_trait]
+impl PatientService for Patients {
+    async fn create_patient(
+        &self,
+        req: Request<proto::CreatePatientRequest>,
+    ) -> Result<Response<proto::Patient>, Status> {
+        rpc("CreatePatient", async {
+            let proto::CreatePatientRequest { request_id, patient } = req.into_inner();
+            let request_id = RequestId::parse_optional("request_id", &request_id)?;
+            let patient = patient.ok_or_else(|| ApiError::field("patient", "FIELD_REQUIRED", "is required"))?;
+            let clinic_reference = ClinicReference::parse("patient.clinic_reference", &patient.clinic_reference)?;
+            let dominant_side = optional_side("patient.dominant_side", patient.dominant_side)?;
+            let created = self
+                .state
+                .patients
+                .create_patient(
+                    NewPatient {
+                        clinic_reference: clinic_reference.as_str().to_owned(),
+                        dominant_side,
+                    },
+                    request_id.map(|r| r.0),
+                )
+                .await?;
+            record_patient(&PatientId(created.record.id));
+            Ok(patient_to_proto(&created.record))
+        })
+        .await
+    }
+
+    async fn get_patient(&self, req: Request<proto::GetPatientRequest>) -> Result<Response<proto::Patient>, Status> {
+        rpc("GetPatient", async {
+            let id = PatientId::parse_name("name", &req.get_ref().name)?;
+            record_patient(&id);
+            Ok(patient_to_proto(&self.state.patients.get_patient(id.0).await?))
+        })
+        .await
+    }
+
+    async fn list_patients(
+        &self,
+        req: Request<proto::ListPatientsRequest>,
+    ) -> Result<Response<proto::ListPatientsResponse>, Status> {
+        rpc("ListPatients", async {
+            let proto::ListPatientsRequest {
+                page_size: size,
+                page_token,
+            } = req.into_inner();
+            let limit = page_size("page_size", size)?;
+            let after = if page_token.is_empty() {
+                None
+            } else {
+                let payload = self.state.tokens.decode(PATIENTS_SCOPE, &page_token)?;
+                let (t, id) = payload.split_once(':').ok_or(ApiError::BadPageToken)?;
+                Some(PatientCursor {
+                    created_at: t.parse().map_err(|_| ApiError::BadPageToken)?,
+                    id: uuid::Uuid::try_parse(id).map_err(|_| ApiError::BadPageToken)?,
+                })
+            };
+            // One extra row tells whether another page follows.
+            let mut rows = self.state.patients.list_patients(after, limit + 1).await?;
+            let more = rows.len() > limit as usize;
+            rows.truncate(limit as usize);
+            let next_page_token = match (more, rows.last()) {
+                (true, Some(last)) => self
+                    .state
+                    .tokens
+                    .encode(PATIENTS_SCOPE, &format!("{}:{}", last.created_at, last.id)),
+                _ => String::new(),
+            };
+            Ok(proto::ListPatientsResponse {
+                patients: rows.iter().map(patient_to_proto).collect(),
+                next_page_token,
+            })
+        })
+        .await
+    }
+
+    async fn update_patient(
+        &self,
+        req: Request<proto::UpdatePatientRequest>,
+    ) -> Result<Response<proto::Patient>, Status> {
+        rpc("UpdatePatient", async {
+            let proto::UpdatePatientRequest { patient, update_mask } = req.into_inner();
+            let patient = patient.ok_or_else(|| ApiError::field("patient", "FIELD_REQUIRED", "is required"))?;
+            let id = PatientId::parse_name("patient.name", &patient.name)?;
+            record_patient(&id);
+            let revision = parse_etag("patient.etag", &patient.etag)?;
+            let FieldMask { paths } =
+                update_mask.ok_or_else(|| ApiError::field("update_mask", "FIELD_REQUIRED", "is required"))?;
+            if paths.is_empty() {
+                return Err(ApiError::field("update_mask", "FIELD_REQUIRED", "names no field"));
+            }
+            let mut patch = PatientPatch::default();
+            for (i, path) in paths.iter().enumerate() {
+                match path.as_str() {
+                    "clinic_reference" => {
+                        let r = ClinicReference::parse("patient.clinic_reference", &patient.clinic_reference)?;
+                        patch.clinic_reference = Some(r.as_str().to_owned());
+                    }
+                    "dominant_side" => {
+                        patch.dominant_side = Some(optional_side("patient.dominant_side", patient.dominant_side)?);
+                    }
+                    other => {
+                        return Err(ApiError::field(
+                            format!("update_mask.paths[{i}]"),
+                            "FIELD_MASK_INVALID",
+                            format!("{other:?} is not an updatable field (clinic_reference, dominant_side)"),
+                        ));
+                    }
+                }
+            }
+            Ok(patient_to_proto(
+                &self.state.patients.update_patient(id.0, revision, patch).await?,
+            ))
+        })
+        .await
+    }
+
+    async fn delete_patient(&self, req: Request<proto::DeletePatientRequest>) -> Result<Response<()>, Status> {
+        rpc("DeletePatient", async {
+            let proto::DeletePatientRequest { name, etag } = req.into_inner();
+            let id = PatientId::parse_name("name", &name)?;
+            record_patient(&id);
+            let expected = if etag.is_empty() {
+                None
+            } else {
+                Some(parse_etag("etag", &etag)?)
+            };
+            self.state.patients.delete_patient(id.0, expected).await?;
+            self.state.cache.forget_patient(id);
+            Ok(())
+        })
+        .await
+    }
+}

@@ -1,0 +1,4 @@
+//! Pure math that personalises the model: hand-length scaling (and, in a later release, joint
+//! axes from IMU recordings).
+
+pub mod scaling;

@@ -1,0 +1,194 @@
+//! Validated domain types: built only by parsing, so the layers below never see bad input.
+//! Every error names the field and the reason.
+
+pub mod spec;
+
+use std::fmt;
+
+use uuid::Uuid;
+
+pub use spec::{AxisOverride, CouplingOverride, ModelSpec, Provenance, ScalingMethod, SegmentLength, SegmentOverride};
+
+/// A request field that failed validation: which field, and why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {reason}")]
+pub struct FieldError {
+    pub field: String,
+    pub reason: String,
+    /// Machine-readable reason for `google.rpc.ErrorInfo`.
+    pub code: &'static str,
+}
+
+impl FieldError {
+    pub fn new(field: impl Into<String>, code: &'static str, reason: impl Into<String>) -> FieldError {
+        FieldError {
+            field: field.into(),
+            reason: reason.into(),
+            code,
+        }
+    }
+
+    /// The same error under a longer path, e.g. `spec.` + `hand_length_m`.
+    pub fn within(mut self, prefix: &str) -> FieldError {
+        self.field = format!("{prefix}{}", self.field);
+        self
+    }
+}
+
+/// `patients/{uuid}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct PatientId(pub Uuid);
+
+impl PatientId {
+    pub fn parse_name(field: &str, name: &str) -> Result<PatientId, FieldError> {
+        let id = name.strip_prefix("patients/").ok_or_else(|| {
+            FieldError::new(
+                field,
+                "INVALID_NAME",
+                format!("{name:?} is not a patient name (patients/{{id}})"),
+            )
+        })?;
+        parse_uuid(field, id).map(PatientId)
+    }
+
+    pub fn name(&self) -> String {
+        format!("patients/{}", self.0)
+    }
+}
+
+impl fmt::Display for PatientId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+/// `patients/{uuid}/models/{version}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct ModelVersionName {
+    pub patient: PatientId,
+    pub version: u32,
+}
+
+impl ModelVersionName {
+    pub fn parse(field: &str, name: &str) -> Result<ModelVersionName, FieldError> {
+        let bad = || {
+            FieldError::new(
+                field,
+                "INVALID_NAME",
+                format!("{name:?} is not a model version name (patients/{{id}}/models/{{version}})"),
+            )
+        };
+        let (patient, version) = name.rsplit_once("/models/").ok_or_else(bad)?;
+        let patient = PatientId::parse_name(field, patient)?;
+        let version: u32 = version.parse().map_err(|_| bad())?;
+        if version == 0 {
+            return Err(bad());
+        }
+        Ok(ModelVersionName { patient, version })
+    }
+
+    pub fn name(&self) -> String {
+        format!("patients/{}/models/{}", self.patient.0, self.version)
+    }
+}
+
+fn parse_uuid(field: &str, s: &str) -> Result<Uuid, FieldError> {
+    Uuid::try_parse(s).map_err(|_| FieldError::new(field, "INVALID_ID", format!("{s:?} is not a UUID")))
+}
+
+/// A client's idempotency key: a UUID when given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct RequestId(pub Uuid);
+
+impl RequestId {
+    /// Empty means no key.
+    pub fn parse_optional(field: &str, s: &str) -> Result<Option<RequestId>, FieldError> {
+        if s.is_empty() {
+            return Ok(None);
+        }
+        Uuid::try_parse(s)
+            .map(|u| Some(RequestId(u)))
+            .map_err(|_| FieldError::new(field, "INVALID_REQUEST_ID", format!("{s:?} is not a UUID")))
+    }
+}
+
+/// The clinic's pseudonymous reference: 1-64 characters of `[A-Za-z0-9._:-]`. The restricted
+/// alphabet keeps names, dates of birth with slashes and free text out.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ClinicReference(String);
+
+impl ClinicReference {
+    pub const MAX_LEN: usize = 64;
+
+    pub fn parse(field: &str, s: &str) -> Result<ClinicReference, FieldError> {
+        if s.is_empty() || s.len() > Self::MAX_LEN {
+            return Err(FieldError::new(
+                field,
+                "INVALID_CLINIC_REFERENCE",
+                format!("must be 1-{} characters, got {}", Self::MAX_LEN, s.len()),
+            ));
+        }
+        if let Some(c) = s
+            .chars()
+            .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | ':' | '-')))
+        {
+            return Err(FieldError::new(
+                field,
+                "INVALID_CLINIC_REFERENCE",
+                format!("character {c:?} is not allowed (use letters, digits and . _ : -; no names)"),
+            ));
+        }
+        Ok(ClinicReference(s.to_owned()))
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_parse_and_print() {
+        let id = Uuid::new_v4();
+        let p = PatientId::parse_name("name", &format!("patients/{id}")).unwrap();
+        assert_eq!(p.name(), format!("patients/{id}"));
+        let v = ModelVersionName::parse("name", &format!("patients/{id}/models/3")).unwrap();
+        assert_eq!((v.patient, v.version), (p, 3));
+        assert_eq!(v.name(), format!("patients/{id}/models/3"));
+        for bad in [
+            "",
+            "patients/",
+            "patients/x",
+            "people/1",
+            &format!("patients/{id}/models/0"),
+            &format!("patients/{id}/models/-1"),
+        ] {
+            assert!(ModelVersionName::parse("name", bad).is_err(), "{bad}");
+        }
+        assert!(PatientId::parse_name("name", "patients/not-a-uuid").is_err());
+    }
+
+    #[test]
+    fn clinic_references_are_pseudonymous_tokens() {
+        assert!(ClinicReference::parse("f", "MRN-2024.0042").is_ok());
+        for bad in ["", "John Smith", "a/b", &"x".repeat(65), "é"] {
+            let e = ClinicReference::parse("patient.clinic_reference", bad).unwrap_err();
+            assert_eq!(e.field, "patient.clinic_reference");
+        }
+    }
+
+    #[test]
+    fn request_ids_are_uuids_or_empty() {
+        assert_eq!(RequestId::parse_optional("request_id", ""), Ok(None));
+        assert!(
+            RequestId::parse_optional("request_id", &Uuid::new_v4().to_string())
+                .unwrap()
+                .is_some()
+        );
+        let e = RequestId::parse_optional("request_id", "retry-1").unwrap_err();
+        assert_eq!((e.field.as_str(), e.code), ("request_id", "INVALID_REQUEST_ID"));
+    }
+}

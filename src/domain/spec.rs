@@ -1,0 +1,100 @@
+//! What a model version is built from (`ModelSpec`) and what produced it (`Provenance`).
+//! Stored as JSON with the version; validated before it is stored.
+
+use serde::{Deserialize, Serialize};
+
+use crate::kinematics::{Finger, JointId, Modality, Side};
+
+/// How segment lengths follow from the hand length (DESIGN.md section 4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScalingMethod {
+    /// Buchholz, Armstrong & Goldstein 1992 coefficients x hand length.
+    Buchholz1992,
+    /// The reference model x hand length / 174 mm.
+    Uniform,
+}
+
+impl ScalingMethod {
+    pub fn name(self) -> &'static str {
+        match self {
+            ScalingMethod::Buchholz1992 => "buchholz_1992",
+            ScalingMethod::Uniform => "uniform",
+        }
+    }
+}
+
+/// A measured length replacing a scaled one. Long fingers: segment 1..4 = L1..L4; thumb:
+/// 1 = metacarpal, 2 = proximal, 3 = distal.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SegmentOverride {
+    pub finger: Finger,
+    pub segment: u32,
+    pub length_m: f64,
+}
+
+/// Custom couplings of one modality: `child = k parent + b`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CouplingOverride {
+    pub modality: Modality,
+    pub couplings: Vec<(JointId, JointId, f64, f64)>,
+    pub replace_preset: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AxisOverride {
+    pub joint: JointId,
+    pub axis: [f64; 3],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelSpec {
+    pub side: Side,
+    pub hand_length_m: f64,
+    pub hand_breadth_m: Option<f64>,
+    pub scaling_method: ScalingMethod,
+    pub segment_overrides: Vec<SegmentOverride>,
+    /// beta1..beta4 per long finger, radians.
+    pub betas: Vec<(Finger, [f64; 4])>,
+    pub couplings: Vec<CouplingOverride>,
+    /// Safe limits per joint, radians.
+    pub safe_limits: Vec<(JointId, f64, f64)>,
+    pub axis_overrides: Vec<AxisOverride>,
+}
+
+impl ModelSpec {
+    /// A spec from a hand length alone, everything else default.
+    pub fn from_hand_length(side: Side, hand_length_m: f64) -> ModelSpec {
+        ModelSpec {
+            side,
+            hand_length_m,
+            hand_breadth_m: None,
+            scaling_method: ScalingMethod::Buchholz1992,
+            segment_overrides: Vec::new(),
+            betas: Vec::new(),
+            couplings: Vec::new(),
+            safe_limits: Vec::new(),
+            axis_overrides: Vec::new(),
+        }
+    }
+}
+
+/// One resolved segment length and where it came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SegmentLength {
+    pub finger: Finger,
+    pub segment: u32,
+    pub length_m: f64,
+    pub source: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    pub scaling_method: ScalingMethod,
+    pub coefficients: String,
+    pub segments: Vec<SegmentLength>,
+    pub changed_by: String,
+    pub reason: String,
+    /// Microseconds since the Unix epoch.
+    pub created_at: i64,
+}

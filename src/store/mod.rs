@@ -1,0 +1,145 @@
+//! Persistence behind repository traits. The SQL stays portable (plain SQL-92 plus
+//! `INSERT ... ON CONFLICT`-free upserts done in transactions), so a PostgreSQL implementation of
+//! the same traits can follow; SQLite (embedded, bundled) is the default.
+
+pub mod sqlite;
+
+use async_trait::async_trait;
+use uuid::Uuid;
+
+use crate::kinematics::Side;
+
+/// Errors of the store. The API layer maps each variant to a gRPC status in one table.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("patient {0} not found")]
+    PatientNotFound(Uuid),
+    #[error("model version {version} of patient {patient} not found")]
+    ModelVersionNotFound { patient: Uuid, version: u32 },
+    #[error("patient {patient} has no {side:?} hand model")]
+    NoModelForSide { patient: Uuid, side: Side },
+    #[error("etag mismatch: the resource is at etag {current}")]
+    EtagMismatch { current: String },
+    #[error("request_id {0} was already used for a different kind of request")]
+    RequestIdReused(Uuid),
+    #[error("stored data is corrupt: {0}")]
+    Corrupt(String),
+    #[error("database error: {0}")]
+    Database(#[from] sqlx::Error),
+    #[error("migration error: {0}")]
+    Migration(#[from] sqlx::migrate::MigrateError),
+}
+
+/// Microseconds since the Unix epoch (UTC).
+pub type Micros = i64;
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PatientRecord {
+    pub id: Uuid,
+    pub clinic_reference: String,
+    pub dominant_side: Option<Side>,
+    pub created_at: Micros,
+    pub updated_at: Micros,
+    /// Incremented on every update; the API's etag.
+    pub revision: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NewPatient {
+    pub clinic_reference: String,
+    pub dominant_side: Option<Side>,
+}
+
+/// Fields to change; `None` leaves a field as it is.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct PatientPatch {
+    pub clinic_reference: Option<String>,
+    pub dominant_side: Option<Option<Side>>,
+}
+
+/// Keyset cursor of the patient list: creation time, then id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PatientCursor {
+    pub created_at: Micros,
+    pub id: Uuid,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ModelVersionRecord {
+    pub patient_id: Uuid,
+    pub version: u32,
+    pub side: Side,
+    /// The validated `domain::ModelSpec` as JSON.
+    pub spec_json: String,
+    /// The `domain::Provenance` as JSON.
+    pub provenance_json: String,
+    pub created_at: Micros,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NewModelVersion {
+    pub side: Side,
+    pub spec_json: String,
+    pub provenance_json: String,
+}
+
+/// A create that may have been answered before (idempotent retry with the same request_id).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Created<T> {
+    pub record: T,
+    /// True when the request_id had been seen and the first result is returned.
+    pub replayed: bool,
+}
+
+#[async_trait]
+pub trait PatientRepository: Send + Sync {
+    /// Creates a patient; with a request_id seen before, returns the patient created then.
+    async fn create_patient(
+        &self,
+        new: NewPatient,
+        request_id: Option<Uuid>,
+    ) -> Result<Created<PatientRecord>, StoreError>;
+    async fn get_patient(&self, id: Uuid) -> Result<PatientRecord, StoreError>;
+    /// Patients after `after` in (created_at, id) order, at most `limit`.
+    async fn list_patients(&self, after: Option<PatientCursor>, limit: u32) -> Result<Vec<PatientRecord>, StoreError>;
+    /// Applies `patch` when `expected_revision` is the current revision (else `EtagMismatch`).
+    async fn update_patient(
+        &self,
+        id: Uuid,
+        expected_revision: u64,
+        patch: PatientPatch,
+    ) -> Result<PatientRecord, StoreError>;
+    /// Deletes the patient and everything that belongs to them (model versions, idempotency
+    /// records); with `expected_revision`, only when it matches.
+    async fn delete_patient(&self, id: Uuid, expected_revision: Option<u64>) -> Result<(), StoreError>;
+}
+
+#[async_trait]
+pub trait ModelRepository: Send + Sync {
+    /// Stores the next version (max + 1 for the patient, atomically); idempotent by request_id.
+    async fn create_model_version(
+        &self,
+        patient: Uuid,
+        new: NewModelVersion,
+        request_id: Option<Uuid>,
+    ) -> Result<Created<ModelVersionRecord>, StoreError>;
+    async fn get_model_version(&self, patient: Uuid, version: u32) -> Result<ModelVersionRecord, StoreError>;
+    /// The highest version of one side (`NoModelForSide` when there is none; `PatientNotFound`
+    /// when the patient does not exist).
+    async fn latest_model_version(&self, patient: Uuid, side: Side) -> Result<ModelVersionRecord, StoreError>;
+    /// Versions below `before` (newest first), optionally of one side, at most `limit`.
+    async fn list_model_versions(
+        &self,
+        patient: Uuid,
+        side: Option<Side>,
+        before: Option<u32>,
+        limit: u32,
+    ) -> Result<Vec<ModelVersionRecord>, StoreError>;
+}
+
+/// Server-wide secrets kept in the database (e.g. the page-token signing key).
+#[async_trait]
+pub trait SecretRepository: Send + Sync {
+    /// The 32-byte secret of this name, created at random on first use.
+    async fn secret(&self, name: &str) -> Result<[u8; 32], StoreError>;
+}

@@ -1,0 +1,1262 @@
+//! SQLite implementation of the repository traits (one database file, a pool of connections).
+//!
+//! Concurrency: the database runs in WAL mode, so readers never block the writer and vice versa.
+//! Every read-then-write transaction (next version = MAX + 1, idempotency check then insert,
+//! update/delete with a revision check, secret insert-if-absent) starts with `BEGIN IMMEDIATE`,
+//! which takes the database's write lock up front. A deferred transaction would take it only at
+//! its first write, and SQLite cannot wait for a lock *upgrade* (it answers SQLITE_BUSY at once
+//! to avoid a deadlock); `BEGIN IMMEDIATE` instead waits in the busy handler (the busy timeout)
+//! until the current writer commits. Writers are thereby serialised and every check inside the
+//! transaction stays true until its commit. Pure reads run outside explicit transactions; the
+//! reads that need a second query (existence of the patient when nothing was found) are ordered
+//! so that every answer matches some moment of the database.
+//!
+//! The SQL is portable: plain SELECT/INSERT/UPDATE/DELETE with `?` parameters (`$n` for
+//! PostgreSQL), `MAX` and `LIMIT`; no `ON CONFLICT`, `RETURNING`, `INSERT OR ...` or row values.
+
+use std::path::Path;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use async_trait::async_trait;
+use sqlx::Row;
+use sqlx::migrate::Migrator;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteExecutor, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
+    SqliteSynchronous,
+};
+use uuid::Uuid;
+
+use super::{
+    Created, Micros, ModelRepository, ModelVersionRecord, NewModelVersion, NewPatient, PatientCursor, PatientPatch,
+    PatientRecord, PatientRepository, SecretRepository, StoreError,
+};
+use crate::kinematics::Side;
+
+/// The migrations in `migrations/`, embedded at build time (build.rs reruns when they change).
+static MIGRATOR: Migrator = sqlx::migrate!("./migrations");
+
+/// How long a connection waits for another connection's write lock before failing with
+/// SQLITE_BUSY.
+pub const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Takes the write lock at the start of the transaction (see the module documentation).
+const BEGIN_IMMEDIATE: &str = "BEGIN IMMEDIATE";
+
+const KIND_CREATE_PATIENT: &str = "create_patient";
+const KIND_CREATE_MODEL_VERSION: &str = "create_model_version";
+
+/// Options of [`SqliteStore::open_with`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StoreOptions {
+    /// `synchronous = FULL`: an acknowledged write survives a power loss or OS crash (an fsync
+    /// per commit). The default, `NORMAL`, survives a crash of the process (in WAL mode the
+    /// database stays consistent either way; NORMAL may lose the last commits on power loss).
+    pub synchronous_full: bool,
+    /// Connections in the pool (at least 1). WAL lets them read in parallel; writes are serialised.
+    pub max_connections: u32,
+}
+
+impl Default for StoreOptions {
+    fn default() -> Self {
+        Self {
+            synchronous_full: false,
+            max_connections: 8,
+        }
+    }
+}
+
+/// The SQLite store: a cheap-to-clone handle on a connection pool.
+#[derive(Debug, Clone)]
+pub struct SqliteStore {
+    pool: SqlitePool,
+}
+
+impl SqliteStore {
+    /// Opens (creating it if missing) the database file at `path` with the default options
+    /// (`synchronous = NORMAL`: survives a process crash; see [`StoreOptions`]) and applies the
+    /// pending migrations.
+    pub async fn open(path: &Path) -> Result<SqliteStore, StoreError> {
+        Self::open_with(path, StoreOptions::default()).await
+    }
+
+    /// Opens (creating it if missing) the database file at `path`: WAL journal, foreign keys on,
+    /// busy timeout [`BUSY_TIMEOUT`], `synchronous` per `options`; then applies the pending
+    /// migrations (already applied ones are skipped, so reopening is harmless).
+    pub async fn open_with(path: &Path, options: StoreOptions) -> Result<SqliteStore, StoreError> {
+        let synchronous = if options.synchronous_full {
+            SqliteSynchronous::Full
+        } else {
+            SqliteSynchronous::Normal
+        };
+        let connect = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .foreign_keys(true)
+            .busy_timeout(BUSY_TIMEOUT)
+            .synchronous(synchronous);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(options.max_connections.max(1))
+            .connect_with(connect)
+            .await?;
+        MIGRATOR.run(&pool).await?;
+        Ok(SqliteStore { pool })
+    }
+
+    /// The connection pool, for tests and admin tools that read tables directly.
+    pub fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Conversions between rows and records. Nothing read from the database is unwrapped: a value
+// that does not parse is `StoreError::Corrupt`.
+
+fn now_micros() -> Micros {
+    match SystemTime::now().duration_since(UNIX_EPOCH) {
+        Ok(since) => i64::try_from(since.as_micros()).unwrap_or(i64::MAX),
+        Err(before) => i64::try_from(before.duration().as_micros()).map_or(i64::MIN, |micros| -micros),
+    }
+}
+
+/// The stored form of an id: lowercase hyphenated, so that text order is the UUID byte order.
+fn uuid_text(id: Uuid) -> String {
+    id.hyphenated().to_string()
+}
+
+fn parse_uuid(text: &str, column: &str) -> Result<Uuid, StoreError> {
+    Uuid::parse_str(text).map_err(|error| StoreError::Corrupt(format!("{column}: {text:?} is not a UUID ({error})")))
+}
+
+fn side_text(side: Side) -> &'static str {
+    match side {
+        Side::Right => "right",
+        Side::Left => "left",
+    }
+}
+
+fn parse_side(text: &str, column: &str) -> Result<Side, StoreError> {
+    match text {
+        "right" => Ok(Side::Right),
+        "left" => Ok(Side::Left),
+        other => Err(StoreError::Corrupt(format!(
+            "{column}: {other:?} is not a side ('right' or 'left')"
+        ))),
+    }
+}
+
+fn version_from_db(value: i64, column: &str) -> Result<u32, StoreError> {
+    u32::try_from(value).map_err(|_| StoreError::Corrupt(format!("{column}: {value} is not a model version")))
+}
+
+fn revision_from_db(value: i64) -> Result<u64, StoreError> {
+    u64::try_from(value).map_err(|_| StoreError::Corrupt(format!("patients.revision: {value} is negative")))
+}
+
+fn revision_to_db(revision: u64) -> Result<i64, StoreError> {
+    i64::try_from(revision).map_err(|_| StoreError::Corrupt(format!("patients.revision: {revision} overflows")))
+}
+
+fn patient_from_row(row: &SqliteRow) -> Result<PatientRecord, StoreError> {
+    let id: String = row.try_get("id")?;
+    let dominant_side: Option<String> = row.try_get("dominant_side")?;
+    Ok(PatientRecord {
+        id: parse_uuid(&id, "patients.id")?,
+        clinic_reference: row.try_get("clinic_reference")?,
+        dominant_side: dominant_side
+            .as_deref()
+            .map(|side| parse_side(side, "patients.dominant_side"))
+            .transpose()?,
+        created_at: row.try_get("created_at")?,
+        updated_at: row.try_get("updated_at")?,
+        revision: revision_from_db(row.try_get("revision")?)?,
+    })
+}
+
+fn model_version_from_row(row: &SqliteRow) -> Result<ModelVersionRecord, StoreError> {
+    let patient_id: String = row.try_get("patient_id")?;
+    let side: String = row.try_get("side")?;
+    Ok(ModelVersionRecord {
+        patient_id: parse_uuid(&patient_id, "model_versions.patient_id")?,
+        version: version_from_db(row.try_get("version")?, "model_versions.version")?,
+        side: parse_side(&side, "model_versions.side")?,
+        spec_json: row.try_get("spec_json")?,
+        provenance_json: row.try_get("provenance_json")?,
+        created_at: row.try_get("created_at")?,
+    })
+}
+
+/// What an `idempotency_keys` row points at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum IdempotentResult {
+    Patient(Uuid),
+    ModelVersion { patient: Uuid, version: u32 },
+}
+
+fn idempotent_result_from_row(row: &SqliteRow) -> Result<IdempotentResult, StoreError> {
+    let kind: String = row.try_get("kind")?;
+    let patient_id: String = row.try_get("patient_id")?;
+    let patient = parse_uuid(&patient_id, "idempotency_keys.patient_id")?;
+    let version: Option<i64> = row.try_get("version")?;
+    match (kind.as_str(), version) {
+        (KIND_CREATE_PATIENT, None) => Ok(IdempotentResult::Patient(patient)),
+        (KIND_CREATE_MODEL_VERSION, Some(version)) => Ok(IdempotentResult::ModelVersion {
+            patient,
+            version: version_from_db(version, "idempotency_keys.version")?,
+        }),
+        (kind, version) => Err(StoreError::Corrupt(format!(
+            "idempotency_keys: kind {kind:?} with version {version:?}"
+        ))),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Queries shared by several operations; `executor` is the pool or a transaction's connection.
+
+async fn fetch_patient<'e>(executor: impl SqliteExecutor<'e>, id: Uuid) -> Result<Option<PatientRecord>, StoreError> {
+    let row = sqlx::query(
+        "SELECT id, clinic_reference, dominant_side, created_at, updated_at, revision FROM patients WHERE id = ?",
+    )
+    .bind(uuid_text(id))
+    .fetch_optional(executor)
+    .await?;
+    row.as_ref().map(patient_from_row).transpose()
+}
+
+async fn patient_exists<'e>(executor: impl SqliteExecutor<'e>, id: Uuid) -> Result<bool, StoreError> {
+    let found: Option<i64> = sqlx::query_scalar("SELECT 1 FROM patients WHERE id = ?")
+        .bind(uuid_text(id))
+        .fetch_optional(executor)
+        .await?;
+    Ok(found.is_some())
+}
+
+async fn fetch_model_version<'e>(
+    executor: impl SqliteExecutor<'e>,
+    patient: Uuid,
+    version: u32,
+) -> Result<Option<ModelVersionRecord>, StoreError> {
+    let row = sqlx::query(
+        "SELECT patient_id, version, side, spec_json, provenance_json, created_at FROM model_versions \
+         WHERE patient_id = ? AND version = ?",
+    )
+    .bind(uuid_text(patient))
+    .bind(i64::from(version))
+    .fetch_optional(executor)
+    .await?;
+    row.as_ref().map(model_version_from_row).transpose()
+}
+
+async fn fetch_idempotency_key<'e>(
+    executor: impl SqliteExecutor<'e>,
+    request_id: Uuid,
+) -> Result<Option<IdempotentResult>, StoreError> {
+    let row = sqlx::query("SELECT kind, patient_id, version FROM idempotency_keys WHERE request_id = ?")
+        .bind(uuid_text(request_id))
+        .fetch_optional(executor)
+        .await?;
+    row.as_ref().map(idempotent_result_from_row).transpose()
+}
+
+async fn insert_idempotency_key<'e>(
+    executor: impl SqliteExecutor<'e>,
+    request_id: Uuid,
+    result: IdempotentResult,
+    now: Micros,
+) -> Result<(), StoreError> {
+    let (kind, patient, version) = match result {
+        IdempotentResult::Patient(patient) => (KIND_CREATE_PATIENT, patient, None),
+        IdempotentResult::ModelVersion { patient, version } => {
+            (KIND_CREATE_MODEL_VERSION, patient, Some(i64::from(version)))
+        }
+    };
+    sqlx::query(
+        "INSERT INTO idempotency_keys (request_id, kind, patient_id, version, created_at) VALUES (?, ?, ?, ?, ?)",
+    )
+    .bind(uuid_text(request_id))
+    .bind(kind)
+    .bind(uuid_text(patient))
+    .bind(version)
+    .bind(now)
+    .execute(executor)
+    .await?;
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+
+#[async_trait]
+impl PatientRepository for SqliteStore {
+    async fn create_patient(
+        &self,
+        new: NewPatient,
+        request_id: Option<Uuid>,
+    ) -> Result<Created<PatientRecord>, StoreError> {
+        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        if let Some(request_id) = request_id
+            && let Some(first) = fetch_idempotency_key(&mut *tx, request_id).await?
+        {
+            let IdempotentResult::Patient(id) = first else {
+                return Err(StoreError::RequestIdReused(request_id));
+            };
+            let record = fetch_patient(&mut *tx, id).await?.ok_or_else(|| {
+                StoreError::Corrupt(format!("idempotency key {request_id} points at missing patient {id}"))
+            })?;
+            tx.commit().await?;
+            return Ok(Created { record, replayed: true });
+        }
+
+        let now = now_micros();
+        let record = PatientRecord {
+            id: Uuid::new_v4(),
+            clinic_reference: new.clinic_reference,
+            dominant_side: new.dominant_side,
+            created_at: now,
+            updated_at: now,
+            revision: 0,
+        };
+        sqlx::query(
+            "INSERT INTO patients (id, clinic_reference, dominant_side, created_at, updated_at, revision) \
+             VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(uuid_text(record.id))
+        .bind(record.clinic_reference.as_str())
+        .bind(record.dominant_side.map(side_text))
+        .bind(record.created_at)
+        .bind(record.updated_at)
+        .bind(revision_to_db(record.revision)?)
+        .execute(&mut *tx)
+        .await?;
+        if let Some(request_id) = request_id {
+            insert_idempotency_key(&mut *tx, request_id, IdempotentResult::Patient(record.id), now).await?;
+        }
+        tx.commit().await?;
+        Ok(Created {
+            record,
+            replayed: false,
+        })
+    }
+
+    async fn get_patient(&self, id: Uuid) -> Result<PatientRecord, StoreError> {
+        fetch_patient(&self.pool, id)
+            .await?
+            .ok_or(StoreError::PatientNotFound(id))
+    }
+
+    async fn list_patients(&self, after: Option<PatientCursor>, limit: u32) -> Result<Vec<PatientRecord>, StoreError> {
+        let rows = match after {
+            None => {
+                sqlx::query(
+                    "SELECT id, clinic_reference, dominant_side, created_at, updated_at, revision FROM patients \
+                     ORDER BY created_at, id LIMIT ?",
+                )
+                .bind(i64::from(limit))
+                .fetch_all(&self.pool)
+                .await?
+            }
+            Some(cursor) => {
+                // (created_at, id) > cursor. The leading `created_at >= ?` is implied by the rest;
+                // it lets the planner seek in the (created_at, id) index instead of scanning it
+                // from the start.
+                sqlx::query(
+                    "SELECT id, clinic_reference, dominant_side, created_at, updated_at, revision FROM patients \
+                     WHERE created_at >= ? AND (created_at > ? OR (created_at = ? AND id > ?)) \
+                     ORDER BY created_at, id LIMIT ?",
+                )
+                .bind(cursor.created_at)
+                .bind(cursor.created_at)
+                .bind(cursor.created_at)
+                .bind(uuid_text(cursor.id))
+                .bind(i64::from(limit))
+                .fetch_all(&self.pool)
+                .await?
+            }
+        };
+        rows.iter().map(patient_from_row).collect()
+    }
+
+    async fn update_patient(
+        &self,
+        id: Uuid,
+        expected_revision: u64,
+        patch: PatientPatch,
+    ) -> Result<PatientRecord, StoreError> {
+        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let current = fetch_patient(&mut *tx, id)
+            .await?
+            .ok_or(StoreError::PatientNotFound(id))?;
+        if current.revision != expected_revision {
+            return Err(StoreError::EtagMismatch {
+                current: current.revision.to_string(),
+            });
+        }
+        let revision = current
+            .revision
+            .checked_add(1)
+            .ok_or_else(|| StoreError::Corrupt(format!("patients.revision of {id} overflows")))?;
+        let updated = PatientRecord {
+            clinic_reference: patch.clinic_reference.unwrap_or(current.clinic_reference),
+            dominant_side: patch.dominant_side.unwrap_or(current.dominant_side),
+            // Never before the previous update, even if the clock stepped back.
+            updated_at: now_micros().max(current.updated_at),
+            revision,
+            ..current
+        };
+        let result = sqlx::query(
+            "UPDATE patients SET clinic_reference = ?, dominant_side = ?, updated_at = ?, revision = ? \
+             WHERE id = ? AND revision = ?",
+        )
+        .bind(updated.clinic_reference.as_str())
+        .bind(updated.dominant_side.map(side_text))
+        .bind(updated.updated_at)
+        .bind(revision_to_db(updated.revision)?)
+        .bind(uuid_text(id))
+        .bind(revision_to_db(expected_revision)?)
+        .execute(&mut *tx)
+        .await?;
+        if result.rows_affected() != 1 {
+            // Cannot happen while the transaction holds the write lock.
+            return Err(StoreError::Corrupt(format!("patient {id} changed during its update")));
+        }
+        tx.commit().await?;
+        Ok(updated)
+    }
+
+    async fn delete_patient(&self, id: Uuid, expected_revision: Option<u64>) -> Result<(), StoreError> {
+        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let revision: Option<i64> = sqlx::query_scalar("SELECT revision FROM patients WHERE id = ?")
+            .bind(uuid_text(id))
+            .fetch_optional(&mut *tx)
+            .await?;
+        let current = revision_from_db(revision.ok_or(StoreError::PatientNotFound(id))?)?;
+        if let Some(expected) = expected_revision
+            && expected != current
+        {
+            return Err(StoreError::EtagMismatch {
+                current: current.to_string(),
+            });
+        }
+        // The foreign keys cascade too; the explicit deletes keep this correct on a connection
+        // that has foreign keys off (an admin tool, another database engine's defaults).
+        let id_text = uuid_text(id);
+        sqlx::query("DELETE FROM idempotency_keys WHERE patient_id = ?")
+            .bind(id_text.as_str())
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM model_versions WHERE patient_id = ?")
+            .bind(id_text.as_str())
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM patients WHERE id = ?")
+            .bind(id_text.as_str())
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+}
+
+#[async_trait]
+impl ModelRepository for SqliteStore {
+    async fn create_model_version(
+        &self,
+        patient: Uuid,
+        new: NewModelVersion,
+        request_id: Option<Uuid>,
+    ) -> Result<Created<ModelVersionRecord>, StoreError> {
+        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        if !patient_exists(&mut *tx, patient).await? {
+            return Err(StoreError::PatientNotFound(patient));
+        }
+        if let Some(request_id) = request_id
+            && let Some(first) = fetch_idempotency_key(&mut *tx, request_id).await?
+        {
+            let IdempotentResult::ModelVersion {
+                patient: first_patient,
+                version,
+            } = first
+            else {
+                return Err(StoreError::RequestIdReused(request_id));
+            };
+            if first_patient != patient {
+                return Err(StoreError::RequestIdReused(request_id));
+            }
+            let record = fetch_model_version(&mut *tx, patient, version).await?.ok_or_else(|| {
+                StoreError::Corrupt(format!(
+                    "idempotency key {request_id} points at missing model version {version} of patient {patient}"
+                ))
+            })?;
+            tx.commit().await?;
+            return Ok(Created { record, replayed: true });
+        }
+
+        let max: Option<i64> = sqlx::query_scalar("SELECT MAX(version) FROM model_versions WHERE patient_id = ?")
+            .bind(uuid_text(patient))
+            .fetch_one(&mut *tx)
+            .await?;
+        let max = match max {
+            Some(max) => version_from_db(max, "model_versions.version")?,
+            None => 0,
+        };
+        let version = max
+            .checked_add(1)
+            .ok_or_else(|| StoreError::Corrupt(format!("model versions of patient {patient} overflow")))?;
+        let now = now_micros();
+        let record = ModelVersionRecord {
+            patient_id: patient,
+            version,
+            side: new.side,
+            spec_json: new.spec_json,
+            provenance_json: new.provenance_json,
+            created_at: now,
+        };
+        sqlx::query(
+            "INSERT INTO model_versions (patient_id, version, side, spec_json, provenance_json, created_at) \
+             VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(uuid_text(patient))
+        .bind(i64::from(version))
+        .bind(side_text(record.side))
+        .bind(record.spec_json.as_str())
+        .bind(record.provenance_json.as_str())
+        .bind(record.created_at)
+        .execute(&mut *tx)
+        .await?;
+        if let Some(request_id) = request_id {
+            insert_idempotency_key(
+                &mut *tx,
+                request_id,
+                IdempotentResult::ModelVersion { patient, version },
+                now,
+            )
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(Created {
+            record,
+            replayed: false,
+        })
+    }
+
+    async fn get_model_version(&self, patient: Uuid, version: u32) -> Result<ModelVersionRecord, StoreError> {
+        if let Some(record) = fetch_model_version(&self.pool, patient, version).await? {
+            return Ok(record);
+        }
+        if patient_exists(&self.pool, patient).await? {
+            Err(StoreError::ModelVersionNotFound { patient, version })
+        } else {
+            Err(StoreError::PatientNotFound(patient))
+        }
+    }
+
+    async fn latest_model_version(&self, patient: Uuid, side: Side) -> Result<ModelVersionRecord, StoreError> {
+        let row = sqlx::query(
+            "SELECT patient_id, version, side, spec_json, provenance_json, created_at FROM model_versions \
+             WHERE patient_id = ? AND side = ? ORDER BY version DESC LIMIT 1",
+        )
+        .bind(uuid_text(patient))
+        .bind(side_text(side))
+        .fetch_optional(&self.pool)
+        .await?;
+        if let Some(row) = row {
+            return model_version_from_row(&row);
+        }
+        if patient_exists(&self.pool, patient).await? {
+            Err(StoreError::NoModelForSide { patient, side })
+        } else {
+            Err(StoreError::PatientNotFound(patient))
+        }
+    }
+
+    async fn list_model_versions(
+        &self,
+        patient: Uuid,
+        side: Option<Side>,
+        before: Option<u32>,
+        limit: u32,
+    ) -> Result<Vec<ModelVersionRecord>, StoreError> {
+        // Versions are u32, so i64::MAX is above all of them.
+        let before = before.map_or(i64::MAX, i64::from);
+        let rows = match side {
+            None => {
+                sqlx::query(
+                    "SELECT patient_id, version, side, spec_json, provenance_json, created_at FROM model_versions \
+                     WHERE patient_id = ? AND version < ? ORDER BY version DESC LIMIT ?",
+                )
+                .bind(uuid_text(patient))
+                .bind(before)
+                .bind(i64::from(limit))
+                .fetch_all(&self.pool)
+                .await?
+            }
+            Some(side) => {
+                sqlx::query(
+                    "SELECT patient_id, version, side, spec_json, provenance_json, created_at FROM model_versions \
+                     WHERE patient_id = ? AND side = ? AND version < ? ORDER BY version DESC LIMIT ?",
+                )
+                .bind(uuid_text(patient))
+                .bind(side_text(side))
+                .bind(before)
+                .bind(i64::from(limit))
+                .fetch_all(&self.pool)
+                .await?
+            }
+        };
+        // Versions found means the patient existed when they were read; an empty page needs the
+        // existence check to tell "no (more) versions" from "no such patient".
+        if rows.is_empty() && !patient_exists(&self.pool, patient).await? {
+            return Err(StoreError::PatientNotFound(patient));
+        }
+        rows.iter().map(model_version_from_row).collect()
+    }
+}
+
+#[async_trait]
+impl SecretRepository for SqliteStore {
+    async fn secret(&self, name: &str) -> Result<[u8; 32], StoreError> {
+        fn from_db(name: &str, value: Vec<u8>) -> Result<[u8; 32], StoreError> {
+            let length = value.len();
+            <[u8; 32]>::try_from(value).map_err(|_| {
+                StoreError::Corrupt(format!("server_secrets.value of {name:?} has {length} bytes, not 32"))
+            })
+        }
+        const SELECT: &str = "SELECT value FROM server_secrets WHERE name = ?";
+
+        // Fast path: the secret exists (every call after the first).
+        let stored: Option<Vec<u8>> = sqlx::query_scalar(SELECT).bind(name).fetch_optional(&self.pool).await?;
+        if let Some(value) = stored {
+            return from_db(name, value);
+        }
+        // Insert-if-absent under the write lock, so concurrent first calls agree on one value.
+        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let stored: Option<Vec<u8>> = sqlx::query_scalar(SELECT).bind(name).fetch_optional(&mut *tx).await?;
+        let value = match stored {
+            Some(value) => from_db(name, value)?,
+            None => {
+                let value: [u8; 32] = rand::random();
+                sqlx::query("INSERT INTO server_secrets (name, value) VALUES (?, ?)")
+                    .bind(name)
+                    .bind(value.as_slice())
+                    .execute(&mut *tx)
+                    .await?;
+                value
+            }
+        };
+        tx.commit().await?;
+        Ok(value)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeSet;
+
+    use tempfile::TempDir;
+
+    use super::*;
+
+    fn assert_send_sync_clone<T: Send + Sync + Clone + 'static>() {}
+
+    #[test]
+    fn store_is_send_sync_clone() {
+        assert_send_sync_clone::<SqliteStore>();
+    }
+
+    async fn fresh() -> (TempDir, SqliteStore) {
+        let dir = TempDir::new().expect("temp dir");
+        let store = SqliteStore::open(&dir.path().join("store.db"))
+            .await
+            .expect("open store");
+        (dir, store)
+    }
+
+    fn new_patient(reference: &str) -> NewPatient {
+        NewPatient {
+            clinic_reference: reference.to_owned(),
+            dominant_side: Some(Side::Right),
+        }
+    }
+
+    fn new_model(side: Side, tag: &str) -> NewModelVersion {
+        NewModelVersion {
+            side,
+            spec_json: format!("{{\"tag\":\"{tag}\"}}"),
+            provenance_json: "{\"source\":\"test\"}".to_owned(),
+        }
+    }
+
+    async fn count(store: &SqliteStore, sql: &'static str, patient: Uuid) -> i64 {
+        sqlx::query_scalar(sql)
+            .bind(uuid_text(patient))
+            .fetch_one(store.pool())
+            .await
+            .expect("count")
+    }
+
+    async fn counts(store: &SqliteStore, patient: Uuid) -> [i64; 3] {
+        [
+            count(store, "SELECT COUNT(*) FROM patients WHERE id = ?", patient).await,
+            count(
+                store,
+                "SELECT COUNT(*) FROM model_versions WHERE patient_id = ?",
+                patient,
+            )
+            .await,
+            count(
+                store,
+                "SELECT COUNT(*) FROM idempotency_keys WHERE patient_id = ?",
+                patient,
+            )
+            .await,
+        ]
+    }
+
+    #[tokio::test]
+    async fn pragmas_are_set() {
+        let (_dir, store) = fresh().await;
+        let journal: String = sqlx::query_scalar("PRAGMA journal_mode")
+            .fetch_one(store.pool())
+            .await
+            .unwrap();
+        assert_eq!(journal, "wal");
+        let foreign_keys: i64 = sqlx::query_scalar("PRAGMA foreign_keys")
+            .fetch_one(store.pool())
+            .await
+            .unwrap();
+        assert_eq!(foreign_keys, 1);
+        let synchronous: i64 = sqlx::query_scalar("PRAGMA synchronous")
+            .fetch_one(store.pool())
+            .await
+            .unwrap();
+        assert_eq!(synchronous, 1, "NORMAL");
+        let busy: i64 = sqlx::query_scalar("PRAGMA busy_timeout")
+            .fetch_one(store.pool())
+            .await
+            .unwrap();
+        assert_eq!(busy, 5000);
+
+        let dir = TempDir::new().unwrap();
+        let full = SqliteStore::open_with(
+            &dir.path().join("full.db"),
+            StoreOptions {
+                synchronous_full: true,
+                max_connections: 2,
+            },
+        )
+        .await
+        .unwrap();
+        let synchronous: i64 = sqlx::query_scalar("PRAGMA synchronous")
+            .fetch_one(full.pool())
+            .await
+            .unwrap();
+        assert_eq!(synchronous, 2, "FULL");
+    }
+
+    #[tokio::test]
+    async fn create_get_and_list_in_pages() {
+        let (_dir, store) = fresh().await;
+        let created = store.create_patient(new_patient("P-1"), None).await.unwrap();
+        assert!(!created.replayed);
+        assert_eq!(created.record.revision, 0);
+        assert_eq!(created.record.created_at, created.record.updated_at);
+        assert_eq!(store.get_patient(created.record.id).await.unwrap(), created.record);
+        let missing = Uuid::new_v4();
+        assert!(matches!(store.get_patient(missing).await, Err(StoreError::PatientNotFound(id)) if id == missing));
+
+        for i in 2..=7 {
+            let side = if i % 2 == 0 { None } else { Some(Side::Left) };
+            store
+                .create_patient(
+                    NewPatient {
+                        clinic_reference: format!("P-{i}"),
+                        dominant_side: side,
+                    },
+                    None,
+                )
+                .await
+                .unwrap();
+        }
+        // Two patients with the same created_at: ordered by id.
+        for id in [
+            "ffffffff-0000-4000-8000-000000000000",
+            "00000000-0000-4000-8000-000000000000",
+        ] {
+            sqlx::query(
+                "INSERT INTO patients (id, clinic_reference, dominant_side, created_at, updated_at, revision) \
+                 VALUES (?, 'tie', NULL, 1, 1, 0)",
+            )
+            .bind(id)
+            .execute(store.pool())
+            .await
+            .unwrap();
+        }
+
+        let all = store.list_patients(None, 100).await.unwrap();
+        assert_eq!(all.len(), 9);
+        let mut expected = all.clone();
+        expected.sort_by_key(|p| (p.created_at, uuid_text(p.id)));
+        assert_eq!(all, expected);
+        assert_eq!(all[0].id.to_string(), "00000000-0000-4000-8000-000000000000");
+        assert_eq!(all[1].id.to_string(), "ffffffff-0000-4000-8000-000000000000");
+
+        let mut paged = Vec::new();
+        let mut cursor = None;
+        loop {
+            let page = store.list_patients(cursor, 2).await.unwrap();
+            assert!(page.len() <= 2);
+            let Some(last) = page.last() else { break };
+            cursor = Some(PatientCursor {
+                created_at: last.created_at,
+                id: last.id,
+            });
+            paged.extend(page);
+        }
+        assert_eq!(paged, all);
+        assert!(store.list_patients(None, 0).await.unwrap().is_empty());
+    }
+
+    #[tokio::test]
+    async fn keyset_query_seeks_in_the_index() {
+        let (_dir, store) = fresh().await;
+        let plan: Vec<String> = sqlx::query(
+            "EXPLAIN QUERY PLAN SELECT id FROM patients \
+             WHERE created_at >= 1 AND (created_at > 1 OR (created_at = 1 AND id > 'a')) \
+             ORDER BY created_at, id LIMIT 10",
+        )
+        .fetch_all(store.pool())
+        .await
+        .unwrap()
+        .iter()
+        .map(|row| row.try_get::<String, _>("detail").unwrap())
+        .collect();
+        let plan = plan.join("; ");
+        assert!(
+            plan.contains("patients_created_at_id") && plan.contains("created_at>?"),
+            "{plan}"
+        );
+        assert!(!plan.contains("TEMP B-TREE"), "{plan}");
+    }
+
+    #[tokio::test]
+    async fn idempotent_create_patient() {
+        let (_dir, store) = fresh().await;
+        let request = Uuid::new_v4();
+        let first = store.create_patient(new_patient("P-1"), Some(request)).await.unwrap();
+        assert!(!first.replayed);
+        // A retry, even with another payload, returns the first patient.
+        let retry = store
+            .create_patient(new_patient("P-other"), Some(request))
+            .await
+            .unwrap();
+        assert!(retry.replayed);
+        assert_eq!(retry.record, first.record);
+        let rows: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM patients")
+            .fetch_one(store.pool())
+            .await
+            .unwrap();
+        assert_eq!(rows, 1);
+        // Another request id creates another patient.
+        let other = store
+            .create_patient(new_patient("P-1"), Some(Uuid::new_v4()))
+            .await
+            .unwrap();
+        assert_ne!(other.record.id, first.record.id);
+    }
+
+    #[tokio::test]
+    async fn idempotent_create_model_version_and_reused_request_ids() {
+        let (_dir, store) = fresh().await;
+        let patient_request = Uuid::new_v4();
+        let patient = store
+            .create_patient(new_patient("P-1"), Some(patient_request))
+            .await
+            .unwrap()
+            .record
+            .id;
+        let other = store.create_patient(new_patient("P-2"), None).await.unwrap().record.id;
+
+        let model_request = Uuid::new_v4();
+        let first = store
+            .create_model_version(patient, new_model(Side::Right, "a"), Some(model_request))
+            .await
+            .unwrap();
+        assert!(!first.replayed);
+        assert_eq!(first.record.version, 1);
+        let retry = store
+            .create_model_version(patient, new_model(Side::Left, "b"), Some(model_request))
+            .await
+            .unwrap();
+        assert!(retry.replayed);
+        assert_eq!(retry.record, first.record);
+        assert_eq!(counts(&store, patient).await, [1, 1, 2]);
+
+        // A create_patient request id used for a model version, and vice versa.
+        let reused = store
+            .create_model_version(patient, new_model(Side::Right, "c"), Some(patient_request))
+            .await;
+        assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == patient_request));
+        let reused = store.create_patient(new_patient("P-3"), Some(model_request)).await;
+        assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == model_request));
+        // A model version request id of another patient.
+        let reused = store
+            .create_model_version(other, new_model(Side::Right, "d"), Some(model_request))
+            .await;
+        assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == model_request));
+
+        // Nothing was written by the refused requests.
+        assert_eq!(counts(&store, patient).await, [1, 1, 2]);
+        assert_eq!(counts(&store, other).await, [1, 0, 0]);
+        let patients: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM patients")
+            .fetch_one(store.pool())
+            .await
+            .unwrap();
+        assert_eq!(patients, 2);
+    }
+
+    #[tokio::test]
+    async fn update_with_right_and_stale_revision() {
+        let (_dir, store) = fresh().await;
+        let created = store.create_patient(new_patient("P-1"), None).await.unwrap().record;
+
+        let patch = PatientPatch {
+            clinic_reference: Some("P-1b".to_owned()),
+            dominant_side: None,
+        };
+        let updated = store.update_patient(created.id, 0, patch).await.unwrap();
+        assert_eq!(updated.revision, 1);
+        assert_eq!(updated.clinic_reference, "P-1b");
+        assert_eq!(updated.dominant_side, Some(Side::Right));
+        assert_eq!(updated.created_at, created.created_at);
+        assert!(updated.updated_at >= created.updated_at);
+        assert_eq!(store.get_patient(created.id).await.unwrap(), updated);
+
+        let clear = PatientPatch {
+            clinic_reference: None,
+            dominant_side: Some(None),
+        };
+        let stale = store.update_patient(created.id, 0, clear.clone()).await;
+        assert!(
+            matches!(stale, Err(StoreError::EtagMismatch { ref current }) if current == "1"),
+            "{stale:?}"
+        );
+        assert_eq!(store.get_patient(created.id).await.unwrap(), updated);
+
+        let cleared = store.update_patient(created.id, 1, clear).await.unwrap();
+        assert_eq!(cleared.revision, 2);
+        assert_eq!(cleared.dominant_side, None);
+        assert_eq!(cleared.clinic_reference, "P-1b");
+
+        let missing = Uuid::new_v4();
+        let result = store.update_patient(missing, 0, PatientPatch::default()).await;
+        assert!(matches!(result, Err(StoreError::PatientNotFound(id)) if id == missing));
+        // A revision beyond i64 cannot match; it is a mismatch, not an error of another kind.
+        let result = store
+            .update_patient(created.id, u64::MAX, PatientPatch::default())
+            .await;
+        assert!(matches!(result, Err(StoreError::EtagMismatch { ref current }) if current == "2"));
+    }
+
+    #[tokio::test]
+    async fn delete_cascades_and_leaves_others_alone() {
+        let (_dir, store) = fresh().await;
+        let doomed = store
+            .create_patient(new_patient("P-1"), Some(Uuid::new_v4()))
+            .await
+            .unwrap()
+            .record
+            .id;
+        let kept = store
+            .create_patient(new_patient("P-2"), Some(Uuid::new_v4()))
+            .await
+            .unwrap()
+            .record
+            .id;
+        for (patient, side) in [(doomed, Side::Right), (doomed, Side::Left), (kept, Side::Left)] {
+            store
+                .create_model_version(patient, new_model(side, "x"), Some(Uuid::new_v4()))
+                .await
+                .unwrap();
+            store
+                .create_model_version(patient, new_model(side, "y"), None)
+                .await
+                .unwrap();
+        }
+        assert_eq!(counts(&store, doomed).await, [1, 4, 3]);
+        assert_eq!(counts(&store, kept).await, [1, 2, 2]);
+
+        let stale = store.delete_patient(doomed, Some(7)).await;
+        assert!(matches!(stale, Err(StoreError::EtagMismatch { ref current }) if current == "0"));
+        assert_eq!(counts(&store, doomed).await, [1, 4, 3]);
+
+        store.delete_patient(doomed, Some(0)).await.unwrap();
+        assert_eq!(counts(&store, doomed).await, [0, 0, 0]);
+        assert_eq!(counts(&store, kept).await, [1, 2, 2]);
+        assert!(matches!(
+            store.get_patient(doomed).await,
+            Err(StoreError::PatientNotFound(_))
+        ));
+        assert!(matches!(
+            store.delete_patient(doomed, None).await,
+            Err(StoreError::PatientNotFound(_))
+        ));
+
+        // Without an expected revision.
+        store.delete_patient(kept, None).await.unwrap();
+        assert_eq!(counts(&store, kept).await, [0, 0, 0]);
+    }
+
+    #[tokio::test]
+    async fn versions_count_across_sides_and_latest_is_per_side() {
+        let (_dir, store) = fresh().await;
+        let patient = store.create_patient(new_patient("P-1"), None).await.unwrap().record.id;
+        let v1 = store
+            .create_model_version(patient, new_model(Side::Right, "r1"), None)
+            .await
+            .unwrap()
+            .record;
+        let v2 = store
+            .create_model_version(patient, new_model(Side::Left, "l1"), None)
+            .await
+            .unwrap()
+            .record;
+        let v3 = store
+            .create_model_version(patient, new_model(Side::Right, "r2"), None)
+            .await
+            .unwrap()
+            .record;
+        assert_eq!([v1.version, v2.version, v3.version], [1, 2, 3]);
+        assert_eq!(v2.side, Side::Left);
+
+        assert_eq!(store.latest_model_version(patient, Side::Right).await.unwrap(), v3);
+        assert_eq!(store.latest_model_version(patient, Side::Left).await.unwrap(), v2);
+        assert_eq!(store.get_model_version(patient, 1).await.unwrap(), v1);
+        let missing = store.get_model_version(patient, 4).await;
+        assert!(matches!(
+            missing,
+            Err(StoreError::ModelVersionNotFound { version: 4, .. })
+        ));
+
+        let all = store.list_model_versions(patient, None, None, 10).await.unwrap();
+        assert_eq!(all, vec![v3.clone(), v2.clone(), v1.clone()]);
+        let right = store
+            .list_model_versions(patient, Some(Side::Right), None, 10)
+            .await
+            .unwrap();
+        assert_eq!(right, vec![v3.clone(), v1.clone()]);
+        let page = store.list_model_versions(patient, None, Some(3), 1).await.unwrap();
+        assert_eq!(page, vec![v2.clone()]);
+        let page = store
+            .list_model_versions(patient, Some(Side::Right), Some(3), 10)
+            .await
+            .unwrap();
+        assert_eq!(page, vec![v1.clone()]);
+        assert!(
+            store
+                .list_model_versions(patient, None, Some(1), 10)
+                .await
+                .unwrap()
+                .is_empty()
+        );
+        assert!(
+            store
+                .list_model_versions(patient, Some(Side::Left), Some(2), 10)
+                .await
+                .unwrap()
+                .is_empty()
+        );
+    }
+
+    #[tokio::test]
+    async fn no_model_for_side_versus_patient_not_found() {
+        let (_dir, store) = fresh().await;
+        let patient = store.create_patient(new_patient("P-1"), None).await.unwrap().record.id;
+        store
+            .create_model_version(patient, new_model(Side::Right, "r1"), None)
+            .await
+            .unwrap();
+        let left = store.latest_model_version(patient, Side::Left).await;
+        assert!(
+            matches!(left, Err(StoreError::NoModelForSide { patient: p, side: Side::Left }) if p == patient),
+            "{left:?}"
+        );
+
+        let ghost = Uuid::new_v4();
+        assert!(
+            matches!(store.latest_model_version(ghost, Side::Left).await, Err(StoreError::PatientNotFound(id)) if id == ghost)
+        );
+        assert!(matches!(
+            store.get_model_version(ghost, 1).await,
+            Err(StoreError::PatientNotFound(_))
+        ));
+        assert!(matches!(
+            store.list_model_versions(ghost, None, None, 10).await,
+            Err(StoreError::PatientNotFound(_))
+        ));
+        let create = store
+            .create_model_version(ghost, new_model(Side::Right, "x"), Some(Uuid::new_v4()))
+            .await;
+        assert!(matches!(create, Err(StoreError::PatientNotFound(id)) if id == ghost));
+        let keys: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM idempotency_keys")
+            .fetch_one(store.pool())
+            .await
+            .unwrap();
+        assert_eq!(keys, 0);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+    async fn concurrent_model_versions_are_consecutive() {
+        let (_dir, store) = fresh().await;
+        let patient = store.create_patient(new_patient("P-1"), None).await.unwrap().record.id;
+        let tasks: Vec<_> = (0..8)
+            .map(|i| {
+                let store = store.clone();
+                tokio::spawn(async move {
+                    let side = if i % 2 == 0 { Side::Right } else { Side::Left };
+                    let mut versions = Vec::new();
+                    for j in 0..5 {
+                        let request = (j % 2 == 0).then(Uuid::new_v4);
+                        let created = store
+                            .create_model_version(patient, new_model(side, &format!("{i}-{j}")), request)
+                            .await
+                            .expect("no SQLITE_BUSY under concurrent writers");
+                        versions.push(created.record.version);
+                    }
+                    versions
+                })
+            })
+            .collect();
+        let mut all = BTreeSet::new();
+        for task in tasks {
+            for version in task.await.unwrap() {
+                assert!(all.insert(version), "version {version} handed out twice");
+            }
+        }
+        assert_eq!(all, (1..=40).collect::<BTreeSet<u32>>());
+        assert_eq!(counts(&store, patient).await, [1, 40, 24]);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+    async fn concurrent_idempotent_creates_make_one_patient() {
+        let (_dir, store) = fresh().await;
+        let request = Uuid::new_v4();
+        let tasks: Vec<_> = (0..8)
+            .map(|i| {
+                let store = store.clone();
+                tokio::spawn(async move {
+                    store
+                        .create_patient(new_patient(&format!("P-{i}")), Some(request))
+                        .await
+                })
+            })
+            .collect();
+        let mut ids = BTreeSet::new();
+        let mut first = 0;
+        for task in tasks {
+            let created = task.await.unwrap().unwrap();
+            ids.insert(created.record.id);
+            first += usize::from(!created.replayed);
+        }
+        assert_eq!(ids.len(), 1);
+        assert_eq!(first, 1);
+    }
+
+    #[tokio::test]
+    async fn secret_is_stable_across_calls_and_reopen() {
+        let dir = TempDir::new().unwrap();
+        let path = dir.path().join("store.db");
+        let store = SqliteStore::open(&path).await.unwrap();
+        let tasks: Vec<_> = (0..8)
+            .map(|_| {
+                let store = store.clone();
+                tokio::spawn(async move { store.secret("page-token").await })
+            })
+            .collect();
+        let mut values = BTreeSet::new();
+        for task in tasks {
+            values.insert(task.await.unwrap().unwrap());
+        }
+        assert_eq!(values.len(), 1);
+        let secret = store.secret("page-token").await.unwrap();
+        assert!(values.contains(&secret));
+        assert_ne!(secret, [0; 32]);
+        let other = store.secret("other").await.unwrap();
+        assert_ne!(other, secret);
+        store.pool().close().await;
+
+        let reopened = SqliteStore::open(&path).await.unwrap();
+        assert_eq!(reopened.secret("page-token").await.unwrap(), secret);
+        assert_eq!(reopened.secret("other").await.unwrap(), other);
+    }
+
+    #[tokio::test]
+    async fn reopen_runs_migrations_idempotently() {
+        let dir = TempDir::new().unwrap();
+        let path = dir.path().join("nested.db");
+        assert!(!path.exists());
+        let store = SqliteStore::open(&path).await.unwrap();
+        assert!(path.exists());
+        let patient = store.create_patient(new_patient("P-1"), None).await.unwrap().record;
+        store.pool().close().await;
+
+        for _ in 0..2 {
+            let reopened = SqliteStore::open(&path).await.unwrap();
+            assert_eq!(reopened.get_patient(patient.id).await.unwrap(), patient);
+            let applied: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations")
+                .fetch_one(reopened.pool())
+                .await
+                .unwrap();
+            assert_eq!(applied, i64::try_from(MIGRATOR.iter().count()).unwrap());
+            reopened.pool().close().await;
+        }
+    }
+
+    #[tokio::test]
+    async fn corrupt_rows_are_errors_not_panics() {
+        let (_dir, store) = fresh().await;
+        let patient = store.create_patient(new_patient("P-1"), None).await.unwrap().record.id;
+        store
+            .create_model_version(patient, new_model(Side::Right, "r1"), None)
+            .await
+            .unwrap();
+        store.secret("short").await.unwrap();
+
+        // Bypass the CHECK constraints the way a broken admin tool could.
+        let mut conn = store.pool().acquire().await.unwrap();
+        sqlx::query("PRAGMA ignore_check_constraints = ON")
+            .execute(&mut *conn)
+            .await
+            .unwrap();
+        sqlx::query("UPDATE model_versions SET side = 'middle'")
+            .execute(&mut *conn)
+            .await
+            .unwrap();
+        sqlx::query("INSERT INTO patients VALUES ('not-a-uuid', 'x', 'up', 0, 0, 0)")
+            .execute(&mut *conn)
+            .await
+            .unwrap();
+        sqlx::query("UPDATE server_secrets SET value = x'0102' WHERE name = 'short'")
+            .execute(&mut *conn)
+            .await
+            .unwrap();
+        sqlx::query("PRAGMA ignore_check_constraints = OFF")
+            .execute(&mut *conn)
+            .await
+            .unwrap();
+        drop(conn);
+
+        assert!(matches!(
+            store.get_model_version(patient, 1).await,
+            Err(StoreError::Corrupt(_))
+        ));
+        assert!(matches!(
+            store.list_model_versions(patient, None, None, 10).await,
+            Err(StoreError::Corrupt(_))
+        ));
+        assert!(matches!(
+            store.list_patients(None, 10).await,
+            Err(StoreError::Corrupt(_))
+        ));
+        assert!(matches!(store.secret("short").await, Err(StoreError::Corrupt(_))));
+    }
+}
