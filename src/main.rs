@@ -37,6 +37,22 @@ enum Command {
     Workspace(WorkspaceArgs),
     /// Run the gRPC service (creates and migrates the database on first start).
     Serve(handmodel::config::ServeConfig),
+    /// Ask a running server's grpc.health.v1 service; exit 0 when it is SERVING (for container
+    /// health checks).
+    Health(HealthArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct HealthArgs {
+    /// Server address.
+    #[arg(long, env = "HANDMODEL_LISTEN", default_value = "127.0.0.1:50051")]
+    addr: String,
+    /// Service to ask about (empty: the server as a whole).
+    #[arg(long, default_value = "")]
+    service: String,
+    /// Seconds to wait for an answer.
+    #[arg(long, default_value_t = 3)]
+    timeout_s: u64,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -161,6 +177,52 @@ fn input(msg: impl ToString) -> CliError {
     CliError::Input(msg.to_string())
 }
 
+/// One grpc.health.v1 Check.
+fn health(args: &HealthArgs) -> ExitCode {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let runtime = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: cannot start the runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    // A listen address of 0.0.0.0 is asked on loopback.
+    let addr = args.addr.replace("0.0.0.0", "127.0.0.1");
+    let timeout = std::time::Duration::from_secs(args.timeout_s);
+    let result = runtime.block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+            .map_err(|e| e.to_string())?
+            .connect_timeout(timeout)
+            .timeout(timeout)
+            .connect()
+            .await
+            .map_err(|e| e.to_string())?;
+        let mut client = tonic_health::pb::health_client::HealthClient::new(channel);
+        let r = client
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: args.service.clone(),
+            })
+            .await
+            .map_err(|e| e.to_string())?;
+        Ok::<i32, String>(r.into_inner().status)
+    });
+    match result {
+        Ok(s) if s == ServingStatus::Serving as i32 => {
+            println!("SERVING");
+            ExitCode::SUCCESS
+        }
+        Ok(s) => {
+            println!("NOT SERVING (status {s})");
+            ExitCode::from(1)
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
 /// Runs the service until SIGINT/SIGTERM.
 fn serve(config: handmodel::config::ServeConfig) -> ExitCode {
     handmodel::telemetry::init(config.log_format, &config.log_level);
@@ -192,6 +254,7 @@ fn main() -> ExitCode {
         Command::Ik(a) => run_ik(&a),
         Command::Workspace(a) => run_workspace(&a),
         Command::Serve(config) => return serve(config),
+        Command::Health(args) => return health(&args),
     };
     match result {
         Ok(out) => {

@@ -1,0 +1,147 @@
+//! Spawns the real server on port 0 with a fresh SQLite file and hands out generated clients.
+
+use std::path::PathBuf;
+
+use handmodel::config::ServeConfig;
+use handmodel::proto::kinematics_service_client::KinematicsServiceClient;
+use handmodel::proto::model_service_client::ModelServiceClient;
+use handmodel::proto::patient_service_client::PatientServiceClient;
+use handmodel::proto::{self};
+use handmodel::startup::Application;
+use tonic::transport::Channel;
+use tonic_types::StatusExt;
+
+pub struct TestApp {
+    pub db_path: PathBuf,
+    pub channel: Channel,
+    _dir: tempfile::TempDir,
+    _stop: tokio::sync::oneshot::Sender<()>,
+}
+
+impl TestApp {
+    pub async fn spawn() -> TestApp {
+        Self::spawn_with(|_| {}).await
+    }
+
+    pub async fn spawn_with(configure: impl FnOnce(&mut ServeConfig)) -> TestApp {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let db_path = dir.path().join("test.db");
+        let mut config = ServeConfig::for_tests(db_path.clone());
+        configure(&mut config);
+        let app = Application::build(config).await.expect("server builds");
+        let addr = app.addr;
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        tokio::spawn(app.run_until(async {
+            let _ = stopped.await;
+        }));
+        let channel = Channel::from_shared(format!("http://{addr}"))
+            .expect("uri")
+            .connect()
+            .await
+            .expect("connects");
+        TestApp {
+            db_path,
+            channel,
+            _dir: dir,
+            _stop: stop,
+        }
+    }
+
+    pub fn patients(&self) -> PatientServiceClient<Channel> {
+        PatientServiceClient::new(self.channel.clone())
+    }
+
+    pub fn models(&self) -> ModelServiceClient<Channel> {
+        ModelServiceClient::new(self.channel.clone())
+    }
+
+    pub fn kinematics(&self) -> KinematicsServiceClient<Channel> {
+        KinematicsServiceClient::new(self.channel.clone())
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20)
+    }
+
+    /// A second, independent connection to the database file (to read tables directly).
+    pub async fn db(&self) -> sqlx::SqlitePool {
+        sqlx::SqlitePool::connect(&format!("sqlite://{}", self.db_path.display()))
+            .await
+            .expect("db opens")
+    }
+
+    pub async fn count(&self, table: &str) -> i64 {
+        let pool = self.db().await;
+        let n: i64 = sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT COUNT(*) FROM {table}")))
+            .fetch_one(&pool)
+            .await
+            .expect("count");
+        pool.close().await;
+        n
+    }
+
+    pub async fn create_patient(&self, reference: &str) -> proto::Patient {
+        self.patients()
+            .create_patient(proto::CreatePatientRequest {
+                request_id: String::new(),
+                patient: Some(proto::Patient {
+                    clinic_reference: reference.to_owned(),
+                    ..Default::default()
+                }),
+            })
+            .await
+            .expect("patient created")
+            .into_inner()
+    }
+
+    pub async fn create_model(&self, patient: &str, spec: proto::ModelSpec) -> proto::ModelVersion {
+        self.models()
+            .create_model_version(proto::CreateModelVersionRequest {
+                parent: patient.to_owned(),
+                request_id: String::new(),
+                spec: Some(spec),
+                changed_by: "test".to_owned(),
+                reason: "integration test".to_owned(),
+            })
+            .await
+            .expect("model created")
+            .into_inner()
+    }
+}
+
+pub fn spec(side: i32, hand_length_m: f64) -> proto::ModelSpec {
+    proto::ModelSpec {
+        side,
+        hand_length_m,
+        ..Default::default()
+    }
+}
+
+pub const RIGHT: i32 = 1;
+pub const LEFT: i32 = 2;
+
+/// Asserts the code, that the message names `field`, and the ErrorInfo reason.
+#[track_caller]
+pub fn assert_error(status: &tonic::Status, code: tonic::Code, field: &str, reason: &str) {
+    assert_eq!(status.code(), code, "{status:?}");
+    assert!(
+        status.message().contains(field),
+        "message {:?} should name {field}",
+        status.message()
+    );
+    let details = status.get_error_details();
+    let info = details
+        .error_info()
+        .unwrap_or_else(|| panic!("no ErrorInfo in {status:?}"));
+    assert_eq!(info.reason, reason, "{status:?}");
+    assert_eq!(info.domain, "handmodel.v1");
+}
+
+pub fn jv(joint: i32, value_rad: f64) -> proto::JointValue {
+    proto::JointValue { joint, value_rad }
+}
+
+/// Proto JointId numbers used in the tests.
+pub const INDEX_MCP_FE: i32 = 2;
+pub const INDEX_MCP_AA: i32 = 3;
+pub const INDEX_PIP: i32 = 4;
+pub const LITTLE_CMC: i32 = 16;
+pub const FINGER_INDEX: i32 = 1;
