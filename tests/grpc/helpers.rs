@@ -15,7 +15,8 @@ pub struct TestApp {
     pub db_path: PathBuf,
     pub channel: Channel,
     _dir: tempfile::TempDir,
-    _stop: tokio::sync::oneshot::Sender<()>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    pub server: Option<tokio::task::JoinHandle<Result<(), handmodel::startup::StartupError>>>,
 }
 
 impl TestApp {
@@ -31,7 +32,7 @@ impl TestApp {
         let app = Application::build(config).await.expect("server builds");
         let addr = app.addr;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        tokio::spawn(app.run_until(async {
+        let server = tokio::spawn(app.run_until(async {
             let _ = stopped.await;
         }));
         let channel = Channel::from_shared(format!("http://{addr}"))
@@ -43,7 +44,15 @@ impl TestApp {
             db_path,
             channel,
             _dir: dir,
-            _stop: stop,
+            stop: Some(stop),
+            server: Some(server),
+        }
+    }
+
+    /// Starts a graceful shutdown (as SIGTERM does).
+    pub fn begin_shutdown(&mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
         }
     }
 

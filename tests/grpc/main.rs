@@ -876,3 +876,62 @@ async fn health_and_reflection_are_served() {
         assert!(names.iter().any(|n| n == s), "{s} not in {names:?}");
     }
 }
+
+#[tokio::test]
+async fn graceful_shutdown_finishes_in_flight_calls() {
+    let (mut app, version) = app_with_model().await;
+    // Reachable targets (FK of in-range poses), several chunks' worth.
+    let n = 3_000;
+    let inputs: Vec<proto::PoseInput> = (0..n)
+        .map(|i| q_input(vec![jv(INDEX_MCP_FE, 0.2 + (i % 100) as f64 * 0.01)]).unwrap())
+        .collect();
+    let mut fk = app
+        .kinematics()
+        .batch_forward_kinematics(proto::BatchForwardKinematicsRequest {
+            model: version_ref(&version),
+            modality: 0,
+            inputs,
+            clamp: false,
+            include_joint_frames: false,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut problems = Vec::new();
+    while let Some(chunk) = fk.message().await.unwrap() {
+        for r in chunk.results {
+            problems.push(proto::IkProblem {
+                targets: vec![proto::IkTarget {
+                    finger: FINGER_INDEX,
+                    position: r.tips[0].pose.and_then(|p| p.position),
+                    orientation: None,
+                }],
+                seed: vec![],
+            });
+        }
+    }
+    let mut stream = app
+        .kinematics()
+        .batch_inverse_kinematics(proto::BatchInverseKinematicsRequest {
+            model: version_ref(&version),
+            modality: 0,
+            problems,
+            options: None,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let first = stream.message().await.unwrap().unwrap();
+    app.begin_shutdown();
+    let mut answers = first.results.len();
+    while let Some(chunk) = stream.message().await.unwrap() {
+        answers += chunk.results.len();
+    }
+    assert_eq!(answers, n, "the in-flight stream completes after shutdown began");
+    let server = app.server.take().unwrap();
+    tokio::time::timeout(std::time::Duration::from_secs(30), server)
+        .await
+        .expect("server stops")
+        .expect("task joins")
+        .expect("server exits cleanly");
+}
