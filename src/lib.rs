@@ -8,6 +8,7 @@ pub mod calibration;
 pub mod config;
 pub mod domain;
 pub mod kinematics;
+pub mod net;
 pub mod startup;
 pub mod store;
 pub mod telemetry;

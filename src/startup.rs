@@ -6,7 +6,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::transport::Server;
 
 use crate::api::cache::ModelCache;
@@ -114,7 +113,7 @@ impl Application {
             .add_service(patients)
             .add_service(models)
             .add_service(kinematics)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(self.listener), async move {
+            .serve_with_incoming_shutdown(crate::net::incoming(self.listener), async move {
                 shutdown.await;
                 tracing::info!("shutting down: finishing in-flight calls");
                 let _ = stop_tx.send(());

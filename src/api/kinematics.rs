@@ -42,18 +42,28 @@ struct FkInput {
 
 fn joint_values(field: &str, values: &[proto::JointValue]) -> ApiResult<Vec<(JointId, f64)>> {
     let mut seen = [false; JOINT_COUNT];
+    // Field paths are formatted only on the error paths: this runs for every FK call.
     values
         .iter()
         .enumerate()
         .map(|(i, v)| {
-            let f = format!("{field}[{i}]");
-            let j = joint(&format!("{f}.joint"), v.joint)?;
+            let j = joint("", v.joint).map_err(|_| {
+                ApiError::field(
+                    format!("{field}[{i}].joint"),
+                    "JOINT_INVALID",
+                    format!("{} is not a joint (1-24)", v.joint),
+                )
+            })?;
             if std::mem::replace(&mut seen[j.index()], true) {
-                return Err(ApiError::field(&f, "JOINT_DUPLICATE", format!("{j} is given twice")));
+                return Err(ApiError::field(
+                    format!("{field}[{i}]"),
+                    "JOINT_DUPLICATE",
+                    format!("{j} is given twice"),
+                ));
             }
             if !v.value_rad.is_finite() {
                 return Err(ApiError::field(
-                    format!("{f}.value_rad"),
+                    format!("{field}[{i}].value_rad"),
                     "VALUE_NOT_FINITE",
                     format!("{j} = {} is not a finite angle", v.value_rad),
                 ));
@@ -171,33 +181,45 @@ fn fk_answer(
     version: &str,
     input: FkInput,
     frames: bool,
+    angles: bool,
 ) -> proto::ForwardKinematicsResponse {
-    let pose = model.forward(&input.theta);
-    proto::ForwardKinematicsResponse {
-        model_version: version.to_owned(),
-        q: input
-            .q
-            .map(|q| values(m.coordinates().iter().copied().zip(q)))
-            .unwrap_or_default(),
-        joint_angles: values(JointId::ALL.iter().map(|j| (*j, input.theta.get(*j)))),
-        joint_frames: if frames {
+    let tip = |f: &Finger, frame: &crate::kinematics::Frame| proto::Fingertip {
+        finger: finger_to_proto(*f),
+        pose: Some(pose_to_proto(frame)),
+    };
+    let (joint_frames, tips) = if frames {
+        let pose = model.forward(&input.theta);
+        (
             JointId::ALL
                 .iter()
                 .map(|j| proto::JointFrame {
                     joint: joint_to_proto(*j),
                     pose: Some(pose_to_proto(pose.joint(*j))),
                 })
-                .collect()
+                .collect(),
+            Finger::ALL.iter().map(|f| tip(f, pose.tip(*f))).collect(),
+        )
+    } else {
+        // Tips only: a fifth of the work of all 24 frames.
+        let tips = Finger::ALL
+            .iter()
+            .map(|f| tip(f, &model.tip_frame(*f, &input.theta)))
+            .collect();
+        (Vec::new(), tips)
+    };
+    proto::ForwardKinematicsResponse {
+        model_version: version.to_owned(),
+        q: input
+            .q
+            .map(|q| values(m.coordinates().iter().copied().zip(q)))
+            .unwrap_or_default(),
+        joint_angles: if angles {
+            values(JointId::ALL.iter().map(|j| (*j, input.theta.get(*j))))
         } else {
             Vec::new()
         },
-        tips: Finger::ALL
-            .iter()
-            .map(|f| proto::Fingertip {
-                finger: finger_to_proto(*f),
-                pose: Some(pose_to_proto(pose.tip(*f))),
-            })
-            .collect(),
+        joint_frames,
+        tips,
         clamped: input.clamped,
     }
 }
@@ -399,11 +421,18 @@ impl KinematicsService for Kinematics {
         rpc("ForwardKinematics", async {
             let r = req.into_inner();
             let modality = modality("modality", r.modality)?;
-            let (loaded, version) = resolve_model(&self.state, "model", r.model.as_ref()).await?;
+            let (loaded, version) = resolve_model(&self.state, r.model.as_ref()).await?;
             let LoadedModel { model, .. } = &*loaded;
             let m = model.modality(modality);
             let input = fk_input(model, m, "input", r.input.as_ref(), r.clamp)?;
-            Ok(fk_answer(model, m, &version, input, r.include_joint_frames))
+            Ok(fk_answer(
+                model,
+                m,
+                &version,
+                input,
+                r.include_joint_frames,
+                r.include_joint_angles,
+            ))
         })
         .await
     }
@@ -415,7 +444,7 @@ impl KinematicsService for Kinematics {
         rpc("InverseKinematics", async {
             let r = req.into_inner();
             let modality = modality("modality", r.modality)?;
-            let (loaded, version) = resolve_model(&self.state, "model", r.model.as_ref()).await?;
+            let (loaded, version) = resolve_model(&self.state, r.model.as_ref()).await?;
             let model = &loaded.model;
             let m = model.modality(modality);
             let input = ik_input(m, "problem", r.problem.as_ref())?;
@@ -436,7 +465,7 @@ impl KinematicsService for Kinematics {
             let r = req.into_inner();
             check_batch(&self.state, "inputs", r.inputs.len())?;
             let modality = modality("modality", r.modality)?;
-            let (loaded, version) = resolve_model(&self.state, "model", r.model.as_ref()).await?;
+            let (loaded, version) = resolve_model(&self.state, r.model.as_ref()).await?;
             let model = &loaded.model;
             let m = model.modality(modality);
             // Validate everything before answering anything.
@@ -446,7 +475,7 @@ impl KinematicsService for Kinematics {
                 .enumerate()
                 .map(|(i, p)| fk_input(model, m, &format!("inputs[{i}]"), Some(p), r.clamp).map(Some))
                 .collect::<ApiResult<_>>()?;
-            let frames = r.include_joint_frames;
+            let (frames, angles) = (r.include_joint_frames, r.include_joint_angles);
             let n = inputs.len();
             let stream = stream_chunks(
                 n,
@@ -458,7 +487,7 @@ impl KinematicsService for Kinematics {
                         theta: JointAngles::ZERO,
                         clamped: Vec::new(),
                     });
-                    fk_answer(model, model.modality(modality), &version, input, frames)
+                    fk_answer(model, model.modality(modality), &version, input, frames, angles)
                 },
                 |offset, results| proto::BatchForwardKinematicsResponse { offset, results },
             );
@@ -477,7 +506,7 @@ impl KinematicsService for Kinematics {
             let r = req.into_inner();
             check_batch(&self.state, "problems", r.problems.len())?;
             let modality = modality("modality", r.modality)?;
-            let (loaded, version) = resolve_model(&self.state, "model", r.model.as_ref()).await?;
+            let (loaded, version) = resolve_model(&self.state, r.model.as_ref()).await?;
             let model = &loaded.model;
             let m = model.modality(modality);
             let problems: Vec<IkInput> = r
@@ -522,7 +551,7 @@ impl KinematicsService for Kinematics {
                 0 => WorkspacePoint::Tip,
                 j => WorkspacePoint::Joint(joint("joint", j)?),
             };
-            let (loaded, _) = resolve_model(&self.state, "model", r.model.as_ref()).await?;
+            let (loaded, _) = resolve_model(&self.state, r.model.as_ref()).await?;
             let options = WorkspaceOptions {
                 step: if r.step_rad == 0.0 {
                     1f64.to_radians()

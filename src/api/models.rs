@@ -85,25 +85,28 @@ pub async fn load_version(state: &AppState, name: ModelVersionName) -> ApiResult
 }
 
 /// The model a kinematics request names, and the version name to report ("" when inline).
-pub async fn resolve_model(
-    state: &AppState,
-    field: &str,
-    r: Option<&proto::ModelRef>,
-) -> ApiResult<(Arc<LoadedModel>, String)> {
+/// The request field is always `model`. The version name is reported for `latest` only (the
+/// caller named it otherwise).
+pub async fn resolve_model(state: &AppState, r: Option<&proto::ModelRef>) -> ApiResult<(Arc<LoadedModel>, String)> {
     use proto::model_ref::Source;
-    let source = r
-        .and_then(|r| r.source.as_ref())
-        .ok_or_else(|| ApiError::field(field, "FIELD_REQUIRED", "a version, latest or inline_spec is required"))?;
+    let source = r.and_then(|r| r.source.as_ref()).ok_or_else(|| {
+        ApiError::field(
+            "model",
+            "FIELD_REQUIRED",
+            "a version, latest or inline_spec is required",
+        )
+    })?;
     match source {
-        Source::Version(name) => {
-            let name = ModelVersionName::parse(&format!("{field}.version"), name)?;
+        Source::Version(text) => {
+            let name = ModelVersionName::parse("model.version", text)?;
             record_patient(&name.patient);
-            Ok((load_version(state, name).await?, name.name()))
+            // The caller named the version: no need to send it back.
+            Ok((load_version(state, name).await?, String::new()))
         }
         Source::Latest(latest) => {
-            let patient = PatientId::parse_name(&format!("{field}.latest.patient"), &latest.patient)?;
+            let patient = PatientId::parse_name("model.latest.patient", &latest.patient)?;
             record_patient(&patient);
-            let side = side(&format!("{field}.latest.side"), latest.side)?;
+            let side = side("model.latest.side", latest.side)?;
             let record = state.models.latest_model_version(patient.0, side).await?;
             let name = ModelVersionName {
                 patient,
@@ -120,8 +123,8 @@ pub async fn resolve_model(
             Ok((loaded, name.name()))
         }
         Source::InlineSpec(spec) => {
-            let spec = model_spec(&format!("{field}.inline_spec"), Some(spec))?;
-            let (model, _) = build_model(&spec).map_err(|e| e.within(&format!("{field}.inline_spec.")))?;
+            let spec = model_spec("model.inline_spec", Some(spec))?;
+            let (model, _) = build_model(&spec).map_err(|e| e.within("model.inline_spec."))?;
             Ok((
                 Arc::new(LoadedModel {
                     patient: PatientId(uuid::Uuid::nil()),

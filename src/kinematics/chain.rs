@@ -166,6 +166,19 @@ impl Chain {
         p
     }
 
+    /// The tip frame alone (no joint frames stored).
+    #[inline]
+    pub fn tip_frame(&self, theta: &[f64; MAX_CHAIN]) -> Frame {
+        let mut gr = Matrix3::identity();
+        let mut gp = Vector3::zeros();
+        for (screw, &angle) in self.screws[..self.len].iter().zip(theta) {
+            let (r, p) = screw.exp(angle);
+            gp += gr * p;
+            gr *= r;
+        }
+        compose(&gr, &gp, &self.neutral_tip)
+    }
+
     /// Every joint frame and the tip frame at `theta`.
     #[inline]
     pub fn frames(&self, theta: &[f64; MAX_CHAIN], joints: &mut [Frame]) -> Frame {

@@ -61,6 +61,12 @@ impl HandModel {
         }
     }
 
+    /// One fingertip's frame (`hand_T_tip`), without the joint frames.
+    #[inline]
+    pub fn tip_frame(&self, finger: Finger, theta: &JointAngles) -> Frame {
+        self.chain(finger).tip_frame(&Self::chain_angles(theta, finger))
+    }
+
     /// The fingertip position alone: the cheapest query.
     #[inline]
     pub fn tip_position(&self, finger: Finger, theta: &JointAngles) -> Vector3<f64> {

@@ -26,6 +26,7 @@ fn fk_request(model: &str, values: Vec<proto::JointValue>) -> proto::ForwardKine
         input: q_input(values),
         clamp: false,
         include_joint_frames: false,
+        include_joint_angles: true,
     }
 }
 
@@ -509,7 +510,7 @@ async fn forward_kinematics_by_version_latest_and_inline_agree() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(by_version.model_version, version);
+    assert_eq!(by_version.model_version, "", "a named version is not echoed");
     assert_eq!(by_version.tips.len(), 5);
     assert_eq!(by_version.q.len(), 9);
     assert_eq!(by_version.joint_angles.len(), 24);
@@ -520,6 +521,7 @@ async fn forward_kinematics_by_version_latest_and_inline_agree() {
     });
     req.include_joint_frames = true;
     let by_latest = app.kinematics().forward_kinematics(req).await.unwrap().into_inner();
+    assert_eq!(by_latest.model_version, version, "latest reports the version it used");
     assert_eq!(by_latest.tips, by_version.tips);
     assert_eq!(by_latest.joint_frames.len(), 24);
     let mut req = fk_request(&version, q);
@@ -561,6 +563,7 @@ async fn out_of_rom_input_is_out_of_range_unless_clamped() {
         }),
         clamp: false,
         include_joint_frames: false,
+        include_joint_angles: false,
     };
     let e = app.kinematics().forward_kinematics(req).await.unwrap_err();
     assert_error(&e, Code::OutOfRange, "IndexPIP", "JOINT_OUT_OF_ROM");
@@ -680,6 +683,7 @@ async fn batches_stream_every_answer_and_respect_the_limit() {
             inputs,
             clamp: false,
             include_joint_frames: false,
+            include_joint_angles: false,
         })
         .await
         .unwrap()
@@ -739,6 +743,7 @@ async fn batches_stream_every_answer_and_respect_the_limit() {
             inputs,
             clamp: false,
             include_joint_frames: false,
+            include_joint_angles: false,
         })
         .await
         .unwrap_err();
@@ -754,6 +759,7 @@ async fn batches_stream_every_answer_and_respect_the_limit() {
             inputs,
             clamp: false,
             include_joint_frames: false,
+            include_joint_angles: false,
         })
         .await
         .unwrap_err();
@@ -776,6 +782,7 @@ async fn oversized_messages_are_resource_exhausted() {
             inputs,
             clamp: false,
             include_joint_frames: false,
+            include_joint_angles: false,
         })
         .await
         .unwrap_err();
@@ -893,6 +900,7 @@ async fn graceful_shutdown_finishes_in_flight_calls() {
             inputs,
             clamp: false,
             include_joint_frames: false,
+            include_joint_angles: false,
         })
         .await
         .unwrap()

@@ -280,7 +280,7 @@ class Ctx:
                 self.c.JointValue(joint=self.joint_id[j], value_rad=v) for j, v in joints.items()]))
         req = k.ForwardKinematicsRequest(
             model=model_ref or k.ModelRef(version=self.need("version", "a model version")),
-            modality=self.c.MODALITY_CIRCULAR, input=inp)
+            modality=self.c.MODALITY_CIRCULAR, input=inp, include_joint_angles=True)
         return self.kin.ForwardKinematics(req, timeout=timeout)
 
     def tips(self, resp):
@@ -429,7 +429,7 @@ def check_model(ctx: Ctx):
 def check_fk(ctx: Ctx):
     c = ctx.c
     r = ctx.fk(q=ctx.q(IndexMCP_FE=math.radians(45)))
-    check(r.model_version == ctx.version, f"model_version: expected {ctx.version}, got {r.model_version!r}")
+    check(r.model_version == "", f"model_version: a named version is not echoed, got {r.model_version!r}")
     tips = ctx.tips(r)
     check(sorted(tips) == sorted(f for f, _ in FINGERS), f"expected 5 tips, got {sorted(tips)}")
     check(len(r.tips) == 5, f"expected 5 tips, got {len(r.tips)}")

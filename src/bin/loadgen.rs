@@ -1,0 +1,703 @@
+//! `loadgen`: load generator for the gRPC service.
+//!
+//! ```text
+//! cargo run --release --bin loadgen -- [--addr HOST:PORT] [--seconds N] [--concurrency 64] [--channels 1]
+//! ```
+//!
+//! Without `--addr` it starts the real server in this process (port 0, a fresh SQLite file in
+//! the temp directory); with `--addr` it targets a running server.
+//!
+//! Measurement 1, unary throughput: `--concurrency` calls kept in flight over `--channels`
+//! HTTP/2 connections, a warm-up and then `--seconds` per phase, in the order
+//! Health/Check (baseline), ForwardKinematics (q input from the paper grid, a stored version so
+//! the model cache is used), Health/Check again, and optionally GetPatient. It reports
+//! completed calls/s, latency p50/p99 and errors, and FK / mean(baseline).
+//!
+//! Measurement 2: one BatchInverseKinematics call with the 64,000 index targets of the paper
+//! grid on an inline uniform 174 mm model (which is the default model the targets come from):
+//! wall time from sending to the last streamed message, statuses and the largest residual.
+//!
+//! A summary is printed, then one JSON line (the last line of stdout).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use clap::Parser;
+use handmodel::api::convert::{finger_to_proto, joint_to_proto};
+use handmodel::config::{LogFormat, ServeConfig};
+use handmodel::kinematics::grid::{PAPER_GRID_LEN, paper_grid_q};
+use handmodel::kinematics::{Finger, HandModel, JointId, Modality};
+use handmodel::proto;
+use handmodel::proto::kinematics_service_client::KinematicsServiceClient;
+use handmodel::proto::model_service_client::ModelServiceClient;
+use handmodel::proto::patient_service_client::PatientServiceClient;
+use handmodel::startup::Application;
+use serde_json::json;
+use tokio_stream::StreamExt as _;
+use tonic::transport::{Channel, Endpoint};
+use tonic_health::pb::HealthCheckRequest;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+/// Largest message either way (the batch request is about 2.5 MB).
+const MAX_MESSAGE: usize = 64 << 20;
+
+#[derive(Debug, Parser)]
+#[command(name = "loadgen", about = "Load generator for the handmodel gRPC service")]
+struct Args {
+    /// Target a running server (HOST:PORT); without it the server runs in this process.
+    #[arg(long)]
+    addr: Option<String>,
+    /// Measured seconds per unary phase.
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// Warm-up seconds before each unary phase (not measured).
+    #[arg(long, default_value_t = 1.0)]
+    warmup: f64,
+    /// Calls kept in flight.
+    #[arg(long, default_value_t = 64)]
+    concurrency: usize,
+    /// HTTP/2 connections the calls are spread over.
+    #[arg(long, default_value_t = 1)]
+    channels: usize,
+    /// Also measure PatientService/GetPatient (a store read) at the end.
+    #[arg(long)]
+    get_patient: bool,
+    /// The unary phases in order (health, fk, get_patient); FK / mean(health) is reported when
+    /// both are present.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "health,fk,health")]
+    phases: Vec<Kind>,
+    /// Ask for all 24 joint frames in the FK answers.
+    #[arg(long)]
+    joint_frames: bool,
+    /// Skip the unary phases.
+    #[arg(long)]
+    skip_unary: bool,
+    /// Skip the batch IK measurement.
+    #[arg(long)]
+    skip_batch: bool,
+    /// In-process server only: tracing filter for the process ("off" for no subscriber). The
+    /// default matches `handmodel serve`.
+    #[arg(long, default_value = "info")]
+    server_log: String,
+    /// Tokio worker threads (default: one per core).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    if args.concurrency == 0
+        || args.channels == 0
+        || !args.seconds.is_finite()
+        || args.seconds <= 0.0
+        || !args.warmup.is_finite()
+        || args.warmup < 0.0
+    {
+        eprintln!("loadgen: --concurrency and --channels must be >= 1, --seconds > 0, --warmup >= 0");
+        return ExitCode::from(2);
+    }
+    let mut builder = tokio::runtime::Builder::new_multi_thread();
+    builder.enable_all();
+    if let Some(n) = args.threads {
+        builder.worker_threads(n.max(1));
+    }
+    let runtime = match builder.build() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("loadgen: cannot start the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(run(args)) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::FAILURE,
+        Err(e) => {
+            eprintln!("loadgen: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Removes the temporary database (and its WAL files) when dropped.
+struct TempDb(PathBuf);
+
+impl Drop for TempDb {
+    fn drop(&mut self) {
+        for suffix in ["", "-wal", "-shm", "-journal"] {
+            let mut p = self.0.clone().into_os_string();
+            p.push(suffix);
+            let _ = std::fs::remove_file(PathBuf::from(p));
+        }
+    }
+}
+
+async fn run(args: Args) -> Result<bool, BoxError> {
+    let mut _db = None;
+    let (addr, in_process) = match &args.addr {
+        Some(a) => (a.clone(), false),
+        None => {
+            if args.server_log != "off" {
+                handmodel::telemetry::init(LogFormat::Text, &args.server_log);
+            }
+            let nanos = SystemTime::now()
+                .duration_since(UNIX_EPOCH)
+                .map(|d| d.as_nanos())
+                .unwrap_or(0);
+            let path = std::env::temp_dir().join(format!("handmodel-loadgen-{}-{nanos}.db", std::process::id()));
+            _db = Some(TempDb(path.clone()));
+            let app = Application::build(ServeConfig::for_tests(path)).await?;
+            let addr = app.addr.to_string();
+            tokio::spawn(async move {
+                if let Err(e) = app.run_until(std::future::pending()).await {
+                    eprintln!("loadgen: server stopped: {e}");
+                }
+            });
+            (addr, true)
+        }
+    };
+    let uri = if addr.contains("://") {
+        addr.clone()
+    } else {
+        format!("http://{addr}")
+    };
+    let endpoint = Endpoint::from_shared(uri)?;
+    let mut channels = Vec::with_capacity(args.channels);
+    for _ in 0..args.channels {
+        channels.push(endpoint.connect().await?);
+    }
+    println!(
+        "loadgen: server {addr} ({}), {} cores; concurrency {}, channels {}, warm-up {} s + {} s per phase",
+        if in_process { "in-process" } else { "external" },
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+        args.concurrency,
+        args.channels,
+        args.warmup,
+        args.seconds
+    );
+
+    let mut report = serde_json::Map::new();
+    report.insert("addr".into(), json!(addr));
+    report.insert("in_process".into(), json!(in_process));
+    report.insert("concurrency".into(), json!(args.concurrency));
+    report.insert("channels".into(), json!(args.channels));
+    report.insert("seconds".into(), json!(args.seconds));
+    let mut ok = true;
+
+    if !args.skip_unary {
+        let ctx = Arc::new(setup(&channels[0], args.joint_frames).await?);
+        println!(
+            "setup: {} ({}), FK on {}; FK request {} B, answer {} B",
+            ctx.patient, ctx.clinic_reference, ctx.version, ctx.fk_request_bytes, ctx.fk_response_bytes
+        );
+        report.insert("fk_request_bytes".into(), json!(ctx.fk_request_bytes));
+        report.insert("fk_response_bytes".into(), json!(ctx.fk_response_bytes));
+        let mut phases = args.phases.clone();
+        if args.get_patient {
+            phases.push(Kind::GetPatient);
+        }
+        let mut results = Vec::new();
+        for kind in phases {
+            let stats = phase(kind, &ctx, &channels, &args).await;
+            println!("  {}", stats.line());
+            results.push(stats);
+        }
+        let mean = |kind: Kind| {
+            let v: Vec<f64> = results.iter().filter(|s| s.kind == kind).map(|s| s.rps).collect();
+            (!v.is_empty()).then(|| (v.iter().sum::<f64>() / v.len() as f64, v))
+        };
+        let errors: u64 = results.iter().map(|s| s.errors).sum();
+        ok &= errors == 0;
+        if let (Some((base, each)), Some((fk, _))) = (mean(Kind::Health), mean(Kind::Fk)) {
+            let ratio = fk / base;
+            let each: Vec<String> = each.iter().map(|r| format!("{r:.0}")).collect();
+            println!(
+                "unary: FK {fk:.0}/s vs Health {base:.0}/s (mean of {}): ratio {ratio:.3} (target >= 0.9) {}; errors {errors}",
+                each.join(", "),
+                if ratio >= 0.9 { "PASS" } else { "BELOW TARGET" }
+            );
+            report.insert("baseline_rps".into(), json!(base));
+            report.insert("fk_rps".into(), json!(fk));
+            report.insert("fk_ratio".into(), json!(ratio));
+            report.insert("fk_ratio_ok".into(), json!(ratio >= 0.9));
+        } else {
+            println!("unary: errors {errors}");
+        }
+        report.insert(
+            "phases".into(),
+            json!(results.iter().map(Stats::json).collect::<Vec<_>>()),
+        );
+        report.insert("unary_errors".into(), json!(errors));
+    }
+
+    if !args.skip_batch {
+        // Its own connection, so nothing queues behind the unary channels.
+        let channel = endpoint.connect().await?;
+        let b = batch_ik(channel).await?;
+        println!("  {}", b.line());
+        ok &= b.errors == 0 && b.results == PAPER_GRID_LEN as u64;
+        report.insert("batch_ik".into(), b.json());
+        report.insert("batch_wall_ok".into(), json!(b.wall_ms <= 1500.0));
+    }
+
+    // "ok": every call answered without error (the targets are reported separately).
+    report.insert("ok".into(), json!(ok));
+    println!("{}", serde_json::Value::Object(report));
+    Ok(ok)
+}
+
+// ---------------------------------------------------------------------------------------------
+// setup
+
+struct Ctx {
+    patient: String,
+    clinic_reference: String,
+    version: String,
+    /// FK requests over the paper grid (cycled through).
+    fk: Vec<proto::ForwardKinematicsRequest>,
+    /// Encoded sizes of one FK request and its answer, bytes.
+    fk_request_bytes: usize,
+    fk_response_bytes: usize,
+}
+
+async fn setup(channel: &Channel, joint_frames: bool) -> Result<Ctx, BoxError> {
+    let nanos = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    let clinic_reference = format!("loadgen-{}-{nanos}", std::process::id());
+    let patient = PatientServiceClient::new(channel.clone())
+        .create_patient(proto::CreatePatientRequest {
+            request_id: String::new(),
+            patient: Some(proto::Patient {
+                clinic_reference: clinic_reference.clone(),
+                dominant_side: proto::Side::Right as i32,
+                ..Default::default()
+            }),
+        })
+        .await?
+        .into_inner();
+    let version = ModelServiceClient::new(channel.clone())
+        .create_model_version(proto::CreateModelVersionRequest {
+            parent: patient.name.clone(),
+            request_id: String::new(),
+            spec: Some(proto::ModelSpec {
+                side: proto::Side::Right as i32,
+                hand_length_m: 0.185,
+                ..Default::default()
+            }),
+            changed_by: "loadgen".to_owned(),
+            reason: "load test".to_owned(),
+        })
+        .await?
+        .into_inner();
+
+    // q of the three grid joints (index AA, MCP FE and CMC through its coordinate); the others
+    // stay at the centre of their range.
+    let model = HandModel::default_median_male();
+    let m = model.modality(Modality::Circular);
+    let mut keys: Vec<(usize, JointId)> = Vec::new();
+    for j in [JointId::IndexMCP_AA, JointId::IndexMCP_FE, JointId::IndexCMC] {
+        if let Some(k) = m.resolved().map(j).coordinate {
+            keys.push((k, m.coordinates()[k]));
+        }
+    }
+    // Every 7th grid point: 9,143 distinct poses, spread over the whole grid.
+    let fk = (0..PAPER_GRID_LEN)
+        .step_by(7)
+        .map(|i| {
+            let q = paper_grid_q(&model, i);
+            proto::ForwardKinematicsRequest {
+                model: Some(proto::ModelRef {
+                    source: Some(proto::model_ref::Source::Version(version.name.clone())),
+                }),
+                modality: proto::Modality::Circular as i32,
+                input: Some(proto::PoseInput {
+                    angles: Some(proto::pose_input::Angles::Q(proto::Coordinates {
+                        values: keys
+                            .iter()
+                            .map(|&(k, j)| proto::JointValue {
+                                joint: joint_to_proto(j),
+                                value_rad: q[k],
+                            })
+                            .collect(),
+                    })),
+                }),
+                clamp: false,
+                include_joint_frames: joint_frames,
+                include_joint_angles: false,
+            }
+        })
+        .collect::<Vec<_>>();
+    // One checked call: the grid poses are within the range of motion of this model too.
+    let first = KinematicsServiceClient::new(channel.clone())
+        .forward_kinematics(fk[0].clone())
+        .await?
+        .into_inner();
+    if !first.model_version.is_empty() || first.tips.len() != 5 {
+        return Err(format!("unexpected FK answer: {first:?}").into());
+    }
+    Ok(Ctx {
+        patient: patient.name,
+        clinic_reference,
+        version: version.name,
+        fk_request_bytes: prost::Message::encoded_len(&fk[0]),
+        fk_response_bytes: prost::Message::encoded_len(&first),
+        fk,
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// unary phases
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[value(rename_all = "snake_case")]
+enum Kind {
+    Health,
+    Fk,
+    GetPatient,
+}
+
+impl Kind {
+    fn name(self) -> &'static str {
+        match self {
+            Kind::Health => "Health/Check",
+            Kind::Fk => "ForwardKinematics",
+            Kind::GetPatient => "GetPatient",
+        }
+    }
+}
+
+#[derive(Default)]
+struct WorkerStats {
+    /// Latencies (ns) of the calls that completed inside the measured window.
+    latencies: Vec<u64>,
+    errors: u64,
+    first_error: Option<String>,
+}
+
+struct Stats {
+    kind: Kind,
+    completed: u64,
+    rps: f64,
+    p50_us: f64,
+    p99_us: f64,
+    max_us: f64,
+    errors: u64,
+    first_error: Option<String>,
+}
+
+impl Stats {
+    fn line(&self) -> String {
+        let mut s = format!(
+            "{:<18} {:>9.0} req/s  ({} calls)  p50 {:>8.1} us  p99 {:>8.1} us  max {:>9.1} us  errors {}",
+            self.kind.name(),
+            self.rps,
+            self.completed,
+            self.p50_us,
+            self.p99_us,
+            self.max_us,
+            self.errors
+        );
+        if let Some(e) = &self.first_error {
+            s.push_str(&format!(" (first: {e})"));
+        }
+        s
+    }
+
+    fn json(&self) -> serde_json::Value {
+        json!({
+            "rpc": self.kind.name(),
+            "completed": self.completed,
+            "rps": self.rps,
+            "p50_us": self.p50_us,
+            "p99_us": self.p99_us,
+            "max_us": self.max_us,
+            "errors": self.errors,
+        })
+    }
+}
+
+/// The `p`-quantile (nearest rank) of sorted values.
+fn quantile(sorted: &[u64], p: f64) -> u64 {
+    if sorted.is_empty() {
+        return 0;
+    }
+    let rank = (p * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+async fn phase(kind: Kind, ctx: &Arc<Ctx>, channels: &[Channel], args: &Args) -> Stats {
+    let start = Instant::now();
+    let measure_from = start + Duration::from_secs_f64(args.warmup);
+    let until = measure_from + Duration::from_secs_f64(args.seconds);
+    let mut tasks = Vec::with_capacity(args.concurrency);
+    for w in 0..args.concurrency {
+        let channel = channels[w % channels.len()].clone();
+        let ctx = ctx.clone();
+        let stride = args.concurrency;
+        tasks.push(tokio::spawn(worker(kind, ctx, channel, w, stride, measure_from, until)));
+    }
+    let mut all = WorkerStats::default();
+    for t in tasks {
+        match t.await {
+            Ok(s) => {
+                all.latencies.extend(s.latencies);
+                all.errors += s.errors;
+                all.first_error = all.first_error.or(s.first_error);
+            }
+            Err(e) => {
+                all.errors += 1;
+                all.first_error.get_or_insert_with(|| format!("worker failed: {e}"));
+            }
+        }
+    }
+    let mut lat = all.latencies;
+    lat.sort_unstable();
+    let us = |ns: u64| ns as f64 / 1e3;
+    Stats {
+        kind,
+        completed: lat.len() as u64,
+        rps: lat.len() as f64 / args.seconds,
+        p50_us: us(quantile(&lat, 0.50)),
+        p99_us: us(quantile(&lat, 0.99)),
+        max_us: us(lat.last().copied().unwrap_or(0)),
+        errors: all.errors,
+        first_error: all.first_error,
+    }
+}
+
+/// One in-flight slot: calls back to back until `until`; records the calls that complete in
+/// `[measure_from, until]`.
+async fn worker(
+    kind: Kind,
+    ctx: Arc<Ctx>,
+    channel: Channel,
+    id: usize,
+    stride: usize,
+    measure_from: Instant,
+    until: Instant,
+) -> WorkerStats {
+    let mut health = HealthClient::new(channel.clone());
+    let mut kinematics = KinematicsServiceClient::new(channel.clone());
+    let mut patients = PatientServiceClient::new(channel);
+    let mut stats = WorkerStats::default();
+    let mut next = id;
+    loop {
+        let t0 = Instant::now();
+        if t0 >= until {
+            break;
+        }
+        let outcome: Result<(), String> = match kind {
+            Kind::Health => match health.check(HealthCheckRequest { service: String::new() }).await {
+                Ok(r) if r.get_ref().status == ServingStatus::Serving as i32 => Ok(()),
+                Ok(r) => Err(format!("status {}", r.get_ref().status)),
+                Err(s) => Err(format!("{:?}: {}", s.code(), s.message())),
+            },
+            Kind::Fk => {
+                let req = ctx.fk[next % ctx.fk.len()].clone();
+                next += stride;
+                match kinematics.forward_kinematics(req).await {
+                    Ok(r) if r.get_ref().tips.len() == 5 => Ok(()),
+                    Ok(r) => Err(format!("{} tips", r.get_ref().tips.len())),
+                    Err(s) => Err(format!("{:?}: {}", s.code(), s.message())),
+                }
+            }
+            Kind::GetPatient => match patients
+                .get_patient(proto::GetPatientRequest {
+                    name: ctx.patient.clone(),
+                })
+                .await
+            {
+                Ok(r) if r.get_ref().clinic_reference == ctx.clinic_reference => Ok(()),
+                Ok(_) => Err("wrong patient".to_owned()),
+                Err(s) => Err(format!("{:?}: {}", s.code(), s.message())),
+            },
+        };
+        let t1 = Instant::now();
+        if t1 >= measure_from && t1 <= until {
+            match outcome {
+                Ok(()) => stats.latencies.push((t1 - t0).as_nanos() as u64),
+                Err(e) => {
+                    stats.errors += 1;
+                    stats.first_error.get_or_insert(e);
+                }
+            }
+        } else if let Err(e) = outcome {
+            // Errors count wherever they happen (warm-up included).
+            stats.errors += 1;
+            stats.first_error.get_or_insert(e);
+        }
+    }
+    stats
+}
+
+// ---------------------------------------------------------------------------------------------
+// batch IK
+
+struct BatchStats {
+    request_bytes: usize,
+    build_ms: f64,
+    first_message_ms: f64,
+    wall_ms: f64,
+    messages: u64,
+    results: u64,
+    converged: u64,
+    best_effort: u64,
+    other_status: u64,
+    max_residual_m: f64,
+    first_residuals_m: Vec<f64>,
+    out_of_order: u64,
+    errors: u64,
+    first_error: Option<String>,
+}
+
+impl BatchStats {
+    fn line(&self) -> String {
+        let mut s = format!(
+            "BatchInverseKinematics: {} targets ({:.2} MB request), wall {:.1} ms send->last message \
+             (target <= 1500 ms) {}; first message after {:.1} ms; {} messages; converged {}, best effort {}, \
+             other {}; max residual {:.3e} m; first residuals {:?}; out of order {}; errors {}",
+            self.results,
+            self.request_bytes as f64 / 1e6,
+            self.wall_ms,
+            if self.wall_ms <= 1500.0 { "PASS" } else { "ABOVE TARGET" },
+            self.first_message_ms,
+            self.messages,
+            self.converged,
+            self.best_effort,
+            self.other_status,
+            self.max_residual_m,
+            self.first_residuals_m
+                .iter()
+                .map(|r| format!("{r:.1e}"))
+                .collect::<Vec<_>>(),
+            self.out_of_order,
+            self.errors
+        );
+        if let Some(e) = &self.first_error {
+            s.push_str(&format!(" (first: {e})"));
+        }
+        s
+    }
+
+    fn json(&self) -> serde_json::Value {
+        json!({
+            "targets": self.results,
+            "request_bytes": self.request_bytes,
+            "build_ms": self.build_ms,
+            "first_message_ms": self.first_message_ms,
+            "wall_ms": self.wall_ms,
+            "messages": self.messages,
+            "converged": self.converged,
+            "best_effort": self.best_effort,
+            "other_status": self.other_status,
+            "max_residual_m": self.max_residual_m,
+            "out_of_order": self.out_of_order,
+            "errors": self.errors,
+        })
+    }
+}
+
+async fn batch_ik(channel: Channel) -> Result<BatchStats, BoxError> {
+    use prost::Message as _;
+    let t_build = Instant::now();
+    let model = HandModel::default_median_male();
+    let m = model.modality(Modality::Circular);
+    let problems: Vec<proto::IkProblem> = (0..PAPER_GRID_LEN)
+        .map(|i| {
+            let theta = m.joint_angles(&paper_grid_q(&model, i)).expect("grid q is in range");
+            let p = model.tip_position(Finger::Index, &theta);
+            proto::IkProblem {
+                targets: vec![proto::IkTarget {
+                    finger: finger_to_proto(Finger::Index),
+                    position: Some(proto::Vector3 { x: p.x, y: p.y, z: p.z }),
+                    orientation: None,
+                }],
+                seed: Vec::new(),
+            }
+        })
+        .collect();
+    let request = proto::BatchInverseKinematicsRequest {
+        model: Some(proto::ModelRef {
+            source: Some(proto::model_ref::Source::InlineSpec(proto::ModelSpec {
+                side: proto::Side::Right as i32,
+                hand_length_m: 0.174,
+                scaling_method: proto::ScalingMethod::Uniform as i32,
+                ..Default::default()
+            })),
+        }),
+        modality: proto::Modality::Circular as i32,
+        problems,
+        options: None,
+    };
+    let request_bytes = request.encoded_len();
+    let build_ms = t_build.elapsed().as_secs_f64() * 1e3;
+    let mut client = KinematicsServiceClient::new(channel)
+        .max_encoding_message_size(MAX_MESSAGE)
+        .max_decoding_message_size(MAX_MESSAGE);
+
+    let mut s = BatchStats {
+        request_bytes,
+        build_ms,
+        first_message_ms: 0.0,
+        wall_ms: 0.0,
+        messages: 0,
+        results: 0,
+        converged: 0,
+        best_effort: 0,
+        other_status: 0,
+        max_residual_m: 0.0,
+        first_residuals_m: Vec::new(),
+        out_of_order: 0,
+        errors: 0,
+        first_error: None,
+    };
+    let t0 = Instant::now();
+    let mut stream = match client.batch_inverse_kinematics(request).await {
+        Ok(r) => r.into_inner(),
+        Err(e) => {
+            s.errors += 1;
+            s.first_error = Some(format!("{:?}: {}", e.code(), e.message()));
+            s.wall_ms = t0.elapsed().as_secs_f64() * 1e3;
+            return Ok(s);
+        }
+    };
+    while let Some(msg) = stream.next().await {
+        match msg {
+            Ok(msg) => {
+                if s.messages == 0 {
+                    s.first_message_ms = t0.elapsed().as_secs_f64() * 1e3;
+                }
+                s.messages += 1;
+                if u64::from(msg.offset) != s.results {
+                    s.out_of_order += 1;
+                }
+                for r in &msg.results {
+                    match proto::IkStatus::try_from(r.status) {
+                        Ok(proto::IkStatus::Converged) => s.converged += 1,
+                        Ok(proto::IkStatus::BestEffort) => s.best_effort += 1,
+                        _ => s.other_status += 1,
+                    }
+                    s.max_residual_m = s.max_residual_m.max(r.position_residual_m);
+                    if s.first_residuals_m.len() < 5 {
+                        s.first_residuals_m.push(r.position_residual_m);
+                    }
+                }
+                s.results += msg.results.len() as u64;
+            }
+            Err(e) => {
+                s.errors += 1;
+                s.first_error
+                    .get_or_insert_with(|| format!("{:?}: {}", e.code(), e.message()));
+                break;
+            }
+        }
+    }
+    s.wall_ms = t0.elapsed().as_secs_f64() * 1e3;
+    Ok(s)
+}
