@@ -8,7 +8,7 @@ use tonic::{Request, Response, Status};
 use super::cache::LoadedModel;
 use super::convert::{modality, model_spec, model_spec_to_proto, optional_side, side, side_to_proto, timestamp};
 use super::error::{ApiError, ApiResult};
-use super::patients::page_size;
+use super::patients::{page_size, split_page};
 use super::{AppState, record_patient, rpc};
 use crate::calibration::scaling::{build_model, coefficients_source};
 use crate::domain::{ModelSpec, ModelVersionName, PatientId, Provenance, RequestId};
@@ -254,17 +254,14 @@ impl ModelService for Models {
                 let payload = self.state.tokens.decode(&scope, &page_token)?;
                 Some(payload.parse::<u32>().map_err(|_| ApiError::BadPageToken)?)
             };
-            let mut rows = self
+            let rows = self
                 .state
                 .models
                 .list_model_versions(patient.0, side, before, limit + 1)
                 .await?;
-            let more = rows.len() > limit as usize;
-            rows.truncate(limit as usize);
-            let next_page_token = match (more, rows.last()) {
-                (true, Some(last)) => self.state.tokens.encode(&scope, &last.version.to_string()),
-                _ => String::new(),
-            };
+            let (rows, next_page_token) = split_page(rows, limit, |last| {
+                self.state.tokens.encode(&scope, &last.version.to_string())
+            });
             Ok(proto::ListModelVersionsResponse {
                 versions: rows.iter().map(version_to_proto).collect::<ApiResult<_>>()?,
                 next_page_token,

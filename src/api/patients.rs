@@ -41,6 +41,18 @@ pub fn page_size(field: &str, v: i32) -> ApiResult<u32> {
     }
 }
 
+/// Cuts a list fetched with `limit + 1` rows to `limit`, with the next page's token when the
+/// extra row showed that more follow.
+pub fn split_page<T>(mut rows: Vec<T>, limit: u32, token_after: impl Fn(&T) -> String) -> (Vec<T>, String) {
+    let more = rows.len() > limit as usize;
+    rows.truncate(limit as usize);
+    let next = match (more, rows.last()) {
+        (true, Some(last)) => token_after(last),
+        _ => String::new(),
+    };
+    (rows, next)
+}
+
 fn parse_etag(field: &str, etag: &str) -> ApiResult<u64> {
     etag.parse().map_err(|_| {
         ApiError::field(
@@ -112,16 +124,11 @@ impl PatientService for Patients {
                 })
             };
             // One extra row tells whether another page follows.
-            let mut rows = self.state.patients.list_patients(after, limit + 1).await?;
-            let more = rows.len() > limit as usize;
-            rows.truncate(limit as usize);
-            let next_page_token = match (more, rows.last()) {
-                (true, Some(last)) => self
-                    .state
-                    .tokens
-                    .encode(PATIENTS_SCOPE, &format!("{}:{}", last.created_at, last.id)),
-                _ => String::new(),
-            };
+            let rows = self.state.patients.list_patients(after, limit + 1).await?;
+            let (rows, next_page_token) = split_page(rows, limit, |last| {
+                let cursor = format!("{}:{}", last.created_at, last.id);
+                self.state.tokens.encode(PATIENTS_SCOPE, &cursor)
+            });
             Ok(proto::ListPatientsResponse {
                 patients: rows.iter().map(patient_to_proto).collect(),
                 next_page_token,
