@@ -40,6 +40,27 @@ enum Command {
     /// Ask a running server's grpc.health.v1 service; exit 0 when it is SERVING (for container
     /// health checks).
     Health(HealthArgs),
+    /// Administration of the database (online backup).
+    Admin(AdminArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct AdminArgs {
+    /// SQLite file of the server (the server may be running).
+    #[arg(long, env = "HANDMODEL_DATABASE", default_value = "./handmodel.db")]
+    database: PathBuf,
+    #[command(subcommand)]
+    command: AdminCommand,
+}
+
+#[derive(Debug, Subcommand)]
+enum AdminCommand {
+    /// Write a consistent copy of the database to OUT_PATH (VACUUM INTO; safe while the server
+    /// runs). OUT_PATH must not exist and must not contain a single quote.
+    Backup {
+        /// The new backup file.
+        out_path: PathBuf,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -223,6 +244,28 @@ fn health(args: &HealthArgs) -> ExitCode {
     }
 }
 
+/// `admin backup`: an online copy of the database.
+fn admin(args: &AdminArgs) -> Result<String, CliError> {
+    let AdminCommand::Backup { out_path } = &args.command;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| CliError::Failure(format!("cannot start the runtime: {e}")))?;
+    let report = runtime
+        .block_on(handmodel::store::backup::backup_file(&args.database, out_path))
+        .map_err(|e| match e {
+            handmodel::store::StoreError::Database(sqlx::Error::InvalidArgument(msg)) => CliError::Input(msg),
+            other => CliError::Failure(format!("backup of {} failed: {other}", args.database.display())),
+        })?;
+    Ok(format!(
+        "backup of {} written to {}: {} bytes in {:.3} s\n",
+        args.database.display(),
+        report.path.display(),
+        report.bytes,
+        report.duration.as_secs_f64()
+    ))
+}
+
 /// Runs the service until SIGINT/SIGTERM.
 fn serve(config: handmodel::config::ServeConfig) -> ExitCode {
     handmodel::telemetry::init(config.log_format, &config.log_level);
@@ -255,6 +298,7 @@ fn main() -> ExitCode {
         Command::Workspace(a) => run_workspace(&a),
         Command::Serve(config) => return serve(config),
         Command::Health(args) => return health(&args),
+        Command::Admin(args) => admin(&args),
     };
     match result {
         Ok(out) => {

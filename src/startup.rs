@@ -98,6 +98,7 @@ impl Application {
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
             .build_v1alpha()?;
         let state = self.state;
+        let store = self.store;
         let patients = PatientServiceServer::new(Patients { state: state.clone() }).max_decoding_message_size(max);
         let models = ModelServiceServer::new(Models { state: state.clone() }).max_decoding_message_size(max);
         let kinematics = KinematicsServiceServer::new(Kinematics { state })
@@ -126,6 +127,9 @@ impl Application {
                 tokio::time::sleep(grace).await;
             } => tracing::warn!("grace period over; stopping with calls in flight"),
         }
+        // Closing the pool checkpoints the WAL into the database file, so a stopped server
+        // leaves one self-contained file behind.
+        store.pool().close().await;
         Ok(())
     }
 }

@@ -2,6 +2,7 @@
 //! `INSERT ... ON CONFLICT`-free upserts done in transactions), so a PostgreSQL implementation of
 //! the same traits can follow; SQLite (embedded, bundled) is the default.
 
+pub mod backup;
 pub mod sqlite;
 
 use async_trait::async_trait;
