@@ -207,3 +207,23 @@ fn a_left_hand_is_the_mirror_of_the_right() {
     assert!((tr.x - tl.x).abs() < 1e-12 && (tr.y - tl.y).abs() < 1e-12 && (tr.z + tl.z).abs() < 1e-12);
     let _ = Point3::<f64>::origin();
 }
+
+/// The model is shared by reference (or `Arc`) across request threads.
+#[test]
+fn the_model_is_send_and_sync() {
+    fn shared<T: Send + Sync + 'static>() {}
+    shared::<HandModel>();
+    let model = std::sync::Arc::new(HandModel::default_median_male());
+    let handles: Vec<_> = (0..2)
+        .map(|k| {
+            let model = model.clone();
+            std::thread::spawn(move || {
+                let mut theta = JointAngles::ZERO;
+                theta.set(JointId::IndexMCP_FE, 0.1 * k as f64);
+                model.tip_position(Finger::Index, &theta)
+            })
+        })
+        .collect();
+    let tips: Vec<_> = handles.into_iter().map(|h| h.join().unwrap()).collect();
+    assert!((tips[0] - tips[1]).norm() > 1e-3);
+}
