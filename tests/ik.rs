@@ -277,3 +277,45 @@ mod never_outside_rom {
         }
     }
 }
+
+/// Found by the fuzzer: targets so far away, or orientation weights so large, that the cost
+/// overflowed gave Ok answers with infinite residuals; both are refused now.
+#[test]
+fn absurd_targets_and_weights_are_refused() {
+    let model = HandModel::default_median_male();
+    let far = IkTarget::position(Finger::Index, Vector3::new(-0.32, -0.32, -1.9e289));
+    assert_eq!(
+        model.inverse(Modality::IndexExercise, &[far], None, &IkOptions::default()),
+        Err(IkError::TargetTooFar(Finger::Index))
+    );
+    let heavy = IkOptions {
+        orientation_weight: 8.8e223,
+        ..IkOptions::default()
+    };
+    let t = IkTarget::pose(
+        Finger::Middle,
+        Vector3::new(0.165, -0.224, -0.224),
+        nalgebra::Rotation3::identity(),
+    );
+    assert!(matches!(
+        model.inverse(Modality::IndexExercise, &[t], None, &heavy),
+        Err(IkError::BadOption {
+            field: "orientation_weight",
+            ..
+        })
+    ));
+    // The largest accepted target and weight still answer finite residuals within ROM.
+    let edge = IkOptions {
+        orientation_weight: 1e3,
+        ..IkOptions::default()
+    };
+    let t = IkTarget::pose(
+        Finger::Middle,
+        Vector3::new(1e3, -1e3, 1e3),
+        nalgebra::Rotation3::identity(),
+    );
+    let s = model.inverse(Modality::IndexExercise, &[t], None, &edge).unwrap();
+    assert_eq!(s.status, IkStatus::BestEffort);
+    assert!(s.position_residual.is_finite() && s.orientation_residual.is_finite());
+    model.modality(Modality::IndexExercise).check(s.q()).unwrap();
+}

@@ -14,6 +14,7 @@ use super::convert::{
 use super::error::{ApiError, ApiResult};
 use super::models::resolve_model;
 use super::{AppState, rpc};
+use crate::kinematics::ik::MAX_ORIENTATION_WEIGHT;
 use crate::kinematics::workspace::{WorkspaceError, WorkspaceOptions, WorkspacePoint, sample_workspace};
 use crate::kinematics::{
     Finger, HandModel, IkOptions, IkSolution, IkStatus, IkTarget, JOINT_COUNT, JointAngles, JointId, Modality,
@@ -315,6 +316,16 @@ fn ik_options(o: Option<&proto::IkOptions>) -> ApiResult<IkOptions> {
         o.orientation_weight_m_per_rad,
         out.orientation_weight,
     )?;
+    if out.orientation_weight > MAX_ORIENTATION_WEIGHT {
+        return Err(ApiError::field(
+            "options.orientation_weight_m_per_rad",
+            "OPTION_INVALID",
+            format!(
+                "{} is over the limit of {MAX_ORIENTATION_WEIGHT} m/rad",
+                out.orientation_weight
+            ),
+        ));
+    }
     match o.max_iterations {
         0 => {}
         n if n <= MAX_IK_ITERATIONS => out.max_iterations = n,

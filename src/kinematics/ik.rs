@@ -18,6 +18,14 @@ use super::so3::log_rotation;
 
 const N: usize = MAX_COORDINATES;
 
+/// Largest orientation weight accepted (m per rad): beyond it the cost can overflow and the
+/// position no longer counts at all.
+pub const MAX_ORIENTATION_WEIGHT: f64 = 1e3;
+
+/// Largest target coordinate accepted (m): far enough for any best-effort answer, near enough
+/// that squared distances cannot overflow.
+pub const MAX_TARGET_COORDINATE: f64 = 1e3;
+
 /// Where one fingertip should be: a position (m, hand frame) and optionally an orientation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IkTarget {
@@ -113,11 +121,13 @@ pub enum IkError {
     DuplicateFinger(Finger),
     #[error("targets: the {0} target is not finite")]
     NonFiniteTarget(Finger),
+    #[error("targets: the {0} target is more than 1000 m from the hand origin")]
+    TargetTooFar(Finger),
     #[error("targets: the {0} orientation is not a rotation matrix")]
     BadOrientation(Finger),
     #[error("seed: {0}")]
     BadSeed(#[from] CoordinateError),
-    #[error("options: {field} = {value} must be finite and positive")]
+    #[error("options: {field} = {value} must be finite, positive (and an orientation weight at most 1000 m/rad)")]
     BadOption { field: &'static str, value: f64 },
 }
 
@@ -210,6 +220,9 @@ fn validate(m: &ModalityModel, targets: &[IkTarget], seed: Option<&[f64]>, o: &I
         if !t.position.iter().all(|v| v.is_finite()) {
             return Err(IkError::NonFiniteTarget(t.finger));
         }
+        if t.position.amax() > MAX_TARGET_COORDINATE {
+            return Err(IkError::TargetTooFar(t.finger));
+        }
         if let Some(r) = &t.orientation {
             let r = r.matrix();
             let orthonormal = (r.transpose() * r - Matrix3::identity()).amax() < 1e-6 && r.determinant() > 0.0;
@@ -245,6 +258,12 @@ fn validate(m: &ModalityModel, targets: &[IkTarget], seed: Option<&[f64]>, o: &I
         if !(value.is_finite() && value > 0.0) {
             return Err(IkError::BadOption { field, value });
         }
+    }
+    if o.orientation_weight > MAX_ORIENTATION_WEIGHT {
+        return Err(IkError::BadOption {
+            field: "orientation_weight",
+            value: o.orientation_weight,
+        });
     }
     if o.max_iterations == 0 {
         return Err(IkError::BadOption {
@@ -429,7 +448,9 @@ impl<'a> Problem<'a> {
             let mut q = *base;
             let used = self.descend(&mut x, &mut q, o, o.max_iterations - iterations, &mut cur, &mut trial);
             iterations += used;
-            if cur.cost < best.cost {
+            // The first run always counts: if its cost overflowed to infinity, `<` alone would
+            // keep the placeholder and answer infinite residuals.
+            if starts == 1 || cur.cost < best.cost {
                 std::mem::swap(&mut best, &mut cur);
                 best_q = q;
             }
