@@ -40,6 +40,35 @@ pub struct ServeConfig {
     /// Seconds in-flight calls get to finish after SIGINT/SIGTERM.
     #[arg(long, env = "HANDMODEL_SHUTDOWN_GRACE_S", default_value_t = 10)]
     pub shutdown_grace_s: u64,
+    /// File the first start writes the first clinic's API key to (owner-only, 0600).
+    /// Default: the database path with `.key` appended.
+    #[arg(long, env = "HANDMODEL_KEY_FILE")]
+    pub key_file: Option<PathBuf>,
+    /// Milliseconds a looked-up API key is trusted before it is read again; a revocation takes
+    /// effect within this time.
+    #[arg(long, env = "HANDMODEL_KEY_CACHE_TTL_MS", default_value_t = 2_000)]
+    pub key_cache_ttl_ms: u64,
+    /// Sustained requests per second per API key (0: no limit).
+    #[arg(long, env = "HANDMODEL_RATE_LIMIT", default_value_t = 1_000)]
+    pub rate_limit_per_key: u32,
+    /// Requests an API key may make in a burst above the sustained rate.
+    #[arg(long, env = "HANDMODEL_RATE_BURST", default_value_t = 2_000)]
+    pub rate_limit_burst: u32,
+    /// Longest time a call may take, seconds, whatever the client's deadline (0: the client's only).
+    #[arg(long, env = "HANDMODEL_REQUEST_TIMEOUT_S", default_value_t = 300)]
+    pub request_timeout_s: u64,
+    /// Streaming calls one clinic may have open at once.
+    #[arg(long, env = "HANDMODEL_MAX_STREAMS_PER_CLINIC", default_value_t = 8)]
+    pub max_streams_per_clinic: usize,
+    /// PEM certificate chain: serve TLS (with --tls-key).
+    #[arg(long, env = "HANDMODEL_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "HANDMODEL_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA certificate(s): require client certificates signed by it (mutual TLS).
+    #[arg(long, env = "HANDMODEL_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
 }
 
 impl ServeConfig {
@@ -55,6 +84,25 @@ impl ServeConfig {
             max_workspace_samples: 2_000_000,
             model_cache: 10_000,
             shutdown_grace_s: 10,
+            key_file: None,
+            // Tests revoke keys and expect the next call to fail.
+            key_cache_ttl_ms: 0,
+            rate_limit_per_key: 0,
+            rate_limit_burst: 2_000,
+            request_timeout_s: 300,
+            max_streams_per_clinic: 8,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
         }
+    }
+
+    /// Where the first start writes the first API key.
+    pub fn key_file_path(&self) -> PathBuf {
+        self.key_file.clone().unwrap_or_else(|| {
+            let mut path = self.database.clone().into_os_string();
+            path.push(".key");
+            PathBuf::from(path)
+        })
     }
 }

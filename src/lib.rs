@@ -3,8 +3,10 @@
 //! Layers (DESIGN.md section 1): `kinematics`, `calibration` and `domain` are pure; `store`
 //! persists; `api` is the tonic surface; `config`, `telemetry` and `startup` wire the server.
 
+pub mod admin;
 pub mod api;
 pub mod calibration;
+pub mod client;
 pub mod config;
 pub mod domain;
 pub mod kinematics;

@@ -1,5 +1,6 @@
 //! `handmodel`: command-line access to the kinematics core (forward and inverse kinematics,
-//! sampled workspaces) of the default hand model. The gRPC service will be another subcommand.
+//! sampled workspaces) of the default hand model; `serve` runs the gRPC service, `admin` manages
+//! clinics, API keys, the audit trail and backups.
 //!
 //! Exit codes: 0 success, 1 an internal or I/O failure, 2 bad input (including clap's own
 //! usage errors).
@@ -40,27 +41,8 @@ enum Command {
     /// Ask a running server's grpc.health.v1 service; exit 0 when it is SERVING (for container
     /// health checks).
     Health(HealthArgs),
-    /// Administration of the database (online backup).
-    Admin(AdminArgs),
-}
-
-#[derive(Debug, clap::Args)]
-struct AdminArgs {
-    /// SQLite file of the server (the server may be running).
-    #[arg(long, env = "HANDMODEL_DATABASE", default_value = "./handmodel.db")]
-    database: PathBuf,
-    #[command(subcommand)]
-    command: AdminCommand,
-}
-
-#[derive(Debug, Subcommand)]
-enum AdminCommand {
-    /// Write a consistent copy of the database to OUT_PATH (VACUUM INTO; safe while the server
-    /// runs). OUT_PATH must not exist and must not contain a single quote.
-    Backup {
-        /// The new backup file.
-        out_path: PathBuf,
-    },
+    /// Administration against the database file: clinics, API keys, audit trail, backup.
+    Admin(handmodel::admin::AdminArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -244,26 +226,16 @@ fn health(args: &HealthArgs) -> ExitCode {
     }
 }
 
-/// `admin backup`: an online copy of the database.
-fn admin(args: &AdminArgs) -> Result<String, CliError> {
-    let AdminCommand::Backup { out_path } = &args.command;
+/// `admin ...`: see `handmodel::admin`.
+fn admin(args: &handmodel::admin::AdminArgs) -> Result<String, CliError> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(|e| CliError::Failure(format!("cannot start the runtime: {e}")))?;
-    let report = runtime
-        .block_on(handmodel::store::backup::backup_file(&args.database, out_path))
-        .map_err(|e| match e {
-            handmodel::store::StoreError::Database(sqlx::Error::InvalidArgument(msg)) => CliError::Input(msg),
-            other => CliError::Failure(format!("backup of {} failed: {other}", args.database.display())),
-        })?;
-    Ok(format!(
-        "backup of {} written to {}: {} bytes in {:.3} s\n",
-        args.database.display(),
-        report.path.display(),
-        report.bytes,
-        report.duration.as_secs_f64()
-    ))
+    runtime.block_on(handmodel::admin::run(args)).map_err(|e| match e {
+        handmodel::admin::AdminError::Input(msg) => CliError::Input(msg),
+        handmodel::admin::AdminError::Failure(msg) => CliError::Failure(msg),
+    })
 }
 
 /// Runs the service until SIGINT/SIGTERM.
@@ -278,6 +250,10 @@ fn serve(config: handmodel::config::ServeConfig) -> ExitCode {
     };
     let result = runtime.block_on(async {
         let app = handmodel::startup::Application::build(config.clone()).await?;
+        if let Some(path) = &app.first_key_file {
+            // The path only, never the key.
+            println!("first start: the first clinic's API key is in {}", path.display());
+        }
         tracing::info!(addr = %app.addr, database = %config.database.display(), "serving handmodel.v1");
         app.run_until(handmodel::startup::shutdown_signal()).await
     });

@@ -2,25 +2,30 @@
 
 use std::future::Future;
 use std::net::SocketAddr;
+use std::num::NonZeroU32;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use tonic::transport::Server;
+use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
 
+use crate::api::auth::{AuthLayer, AuthSettings, Authenticator};
 use crate::api::cache::ModelCache;
 use crate::api::kinematics::Kinematics;
 use crate::api::models::Models;
 use crate::api::page_token::PageTokens;
 use crate::api::patients::Patients;
+use crate::api::streams::StreamSlots;
 use crate::api::{AppState, Limits};
 use crate::config::ServeConfig;
+use crate::domain::{ApiKeyToken, Role};
 use crate::proto;
 use crate::proto::kinematics_service_server::KinematicsServiceServer;
 use crate::proto::model_service_server::ModelServiceServer;
 use crate::proto::patient_service_server::PatientServiceServer;
 use crate::store::sqlite::SqliteStore;
-use crate::store::{SecretRepository, StoreError};
+use crate::store::{NewApiKey, SecretRepository, StoreError, TenancyRepository};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StartupError {
@@ -32,23 +37,108 @@ pub enum StartupError {
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("server: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("cannot read {path}: {source}")]
+    ReadFile { path: PathBuf, source: std::io::Error },
+    #[error("cannot write the first API key to {path}: {source}")]
+    KeyFile { path: PathBuf, source: std::io::Error },
+}
+
+/// Writes the key to a file only its owner can read or write (mode 0600, also when the file
+/// existed before with another mode).
+fn write_key_file(path: &Path, key: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+        options.mode(0o600);
+        let file = options.open(path)?;
+        file.set_permissions(std::fs::Permissions::from_mode(0o600))?;
+        drop(file);
+    }
+    let mut file = options.open(path)?;
+    file.write_all(format!("{key}\n").as_bytes())?;
+    file.sync_all()
+}
+
+/// On a database without API keys (the first start), creates the first clinic and its
+/// read-write key, and writes the key to `key_file`. Returns the file's path when it did.
+async fn bootstrap_first_key(store: &SqliteStore, key_file: &Path) -> Result<Option<PathBuf>, StartupError> {
+    if !store.list_api_keys(None).await?.is_empty() {
+        return Ok(None);
+    }
+    let token = ApiKeyToken::generate();
+    // The file first: a key that reached the database but not the file would be lost.
+    write_key_file(key_file, &token.reveal()).map_err(|source| StartupError::KeyFile {
+        path: key_file.to_owned(),
+        source,
+    })?;
+    let key = NewApiKey {
+        id: token.id,
+        digest: token.digest(),
+        role: Role::ReadWrite,
+        label: "first start".to_owned(),
+    };
+    match store.bootstrap("default", key).await? {
+        Some(clinic) => {
+            tracing::info!(clinic = %clinic.id, key = %token.id, path = %key_file.display(),
+                "first start: created the first clinic; its API key is in the key file");
+            Ok(Some(key_file.to_owned()))
+        }
+        None => Ok(None), // another process bootstrapped first; its key is the one stored
+    }
+}
+
+fn read(path: &Path) -> Result<Vec<u8>, StartupError> {
+    std::fs::read(path).map_err(|source| StartupError::ReadFile {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+/// The TLS settings of the configuration (`None`: plaintext).
+fn tls_config(config: &ServeConfig) -> Result<Option<ServerTlsConfig>, StartupError> {
+    let (Some(cert), Some(key)) = (&config.tls_cert, &config.tls_key) else {
+        return Ok(None);
+    };
+    let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?));
+    if let Some(ca) = &config.tls_client_ca {
+        tls = tls.client_ca_root(Certificate::from_pem(read(ca)?));
+    }
+    Ok(Some(tls))
 }
 
 /// A bound, ready server: its address, and the future that serves until `shutdown` resolves.
 pub struct Application {
     pub addr: SocketAddr,
     pub store: SqliteStore,
+    /// Where this start wrote the first API key (first start only).
+    pub first_key_file: Option<PathBuf>,
     listener: TcpListener,
     state: Arc<AppState>,
+    auth: Arc<Authenticator>,
+    tls: Option<ServerTlsConfig>,
     config: ServeConfig,
 }
 
 impl Application {
     /// Opens (creating and migrating) the database and binds the listener.
     pub async fn build(config: ServeConfig) -> Result<Application, StartupError> {
+        let tls = tls_config(&config)?;
         let store = SqliteStore::open(&config.database).await?;
+        let first_key_file = bootstrap_first_key(&store, &config.key_file_path()).await?;
         let key = store.secret("page_tokens").await?;
         let store_arc = Arc::new(store.clone());
+        let auth = Arc::new(Authenticator::new(
+            store_arc.clone(),
+            AuthSettings {
+                key_cache_ttl: Duration::from_millis(config.key_cache_ttl_ms),
+                rate_per_key: NonZeroU32::new(config.rate_limit_per_key),
+                rate_burst: NonZeroU32::new(config.rate_limit_burst).unwrap_or(NonZeroU32::MIN),
+                request_timeout: (config.request_timeout_s > 0).then(|| Duration::from_secs(config.request_timeout_s)),
+            },
+        ));
         let state = Arc::new(AppState {
             patients: store_arc.clone(),
             models: store_arc,
@@ -59,6 +149,7 @@ impl Application {
                 max_workspace_samples: config.max_workspace_samples,
                 ..Limits::default()
             },
+            streams: StreamSlots::new(config.max_streams_per_clinic),
         });
         let listener = TcpListener::bind(config.listen)
             .await
@@ -73,8 +164,11 @@ impl Application {
         Ok(Application {
             addr,
             store,
+            first_key_file,
             listener,
             state,
+            auth,
+            tls,
             config,
         })
     }
@@ -106,8 +200,13 @@ impl Application {
             .max_encoding_message_size(max);
         let grace = Duration::from_secs(self.config.shutdown_grace_s);
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let server = Server::builder()
+        let mut builder = Server::builder();
+        if let Some(tls) = self.tls {
+            builder = builder.tls_config(tls)?;
+        }
+        let server = builder
             .layer(crate::api::oversize::OversizeLayer)
+            .layer(AuthLayer::new(self.auth))
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

@@ -5,6 +5,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use handmodel::client::{AuthChannel, BearerAuth};
 use handmodel::config::ServeConfig;
 use handmodel::proto::patient_service_client::PatientServiceClient;
 use handmodel::proto::{self};
@@ -25,10 +26,12 @@ const WRITES_AFTER: usize = 40;
 /// Every acknowledged create: (clinic reference, when the answer arrived).
 type Acks = Arc<Mutex<Vec<(String, Instant)>>>;
 
-async fn spawn_server(db: &Path) -> (Channel, tokio::sync::oneshot::Sender<()>) {
-    let app = Application::build(ServeConfig::for_tests(db.to_owned()))
-        .await
-        .expect("server builds");
+/// A server on `db`, and its channel with the API key `key` (default: the first start's key).
+async fn spawn_server(db: &Path, key: Option<String>) -> (AuthChannel, String, tokio::sync::oneshot::Sender<()>) {
+    let config = ServeConfig::for_tests(db.to_owned());
+    let key_file = config.key_file_path();
+    let app = Application::build(config).await.expect("server builds");
+    let key = key.unwrap_or_else(|| std::fs::read_to_string(key_file).expect("first key").trim().to_owned());
     let addr = app.addr;
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     tokio::spawn(app.run_until(async {
@@ -39,10 +42,15 @@ async fn spawn_server(db: &Path) -> (Channel, tokio::sync::oneshot::Sender<()>) 
         .connect()
         .await
         .expect("connects");
-    (channel, stop)
+    let auth = BearerAuth::new(&key).expect("header-safe key");
+    (
+        tonic::service::interceptor::InterceptedService::new(channel, auth),
+        key,
+        stop,
+    )
 }
 
-async fn writer(mut client: PatientServiceClient<Channel>, id: usize, acks: Acks, stop: Arc<AtomicBool>) {
+async fn writer(mut client: PatientServiceClient<AuthChannel>, id: usize, acks: Acks, stop: Arc<AtomicBool>) {
     let mut n = 0u64;
     while !stop.load(Ordering::Relaxed) {
         let reference = format!("w{id}-{n}");
@@ -75,7 +83,7 @@ async fn backup_under_load_holds_every_write_acknowledged_before_it() {
     let dir = tempfile::tempdir().expect("temp dir");
     let db = dir.path().join("live.db");
     let out = dir.path().join("backup.db");
-    let (channel, stop_server) = spawn_server(&db).await;
+    let (channel, key, stop_server) = spawn_server(&db, None).await;
 
     let acks: Acks = Arc::default();
     let stop = Arc::new(AtomicBool::new(false));
@@ -157,6 +165,31 @@ async fn backup_under_load_holds_every_write_acknowledged_before_it() {
     assert!(during + after >= WRITES_AFTER, "the backup was not taken under load");
     // The snapshot never holds more than was committed by the end of the backup.
     assert!(in_backup.len() <= before.len() + during + WRITERS);
+    restored.pool().close().await;
+
+    // The documented restore: serve the restored file; the clinic's key still works (the keys
+    // are in the backup) and lists what the backup holds.
+    let (channel, _, stop_restored) = spawn_server(&restored_path, Some(key)).await;
+    let mut client = PatientServiceClient::new(channel);
+    let mut listed = 0;
+    let mut page_token = String::new();
+    loop {
+        let page = client
+            .list_patients(proto::ListPatientsRequest {
+                page_size: 1000,
+                page_token,
+            })
+            .await
+            .expect("restored server lists")
+            .into_inner();
+        listed += page.patients.len();
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        page_token = page.next_page_token;
+    }
+    assert_eq!(listed, in_backup.len());
+    let _ = stop_restored.send(());
 }
 
 fn assert_refused(result: Result<handmodel::store::backup::BackupReport, StoreError>, needle: &str) {

@@ -5,12 +5,14 @@
 use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 
-use crate::domain::{ModelSpec, PatientId};
+use crate::domain::{ClinicId, ModelSpec, PatientId};
 use crate::kinematics::HandModel;
 
 /// A stored version, built.
 #[derive(Debug)]
 pub struct LoadedModel {
+    /// The clinic that owns the patient: a cached model is served to that clinic only.
+    pub clinic: ClinicId,
     pub patient: PatientId,
     pub version: u32,
     pub spec: ModelSpec,

@@ -29,6 +29,21 @@ pub enum ApiError {
     BadPageToken,
     #[error(transparent)]
     Store(#[from] StoreError),
+    /// No, unknown, revoked or malformed credentials.
+    #[error("unauthenticated: {0}")]
+    Unauthenticated(&'static str),
+    /// The key may not call this method (a read-only key and a write).
+    #[error("permission denied: {method} needs a read-write API key")]
+    PermissionDenied { method: &'static str },
+    /// The key's request rate is over its limit.
+    #[error("rate limit of this API key exceeded; retry in {} ms", retry_after.as_millis().max(1))]
+    RateLimited { retry_after: std::time::Duration },
+    /// The clinic has the most streaming calls open already.
+    #[error("the clinic has {max} streaming calls open, the most allowed; retry when one ends")]
+    TooManyStreams { max: usize },
+    /// The request's deadline passed before its answer was complete.
+    #[error("deadline exceeded before the answer was complete")]
+    DeadlineExceeded,
     /// A stored model that no longer builds (a bug or corruption, never the caller's fault).
     #[error("stored model cannot be built: {0}")]
     CorruptModel(String),
@@ -80,6 +95,22 @@ impl From<ApiError> for Status {
                 let meta = HashMap::from([("field".to_owned(), field.clone())]);
                 status(Code::ResourceExhausted, "LIMIT_EXCEEDED", message, meta, Some(&field))
             }
+            ApiError::Unauthenticated(_) => status(Code::Unauthenticated, "UNAUTHENTICATED", message, none(), None),
+            ApiError::PermissionDenied { method } => {
+                let meta = HashMap::from([("method".to_owned(), method.to_owned())]);
+                status(Code::PermissionDenied, "READ_ONLY_KEY", message, meta, None)
+            }
+            ApiError::RateLimited { retry_after } => {
+                let meta = HashMap::from([("retry_after_ms".to_owned(), retry_after.as_millis().to_string())]);
+                let mut details = ErrorDetails::with_error_info("RATE_LIMITED", ERROR_DOMAIN, meta);
+                details.set_retry_info(Some(retry_after));
+                Status::with_error_details(Code::ResourceExhausted, message, details)
+            }
+            ApiError::TooManyStreams { max } => {
+                let meta = HashMap::from([("max_streams".to_owned(), max.to_string())]);
+                status(Code::ResourceExhausted, "TOO_MANY_STREAMS", message, meta, None)
+            }
+            ApiError::DeadlineExceeded => status(Code::DeadlineExceeded, "DEADLINE_EXCEEDED", message, none(), None),
             ApiError::BadPageToken => status(
                 Code::InvalidArgument,
                 "PAGE_TOKEN_INVALID",
@@ -93,6 +124,9 @@ impl From<ApiError> for Status {
                     status(Code::NotFound, "MODEL_VERSION_NOT_FOUND", message, none(), None)
                 }
                 StoreError::NoModelForSide { .. } => status(Code::NotFound, "NO_MODEL_FOR_SIDE", message, none(), None),
+                // Not reachable through the RPCs (keys and clinics are managed by the admin CLI).
+                StoreError::ClinicNotFound(_) => status(Code::NotFound, "CLINIC_NOT_FOUND", message, none(), None),
+                StoreError::ApiKeyNotFound(_) => status(Code::NotFound, "API_KEY_NOT_FOUND", message, none(), None),
                 StoreError::EtagMismatch { current } => {
                     let meta = HashMap::from([("current_etag".to_owned(), current)]);
                     status(Code::Aborted, "ETAG_MISMATCH", message, meta, Some("etag"))

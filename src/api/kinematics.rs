@@ -2,17 +2,20 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
+use std::time::Instant;
 
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 
+use super::auth::{RequestContext, context};
 use super::cache::LoadedModel;
 use super::convert::{
     finger, finger_to_proto, joint, joint_to_proto, modality, pose_to_proto, quaternion, vector, vector_to_proto,
 };
 use super::error::{ApiError, ApiResult};
 use super::models::resolve_model;
+use super::streams::StreamSlot;
 use super::{AppState, rpc};
 use crate::kinematics::ik::MAX_ORIENTATION_WEIGHT;
 use crate::kinematics::workspace::{WorkspaceError, WorkspaceOptions, WorkspacePoint, sample_workspace};
@@ -400,9 +403,31 @@ fn check_batch(state: &AppState, field: &str, n: usize) -> ApiResult<()> {
     Ok(())
 }
 
+/// What a streaming answer holds while it runs: the clinic's stream slot and the deadline.
+struct StreamTicket {
+    _slot: StreamSlot,
+    deadline: Option<Instant>,
+}
+
+impl StreamTicket {
+    fn new(state: &AppState, ctx: &RequestContext) -> ApiResult<StreamTicket> {
+        Ok(StreamTicket {
+            _slot: state.streams.acquire(ctx.caller.clinic)?,
+            deadline: ctx.deadline,
+        })
+    }
+}
+
 /// Streams `results` in chunks of `chunk`, computed on a blocking thread so the async workers
-/// stay free; the channel bounds how far computation runs ahead of the client.
-fn stream_chunks<T, R, F>(n: usize, chunk: usize, mut compute: F, wrap: fn(u32, Vec<R>) -> T) -> ResultStream<T>
+/// stay free; the channel bounds how far computation runs ahead of the client. Past the deadline
+/// the stream ends with DEADLINE_EXCEEDED and no more is computed.
+fn stream_chunks<T, R, F>(
+    ticket: StreamTicket,
+    n: usize,
+    chunk: usize,
+    mut compute: F,
+    wrap: fn(u32, Vec<R>) -> T,
+) -> ResultStream<T>
 where
     T: Send + 'static,
     R: Send + 'static,
@@ -410,8 +435,13 @@ where
 {
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     tokio::task::spawn_blocking(move || {
+        let ticket = ticket; // held until the last message is sent
         let mut offset = 0;
         while offset < n {
+            if ticket.deadline.is_some_and(|d| Instant::now() >= d) {
+                let _ = tx.blocking_send(Err(Status::from(ApiError::DeadlineExceeded)));
+                return;
+            }
             let end = (offset + chunk).min(n);
             let results: Vec<R> = (offset..end).map(&mut compute).collect();
             if tx.blocking_send(Ok(wrap(offset as u32, results))).is_err() {
@@ -430,9 +460,10 @@ impl KinematicsService for Kinematics {
         req: Request<proto::ForwardKinematicsRequest>,
     ) -> Result<Response<proto::ForwardKinematicsResponse>, Status> {
         rpc("ForwardKinematics", async {
+            let ctx = context(&req)?;
             let r = req.into_inner();
             let modality = modality("modality", r.modality)?;
-            let (loaded, version) = resolve_model(&self.state, r.model.as_ref()).await?;
+            let (loaded, version) = resolve_model(&self.state, ctx.caller.clinic, r.model.as_ref()).await?;
             let LoadedModel { model, .. } = &*loaded;
             let m = model.modality(modality);
             let input = fk_input(model, m, "input", r.input.as_ref(), r.clamp)?;
@@ -453,9 +484,10 @@ impl KinematicsService for Kinematics {
         req: Request<proto::InverseKinematicsRequest>,
     ) -> Result<Response<proto::InverseKinematicsResponse>, Status> {
         rpc("InverseKinematics", async {
+            let ctx = context(&req)?;
             let r = req.into_inner();
             let modality = modality("modality", r.modality)?;
-            let (loaded, version) = resolve_model(&self.state, r.model.as_ref()).await?;
+            let (loaded, version) = resolve_model(&self.state, ctx.caller.clinic, r.model.as_ref()).await?;
             let model = &loaded.model;
             let m = model.modality(modality);
             let input = ik_input(m, "problem", r.problem.as_ref())?;
@@ -473,10 +505,11 @@ impl KinematicsService for Kinematics {
         req: Request<proto::BatchForwardKinematicsRequest>,
     ) -> Result<Response<Self::BatchForwardKinematicsStream>, Status> {
         rpc("BatchForwardKinematics", async {
+            let ctx = context(&req)?;
             let r = req.into_inner();
             check_batch(&self.state, "inputs", r.inputs.len())?;
             let modality = modality("modality", r.modality)?;
-            let (loaded, version) = resolve_model(&self.state, r.model.as_ref()).await?;
+            let (loaded, version) = resolve_model(&self.state, ctx.caller.clinic, r.model.as_ref()).await?;
             let model = &loaded.model;
             let m = model.modality(modality);
             // Validate everything before answering anything.
@@ -489,6 +522,7 @@ impl KinematicsService for Kinematics {
             let (frames, angles) = (r.include_joint_frames, r.include_joint_angles);
             let n = inputs.len();
             let stream = stream_chunks(
+                StreamTicket::new(&self.state, &ctx)?,
                 n,
                 self.state.limits.stream_chunk,
                 move |i| {
@@ -514,10 +548,11 @@ impl KinematicsService for Kinematics {
         req: Request<proto::BatchInverseKinematicsRequest>,
     ) -> Result<Response<Self::BatchInverseKinematicsStream>, Status> {
         rpc("BatchInverseKinematics", async {
+            let ctx = context(&req)?;
             let r = req.into_inner();
             check_batch(&self.state, "problems", r.problems.len())?;
             let modality = modality("modality", r.modality)?;
-            let (loaded, version) = resolve_model(&self.state, r.model.as_ref()).await?;
+            let (loaded, version) = resolve_model(&self.state, ctx.caller.clinic, r.model.as_ref()).await?;
             let model = &loaded.model;
             let m = model.modality(modality);
             let problems: Vec<IkInput> = r
@@ -529,6 +564,7 @@ impl KinematicsService for Kinematics {
             let options = ik_options(r.options.as_ref())?;
             let n = problems.len();
             let stream = stream_chunks(
+                StreamTicket::new(&self.state, &ctx)?,
                 n,
                 self.state.limits.stream_chunk,
                 move |i| {
@@ -555,6 +591,7 @@ impl KinematicsService for Kinematics {
         req: Request<proto::WorkspaceRequest>,
     ) -> Result<Response<Self::WorkspaceStream>, Status> {
         rpc("Workspace", async {
+            let ctx = context(&req)?;
             let r = req.into_inner();
             let modality = modality("modality", r.modality)?;
             let finger = finger("finger", r.finger)?;
@@ -562,7 +599,9 @@ impl KinematicsService for Kinematics {
                 0 => WorkspacePoint::Tip,
                 j => WorkspacePoint::Joint(joint("joint", j)?),
             };
-            let (loaded, _) = resolve_model(&self.state, r.model.as_ref()).await?;
+            let (loaded, _) = resolve_model(&self.state, ctx.caller.clinic, r.model.as_ref()).await?;
+            // Taken before sampling: the sampling is the expensive part.
+            let ticket = StreamTicket::new(&self.state, &ctx)?;
             let options = WorkspaceOptions {
                 step: if r.step_rad == 0.0 {
                     1f64.to_radians()
@@ -603,6 +642,7 @@ impl KinematicsService for Kinematics {
             let n = points.len().div_ceil(chunk).max(1);
             let mut summary = Some(summary);
             let stream = stream_chunks(
+                ticket,
                 n,
                 1,
                 move |c| {

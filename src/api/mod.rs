@@ -1,14 +1,17 @@
 //! The tonic services: validate -> convert -> call core/store -> convert back. Proto types
 //! stay in this layer.
 
+pub mod auth;
 pub mod cache;
 pub mod convert;
 pub mod error;
 pub mod kinematics;
+pub mod methods;
 pub mod models;
 pub mod oversize;
 pub mod page_token;
 pub mod patients;
+pub mod streams;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -22,6 +25,7 @@ use crate::store::{ModelRepository, PatientRepository};
 use cache::ModelCache;
 use error::ApiResult;
 use page_token::PageTokens;
+use streams::StreamSlots;
 
 /// Server limits (configuration; defaults in `config`).
 #[derive(Debug, Clone, Copy)]
@@ -51,6 +55,7 @@ pub struct AppState {
     pub cache: ModelCache,
     pub tokens: PageTokens,
     pub limits: Limits,
+    pub streams: Arc<StreamSlots>,
 }
 
 /// Runs one RPC inside a span with its method and (once known) the opaque patient id, and

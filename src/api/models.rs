@@ -5,13 +5,14 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use tonic::{Request, Response, Status};
 
+use super::auth::context;
 use super::cache::LoadedModel;
 use super::convert::{modality, model_spec, model_spec_to_proto, optional_side, side, side_to_proto, timestamp};
 use super::error::{ApiError, ApiResult};
 use super::patients::{page_size, split_page};
 use super::{AppState, record_patient, rpc};
 use crate::calibration::scaling::{build_model, coefficients_source};
-use crate::domain::{ModelSpec, ModelVersionName, PatientId, Provenance, RequestId};
+use crate::domain::{ClinicId, ModelSpec, ModelVersionName, PatientId, Provenance, RequestId};
 use crate::proto;
 use crate::proto::model_service_server::ModelService;
 use crate::store::{ModelVersionRecord, NewModelVersion, StoreError};
@@ -62,10 +63,11 @@ fn version_to_proto(r: &ModelVersionRecord) -> ApiResult<proto::ModelVersion> {
 }
 
 /// Builds a stored version (versions are immutable, so a cached build stays right).
-fn load_record(r: &ModelVersionRecord) -> ApiResult<Arc<LoadedModel>> {
+fn load_record(clinic: ClinicId, r: &ModelVersionRecord) -> ApiResult<Arc<LoadedModel>> {
     let (spec, _) = decode_record(r)?;
     let (model, _) = build_model(&spec).map_err(|e| ApiError::CorruptModel(e.to_string()))?;
     Ok(Arc::new(LoadedModel {
+        clinic,
         patient: PatientId(r.patient_id),
         version: r.version,
         spec,
@@ -73,13 +75,19 @@ fn load_record(r: &ModelVersionRecord) -> ApiResult<Arc<LoadedModel>> {
     }))
 }
 
-/// A stored version's model: from the cache, else from the store (then cached).
-pub async fn load_version(state: &AppState, name: ModelVersionName) -> ApiResult<Arc<LoadedModel>> {
-    if let Some(m) = state.cache.get(name.patient, name.version) {
+/// A stored version's model of the clinic's patient: from the cache, else from the store (then
+/// cached). Another clinic's cached model is not served: the store then answers NOT_FOUND.
+pub async fn load_version(state: &AppState, clinic: ClinicId, name: ModelVersionName) -> ApiResult<Arc<LoadedModel>> {
+    if let Some(m) = state.cache.get(name.patient, name.version)
+        && m.clinic == clinic
+    {
         return Ok(m);
     }
-    let record = state.models.get_model_version(name.patient.0, name.version).await?;
-    let loaded = load_record(&record)?;
+    let record = state
+        .models
+        .get_model_version(clinic, name.patient.0, name.version)
+        .await?;
+    let loaded = load_record(clinic, &record)?;
     state.cache.insert(loaded.clone());
     Ok(loaded)
 }
@@ -87,7 +95,11 @@ pub async fn load_version(state: &AppState, name: ModelVersionName) -> ApiResult
 /// The model a kinematics request names, and the version name to report ("" when inline).
 /// The request field is always `model`. The version name is reported for `latest` only (the
 /// caller named it otherwise).
-pub async fn resolve_model(state: &AppState, r: Option<&proto::ModelRef>) -> ApiResult<(Arc<LoadedModel>, String)> {
+pub async fn resolve_model(
+    state: &AppState,
+    clinic: ClinicId,
+    r: Option<&proto::ModelRef>,
+) -> ApiResult<(Arc<LoadedModel>, String)> {
     use proto::model_ref::Source;
     let source = r.and_then(|r| r.source.as_ref()).ok_or_else(|| {
         ApiError::field(
@@ -101,21 +113,22 @@ pub async fn resolve_model(state: &AppState, r: Option<&proto::ModelRef>) -> Api
             let name = ModelVersionName::parse("model.version", text)?;
             record_patient(&name.patient);
             // The caller named the version: no need to send it back.
-            Ok((load_version(state, name).await?, String::new()))
+            Ok((load_version(state, clinic, name).await?, String::new()))
         }
         Source::Latest(latest) => {
             let patient = PatientId::parse_name("model.latest.patient", &latest.patient)?;
             record_patient(&patient);
             let side = side("model.latest.side", latest.side)?;
-            let record = state.models.latest_model_version(patient.0, side).await?;
+            let record = state.models.latest_model_version(clinic, patient.0, side).await?;
             let name = ModelVersionName {
                 patient,
                 version: record.version,
             };
+            // The store answered for this clinic, so the cached build of that version is its own.
             let loaded = match state.cache.get(patient, record.version) {
                 Some(m) => m,
                 None => {
-                    let m = load_record(&record)?;
+                    let m = load_record(clinic, &record)?;
                     state.cache.insert(m.clone());
                     m
                 }
@@ -127,6 +140,7 @@ pub async fn resolve_model(state: &AppState, r: Option<&proto::ModelRef>) -> Api
             let (model, _) = build_model(&spec).map_err(|e| e.within("model.inline_spec."))?;
             Ok((
                 Arc::new(LoadedModel {
+                    clinic,
                     patient: PatientId(uuid::Uuid::nil()),
                     version: 0,
                     spec,
@@ -163,6 +177,7 @@ impl ModelService for Models {
         req: Request<proto::CreateModelVersionRequest>,
     ) -> Result<Response<proto::ModelVersion>, Status> {
         rpc("CreateModelVersion", async {
+            let ctx = context(&req)?;
             let proto::CreateModelVersionRequest {
                 parent,
                 request_id,
@@ -193,7 +208,7 @@ impl ModelService for Models {
             let created = self
                 .state
                 .models
-                .create_model_version(patient.0, new, request_id.map(|r| r.0))
+                .create_model_version(&ctx.caller, patient.0, new, request_id.map(|r| r.0))
                 .await?;
             version_to_proto(&created.record)
         })
@@ -205,13 +220,14 @@ impl ModelService for Models {
         req: Request<proto::GetModelVersionRequest>,
     ) -> Result<Response<proto::ModelVersion>, Status> {
         rpc("GetModelVersion", async {
+            let ctx = context(&req)?;
             let name = ModelVersionName::parse("name", &req.get_ref().name)?;
             record_patient(&name.patient);
             version_to_proto(
                 &self
                     .state
                     .models
-                    .get_model_version(name.patient.0, name.version)
+                    .get_model_version(ctx.caller.clinic, name.patient.0, name.version)
                     .await?,
             )
         })
@@ -223,10 +239,17 @@ impl ModelService for Models {
         req: Request<proto::GetLatestModelVersionRequest>,
     ) -> Result<Response<proto::ModelVersion>, Status> {
         rpc("GetLatestModelVersion", async {
+            let ctx = context(&req)?;
             let patient = PatientId::parse_name("parent", &req.get_ref().parent)?;
             record_patient(&patient);
             let side = side("side", req.get_ref().side)?;
-            version_to_proto(&self.state.models.latest_model_version(patient.0, side).await?)
+            version_to_proto(
+                &self
+                    .state
+                    .models
+                    .latest_model_version(ctx.caller.clinic, patient.0, side)
+                    .await?,
+            )
         })
         .await
     }
@@ -236,6 +259,7 @@ impl ModelService for Models {
         req: Request<proto::ListModelVersionsRequest>,
     ) -> Result<Response<proto::ListModelVersionsResponse>, Status> {
         rpc("ListModelVersions", async {
+            let ctx = context(&req)?;
             let proto::ListModelVersionsRequest {
                 parent,
                 side,
@@ -246,8 +270,8 @@ impl ModelService for Models {
             record_patient(&patient);
             let side = optional_side("side", side)?;
             let limit = page_size("page_size", size)?;
-            // The token is bound to this patient and side filter.
-            let scope = format!("models:{}:{}", patient, side_to_proto(side));
+            // The token is bound to the clinic, this patient and the side filter.
+            let scope = format!("models:{}:{}:{}", ctx.caller.clinic, patient, side_to_proto(side));
             let before = if page_token.is_empty() {
                 None
             } else {
@@ -257,7 +281,7 @@ impl ModelService for Models {
             let rows = self
                 .state
                 .models
-                .list_model_versions(patient.0, side, before, limit + 1)
+                .list_model_versions(ctx.caller.clinic, patient.0, side, before, limit + 1)
                 .await?;
             let (rows, next_page_token) = split_page(rows, limit, |last| {
                 self.state.tokens.encode(&scope, &last.version.to_string())
@@ -275,11 +299,12 @@ impl ModelService for Models {
         req: Request<proto::ExportUrdfRequest>,
     ) -> Result<Response<proto::ExportUrdfResponse>, Status> {
         rpc("ExportUrdf", async {
+            let ctx = context(&req)?;
             let proto::ExportUrdfRequest { name, modality: m } = req.into_inner();
             let version = ModelVersionName::parse("name", &name)?;
             record_patient(&version.patient);
             let modality = modality("modality", m)?;
-            let loaded = load_version(&self.state, version).await?;
+            let loaded = load_version(&self.state, ctx.caller.clinic, version).await?;
             let robot = format!("handmodel_{}_v{}", version.patient, version.version);
             Ok(proto::ExportUrdfResponse {
                 urdf: crate::kinematics::urdf::export_urdf(&loaded.model, modality, &robot),

@@ -5,6 +5,7 @@ use std::sync::Arc;
 use prost_types::FieldMask;
 use tonic::{Request, Response, Status};
 
+use super::auth::context;
 use super::convert::{optional_side, side_to_proto, timestamp};
 use super::error::{ApiError, ApiResult};
 use super::{AppState, record_patient, rpc};
@@ -72,6 +73,7 @@ impl PatientService for Patients {
         req: Request<proto::CreatePatientRequest>,
     ) -> Result<Response<proto::Patient>, Status> {
         rpc("CreatePatient", async {
+            let ctx = context(&req)?;
             let proto::CreatePatientRequest { request_id, patient } = req.into_inner();
             let request_id = RequestId::parse_optional("request_id", &request_id)?;
             let patient = patient.ok_or_else(|| ApiError::field("patient", "FIELD_REQUIRED", "is required"))?;
@@ -81,6 +83,7 @@ impl PatientService for Patients {
                 .state
                 .patients
                 .create_patient(
+                    &ctx.caller,
                     NewPatient {
                         clinic_reference: clinic_reference.as_str().to_owned(),
                         dominant_side,
@@ -96,9 +99,12 @@ impl PatientService for Patients {
 
     async fn get_patient(&self, req: Request<proto::GetPatientRequest>) -> Result<Response<proto::Patient>, Status> {
         rpc("GetPatient", async {
+            let ctx = context(&req)?;
             let id = PatientId::parse_name("name", &req.get_ref().name)?;
             record_patient(&id);
-            Ok(patient_to_proto(&self.state.patients.get_patient(id.0).await?))
+            Ok(patient_to_proto(
+                &self.state.patients.get_patient(ctx.caller.clinic, id.0).await?,
+            ))
         })
         .await
     }
@@ -108,15 +114,18 @@ impl PatientService for Patients {
         req: Request<proto::ListPatientsRequest>,
     ) -> Result<Response<proto::ListPatientsResponse>, Status> {
         rpc("ListPatients", async {
+            let ctx = context(&req)?;
             let proto::ListPatientsRequest {
                 page_size: size,
                 page_token,
             } = req.into_inner();
             let limit = page_size("page_size", size)?;
+            // The token is bound to the clinic's list: another clinic's token does not decode.
+            let scope = format!("{PATIENTS_SCOPE}:{}", ctx.caller.clinic);
             let after = if page_token.is_empty() {
                 None
             } else {
-                let payload = self.state.tokens.decode(PATIENTS_SCOPE, &page_token)?;
+                let payload = self.state.tokens.decode(&scope, &page_token)?;
                 let (t, id) = payload.split_once(':').ok_or(ApiError::BadPageToken)?;
                 Some(PatientCursor {
                     created_at: t.parse().map_err(|_| ApiError::BadPageToken)?,
@@ -124,10 +133,14 @@ impl PatientService for Patients {
                 })
             };
             // One extra row tells whether another page follows.
-            let rows = self.state.patients.list_patients(after, limit + 1).await?;
+            let rows = self
+                .state
+                .patients
+                .list_patients(ctx.caller.clinic, after, limit + 1)
+                .await?;
             let (rows, next_page_token) = split_page(rows, limit, |last| {
                 let cursor = format!("{}:{}", last.created_at, last.id);
-                self.state.tokens.encode(PATIENTS_SCOPE, &cursor)
+                self.state.tokens.encode(&scope, &cursor)
             });
             Ok(proto::ListPatientsResponse {
                 patients: rows.iter().map(patient_to_proto).collect(),
@@ -142,6 +155,7 @@ impl PatientService for Patients {
         req: Request<proto::UpdatePatientRequest>,
     ) -> Result<Response<proto::Patient>, Status> {
         rpc("UpdatePatient", async {
+            let ctx = context(&req)?;
             let proto::UpdatePatientRequest { patient, update_mask } = req.into_inner();
             let patient = patient.ok_or_else(|| ApiError::field("patient", "FIELD_REQUIRED", "is required"))?;
             let id = PatientId::parse_name("patient.name", &patient.name)?;
@@ -172,7 +186,11 @@ impl PatientService for Patients {
                 }
             }
             Ok(patient_to_proto(
-                &self.state.patients.update_patient(id.0, revision, patch).await?,
+                &self
+                    .state
+                    .patients
+                    .update_patient(&ctx.caller, id.0, revision, patch)
+                    .await?,
             ))
         })
         .await
@@ -180,6 +198,7 @@ impl PatientService for Patients {
 
     async fn delete_patient(&self, req: Request<proto::DeletePatientRequest>) -> Result<Response<()>, Status> {
         rpc("DeletePatient", async {
+            let ctx = context(&req)?;
             let proto::DeletePatientRequest { name, etag } = req.into_inner();
             let id = PatientId::parse_name("name", &name)?;
             record_patient(&id);
@@ -188,7 +207,7 @@ impl PatientService for Patients {
             } else {
                 Some(parse_etag("etag", &etag)?)
             };
-            self.state.patients.delete_patient(id.0, expected).await?;
+            self.state.patients.delete_patient(&ctx.caller, id.0, expected).await?;
             self.state.cache.forget_patient(id);
             Ok(())
         })

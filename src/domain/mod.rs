@@ -2,12 +2,14 @@
 //! Every error names the field and the reason.
 
 pub mod spec;
+pub mod tenancy;
 
 use std::fmt;
 
 use uuid::Uuid;
 
 pub use spec::{AxisOverride, CouplingOverride, ModelSpec, Provenance, ScalingMethod, SegmentLength, SegmentOverride};
+pub use tenancy::{ApiKeyId, ApiKeyToken, Caller, ClinicId, Role, SecretDigest};
 
 /// A request field that failed validation: which field, and why.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -8,6 +8,7 @@ pub mod sqlite;
 use async_trait::async_trait;
 use uuid::Uuid;
 
+use crate::domain::{ApiKeyId, Caller, ClinicId, Role, SecretDigest};
 use crate::kinematics::Side;
 
 /// Errors of the store. The API layer maps each variant to a gRPC status in one table.
@@ -23,6 +24,10 @@ pub enum StoreError {
     EtagMismatch { current: String },
     #[error("request_id {0} was already used for a different kind of request")]
     RequestIdReused(Uuid),
+    #[error("clinic {0} not found")]
+    ClinicNotFound(Uuid),
+    #[error("API key {0} not found")]
+    ApiKeyNotFound(Uuid),
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
     #[error("database error: {0}")]
@@ -92,27 +97,38 @@ pub struct Created<T> {
     pub replayed: bool,
 }
 
+/// Every patient and model operation is scoped by the calling clinic: another clinic's patient
+/// is `PatientNotFound`, exactly like one that does not exist. Writes take the whole `Caller` and
+/// add their audit row in the same transaction as the change.
 #[async_trait]
 pub trait PatientRepository: Send + Sync {
     /// Creates a patient; with a request_id seen before, returns the patient created then.
     async fn create_patient(
         &self,
+        caller: &Caller,
         new: NewPatient,
         request_id: Option<Uuid>,
     ) -> Result<Created<PatientRecord>, StoreError>;
-    async fn get_patient(&self, id: Uuid) -> Result<PatientRecord, StoreError>;
-    /// Patients after `after` in (created_at, id) order, at most `limit`.
-    async fn list_patients(&self, after: Option<PatientCursor>, limit: u32) -> Result<Vec<PatientRecord>, StoreError>;
+    async fn get_patient(&self, clinic: ClinicId, id: Uuid) -> Result<PatientRecord, StoreError>;
+    /// The clinic's patients after `after` in (created_at, id) order, at most `limit`.
+    async fn list_patients(
+        &self,
+        clinic: ClinicId,
+        after: Option<PatientCursor>,
+        limit: u32,
+    ) -> Result<Vec<PatientRecord>, StoreError>;
     /// Applies `patch` when `expected_revision` is the current revision (else `EtagMismatch`).
     async fn update_patient(
         &self,
+        caller: &Caller,
         id: Uuid,
         expected_revision: u64,
         patch: PatientPatch,
     ) -> Result<PatientRecord, StoreError>;
     /// Deletes the patient and everything that belongs to them (model versions, idempotency
     /// records); with `expected_revision`, only when it matches.
-    async fn delete_patient(&self, id: Uuid, expected_revision: Option<u64>) -> Result<(), StoreError>;
+    async fn delete_patient(&self, caller: &Caller, id: Uuid, expected_revision: Option<u64>)
+    -> Result<(), StoreError>;
 }
 
 #[async_trait]
@@ -120,17 +136,29 @@ pub trait ModelRepository: Send + Sync {
     /// Stores the next version (max + 1 for the patient, atomically); idempotent by request_id.
     async fn create_model_version(
         &self,
+        caller: &Caller,
         patient: Uuid,
         new: NewModelVersion,
         request_id: Option<Uuid>,
     ) -> Result<Created<ModelVersionRecord>, StoreError>;
-    async fn get_model_version(&self, patient: Uuid, version: u32) -> Result<ModelVersionRecord, StoreError>;
+    async fn get_model_version(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        version: u32,
+    ) -> Result<ModelVersionRecord, StoreError>;
     /// The highest version of one side (`NoModelForSide` when there is none; `PatientNotFound`
     /// when the patient does not exist).
-    async fn latest_model_version(&self, patient: Uuid, side: Side) -> Result<ModelVersionRecord, StoreError>;
+    async fn latest_model_version(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        side: Side,
+    ) -> Result<ModelVersionRecord, StoreError>;
     /// Versions below `before` (newest first), optionally of one side, at most `limit`.
     async fn list_model_versions(
         &self,
+        clinic: ClinicId,
         patient: Uuid,
         side: Option<Side>,
         before: Option<u32>,
@@ -143,4 +171,70 @@ pub trait ModelRepository: Send + Sync {
 pub trait SecretRepository: Send + Sync {
     /// The 32-byte secret of this name, created at random on first use.
     async fn secret(&self, name: &str) -> Result<[u8; 32], StoreError>;
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ClinicRecord {
+    pub id: ClinicId,
+    pub name: String,
+    pub created_at: Micros,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ApiKeyRecord {
+    pub id: ApiKeyId,
+    pub clinic: ClinicId,
+    pub digest: SecretDigest,
+    pub role: Role,
+    pub label: String,
+    pub created_at: Micros,
+    pub revoked_at: Option<Micros>,
+}
+
+/// A key to store: its public id and the digest of its secret.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NewApiKey {
+    pub id: ApiKeyId,
+    pub digest: SecretDigest,
+    pub role: Role,
+    pub label: String,
+}
+
+/// One write the service performed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AuditRecord {
+    /// Position in the trail (increasing).
+    pub seq: i64,
+    pub at: Micros,
+    pub clinic: ClinicId,
+    pub key: ApiKeyId,
+    pub method: String,
+    /// Resource name, e.g. `patients/{id}/models/3` (opaque ids only).
+    pub resource: String,
+    pub request_id: Option<Uuid>,
+}
+
+/// Clinics, their API keys and the audit trail (the admin CLI and the authentication layer).
+#[async_trait]
+pub trait TenancyRepository: Send + Sync {
+    async fn create_clinic(&self, name: &str) -> Result<ClinicRecord, StoreError>;
+    async fn list_clinics(&self) -> Result<Vec<ClinicRecord>, StoreError>;
+    /// Stores a key of an existing clinic (`ClinicNotFound` otherwise).
+    async fn create_api_key(&self, clinic: ClinicId, key: NewApiKey) -> Result<ApiKeyRecord, StoreError>;
+    async fn find_api_key(&self, id: ApiKeyId) -> Result<Option<ApiKeyRecord>, StoreError>;
+    /// Keys of one clinic, or of all, oldest first.
+    async fn list_api_keys(&self, clinic: Option<ClinicId>) -> Result<Vec<ApiKeyRecord>, StoreError>;
+    /// Marks the key revoked (idempotent: a revoked key keeps its first revocation time).
+    async fn revoke_api_key(&self, id: ApiKeyId) -> Result<ApiKeyRecord, StoreError>;
+    /// On a database without any API key: stores `key` for the only clinic there is (the
+    /// 'legacy' clinic of an upgraded database), or for a new clinic named `clinic_name`.
+    /// Returns the clinic, or `None` when keys exist already (nothing changes then).
+    async fn bootstrap(&self, clinic_name: &str, key: NewApiKey) -> Result<Option<ClinicRecord>, StoreError>;
+    /// Audit rows after `after_seq` in order, of one clinic or all, at most `limit`.
+    async fn list_audit(
+        &self,
+        clinic: Option<ClinicId>,
+        after_seq: i64,
+        limit: u32,
+    ) -> Result<Vec<AuditRecord>, StoreError>;
 }

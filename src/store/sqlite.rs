@@ -30,7 +30,10 @@ use super::{
     Created, Micros, ModelRepository, ModelVersionRecord, NewModelVersion, NewPatient, PatientCursor, PatientPatch,
     PatientRecord, PatientRepository, SecretRepository, StoreError,
 };
+use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId};
 use crate::kinematics::Side;
+
+mod tenancy;
 
 /// The migrations in `migrations/`, embedded at build time (build.rs reruns when they change).
 static MIGRATOR: Migrator = sqlx::migrate!("./migrations");
@@ -214,53 +217,81 @@ fn idempotent_result_from_row(row: &SqliteRow) -> Result<IdempotentResult, Store
 // ---------------------------------------------------------------------------------------------
 // Queries shared by several operations; `executor` is the pool or a transaction's connection.
 
-async fn fetch_patient<'e>(executor: impl SqliteExecutor<'e>, id: Uuid) -> Result<Option<PatientRecord>, StoreError> {
+async fn fetch_patient<'e>(
+    executor: impl SqliteExecutor<'e>,
+    clinic: ClinicId,
+    id: Uuid,
+) -> Result<Option<PatientRecord>, StoreError> {
     let row = sqlx::query(
-        "SELECT id, clinic_reference, dominant_side, created_at, updated_at, revision FROM patients WHERE id = ?",
+        "SELECT id, clinic_reference, dominant_side, created_at, updated_at, revision FROM patients \
+         WHERE id = ? AND clinic_id = ?",
     )
     .bind(uuid_text(id))
+    .bind(uuid_text(clinic.0))
     .fetch_optional(executor)
     .await?;
     row.as_ref().map(patient_from_row).transpose()
 }
 
-async fn patient_exists<'e>(executor: impl SqliteExecutor<'e>, id: Uuid) -> Result<bool, StoreError> {
-    let found: Option<i64> = sqlx::query_scalar("SELECT 1 FROM patients WHERE id = ?")
+/// Whether the patient exists *and belongs to the clinic* (another clinic's patient does not
+/// exist for this one).
+async fn patient_exists<'e>(executor: impl SqliteExecutor<'e>, clinic: ClinicId, id: Uuid) -> Result<bool, StoreError> {
+    let found: Option<i64> = sqlx::query_scalar("SELECT 1 FROM patients WHERE id = ? AND clinic_id = ?")
         .bind(uuid_text(id))
+        .bind(uuid_text(clinic.0))
         .fetch_optional(executor)
         .await?;
     Ok(found.is_some())
 }
 
+/// A query of model versions, read through their patient (`p`) so that the clinic filter
+/// applies. A macro so that the text stays one static string (no formatting per call).
+macro_rules! select_model_versions {
+    ($rest:literal) => {
+        concat!(
+            "SELECT m.patient_id AS patient_id, m.version AS version, m.side AS side, m.spec_json AS spec_json, \
+             m.provenance_json AS provenance_json, m.created_at AS created_at \
+             FROM model_versions m JOIN patients p ON p.id = m.patient_id ",
+            $rest
+        )
+    };
+}
+
 async fn fetch_model_version<'e>(
     executor: impl SqliteExecutor<'e>,
+    clinic: ClinicId,
     patient: Uuid,
     version: u32,
 ) -> Result<Option<ModelVersionRecord>, StoreError> {
-    let row = sqlx::query(
-        "SELECT patient_id, version, side, spec_json, provenance_json, created_at FROM model_versions \
-         WHERE patient_id = ? AND version = ?",
-    )
+    let row = sqlx::query(select_model_versions!(
+        "WHERE m.patient_id = ? AND m.version = ? AND p.clinic_id = ?"
+    ))
     .bind(uuid_text(patient))
     .bind(i64::from(version))
+    .bind(uuid_text(clinic.0))
     .fetch_optional(executor)
     .await?;
     row.as_ref().map(model_version_from_row).transpose()
 }
 
+/// Request ids are per clinic: another clinic's id never matches.
 async fn fetch_idempotency_key<'e>(
     executor: impl SqliteExecutor<'e>,
+    clinic: ClinicId,
     request_id: Uuid,
 ) -> Result<Option<IdempotentResult>, StoreError> {
-    let row = sqlx::query("SELECT kind, patient_id, version FROM idempotency_keys WHERE request_id = ?")
-        .bind(uuid_text(request_id))
-        .fetch_optional(executor)
-        .await?;
+    let row =
+        sqlx::query("SELECT kind, patient_id, version FROM idempotency_keys WHERE clinic_id = ? AND request_id = ?")
+            .bind(uuid_text(clinic.0))
+            .bind(uuid_text(request_id))
+            .fetch_optional(executor)
+            .await?;
     row.as_ref().map(idempotent_result_from_row).transpose()
 }
 
 async fn insert_idempotency_key<'e>(
     executor: impl SqliteExecutor<'e>,
+    clinic: ClinicId,
     request_id: Uuid,
     result: IdempotentResult,
     now: Micros,
@@ -272,13 +303,38 @@ async fn insert_idempotency_key<'e>(
         }
     };
     sqlx::query(
-        "INSERT INTO idempotency_keys (request_id, kind, patient_id, version, created_at) VALUES (?, ?, ?, ?, ?)",
+        "INSERT INTO idempotency_keys (clinic_id, request_id, kind, patient_id, version, created_at) \
+         VALUES (?, ?, ?, ?, ?, ?)",
     )
+    .bind(uuid_text(clinic.0))
     .bind(uuid_text(request_id))
     .bind(kind)
     .bind(uuid_text(patient))
     .bind(version)
     .bind(now)
+    .execute(executor)
+    .await?;
+    Ok(())
+}
+
+/// The audit row of a write, inside the write's own transaction (so the trail has exactly the
+/// writes that committed).
+async fn insert_audit<'e>(
+    executor: impl SqliteExecutor<'e>,
+    caller: &Caller,
+    resource: &str,
+    request_id: Option<Uuid>,
+    now: Micros,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO audit_log (at, clinic_id, key_id, method, resource, request_id) VALUES (?, ?, ?, ?, ?, ?)",
+    )
+    .bind(now)
+    .bind(uuid_text(caller.clinic.0))
+    .bind(uuid_text(caller.key.0))
+    .bind(caller.method)
+    .bind(resource)
+    .bind(request_id.map(uuid_text))
     .execute(executor)
     .await?;
     Ok(())
@@ -290,17 +346,19 @@ async fn insert_idempotency_key<'e>(
 impl PatientRepository for SqliteStore {
     async fn create_patient(
         &self,
+        caller: &Caller,
         new: NewPatient,
         request_id: Option<Uuid>,
     ) -> Result<Created<PatientRecord>, StoreError> {
+        let clinic = caller.clinic;
         let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
         if let Some(request_id) = request_id
-            && let Some(first) = fetch_idempotency_key(&mut *tx, request_id).await?
+            && let Some(first) = fetch_idempotency_key(&mut *tx, clinic, request_id).await?
         {
             let IdempotentResult::Patient(id) = first else {
                 return Err(StoreError::RequestIdReused(request_id));
             };
-            let record = fetch_patient(&mut *tx, id).await?.ok_or_else(|| {
+            let record = fetch_patient(&mut *tx, clinic, id).await?.ok_or_else(|| {
                 StoreError::Corrupt(format!("idempotency key {request_id} points at missing patient {id}"))
             })?;
             tx.commit().await?;
@@ -317,10 +375,11 @@ impl PatientRepository for SqliteStore {
             revision: 0,
         };
         sqlx::query(
-            "INSERT INTO patients (id, clinic_reference, dominant_side, created_at, updated_at, revision) \
-             VALUES (?, ?, ?, ?, ?, ?)",
+            "INSERT INTO patients (id, clinic_id, clinic_reference, dominant_side, created_at, updated_at, revision) \
+             VALUES (?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(uuid_text(record.id))
+        .bind(uuid_text(clinic.0))
         .bind(record.clinic_reference.as_str())
         .bind(record.dominant_side.map(side_text))
         .bind(record.created_at)
@@ -329,8 +388,9 @@ impl PatientRepository for SqliteStore {
         .execute(&mut *tx)
         .await?;
         if let Some(request_id) = request_id {
-            insert_idempotency_key(&mut *tx, request_id, IdempotentResult::Patient(record.id), now).await?;
+            insert_idempotency_key(&mut *tx, clinic, request_id, IdempotentResult::Patient(record.id), now).await?;
         }
+        insert_audit(&mut *tx, caller, &PatientId(record.id).name(), request_id, now).await?;
         tx.commit().await?;
         Ok(Created {
             record,
@@ -338,32 +398,39 @@ impl PatientRepository for SqliteStore {
         })
     }
 
-    async fn get_patient(&self, id: Uuid) -> Result<PatientRecord, StoreError> {
-        fetch_patient(&self.pool, id)
+    async fn get_patient(&self, clinic: ClinicId, id: Uuid) -> Result<PatientRecord, StoreError> {
+        fetch_patient(&self.pool, clinic, id)
             .await?
             .ok_or(StoreError::PatientNotFound(id))
     }
 
-    async fn list_patients(&self, after: Option<PatientCursor>, limit: u32) -> Result<Vec<PatientRecord>, StoreError> {
+    async fn list_patients(
+        &self,
+        clinic: ClinicId,
+        after: Option<PatientCursor>,
+        limit: u32,
+    ) -> Result<Vec<PatientRecord>, StoreError> {
         let rows = match after {
             None => {
                 sqlx::query(
                     "SELECT id, clinic_reference, dominant_side, created_at, updated_at, revision FROM patients \
-                     ORDER BY created_at, id LIMIT ?",
+                     WHERE clinic_id = ? ORDER BY created_at, id LIMIT ?",
                 )
+                .bind(uuid_text(clinic.0))
                 .bind(i64::from(limit))
                 .fetch_all(&self.pool)
                 .await?
             }
             Some(cursor) => {
                 // (created_at, id) > cursor. The leading `created_at >= ?` is implied by the rest;
-                // it lets the planner seek in the (created_at, id) index instead of scanning it
-                // from the start.
+                // it lets the planner seek in the (clinic_id, created_at, id) index instead of
+                // scanning the clinic's part of it from the start.
                 sqlx::query(
                     "SELECT id, clinic_reference, dominant_side, created_at, updated_at, revision FROM patients \
-                     WHERE created_at >= ? AND (created_at > ? OR (created_at = ? AND id > ?)) \
+                     WHERE clinic_id = ? AND created_at >= ? AND (created_at > ? OR (created_at = ? AND id > ?)) \
                      ORDER BY created_at, id LIMIT ?",
                 )
+                .bind(uuid_text(clinic.0))
                 .bind(cursor.created_at)
                 .bind(cursor.created_at)
                 .bind(cursor.created_at)
@@ -378,12 +445,13 @@ impl PatientRepository for SqliteStore {
 
     async fn update_patient(
         &self,
+        caller: &Caller,
         id: Uuid,
         expected_revision: u64,
         patch: PatientPatch,
     ) -> Result<PatientRecord, StoreError> {
         let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
-        let current = fetch_patient(&mut *tx, id)
+        let current = fetch_patient(&mut *tx, caller.clinic, id)
             .await?
             .ok_or(StoreError::PatientNotFound(id))?;
         if current.revision != expected_revision {
@@ -405,13 +473,14 @@ impl PatientRepository for SqliteStore {
         };
         let result = sqlx::query(
             "UPDATE patients SET clinic_reference = ?, dominant_side = ?, updated_at = ?, revision = ? \
-             WHERE id = ? AND revision = ?",
+             WHERE id = ? AND clinic_id = ? AND revision = ?",
         )
         .bind(updated.clinic_reference.as_str())
         .bind(updated.dominant_side.map(side_text))
         .bind(updated.updated_at)
         .bind(revision_to_db(updated.revision)?)
         .bind(uuid_text(id))
+        .bind(uuid_text(caller.clinic.0))
         .bind(revision_to_db(expected_revision)?)
         .execute(&mut *tx)
         .await?;
@@ -419,14 +488,21 @@ impl PatientRepository for SqliteStore {
             // Cannot happen while the transaction holds the write lock.
             return Err(StoreError::Corrupt(format!("patient {id} changed during its update")));
         }
+        insert_audit(&mut *tx, caller, &PatientId(id).name(), None, updated.updated_at).await?;
         tx.commit().await?;
         Ok(updated)
     }
 
-    async fn delete_patient(&self, id: Uuid, expected_revision: Option<u64>) -> Result<(), StoreError> {
+    async fn delete_patient(
+        &self,
+        caller: &Caller,
+        id: Uuid,
+        expected_revision: Option<u64>,
+    ) -> Result<(), StoreError> {
         let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
-        let revision: Option<i64> = sqlx::query_scalar("SELECT revision FROM patients WHERE id = ?")
+        let revision: Option<i64> = sqlx::query_scalar("SELECT revision FROM patients WHERE id = ? AND clinic_id = ?")
             .bind(uuid_text(id))
+            .bind(uuid_text(caller.clinic.0))
             .fetch_optional(&mut *tx)
             .await?;
         let current = revision_from_db(revision.ok_or(StoreError::PatientNotFound(id))?)?;
@@ -452,6 +528,7 @@ impl PatientRepository for SqliteStore {
             .bind(id_text.as_str())
             .execute(&mut *tx)
             .await?;
+        insert_audit(&mut *tx, caller, &PatientId(id).name(), None, now_micros()).await?;
         tx.commit().await?;
         Ok(())
     }
@@ -461,16 +538,18 @@ impl PatientRepository for SqliteStore {
 impl ModelRepository for SqliteStore {
     async fn create_model_version(
         &self,
+        caller: &Caller,
         patient: Uuid,
         new: NewModelVersion,
         request_id: Option<Uuid>,
     ) -> Result<Created<ModelVersionRecord>, StoreError> {
+        let clinic = caller.clinic;
         let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
-        if !patient_exists(&mut *tx, patient).await? {
+        if !patient_exists(&mut *tx, clinic, patient).await? {
             return Err(StoreError::PatientNotFound(patient));
         }
         if let Some(request_id) = request_id
-            && let Some(first) = fetch_idempotency_key(&mut *tx, request_id).await?
+            && let Some(first) = fetch_idempotency_key(&mut *tx, clinic, request_id).await?
         {
             let IdempotentResult::ModelVersion {
                 patient: first_patient,
@@ -482,11 +561,13 @@ impl ModelRepository for SqliteStore {
             if first_patient != patient {
                 return Err(StoreError::RequestIdReused(request_id));
             }
-            let record = fetch_model_version(&mut *tx, patient, version).await?.ok_or_else(|| {
-                StoreError::Corrupt(format!(
-                    "idempotency key {request_id} points at missing model version {version} of patient {patient}"
-                ))
-            })?;
+            let record = fetch_model_version(&mut *tx, clinic, patient, version)
+                .await?
+                .ok_or_else(|| {
+                    StoreError::Corrupt(format!(
+                        "idempotency key {request_id} points at missing model version {version} of patient {patient}"
+                    ))
+                })?;
             tx.commit().await?;
             return Ok(Created { record, replayed: true });
         }
@@ -526,12 +607,18 @@ impl ModelRepository for SqliteStore {
         if let Some(request_id) = request_id {
             insert_idempotency_key(
                 &mut *tx,
+                clinic,
                 request_id,
                 IdempotentResult::ModelVersion { patient, version },
                 now,
             )
             .await?;
         }
+        let name = ModelVersionName {
+            patient: PatientId(patient),
+            version,
+        };
+        insert_audit(&mut *tx, caller, &name.name(), request_id, now).await?;
         tx.commit().await?;
         Ok(Created {
             record,
@@ -539,30 +626,41 @@ impl ModelRepository for SqliteStore {
         })
     }
 
-    async fn get_model_version(&self, patient: Uuid, version: u32) -> Result<ModelVersionRecord, StoreError> {
-        if let Some(record) = fetch_model_version(&self.pool, patient, version).await? {
+    async fn get_model_version(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        version: u32,
+    ) -> Result<ModelVersionRecord, StoreError> {
+        if let Some(record) = fetch_model_version(&self.pool, clinic, patient, version).await? {
             return Ok(record);
         }
-        if patient_exists(&self.pool, patient).await? {
+        if patient_exists(&self.pool, clinic, patient).await? {
             Err(StoreError::ModelVersionNotFound { patient, version })
         } else {
             Err(StoreError::PatientNotFound(patient))
         }
     }
 
-    async fn latest_model_version(&self, patient: Uuid, side: Side) -> Result<ModelVersionRecord, StoreError> {
-        let row = sqlx::query(
-            "SELECT patient_id, version, side, spec_json, provenance_json, created_at FROM model_versions \
-             WHERE patient_id = ? AND side = ? ORDER BY version DESC LIMIT 1",
-        )
+    async fn latest_model_version(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        side: Side,
+    ) -> Result<ModelVersionRecord, StoreError> {
+        let row = sqlx::query(select_model_versions!(
+            "WHERE m.patient_id = ? AND m.side = ? AND p.clinic_id = ? \
+             ORDER BY m.version DESC LIMIT 1"
+        ))
         .bind(uuid_text(patient))
         .bind(side_text(side))
+        .bind(uuid_text(clinic.0))
         .fetch_optional(&self.pool)
         .await?;
         if let Some(row) = row {
             return model_version_from_row(&row);
         }
-        if patient_exists(&self.pool, patient).await? {
+        if patient_exists(&self.pool, clinic, patient).await? {
             Err(StoreError::NoModelForSide { patient, side })
         } else {
             Err(StoreError::PatientNotFound(patient))
@@ -571,6 +669,7 @@ impl ModelRepository for SqliteStore {
 
     async fn list_model_versions(
         &self,
+        clinic: ClinicId,
         patient: Uuid,
         side: Option<Side>,
         before: Option<u32>,
@@ -580,22 +679,24 @@ impl ModelRepository for SqliteStore {
         let before = before.map_or(i64::MAX, i64::from);
         let rows = match side {
             None => {
-                sqlx::query(
-                    "SELECT patient_id, version, side, spec_json, provenance_json, created_at FROM model_versions \
-                     WHERE patient_id = ? AND version < ? ORDER BY version DESC LIMIT ?",
-                )
+                sqlx::query(select_model_versions!(
+                    "WHERE m.patient_id = ? AND p.clinic_id = ? AND m.version < ? \
+                     ORDER BY m.version DESC LIMIT ?"
+                ))
                 .bind(uuid_text(patient))
+                .bind(uuid_text(clinic.0))
                 .bind(before)
                 .bind(i64::from(limit))
                 .fetch_all(&self.pool)
                 .await?
             }
             Some(side) => {
-                sqlx::query(
-                    "SELECT patient_id, version, side, spec_json, provenance_json, created_at FROM model_versions \
-                     WHERE patient_id = ? AND side = ? AND version < ? ORDER BY version DESC LIMIT ?",
-                )
+                sqlx::query(select_model_versions!(
+                    "WHERE m.patient_id = ? AND p.clinic_id = ? AND m.side = ? \
+                     AND m.version < ? ORDER BY m.version DESC LIMIT ?"
+                ))
                 .bind(uuid_text(patient))
+                .bind(uuid_text(clinic.0))
                 .bind(side_text(side))
                 .bind(before)
                 .bind(i64::from(limit))
@@ -605,7 +706,7 @@ impl ModelRepository for SqliteStore {
         };
         // Versions found means the patient existed when they were read; an empty page needs the
         // existence check to tell "no (more) versions" from "no such patient".
-        if rows.is_empty() && !patient_exists(&self.pool, patient).await? {
+        if rows.is_empty() && !patient_exists(&self.pool, clinic, patient).await? {
             return Err(StoreError::PatientNotFound(patient));
         }
         rows.iter().map(model_version_from_row).collect()
@@ -663,11 +764,28 @@ mod tests {
         assert_send_sync_clone::<SqliteStore>();
     }
 
+    /// The clinic (and key) the tests act as; `fresh` creates it.
+    const CLINIC: Uuid = Uuid::from_u128(0x0c11_41c0_0000_4000_8000_0000_0000_0001);
+
+    fn me() -> Caller {
+        Caller {
+            clinic: ClinicId(CLINIC),
+            key: crate::domain::ApiKeyId(Uuid::from_u128(7)),
+            role: crate::domain::Role::ReadWrite,
+            method: "Test",
+        }
+    }
+
     async fn fresh() -> (TempDir, SqliteStore) {
         let dir = TempDir::new().expect("temp dir");
         let store = SqliteStore::open(&dir.path().join("store.db"))
             .await
             .expect("open store");
+        sqlx::query("INSERT INTO clinics (id, name, created_at) VALUES (?, 'test', 0)")
+            .bind(uuid_text(CLINIC))
+            .execute(store.pool())
+            .await
+            .expect("clinic");
         (dir, store)
     }
 
@@ -756,18 +874,24 @@ mod tests {
     #[tokio::test]
     async fn create_get_and_list_in_pages() {
         let (_dir, store) = fresh().await;
-        let created = store.create_patient(new_patient("P-1"), None).await.unwrap();
+        let created = store.create_patient(&me(), new_patient("P-1"), None).await.unwrap();
         assert!(!created.replayed);
         assert_eq!(created.record.revision, 0);
         assert_eq!(created.record.created_at, created.record.updated_at);
-        assert_eq!(store.get_patient(created.record.id).await.unwrap(), created.record);
+        assert_eq!(
+            store.get_patient(me().clinic, created.record.id).await.unwrap(),
+            created.record
+        );
         let missing = Uuid::new_v4();
-        assert!(matches!(store.get_patient(missing).await, Err(StoreError::PatientNotFound(id)) if id == missing));
+        assert!(
+            matches!(store.get_patient(me().clinic, missing).await, Err(StoreError::PatientNotFound(id)) if id == missing)
+        );
 
         for i in 2..=7 {
             let side = if i % 2 == 0 { None } else { Some(Side::Left) };
             store
                 .create_patient(
+                    &me(),
                     NewPatient {
                         clinic_reference: format!("P-{i}"),
                         dominant_side: side,
@@ -783,16 +907,17 @@ mod tests {
             "00000000-0000-4000-8000-000000000000",
         ] {
             sqlx::query(
-                "INSERT INTO patients (id, clinic_reference, dominant_side, created_at, updated_at, revision) \
-                 VALUES (?, 'tie', NULL, 1, 1, 0)",
+                "INSERT INTO patients (id, clinic_id, clinic_reference, dominant_side, created_at, updated_at, revision) \
+                 VALUES (?, ?, 'tie', NULL, 1, 1, 0)",
             )
             .bind(id)
+            .bind(uuid_text(CLINIC))
             .execute(store.pool())
             .await
             .unwrap();
         }
 
-        let all = store.list_patients(None, 100).await.unwrap();
+        let all = store.list_patients(me().clinic, None, 100).await.unwrap();
         assert_eq!(all.len(), 9);
         let mut expected = all.clone();
         expected.sort_by_key(|p| (p.created_at, uuid_text(p.id)));
@@ -803,7 +928,7 @@ mod tests {
         let mut paged = Vec::new();
         let mut cursor = None;
         loop {
-            let page = store.list_patients(cursor, 2).await.unwrap();
+            let page = store.list_patients(me().clinic, cursor, 2).await.unwrap();
             assert!(page.len() <= 2);
             let Some(last) = page.last() else { break };
             cursor = Some(PatientCursor {
@@ -813,7 +938,7 @@ mod tests {
             paged.extend(page);
         }
         assert_eq!(paged, all);
-        assert!(store.list_patients(None, 0).await.unwrap().is_empty());
+        assert!(store.list_patients(me().clinic, None, 0).await.unwrap().is_empty());
     }
 
     #[tokio::test]
@@ -842,11 +967,14 @@ mod tests {
     async fn idempotent_create_patient() {
         let (_dir, store) = fresh().await;
         let request = Uuid::new_v4();
-        let first = store.create_patient(new_patient("P-1"), Some(request)).await.unwrap();
+        let first = store
+            .create_patient(&me(), new_patient("P-1"), Some(request))
+            .await
+            .unwrap();
         assert!(!first.replayed);
         // A retry, even with another payload, returns the first patient.
         let retry = store
-            .create_patient(new_patient("P-other"), Some(request))
+            .create_patient(&me(), new_patient("P-other"), Some(request))
             .await
             .unwrap();
         assert!(retry.replayed);
@@ -858,7 +986,7 @@ mod tests {
         assert_eq!(rows, 1);
         // Another request id creates another patient.
         let other = store
-            .create_patient(new_patient("P-1"), Some(Uuid::new_v4()))
+            .create_patient(&me(), new_patient("P-1"), Some(Uuid::new_v4()))
             .await
             .unwrap();
         assert_ne!(other.record.id, first.record.id);
@@ -869,22 +997,27 @@ mod tests {
         let (_dir, store) = fresh().await;
         let patient_request = Uuid::new_v4();
         let patient = store
-            .create_patient(new_patient("P-1"), Some(patient_request))
+            .create_patient(&me(), new_patient("P-1"), Some(patient_request))
             .await
             .unwrap()
             .record
             .id;
-        let other = store.create_patient(new_patient("P-2"), None).await.unwrap().record.id;
+        let other = store
+            .create_patient(&me(), new_patient("P-2"), None)
+            .await
+            .unwrap()
+            .record
+            .id;
 
         let model_request = Uuid::new_v4();
         let first = store
-            .create_model_version(patient, new_model(Side::Right, "a"), Some(model_request))
+            .create_model_version(&me(), patient, new_model(Side::Right, "a"), Some(model_request))
             .await
             .unwrap();
         assert!(!first.replayed);
         assert_eq!(first.record.version, 1);
         let retry = store
-            .create_model_version(patient, new_model(Side::Left, "b"), Some(model_request))
+            .create_model_version(&me(), patient, new_model(Side::Left, "b"), Some(model_request))
             .await
             .unwrap();
         assert!(retry.replayed);
@@ -893,14 +1026,16 @@ mod tests {
 
         // A create_patient request id used for a model version, and vice versa.
         let reused = store
-            .create_model_version(patient, new_model(Side::Right, "c"), Some(patient_request))
+            .create_model_version(&me(), patient, new_model(Side::Right, "c"), Some(patient_request))
             .await;
         assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == patient_request));
-        let reused = store.create_patient(new_patient("P-3"), Some(model_request)).await;
+        let reused = store
+            .create_patient(&me(), new_patient("P-3"), Some(model_request))
+            .await;
         assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == model_request));
         // A model version request id of another patient.
         let reused = store
-            .create_model_version(other, new_model(Side::Right, "d"), Some(model_request))
+            .create_model_version(&me(), other, new_model(Side::Right, "d"), Some(model_request))
             .await;
         assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == model_request));
 
@@ -917,42 +1052,46 @@ mod tests {
     #[tokio::test]
     async fn update_with_right_and_stale_revision() {
         let (_dir, store) = fresh().await;
-        let created = store.create_patient(new_patient("P-1"), None).await.unwrap().record;
+        let created = store
+            .create_patient(&me(), new_patient("P-1"), None)
+            .await
+            .unwrap()
+            .record;
 
         let patch = PatientPatch {
             clinic_reference: Some("P-1b".to_owned()),
             dominant_side: None,
         };
-        let updated = store.update_patient(created.id, 0, patch).await.unwrap();
+        let updated = store.update_patient(&me(), created.id, 0, patch).await.unwrap();
         assert_eq!(updated.revision, 1);
         assert_eq!(updated.clinic_reference, "P-1b");
         assert_eq!(updated.dominant_side, Some(Side::Right));
         assert_eq!(updated.created_at, created.created_at);
         assert!(updated.updated_at >= created.updated_at);
-        assert_eq!(store.get_patient(created.id).await.unwrap(), updated);
+        assert_eq!(store.get_patient(me().clinic, created.id).await.unwrap(), updated);
 
         let clear = PatientPatch {
             clinic_reference: None,
             dominant_side: Some(None),
         };
-        let stale = store.update_patient(created.id, 0, clear.clone()).await;
+        let stale = store.update_patient(&me(), created.id, 0, clear.clone()).await;
         assert!(
             matches!(stale, Err(StoreError::EtagMismatch { ref current }) if current == "1"),
             "{stale:?}"
         );
-        assert_eq!(store.get_patient(created.id).await.unwrap(), updated);
+        assert_eq!(store.get_patient(me().clinic, created.id).await.unwrap(), updated);
 
-        let cleared = store.update_patient(created.id, 1, clear).await.unwrap();
+        let cleared = store.update_patient(&me(), created.id, 1, clear).await.unwrap();
         assert_eq!(cleared.revision, 2);
         assert_eq!(cleared.dominant_side, None);
         assert_eq!(cleared.clinic_reference, "P-1b");
 
         let missing = Uuid::new_v4();
-        let result = store.update_patient(missing, 0, PatientPatch::default()).await;
+        let result = store.update_patient(&me(), missing, 0, PatientPatch::default()).await;
         assert!(matches!(result, Err(StoreError::PatientNotFound(id)) if id == missing));
         // A revision beyond i64 cannot match; it is a mismatch, not an error of another kind.
         let result = store
-            .update_patient(created.id, u64::MAX, PatientPatch::default())
+            .update_patient(&me(), created.id, u64::MAX, PatientPatch::default())
             .await;
         assert!(matches!(result, Err(StoreError::EtagMismatch { ref current }) if current == "2"));
     }
@@ -961,106 +1100,129 @@ mod tests {
     async fn delete_cascades_and_leaves_others_alone() {
         let (_dir, store) = fresh().await;
         let doomed = store
-            .create_patient(new_patient("P-1"), Some(Uuid::new_v4()))
+            .create_patient(&me(), new_patient("P-1"), Some(Uuid::new_v4()))
             .await
             .unwrap()
             .record
             .id;
         let kept = store
-            .create_patient(new_patient("P-2"), Some(Uuid::new_v4()))
+            .create_patient(&me(), new_patient("P-2"), Some(Uuid::new_v4()))
             .await
             .unwrap()
             .record
             .id;
         for (patient, side) in [(doomed, Side::Right), (doomed, Side::Left), (kept, Side::Left)] {
             store
-                .create_model_version(patient, new_model(side, "x"), Some(Uuid::new_v4()))
+                .create_model_version(&me(), patient, new_model(side, "x"), Some(Uuid::new_v4()))
                 .await
                 .unwrap();
             store
-                .create_model_version(patient, new_model(side, "y"), None)
+                .create_model_version(&me(), patient, new_model(side, "y"), None)
                 .await
                 .unwrap();
         }
         assert_eq!(counts(&store, doomed).await, [1, 4, 3]);
         assert_eq!(counts(&store, kept).await, [1, 2, 2]);
 
-        let stale = store.delete_patient(doomed, Some(7)).await;
+        let stale = store.delete_patient(&me(), doomed, Some(7)).await;
         assert!(matches!(stale, Err(StoreError::EtagMismatch { ref current }) if current == "0"));
         assert_eq!(counts(&store, doomed).await, [1, 4, 3]);
 
-        store.delete_patient(doomed, Some(0)).await.unwrap();
+        store.delete_patient(&me(), doomed, Some(0)).await.unwrap();
         assert_eq!(counts(&store, doomed).await, [0, 0, 0]);
         assert_eq!(counts(&store, kept).await, [1, 2, 2]);
         assert!(matches!(
-            store.get_patient(doomed).await,
+            store.get_patient(me().clinic, doomed).await,
             Err(StoreError::PatientNotFound(_))
         ));
         assert!(matches!(
-            store.delete_patient(doomed, None).await,
+            store.delete_patient(&me(), doomed, None).await,
             Err(StoreError::PatientNotFound(_))
         ));
 
         // Without an expected revision.
-        store.delete_patient(kept, None).await.unwrap();
+        store.delete_patient(&me(), kept, None).await.unwrap();
         assert_eq!(counts(&store, kept).await, [0, 0, 0]);
     }
 
     #[tokio::test]
     async fn versions_count_across_sides_and_latest_is_per_side() {
         let (_dir, store) = fresh().await;
-        let patient = store.create_patient(new_patient("P-1"), None).await.unwrap().record.id;
+        let patient = store
+            .create_patient(&me(), new_patient("P-1"), None)
+            .await
+            .unwrap()
+            .record
+            .id;
         let v1 = store
-            .create_model_version(patient, new_model(Side::Right, "r1"), None)
+            .create_model_version(&me(), patient, new_model(Side::Right, "r1"), None)
             .await
             .unwrap()
             .record;
         let v2 = store
-            .create_model_version(patient, new_model(Side::Left, "l1"), None)
+            .create_model_version(&me(), patient, new_model(Side::Left, "l1"), None)
             .await
             .unwrap()
             .record;
         let v3 = store
-            .create_model_version(patient, new_model(Side::Right, "r2"), None)
+            .create_model_version(&me(), patient, new_model(Side::Right, "r2"), None)
             .await
             .unwrap()
             .record;
         assert_eq!([v1.version, v2.version, v3.version], [1, 2, 3]);
         assert_eq!(v2.side, Side::Left);
 
-        assert_eq!(store.latest_model_version(patient, Side::Right).await.unwrap(), v3);
-        assert_eq!(store.latest_model_version(patient, Side::Left).await.unwrap(), v2);
-        assert_eq!(store.get_model_version(patient, 1).await.unwrap(), v1);
-        let missing = store.get_model_version(patient, 4).await;
+        assert_eq!(
+            store
+                .latest_model_version(me().clinic, patient, Side::Right)
+                .await
+                .unwrap(),
+            v3
+        );
+        assert_eq!(
+            store
+                .latest_model_version(me().clinic, patient, Side::Left)
+                .await
+                .unwrap(),
+            v2
+        );
+        assert_eq!(store.get_model_version(me().clinic, patient, 1).await.unwrap(), v1);
+        let missing = store.get_model_version(me().clinic, patient, 4).await;
         assert!(matches!(
             missing,
             Err(StoreError::ModelVersionNotFound { version: 4, .. })
         ));
 
-        let all = store.list_model_versions(patient, None, None, 10).await.unwrap();
+        let all = store
+            .list_model_versions(me().clinic, patient, None, None, 10)
+            .await
+            .unwrap();
         assert_eq!(all, vec![v3.clone(), v2.clone(), v1.clone()]);
         let right = store
-            .list_model_versions(patient, Some(Side::Right), None, 10)
+            .list_model_versions(me().clinic, patient, Some(Side::Right), None, 10)
             .await
             .unwrap();
         assert_eq!(right, vec![v3.clone(), v1.clone()]);
-        let page = store.list_model_versions(patient, None, Some(3), 1).await.unwrap();
+        let page = store
+            .list_model_versions(me().clinic, patient, None, Some(3), 1)
+            .await
+            .unwrap();
         assert_eq!(page, vec![v2.clone()]);
         let page = store
-            .list_model_versions(patient, Some(Side::Right), Some(3), 10)
+            .list_model_versions(me().clinic, patient, Some(Side::Right), Some(3), 10)
             .await
             .unwrap();
         assert_eq!(page, vec![v1.clone()]);
         assert!(
             store
-                .list_model_versions(patient, None, Some(1), 10)
+                .list_model_versions(me().clinic, patient, None, Some(1), 10)
                 .await
                 .unwrap()
                 .is_empty()
         );
         assert!(
             store
-                .list_model_versions(patient, Some(Side::Left), Some(2), 10)
+                .list_model_versions(me().clinic, patient, Some(Side::Left), Some(2), 10)
                 .await
                 .unwrap()
                 .is_empty()
@@ -1070,12 +1232,17 @@ mod tests {
     #[tokio::test]
     async fn no_model_for_side_versus_patient_not_found() {
         let (_dir, store) = fresh().await;
-        let patient = store.create_patient(new_patient("P-1"), None).await.unwrap().record.id;
+        let patient = store
+            .create_patient(&me(), new_patient("P-1"), None)
+            .await
+            .unwrap()
+            .record
+            .id;
         store
-            .create_model_version(patient, new_model(Side::Right, "r1"), None)
+            .create_model_version(&me(), patient, new_model(Side::Right, "r1"), None)
             .await
             .unwrap();
-        let left = store.latest_model_version(patient, Side::Left).await;
+        let left = store.latest_model_version(me().clinic, patient, Side::Left).await;
         assert!(
             matches!(left, Err(StoreError::NoModelForSide { patient: p, side: Side::Left }) if p == patient),
             "{left:?}"
@@ -1083,18 +1250,18 @@ mod tests {
 
         let ghost = Uuid::new_v4();
         assert!(
-            matches!(store.latest_model_version(ghost, Side::Left).await, Err(StoreError::PatientNotFound(id)) if id == ghost)
+            matches!(store.latest_model_version(me().clinic, ghost, Side::Left).await, Err(StoreError::PatientNotFound(id)) if id == ghost)
         );
         assert!(matches!(
-            store.get_model_version(ghost, 1).await,
+            store.get_model_version(me().clinic, ghost, 1).await,
             Err(StoreError::PatientNotFound(_))
         ));
         assert!(matches!(
-            store.list_model_versions(ghost, None, None, 10).await,
+            store.list_model_versions(me().clinic, ghost, None, None, 10).await,
             Err(StoreError::PatientNotFound(_))
         ));
         let create = store
-            .create_model_version(ghost, new_model(Side::Right, "x"), Some(Uuid::new_v4()))
+            .create_model_version(&me(), ghost, new_model(Side::Right, "x"), Some(Uuid::new_v4()))
             .await;
         assert!(matches!(create, Err(StoreError::PatientNotFound(id)) if id == ghost));
         let keys: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM idempotency_keys")
@@ -1107,7 +1274,12 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
     async fn concurrent_model_versions_are_consecutive() {
         let (_dir, store) = fresh().await;
-        let patient = store.create_patient(new_patient("P-1"), None).await.unwrap().record.id;
+        let patient = store
+            .create_patient(&me(), new_patient("P-1"), None)
+            .await
+            .unwrap()
+            .record
+            .id;
         let tasks: Vec<_> = (0..8)
             .map(|i| {
                 let store = store.clone();
@@ -1117,7 +1289,7 @@ mod tests {
                     for j in 0..5 {
                         let request = (j % 2 == 0).then(Uuid::new_v4);
                         let created = store
-                            .create_model_version(patient, new_model(side, &format!("{i}-{j}")), request)
+                            .create_model_version(&me(), patient, new_model(side, &format!("{i}-{j}")), request)
                             .await
                             .expect("no SQLITE_BUSY under concurrent writers");
                         versions.push(created.record.version);
@@ -1145,7 +1317,7 @@ mod tests {
                 let store = store.clone();
                 tokio::spawn(async move {
                     store
-                        .create_patient(new_patient(&format!("P-{i}")), Some(request))
+                        .create_patient(&me(), new_patient(&format!("P-{i}")), Some(request))
                         .await
                 })
             })
@@ -1196,12 +1368,21 @@ mod tests {
         assert!(!path.exists());
         let store = SqliteStore::open(&path).await.unwrap();
         assert!(path.exists());
-        let patient = store.create_patient(new_patient("P-1"), None).await.unwrap().record;
+        sqlx::query("INSERT INTO clinics (id, name, created_at) VALUES (?, 'test', 0)")
+            .bind(uuid_text(CLINIC))
+            .execute(store.pool())
+            .await
+            .unwrap();
+        let patient = store
+            .create_patient(&me(), new_patient("P-1"), None)
+            .await
+            .unwrap()
+            .record;
         store.pool().close().await;
 
         for _ in 0..2 {
             let reopened = SqliteStore::open(&path).await.unwrap();
-            assert_eq!(reopened.get_patient(patient.id).await.unwrap(), patient);
+            assert_eq!(reopened.get_patient(me().clinic, patient.id).await.unwrap(), patient);
             let applied: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations")
                 .fetch_one(reopened.pool())
                 .await
@@ -1211,12 +1392,66 @@ mod tests {
         }
     }
 
+    /// A database of the first schema (no clinics) upgrades: its patients, versions and request
+    /// ids belong to the 'legacy' clinic, and the first key goes to that clinic.
+    #[tokio::test]
+    async fn upgrade_from_the_first_schema_keeps_the_data() {
+        use crate::store::{NewApiKey, TenancyRepository};
+        let dir = TempDir::new().unwrap();
+        let path = dir.path().join("old.db");
+        {
+            let pool = SqlitePool::connect_with(SqliteConnectOptions::new().filename(&path).create_if_missing(true))
+                .await
+                .unwrap();
+            let first_only = Migrator {
+                migrations: std::borrow::Cow::Owned(MIGRATOR.iter().take(1).cloned().collect()),
+                ..Migrator::DEFAULT
+            };
+            first_only.run(&pool).await.unwrap();
+            for sql in [
+                "INSERT INTO patients VALUES ('11111111-1111-4111-8111-111111111111', 'P-old', 'left', 5, 5, 2)",
+                "INSERT INTO model_versions VALUES ('11111111-1111-4111-8111-111111111111', 1, 'left', '{}', '{}', 6)",
+                "INSERT INTO idempotency_keys VALUES ('22222222-2222-4222-8222-222222222222', 'create_model_version', \
+                 '11111111-1111-4111-8111-111111111111', 1, 6)",
+            ] {
+                sqlx::query(sql).execute(&pool).await.unwrap();
+            }
+            pool.close().await;
+        }
+        let store = SqliteStore::open(&path).await.unwrap();
+        let legacy = ClinicId(Uuid::nil());
+        let patient = Uuid::parse_str("11111111-1111-4111-8111-111111111111").unwrap();
+        let record = store.get_patient(legacy, patient).await.unwrap();
+        assert_eq!((record.clinic_reference.as_str(), record.revision), ("P-old", 2));
+        assert_eq!(store.get_model_version(legacy, patient, 1).await.unwrap().created_at, 6);
+        let keys: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM idempotency_keys WHERE clinic_id = ?")
+            .bind(uuid_text(legacy.0))
+            .fetch_one(store.pool())
+            .await
+            .unwrap();
+        assert_eq!(keys, 1);
+        let token = crate::domain::ApiKeyToken::generate();
+        let key = NewApiKey {
+            id: token.id,
+            digest: token.digest(),
+            role: crate::domain::Role::ReadWrite,
+            label: "first".to_owned(),
+        };
+        let clinic = store.bootstrap("default", key).await.unwrap().unwrap();
+        assert_eq!(clinic.id, legacy);
+    }
+
     #[tokio::test]
     async fn corrupt_rows_are_errors_not_panics() {
         let (_dir, store) = fresh().await;
-        let patient = store.create_patient(new_patient("P-1"), None).await.unwrap().record.id;
+        let patient = store
+            .create_patient(&me(), new_patient("P-1"), None)
+            .await
+            .unwrap()
+            .record
+            .id;
         store
-            .create_model_version(patient, new_model(Side::Right, "r1"), None)
+            .create_model_version(&me(), patient, new_model(Side::Right, "r1"), None)
             .await
             .unwrap();
         store.secret("short").await.unwrap();
@@ -1231,7 +1466,8 @@ mod tests {
             .execute(&mut *conn)
             .await
             .unwrap();
-        sqlx::query("INSERT INTO patients VALUES ('not-a-uuid', 'x', 'up', 0, 0, 0)")
+        sqlx::query("INSERT INTO patients VALUES ('not-a-uuid', 'x', 'up', 0, 0, 0, ?)")
+            .bind(uuid_text(CLINIC))
             .execute(&mut *conn)
             .await
             .unwrap();
@@ -1246,15 +1482,15 @@ mod tests {
         drop(conn);
 
         assert!(matches!(
-            store.get_model_version(patient, 1).await,
+            store.get_model_version(me().clinic, patient, 1).await,
             Err(StoreError::Corrupt(_))
         ));
         assert!(matches!(
-            store.list_model_versions(patient, None, None, 10).await,
+            store.list_model_versions(me().clinic, patient, None, None, 10).await,
             Err(StoreError::Corrupt(_))
         ));
         assert!(matches!(
-            store.list_patients(None, 10).await,
+            store.list_patients(me().clinic, None, 10).await,
             Err(StoreError::Corrupt(_))
         ));
         assert!(matches!(store.secret("short").await, Err(StoreError::Corrupt(_))));

@@ -2,18 +2,24 @@
 
 use std::path::PathBuf;
 
+use handmodel::client::{AuthChannel, BearerAuth};
 use handmodel::config::ServeConfig;
+use handmodel::domain::{ApiKeyToken, ClinicId, Role};
 use handmodel::proto::kinematics_service_client::KinematicsServiceClient;
 use handmodel::proto::model_service_client::ModelServiceClient;
 use handmodel::proto::patient_service_client::PatientServiceClient;
 use handmodel::proto::{self};
 use handmodel::startup::Application;
+use handmodel::store::sqlite::SqliteStore;
+use handmodel::store::{NewApiKey, TenancyRepository};
 use tonic::transport::Channel;
 use tonic_types::StatusExt;
 
 pub struct TestApp {
     pub db_path: PathBuf,
     pub channel: Channel,
+    /// The first clinic's key, as the first start wrote it to the key file.
+    pub key: String,
     _dir: tempfile::TempDir,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     pub server: Option<tokio::task::JoinHandle<Result<(), handmodel::startup::StartupError>>>,
@@ -29,7 +35,10 @@ impl TestApp {
         let db_path = dir.path().join("test.db");
         let mut config = ServeConfig::for_tests(db_path.clone());
         configure(&mut config);
+        let key_file = config.key_file_path();
         let app = Application::build(config).await.expect("server builds");
+        assert_eq!(app.first_key_file.as_deref(), Some(key_file.as_path()));
+        let key = std::fs::read_to_string(&key_file).expect("key file").trim().to_owned();
         let addr = app.addr;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let server = tokio::spawn(app.run_until(async {
@@ -43,6 +52,7 @@ impl TestApp {
         TestApp {
             db_path,
             channel,
+            key,
             _dir: dir,
             stop: Some(stop),
             server: Some(server),
@@ -56,18 +66,62 @@ impl TestApp {
         }
     }
 
-    pub fn patients(&self) -> PatientServiceClient<Channel> {
-        PatientServiceClient::new(self.channel.clone())
+    fn auth(&self) -> BearerAuth {
+        BearerAuth::new(&self.key).expect("key is header-safe")
     }
 
-    pub fn models(&self) -> ModelServiceClient<Channel> {
-        ModelServiceClient::new(self.channel.clone())
+    pub fn patients(&self) -> PatientServiceClient<AuthChannel> {
+        PatientServiceClient::with_interceptor(self.channel.clone(), self.auth())
     }
 
-    pub fn kinematics(&self) -> KinematicsServiceClient<Channel> {
-        KinematicsServiceClient::new(self.channel.clone())
+    pub fn models(&self) -> ModelServiceClient<AuthChannel> {
+        ModelServiceClient::with_interceptor(self.channel.clone(), self.auth())
+    }
+
+    pub fn kinematics(&self) -> KinematicsServiceClient<AuthChannel> {
+        KinematicsServiceClient::with_interceptor(self.channel.clone(), self.auth())
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20)
+    }
+
+    /// The same server as another caller: a copy of this app's handle with `key`.
+    pub fn as_key(&self, key: &str) -> Caller {
+        Caller {
+            channel: self.channel.clone(),
+            auth: BearerAuth::new(key).expect("key is header-safe"),
+        }
+    }
+
+    /// The store of the running server's file (as the admin CLI opens it).
+    pub async fn store(&self) -> SqliteStore {
+        SqliteStore::open(&self.db_path).await.expect("store opens")
+    }
+
+    /// A new clinic with one key of `role`: (clinic, key text).
+    pub async fn new_clinic(&self, name: &str, role: Role) -> (ClinicId, String) {
+        let store = self.store().await;
+        let clinic = store.create_clinic(name).await.expect("clinic");
+        let key = self.new_key(&store, clinic.id, role).await;
+        store.pool().close().await;
+        (clinic.id, key)
+    }
+
+    /// A new key of an existing clinic.
+    pub async fn new_key(&self, store: &SqliteStore, clinic: ClinicId, role: Role) -> String {
+        let token = ApiKeyToken::generate();
+        store
+            .create_api_key(
+                clinic,
+                NewApiKey {
+                    id: token.id,
+                    digest: token.digest(),
+                    role,
+                    label: "test".to_owned(),
+                },
+            )
+            .await
+            .expect("key");
+        token.reveal()
     }
 
     /// A second, independent connection to the database file (to read tables directly).
@@ -154,3 +208,25 @@ pub const INDEX_MCP_AA: i32 = 3;
 pub const INDEX_PIP: i32 = 4;
 pub const LITTLE_CMC: i32 = 16;
 pub const FINGER_INDEX: i32 = 1;
+
+/// Clients of one server under another key.
+pub struct Caller {
+    pub channel: Channel,
+    pub auth: BearerAuth,
+}
+
+impl Caller {
+    pub fn patients(&self) -> PatientServiceClient<AuthChannel> {
+        PatientServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
+    }
+
+    pub fn models(&self) -> ModelServiceClient<AuthChannel> {
+        ModelServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
+    }
+
+    pub fn kinematics(&self) -> KinematicsServiceClient<AuthChannel> {
+        KinematicsServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20)
+    }
+}

@@ -218,7 +218,19 @@ async fn delete_is_a_hard_delete_of_everything_of_the_patient() {
     .await
     .unwrap();
     assert!(tables.len() >= 3, "{tables:?}");
-    for table in &tables {
+    // The audit trail is the exception, on purpose: it records that writes happened (opaque id,
+    // method, time, key) and must not be rewritten; it holds nothing of the patient beyond the
+    // random id, whose link to a person (the clinic reference) is gone with the patient row.
+    let audited: Vec<(String, String)> =
+        sqlx::query_as("SELECT method, resource FROM audit_log WHERE resource LIKE '%' || ? || '%' ORDER BY seq")
+            .bind(&id)
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+    let methods: Vec<&str> = audited.iter().map(|(m, _)| m.as_str()).collect();
+    assert_eq!(methods.first(), Some(&"CreatePatient"));
+    assert_eq!(methods.last(), Some(&"DeletePatient"));
+    for table in tables.iter().filter(|t| *t != "audit_log") {
         // Every column of every table, as text: the patient id appears nowhere.
         let columns: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
             "SELECT name FROM pragma_table_info('{table}')"

@@ -1,0 +1,258 @@
+//! `handmodel admin ...`: clinics, API keys, the audit trail and backups, run against the
+//! database file (safe while the server runs: every change is one short transaction).
+
+use std::path::{Path, PathBuf};
+
+use clap::{Subcommand, ValueEnum};
+use uuid::Uuid;
+
+use crate::domain::{ApiKeyId, ApiKeyToken, ClinicId, Role};
+use crate::store::sqlite::SqliteStore;
+use crate::store::{ApiKeyRecord, NewApiKey, StoreError, TenancyRepository};
+
+#[derive(Debug, clap::Args)]
+pub struct AdminArgs {
+    /// SQLite file of the server (the server may be running).
+    #[arg(long, env = "HANDMODEL_DATABASE", default_value = "./handmodel.db")]
+    pub database: PathBuf,
+    #[command(subcommand)]
+    pub command: AdminCommand,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum KeyRole {
+    /// Every RPC on the clinic's own data.
+    ReadWrite,
+    /// Reads and computations; writes answer PERMISSION_DENIED.
+    ReadOnly,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum AdminCommand {
+    /// Create a clinic; prints its id.
+    CreateClinic {
+        /// A label for operators (not shown to clinics).
+        name: String,
+    },
+    /// List the clinics.
+    ListClinics,
+    /// Create an API key for a clinic. The key is shown once (or written to --out, mode 0600);
+    /// only its SHA-256 digest is stored.
+    CreateKey {
+        /// The clinic's id.
+        #[arg(long)]
+        clinic: String,
+        #[arg(long, value_enum, default_value = "read-write")]
+        role: KeyRole,
+        /// What the key is for (e.g. the client installation).
+        #[arg(long, default_value = "")]
+        label: String,
+        /// Write the key to this new file (owner-only) instead of printing it.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// List API keys (never their secrets), of one clinic or all.
+    ListKeys {
+        #[arg(long)]
+        clinic: Option<String>,
+    },
+    /// Revoke an API key (calls with it fail within the server's key cache time).
+    RevokeKey {
+        /// The key id (as list-keys shows it, or the middle part of the key).
+        key_id: String,
+    },
+    /// Print the audit trail of writes, oldest first.
+    Audit {
+        #[arg(long)]
+        clinic: Option<String>,
+        /// Only entries after this sequence number.
+        #[arg(long, default_value_t = 0)]
+        after: i64,
+        #[arg(long, default_value_t = 1000)]
+        limit: u32,
+    },
+    /// Write a consistent copy of the database to OUT_PATH (VACUUM INTO; safe while the server
+    /// runs). OUT_PATH must not exist and must not contain a single quote.
+    Backup {
+        /// The new backup file.
+        out_path: PathBuf,
+    },
+}
+
+/// Why an admin command failed: the operator's input, or something else.
+#[derive(Debug, thiserror::Error)]
+pub enum AdminError {
+    #[error("{0}")]
+    Input(String),
+    #[error("{0}")]
+    Failure(String),
+}
+
+impl From<StoreError> for AdminError {
+    fn from(e: StoreError) -> AdminError {
+        match e {
+            StoreError::ClinicNotFound(_) | StoreError::ApiKeyNotFound(_) => AdminError::Input(e.to_string()),
+            other => AdminError::Failure(other.to_string()),
+        }
+    }
+}
+
+fn parse_id(what: &str, text: &str) -> Result<Uuid, AdminError> {
+    Uuid::try_parse(text).map_err(|_| AdminError::Input(format!("{what}: {text:?} is not a UUID")))
+}
+
+fn time(micros: i64) -> String {
+    crate::api::convert::timestamp(micros).to_string()
+}
+
+fn key_line(k: &ApiKeyRecord) -> String {
+    let revoked = k
+        .revoked_at
+        .map_or_else(|| "active".to_owned(), |t| format!("revoked {}", time(t)));
+    format!(
+        "{}  clinic {}  {}  created {}  {}  {:?}\n",
+        k.id,
+        k.clinic,
+        k.role.name(),
+        time(k.created_at),
+        revoked,
+        k.label
+    )
+}
+
+/// Writes `text` to a new file that only its owner can read.
+fn write_new_secret_file(path: &Path, text: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create_new(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        options.mode(0o600);
+    }
+    let mut file = options.open(path)?;
+    file.write_all(text.as_bytes())?;
+    file.sync_all()
+}
+
+/// Runs one admin command; the text to print on success.
+pub async fn run(args: &AdminArgs) -> Result<String, AdminError> {
+    if let AdminCommand::Backup { out_path } = &args.command {
+        return backup(&args.database, out_path).await;
+    }
+    let store = SqliteStore::open(&args.database)
+        .await
+        .map_err(|e| AdminError::Failure(format!("cannot open {}: {e}", args.database.display())))?;
+    let out = run_on(&store, &args.command).await;
+    store.pool().close().await;
+    out
+}
+
+async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, AdminError> {
+    match command {
+        AdminCommand::CreateClinic { name } => {
+            if name.trim().is_empty() || name.len() > 200 {
+                return Err(AdminError::Input("name: 1-200 bytes, not blank".to_owned()));
+            }
+            let clinic = store.create_clinic(name).await?;
+            Ok(format!("{}\n", clinic.id))
+        }
+        AdminCommand::ListClinics => {
+            let clinics = store.list_clinics().await?;
+            Ok(clinics
+                .iter()
+                .map(|c| format!("{}  created {}  {:?}\n", c.id, time(c.created_at), c.name))
+                .collect())
+        }
+        AdminCommand::CreateKey {
+            clinic,
+            role,
+            label,
+            out,
+        } => {
+            let clinic = ClinicId(parse_id("--clinic", clinic)?);
+            let token = ApiKeyToken::generate();
+            let role = match role {
+                KeyRole::ReadWrite => Role::ReadWrite,
+                KeyRole::ReadOnly => Role::ReadOnly,
+            };
+            let key = NewApiKey {
+                id: token.id,
+                digest: token.digest(),
+                role,
+                label: label.clone(),
+            };
+            // The file first (when asked for), so a stored key is never one nobody has.
+            if let Some(path) = out {
+                write_new_secret_file(path, &format!("{}\n", token.reveal()))
+                    .map_err(|e| AdminError::Input(format!("--out {}: {e}", path.display())))?;
+            }
+            let stored = store.create_api_key(clinic, key).await;
+            if stored.is_err()
+                && let Some(path) = out
+            {
+                let _ = std::fs::remove_file(path);
+            }
+            let record = stored?;
+            Ok(match out {
+                Some(path) => format!("key {} ({}) written to {}\n", record.id, role.name(), path.display()),
+                None => format!(
+                    "key {} ({}); shown once, store it now:\n{}\n",
+                    record.id,
+                    role.name(),
+                    token.reveal()
+                ),
+            })
+        }
+        AdminCommand::ListKeys { clinic } => {
+            let clinic = clinic
+                .as_deref()
+                .map(|c| parse_id("--clinic", c).map(ClinicId))
+                .transpose()?;
+            Ok(store.list_api_keys(clinic).await?.iter().map(key_line).collect())
+        }
+        AdminCommand::RevokeKey { key_id } => {
+            let id = ApiKeyId(parse_id("key_id", key_id)?);
+            Ok(key_line(&store.revoke_api_key(id).await?))
+        }
+        AdminCommand::Audit { clinic, after, limit } => {
+            let clinic = clinic
+                .as_deref()
+                .map(|c| parse_id("--clinic", c).map(ClinicId))
+                .transpose()?;
+            let rows = store.list_audit(clinic, *after, *limit).await?;
+            Ok(rows
+                .iter()
+                .map(|a| {
+                    format!(
+                        "{}  {}  clinic {}  key {}  {}  {}  request_id {}\n",
+                        a.seq,
+                        time(a.at),
+                        a.clinic,
+                        a.key,
+                        a.method,
+                        a.resource,
+                        a.request_id.map_or_else(|| "-".to_owned(), |r| r.to_string())
+                    )
+                })
+                .collect())
+        }
+        AdminCommand::Backup { .. } => Err(AdminError::Failure("backup is run by `run`".to_owned())),
+    }
+}
+
+async fn backup(database: &Path, out_path: &Path) -> Result<String, AdminError> {
+    let report = crate::store::backup::backup_file(database, out_path)
+        .await
+        .map_err(|e| match e {
+            StoreError::Database(sqlx::Error::InvalidArgument(msg)) => AdminError::Input(msg),
+            other => AdminError::Failure(format!("backup of {} failed: {other}", database.display())),
+        })?;
+    Ok(format!(
+        "backup of {} written to {}: {} bytes in {:.3} s\n",
+        database.display(),
+        report.path.display(),
+        report.bytes,
+        report.duration.as_secs_f64()
+    ))
+}
