@@ -56,6 +56,33 @@ struct HealthArgs {
     /// Seconds to wait for an answer.
     #[arg(long, default_value_t = 3)]
     timeout_s: u64,
+    /// PEM CA certificate: ask over TLS, trusting this CA (for a server run with --tls-cert).
+    #[arg(long, env = "HANDMODEL_HEALTH_TLS_CA")]
+    tls_ca: Option<PathBuf>,
+    /// Server name to check in its certificate.
+    #[arg(long, env = "HANDMODEL_HEALTH_TLS_DOMAIN", default_value = "localhost")]
+    tls_domain: String,
+    /// PEM client certificate and key (for a server that requires client certificates).
+    #[arg(long, env = "HANDMODEL_HEALTH_TLS_CLIENT_CERT", requires = "tls_client_key")]
+    tls_client_cert: Option<PathBuf>,
+    #[arg(long, env = "HANDMODEL_HEALTH_TLS_CLIENT_KEY", requires = "tls_client_cert")]
+    tls_client_key: Option<PathBuf>,
+}
+
+/// The TLS settings of `health`, if it asks over TLS.
+fn health_tls(args: &HealthArgs) -> Result<Option<tonic::transport::ClientTlsConfig>, String> {
+    use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+    let Some(ca) = &args.tls_ca else {
+        return Ok(None);
+    };
+    let read = |p: &PathBuf| std::fs::read(p).map_err(|e| format!("cannot read {}: {e}", p.display()));
+    let mut tls = ClientTlsConfig::new()
+        .ca_certificate(Certificate::from_pem(read(ca)?))
+        .domain_name(args.tls_domain.clone());
+    if let (Some(cert), Some(key)) = (&args.tls_client_cert, &args.tls_client_key) {
+        tls = tls.identity(Identity::from_pem(read(cert)?, read(key)?));
+    }
+    Ok(Some(tls))
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -194,8 +221,13 @@ fn health(args: &HealthArgs) -> ExitCode {
     let addr = args.addr.replace("0.0.0.0", "127.0.0.1");
     let timeout = std::time::Duration::from_secs(args.timeout_s);
     let result = runtime.block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
-            .map_err(|e| e.to_string())?
+        let tls = health_tls(args)?;
+        let scheme = if tls.is_some() { "https" } else { "http" };
+        let mut endpoint = tonic::transport::Endpoint::from_shared(format!("{scheme}://{addr}")).map_err(|e| e.to_string())?;
+        if let Some(tls) = tls {
+            endpoint = endpoint.tls_config(tls).map_err(|e| e.to_string())?;
+        }
+        let channel = endpoint
             .connect_timeout(timeout)
             .timeout(timeout)
             .connect()
