@@ -1,11 +1,15 @@
 //! `loadgen`: load generator for the gRPC service.
 //!
 //! ```text
-//! cargo run --release --bin loadgen -- [--addr HOST:PORT] [--seconds N] [--concurrency 64] [--channels 1]
+//! cargo run --release --bin loadgen -- [--addr HOST:PORT --key-file PATH] [--seconds N] [--concurrency 64] [--channels 1]
 //! ```
 //!
 //! Without `--addr` it starts the real server in this process (port 0, a fresh SQLite file in
-//! the temp directory); with `--addr` it targets a running server.
+//! the temp directory, no rate limit, the key cache time of `handmodel serve`) and uses the key
+//! its first start writes; with `--addr` it targets a running server with the API key of
+//! `--key-file` (e.g. the `<database>.key` the server's first start wrote) or `--api-key` /
+//! `HANDMODEL_API_KEY`. Every handmodel.v1 call carries it as `authorization: Bearer ...`;
+//! Health/Check goes without (the service needs none).
 //!
 //! Measurement 1, unary throughput: `--concurrency` calls kept in flight over `--channels`
 //! HTTP/2 connections, a warm-up and then `--seconds` per phase, in the order
@@ -26,6 +30,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use clap::Parser;
 use handmodel::api::convert::{finger_to_proto, joint_to_proto};
+use handmodel::client::{AuthChannel, BearerAuth};
 use handmodel::config::{LogFormat, ServeConfig};
 use handmodel::kinematics::grid::{PAPER_GRID_LEN, paper_grid_q};
 use handmodel::kinematics::{Finger, HandModel, JointId, Modality};
@@ -36,6 +41,7 @@ use handmodel::proto::patient_service_client::PatientServiceClient;
 use handmodel::startup::Application;
 use serde_json::json;
 use tokio_stream::StreamExt as _;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;
@@ -50,6 +56,13 @@ struct Args {
     /// Target a running server (HOST:PORT); without it the server runs in this process.
     #[arg(long)]
     addr: Option<String>,
+    /// With --addr: file holding the API key (e.g. the `<database>.key` the server's first start
+    /// wrote).
+    #[arg(long, conflicts_with = "api_key")]
+    key_file: Option<PathBuf>,
+    /// With --addr: the API key itself (prefer --key-file: a command line is visible to others).
+    #[arg(long, env = "HANDMODEL_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
     /// Measured seconds per unary phase.
     #[arg(long, default_value_t = 10.0)]
     seconds: f64,
@@ -123,12 +136,13 @@ fn main() -> ExitCode {
     }
 }
 
-/// Removes the temporary database (and its WAL files) when dropped.
+/// Removes the temporary database (its WAL files, and the key file of its first start) when
+/// dropped.
 struct TempDb(PathBuf);
 
 impl Drop for TempDb {
     fn drop(&mut self) {
-        for suffix in ["", "-wal", "-shm", "-journal"] {
+        for suffix in ["", "-wal", "-shm", "-journal", ".key"] {
             let mut p = self.0.clone().into_os_string();
             p.push(suffix);
             let _ = std::fs::remove_file(PathBuf::from(p));
@@ -136,11 +150,30 @@ impl Drop for TempDb {
     }
 }
 
+/// The API key of `--key-file` or `--api-key` (whitespace around it ignored).
+fn read_key(path: &std::path::Path) -> Result<String, BoxError> {
+    let key = std::fs::read_to_string(path).map_err(|e| format!("--key-file {}: {e}", path.display()))?;
+    Ok(key.trim().to_owned())
+}
+
 async fn run(args: Args) -> Result<bool, BoxError> {
     let mut _db = None;
-    let (addr, in_process) = match &args.addr {
-        Some(a) => (a.clone(), false),
+    let (addr, in_process, api_key, key_source) = match &args.addr {
+        Some(a) => {
+            let (key, source) = match (&args.key_file, &args.api_key) {
+                (Some(path), _) => (read_key(path)?, path.display().to_string()),
+                (None, Some(key)) => (key.trim().to_owned(), "--api-key / HANDMODEL_API_KEY".to_owned()),
+                (None, None) => {
+                    let hint = "--key-file PATH (e.g. the server's <database>.key) or --api-key / HANDMODEL_API_KEY";
+                    return Err(format!("--addr needs an API key: {hint}").into());
+                }
+            };
+            (a.clone(), false, key, source)
+        }
         None => {
+            if args.key_file.is_some() || args.api_key.is_some() {
+                return Err("--key-file / --api-key need --addr (the in-process server makes its own key)".into());
+            }
             if args.server_log != "off" {
                 handmodel::telemetry::init(LogFormat::Text, &args.server_log);
             }
@@ -150,16 +183,27 @@ async fn run(args: Args) -> Result<bool, BoxError> {
                 .unwrap_or(0);
             let path = std::env::temp_dir().join(format!("handmodel-loadgen-{}-{nanos}.db", std::process::id()));
             _db = Some(TempDb(path.clone()));
-            let app = Application::build(ServeConfig::for_tests(path)).await?;
+            let mut config = ServeConfig::for_tests(path);
+            // As `handmodel serve` (the tests' 0 reads the key from the database on every call);
+            // the rate limit stays off, as in `for_tests`.
+            config.key_cache_ttl_ms = 2_000;
+            let key_file = config.key_file_path();
+            let app = Application::build(config).await?;
+            if app.first_key_file.is_none() {
+                return Err(format!("the in-process server wrote no key file {}", key_file.display()).into());
+            }
+            let key = read_key(&key_file)?;
             let addr = app.addr.to_string();
             tokio::spawn(async move {
                 if let Err(e) = app.run_until(std::future::pending()).await {
                     eprintln!("loadgen: server stopped: {e}");
                 }
             });
-            (addr, true)
+            (addr, true, key, "the in-process server's first start".to_owned())
         }
     };
+    let auth = BearerAuth::new(&api_key)
+        .ok_or_else(|| format!("the API key from {key_source} is not a valid header value"))?;
     let uri = if addr.contains("://") {
         addr.clone()
     } else {
@@ -171,7 +215,8 @@ async fn run(args: Args) -> Result<bool, BoxError> {
         channels.push(endpoint.connect().await?);
     }
     println!(
-        "loadgen: server {addr} ({}), {} cores; concurrency {}, channels {}, warm-up {} s + {} s per phase",
+        "loadgen: server {addr} ({}), API key from {key_source}, {} cores; concurrency {}, channels {}, \
+         warm-up {} s + {} s per phase",
         if in_process { "in-process" } else { "external" },
         std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
         args.concurrency,
@@ -189,7 +234,7 @@ async fn run(args: Args) -> Result<bool, BoxError> {
     let mut ok = true;
 
     if !args.skip_unary {
-        let ctx = Arc::new(setup(&channels[0], args.joint_frames).await?);
+        let ctx = Arc::new(setup(&channels[0], &auth, args.joint_frames).await?);
         println!(
             "setup: {} ({}), FK on {}; FK request {} B, answer {} B",
             ctx.patient, ctx.clinic_reference, ctx.version, ctx.fk_request_bytes, ctx.fk_response_bytes
@@ -237,7 +282,7 @@ async fn run(args: Args) -> Result<bool, BoxError> {
     if !args.skip_batch {
         // Its own connection, so nothing queues behind the unary channels.
         let channel = endpoint.connect().await?;
-        let b = batch_ik(channel).await?;
+        let b = batch_ik(channel, auth.clone()).await?;
         println!("  {}", b.line());
         ok &= b.errors == 0 && b.results == PAPER_GRID_LEN as u64;
         report.insert("batch_ik".into(), b.json());
@@ -262,15 +307,22 @@ struct Ctx {
     /// Encoded sizes of one FK request and its answer, bytes.
     fk_request_bytes: usize,
     fk_response_bytes: usize,
+    /// The API key, for the handmodel.v1 calls.
+    auth: BearerAuth,
 }
 
-async fn setup(channel: &Channel, joint_frames: bool) -> Result<Ctx, BoxError> {
+/// `channel` with the API key on every call.
+fn authed(channel: &Channel, auth: &BearerAuth) -> AuthChannel {
+    InterceptedService::new(channel.clone(), auth.clone())
+}
+
+async fn setup(channel: &Channel, auth: &BearerAuth, joint_frames: bool) -> Result<Ctx, BoxError> {
     let nanos = SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map(|d| d.as_nanos())
         .unwrap_or(0);
     let clinic_reference = format!("loadgen-{}-{nanos}", std::process::id());
-    let patient = PatientServiceClient::new(channel.clone())
+    let patient = PatientServiceClient::new(authed(channel, auth))
         .create_patient(proto::CreatePatientRequest {
             request_id: String::new(),
             patient: Some(proto::Patient {
@@ -281,7 +333,7 @@ async fn setup(channel: &Channel, joint_frames: bool) -> Result<Ctx, BoxError> {
         })
         .await?
         .into_inner();
-    let version = ModelServiceClient::new(channel.clone())
+    let version = ModelServiceClient::new(authed(channel, auth))
         .create_model_version(proto::CreateModelVersionRequest {
             parent: patient.name.clone(),
             request_id: String::new(),
@@ -334,7 +386,7 @@ async fn setup(channel: &Channel, joint_frames: bool) -> Result<Ctx, BoxError> {
         })
         .collect::<Vec<_>>();
     // One checked call: the grid poses are within the range of motion of this model too.
-    let first = KinematicsServiceClient::new(channel.clone())
+    let first = KinematicsServiceClient::new(authed(channel, auth))
         .forward_kinematics(fk[0].clone())
         .await?
         .into_inner();
@@ -348,6 +400,7 @@ async fn setup(channel: &Channel, joint_frames: bool) -> Result<Ctx, BoxError> {
         fk_request_bytes: prost::Message::encoded_len(&fk[0]),
         fk_response_bytes: prost::Message::encoded_len(&first),
         fk,
+        auth: auth.clone(),
     })
 }
 
@@ -472,7 +525,7 @@ async fn phase(kind: Kind, ctx: &Arc<Ctx>, channels: &[Channel], args: &Args) ->
 }
 
 /// One in-flight slot: calls back to back until `until`; records the calls that complete in
-/// `[measure_from, until]`.
+/// `[measure_from, until]`. The handmodel.v1 calls carry the API key; Health/Check does not.
 async fn worker(
     kind: Kind,
     ctx: Arc<Ctx>,
@@ -483,8 +536,8 @@ async fn worker(
     until: Instant,
 ) -> WorkerStats {
     let mut health = HealthClient::new(channel.clone());
-    let mut kinematics = KinematicsServiceClient::new(channel.clone());
-    let mut patients = PatientServiceClient::new(channel);
+    let mut kinematics = KinematicsServiceClient::new(authed(&channel, &ctx.auth));
+    let mut patients = PatientServiceClient::new(authed(&channel, &ctx.auth));
     let mut stats = WorkerStats::default();
     let mut next = id;
     loop {
@@ -603,7 +656,7 @@ impl BatchStats {
     }
 }
 
-async fn batch_ik(channel: Channel) -> Result<BatchStats, BoxError> {
+async fn batch_ik(channel: Channel, auth: BearerAuth) -> Result<BatchStats, BoxError> {
     use prost::Message as _;
     let t_build = Instant::now();
     let model = HandModel::default_median_male();
@@ -637,7 +690,7 @@ async fn batch_ik(channel: Channel) -> Result<BatchStats, BoxError> {
     };
     let request_bytes = request.encoded_len();
     let build_ms = t_build.elapsed().as_secs_f64() * 1e3;
-    let mut client = KinematicsServiceClient::new(channel)
+    let mut client = KinematicsServiceClient::with_interceptor(channel, auth)
         .max_encoding_message_size(MAX_MESSAGE)
         .max_decoding_message_size(MAX_MESSAGE);
 

@@ -8,9 +8,12 @@ What it does:
   1. Generates Python stubs from proto/ into a temporary directory with
      `python -m grpc_tools.protoc` (nothing generated is kept in the repository).
   2. Starts `handmodel serve` on a free loopback port with a fresh temporary database and waits
-     until grpc.health.v1 answers SERVING.
+     until grpc.health.v1 answers SERVING. That first start writes the first clinic's API key to
+     `<database>.key` (the default of `--key-file`); the checks read it from there and send it as
+     `authorization: Bearer <key>` on every handmodel.v1 call (health and reflection go without).
   3. Runs the checks below, each an assertion with a message, and prints one line per check.
-  4. Stops the server with SIGTERM and checks that it exits with status 0.
+  4. Stops the server with SIGTERM and checks that it exits with status 0 and that its output
+     never contained the key (only the key file's path).
 
 Exit status: 0 when every check passed, 1 otherwise (2 for a usage error). The last line is
 "client: N passed, M failed".
@@ -30,6 +33,7 @@ import re
 import shutil
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import tempfile
@@ -98,6 +102,41 @@ class CheckFailed(AssertionError):
     pass
 
 
+class _CallDetails(grpc.ClientCallDetails):
+    def __init__(self, method, timeout, metadata, credentials, wait_for_ready, compression):
+        self.method = method
+        self.timeout = timeout
+        self.metadata = metadata
+        self.credentials = credentials
+        self.wait_for_ready = wait_for_ready
+        self.compression = compression
+
+
+class BearerAuth(grpc.UnaryUnaryClientInterceptor, grpc.UnaryStreamClientInterceptor,
+                 grpc.StreamUnaryClientInterceptor, grpc.StreamStreamClientInterceptor):
+    """Adds `authorization: Bearer <key>` to every call of the channel it intercepts."""
+
+    def __init__(self, key: str):
+        self.header = ("authorization", f"Bearer {key}")
+
+    def _with_key(self, d):
+        metadata = [m for m in (d.metadata or ()) if m[0] != "authorization"] + [self.header]
+        return _CallDetails(d.method, d.timeout, metadata, d.credentials,
+                            getattr(d, "wait_for_ready", None), getattr(d, "compression", None))
+
+    def intercept_unary_unary(self, continuation, details, request):
+        return continuation(self._with_key(details), request)
+
+    def intercept_unary_stream(self, continuation, details, request):
+        return continuation(self._with_key(details), request)
+
+    def intercept_stream_unary(self, continuation, details, request_iterator):
+        return continuation(self._with_key(details), request_iterator)
+
+    def intercept_stream_stream(self, continuation, details, request_iterator):
+        return continuation(self._with_key(details), request_iterator)
+
+
 def check(condition, message):
     if not condition:
         raise CheckFailed(message)
@@ -149,11 +188,21 @@ def free_port() -> int:
 class Server:
     def __init__(self, binary: Path, workdir: Path):
         self.binary = binary
-        self.workdir = workdir
-        self.database = workdir / "handmodel.db"
+        # The server's directory, as a user's: the database the README's tour starts the server
+        # with (./handmodel.db), and the key file its first start writes beside it.
+        self.dir = workdir / "server"
+        self.dir.mkdir()
+        self.database = self.dir / "handmodel.db"
+        self.key_file = self.dir / "handmodel.db.key"  # `--key-file`'s default: <database>.key
         self.log_path = workdir / "server.log"
         self.proc = None
         self.addr = None
+
+    def output(self) -> str:
+        """Everything the server wrote to stdout and stderr so far."""
+        if not self.logfile.closed:
+            self.logfile.flush()
+        return self.log_path.read_text(errors="replace")
 
     def log_tail(self, n=40) -> str:
         try:
@@ -242,13 +291,25 @@ def find_tool(name: str):
     return shutil.which(name)
 
 
+def api_key_parts(key: str):
+    """`hm1.<key id>.<secret>` -> (key id, secret); fails the check for any other shape."""
+    m = re.fullmatch(r"hm1\.([0-9a-f]{32})\.([A-Za-z0-9_-]{20,})", key)
+    check(m, f"the key file does not hold an API key of the form hm1.<id>.<secret> ({len(key)} characters)")
+    return m.group(1), m.group(2)
+
+
 class Ctx:
     """State shared by the checks (a later check needs what an earlier one made)."""
 
-    def __init__(self, pb, addr, channel, workdir, binary):
+    def __init__(self, pb, server, key, plain_channel, channel, workdir, binary):
         self.pb = pb
         self.binary = binary
-        self.addr = addr
+        self.server = server
+        self.addr = server.addr
+        self.key = key
+        # Without credentials: health, reflection, and the calls that must be refused.
+        self.plain_channel = plain_channel
+        # Every call carries the API key (the handmodel.v1 stubs below use it).
         self.channel = channel
         self.workdir = workdir
         c, k, m, p = pb["common"], pb["kinematics"], pb["model"], pb["patient"]
@@ -291,10 +352,73 @@ class Ctx:
 # Checks
 
 
+def check_key_file(ctx: Ctx):
+    """The first start wrote the key beside the database, owner-only, and printed only the path."""
+    path = ctx.server.key_file
+    check(path.is_file(), f"no key file {path} after the first start (files: {sorted(os.listdir(path.parent))})")
+    mode = stat.S_IMODE(path.stat().st_mode)
+    check(mode == 0o600, f"key file {path}: mode {mode:04o}, expected 0600")
+    _, secret = api_key_parts(ctx.key)
+    out = ctx.server.output()
+    want = f"first start: the first clinic's API key is in {path}"
+    check(want in out, f"the server's output lacks {want!r}:\n{ctx.server.log_tail()}")
+    check(ctx.key not in out and secret[:16] not in out,
+          "the server's stdout/stderr contains the API key (it must print the key file's path only)")
+    return f"{path.name}: mode 0600, {len(ctx.key)} characters; the server printed the path only"
+
+
+def check_unauthenticated(ctx: Ctx):
+    """handmodel.v1 calls without a key, or with a wrong one, are refused; health needs none."""
+    from google.rpc import error_details_pb2
+    from grpc_status import rpc_status
+
+    k, p = ctx.k, ctx.p
+    key_id, secret = api_key_parts(ctx.key)
+    # The first character (6 whole bits of the secret; the last one also carries padding bits).
+    wrong_secret = ("A" if secret[0] != "A" else "B") + secret[1:]
+    no_key_patients = ctx.pb["patient_grpc"].PatientServiceStub(ctx.plain_channel)
+    no_key_kin = ctx.pb["kinematics_grpc"].KinematicsServiceStub(ctx.plain_channel)
+    inline = ctx.m.ModelSpec(side=ctx.c.SIDE_RIGHT, hand_length_m=HAND_LENGTH_M)
+    fk = k.ForwardKinematicsRequest(model=k.ModelRef(inline_spec=inline), modality=ctx.c.MODALITY_CIRCULAR,
+                                    input=k.PoseInput(q=ctx.q()))
+    list_req = p.ListPatientsRequest()
+    cases = (
+        ("ListPatients without metadata", lambda: no_key_patients.ListPatients(list_req, timeout=10)),
+        ("ForwardKinematics without metadata", lambda: no_key_kin.ForwardKinematics(fk, timeout=10)),
+        ("ListPatients with an empty bearer",
+         lambda: no_key_patients.ListPatients(list_req, timeout=10, metadata=[("authorization", "Bearer ")])),
+        ("ListPatients with Basic instead of Bearer",
+         lambda: no_key_patients.ListPatients(list_req, timeout=10, metadata=[("authorization", f"Basic {ctx.key}")])),
+        ("ListPatients with the key's id and a wrong secret",
+         lambda: no_key_patients.ListPatients(list_req, timeout=10,
+                                              metadata=[("authorization", f"Bearer hm1.{key_id}.{wrong_secret}")])),
+    )
+    for what, call in cases:
+        try:
+            call()
+            raise CheckFailed(f"{what}: expected UNAUTHENTICATED, got an answer")
+        except grpc.RpcError as e:
+            check(e.code() == grpc.StatusCode.UNAUTHENTICATED,
+                  f"{what}: expected UNAUTHENTICATED, got {e.code()}: {e.details()}")
+            err = e
+    st = rpc_status.from_call(err)
+    reasons = []
+    for d in (st.details if st is not None else ()):
+        if d.Is(error_details_pb2.ErrorInfo.DESCRIPTOR):
+            info = error_details_pb2.ErrorInfo()
+            d.Unpack(info)
+            reasons.append(info.reason)
+    check(reasons == ["UNAUTHENTICATED"], f"ErrorInfo reasons of the refusal: {reasons}, expected ['UNAUTHENTICATED']")
+    # The same call with the key answers (the refusals were about the key, not the call).
+    ctx.patients.ListPatients(list_req, timeout=10)
+    return f"{len(cases)} calls without a valid key: UNAUTHENTICATED (ErrorInfo reason UNAUTHENTICATED); with the key: OK"
+
+
 def check_health(ctx: Ctx):
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    stub = health_pb2_grpc.HealthStub(ctx.channel)
+    # No key: health is open.
+    stub = health_pb2_grpc.HealthStub(ctx.plain_channel)
     serving = health_pb2.HealthCheckResponse.SERVING
     r = stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=5)
     check(r.status == serving, f"overall health: expected SERVING, got {health_pb2.HealthCheckResponse.ServingStatus.Name(r.status)}")
@@ -330,8 +454,8 @@ def check_reflection(ctx: Ctx):
     from grpc_reflection.v1alpha import reflection_pb2 as rpb
     from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
-    # v1alpha, through grpcio-reflection's descriptor database.
-    db = ProtoReflectionDescriptorDatabase(ctx.channel)
+    # v1alpha, through grpcio-reflection's descriptor database (no key: reflection is open).
+    db = ProtoReflectionDescriptorDatabase(ctx.plain_channel)
     alpha = set(db.get_services())
     for svc in HANDMODEL_SERVICES:
         check(svc in alpha, f"reflection v1alpha: {svc} not listed (got {sorted(alpha)})")
@@ -345,7 +469,7 @@ def check_reflection(ctx: Ctx):
           f"reflection v1alpha: ForwardKinematics input is {fk_in.full_name}")
 
     # v1, raw calls.
-    resps = _reflection_v1_call(ctx.channel, [
+    resps = _reflection_v1_call(ctx.plain_channel, [
         rpb.ServerReflectionRequest(list_services=""),
         rpb.ServerReflectionRequest(file_containing_symbol="handmodel.v1.ModelService"),
     ])
@@ -619,13 +743,18 @@ def check_grpcurl(ctx: Ctx):
     body = json.dumps({"request_id": str(uuid.uuid4()),
                        "patient": {"clinic_reference": "PY-0002", "dominant_side": "SIDE_LEFT"}})
     r = _run([grpcurl, "-plaintext", "-d", body, ctx.addr, "handmodel.v1.PatientService/CreatePatient"])
+    check(r.returncode != 0 and "Code: Unauthenticated" in r.stdout + r.stderr,
+          f"grpcurl CreatePatient without the key: expected Unauthenticated, got exit {r.returncode}: {r.stdout}{r.stderr}")
+    r = _run([grpcurl, "-plaintext", "-H", f"authorization: Bearer {ctx.key}", "-d", body, ctx.addr,
+              "handmodel.v1.PatientService/CreatePatient"])
     check(r.returncode == 0, f"grpcurl CreatePatient failed ({r.returncode}): {r.stderr}")
     out = json.loads(r.stdout)
     check(re.fullmatch(r"patients/[^/]+", out.get("name", "")), f"grpcurl CreatePatient: name {out.get('name')!r}")
     check(out.get("clinicReference") == "PY-0002" and out.get("dominantSide") == "SIDE_LEFT",
           f"grpcurl CreatePatient answered {out}")
     version = _run([grpcurl, "-version"])
-    return f"{(version.stdout + version.stderr).strip()}: list shows {len(listed)} services; CreatePatient -> {out['name']}"
+    return (f"{(version.stdout + version.stderr).strip()}: list shows {len(listed)} services; CreatePatient without "
+            f"the key -> Unauthenticated, with -H authorization -> {out['name']}")
 
 
 def tour_text() -> str:
@@ -648,9 +777,11 @@ def check_tour(ctx: Ctx):
     grpcurl = find_tool("grpcurl")
     check(grpcurl, "grpcurl not found")
     check(shutil.which("jq"), "jq not found (the README tour commands use it; apt-get install jq)")
-    tour_dir = ctx.workdir / "tour"
-    tour_dir.mkdir()
-    env = dict(os.environ)
+    # As a user runs it: in the directory the server was started in, which holds the key file
+    # the first start wrote; the tour reads the key itself (no HM_KEY from the caller).
+    tour_dir = ctx.server.dir
+    check((tour_dir / "handmodel.db.key").is_file(), f"no handmodel.db.key in {tour_dir} for the tour to read")
+    env = {k: v for k, v in os.environ.items() if k != "HM_KEY"}
     env["ADDR"] = ctx.addr
     env["PATH"] = str(Path(grpcurl).parent) + os.pathsep + env.get("PATH", "")
     script = "set -euo pipefail\n" + tour_script()
@@ -658,6 +789,8 @@ def check_tour(ctx: Ctx):
     (ctx.workdir / "tour.out").write_text(r.stdout + r.stderr)
     check(r.returncode == 0, f"the README tour commands failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
     out = r.stdout
+    check("Unauthenticated" not in out + r.stderr,
+          f"tour: a call was refused as Unauthenticated:\n{out[-3000:]}{r.stderr[-3000:]}")
     for svc in HANDMODEL_SERVICES:
         check(svc in out, f"tour: `grpcurl list` output lacks {svc}")
     check("buchholz_1992" in out, "tour: the model's provenance (buchholz_1992) is not in the output")
@@ -706,8 +839,10 @@ def check_health_subcommand(ctx: Ctx):
 
 
 CHECKS = (
+    ("key_file", check_key_file),
     ("health", check_health),
     ("reflection", check_reflection),
+    ("unauthenticated", check_unauthenticated),
     ("patient", check_patient),
     ("model", check_model),
     ("fk_q", check_fk),
@@ -741,8 +876,11 @@ def main() -> int:
 
         server = Server(binary, workdir)
         server.start(health_pb2, health_pb2_grpc)
-        with grpc.insecure_channel(server.addr) as channel:
-            ctx = Ctx(pb, server.addr, channel, workdir, binary)
+        check(server.key_file.is_file(), f"the first start wrote no key file {server.key_file}\n{server.log_tail()}")
+        key = server.key_file.read_text().strip()
+        with grpc.insecure_channel(server.addr) as plain_channel:
+            channel = grpc.intercept_channel(plain_channel, BearerAuth(key))
+            ctx = Ctx(pb, server, key, plain_channel, channel, workdir, binary)
             for name, fn in CHECKS:
                 t0 = time.monotonic()
                 try:
@@ -767,6 +905,17 @@ def main() -> int:
         except CheckFailed as e:
             failed.append("sigterm_exit_0")
             log(f"FAIL sigterm_exit_0: {e}")
+        try:
+            # Everything the server wrote to stdout/stderr over the run (bad keys included).
+            out = server.output()
+            _, secret = api_key_parts(key)
+            check(key not in out and secret[:16] not in out,
+                  f"the server's stdout/stderr ({server.log_path}) contains the API key or its secret")
+            passed.append("key_not_logged")
+            log(f"PASS key_not_logged: {len(out.splitlines())} lines of server output, none with the key")
+        except CheckFailed as e:
+            failed.append("key_not_logged")
+            log(f"FAIL key_not_logged: {e}")
     except CheckFailed as e:
         failed.append("setup")
         log(f"FAIL setup: {e}")
