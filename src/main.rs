@@ -223,7 +223,8 @@ fn health(args: &HealthArgs) -> ExitCode {
     let result = runtime.block_on(async {
         let tls = health_tls(args)?;
         let scheme = if tls.is_some() { "https" } else { "http" };
-        let mut endpoint = tonic::transport::Endpoint::from_shared(format!("{scheme}://{addr}")).map_err(|e| e.to_string())?;
+        let mut endpoint =
+            tonic::transport::Endpoint::from_shared(format!("{scheme}://{addr}")).map_err(|e| e.to_string())?;
         if let Some(tls) = tls {
             endpoint = endpoint.tls_config(tls).map_err(|e| e.to_string())?;
         }
