@@ -1,10 +1,11 @@
 //! Spawns the real server on port 0 with a fresh SQLite file and hands out generated clients.
 
+use std::net::SocketAddr;
 use std::path::PathBuf;
 
 use handmodel::client::{AuthChannel, BearerAuth};
 use handmodel::config::ServeConfig;
-use handmodel::domain::{ApiKeyToken, ClinicId, Role};
+use handmodel::domain::{ApiKeyId, ApiKeyToken, ClinicId, Role};
 use handmodel::proto::kinematics_service_client::KinematicsServiceClient;
 use handmodel::proto::model_service_client::ModelServiceClient;
 use handmodel::proto::patient_service_client::PatientServiceClient;
@@ -12,11 +13,16 @@ use handmodel::proto::{self};
 use handmodel::startup::Application;
 use handmodel::store::sqlite::SqliteStore;
 use handmodel::store::{NewApiKey, TenancyRepository};
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 use tonic_types::StatusExt;
 
 pub struct TestApp {
     pub db_path: PathBuf,
+    /// Where the server listens.
+    pub addr: SocketAddr,
     pub channel: Channel,
     /// The first clinic's key, as the first start wrote it to the key file.
     pub key: String,
@@ -51,6 +57,7 @@ impl TestApp {
             .expect("connects");
         TestApp {
             db_path,
+            addr,
             channel,
             key,
             _dir: dir,
@@ -229,4 +236,154 @@ impl Caller {
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20)
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Authentication tests: arbitrary `authorization` metadata, keys and clinics.
+
+/// Sets `authorization` to exactly this value on every request (or leaves it out).
+#[derive(Clone)]
+pub struct Authorization(Option<MetadataValue<Ascii>>);
+
+impl Authorization {
+    /// No `authorization` metadata at all.
+    pub fn none() -> Authorization {
+        Authorization(None)
+    }
+
+    /// The metadata value as given (any scheme, any token).
+    pub fn raw(value: &str) -> Authorization {
+        Authorization(Some(value.parse().expect("header-safe value")))
+    }
+
+    /// `Bearer <key>`, as the service expects.
+    pub fn bearer(key: &str) -> Authorization {
+        Authorization::raw(&format!("Bearer {key}"))
+    }
+}
+
+impl Interceptor for Authorization {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            req.metadata_mut().insert("authorization", value.clone());
+        }
+        Ok(req)
+    }
+}
+
+pub type RawChannel = InterceptedService<Channel, Authorization>;
+
+/// Clients of one server with any `authorization` metadata.
+#[derive(Clone)]
+pub struct Client {
+    pub channel: Channel,
+    pub auth: Authorization,
+}
+
+impl Client {
+    pub fn patients(&self) -> PatientServiceClient<RawChannel> {
+        PatientServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
+    }
+
+    pub fn models(&self) -> ModelServiceClient<RawChannel> {
+        ModelServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
+    }
+
+    pub fn kinematics(&self) -> KinematicsServiceClient<RawChannel> {
+        KinematicsServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20)
+    }
+}
+
+/// The key id of a key text (`hm1.<id>.<secret>`).
+pub fn key_id(key: &str) -> ApiKeyId {
+    ApiKeyToken::parse(key).expect("a key of this service").id
+}
+
+/// The secret part of a key text (what must never be shown again).
+pub fn key_secret(key: &str) -> &str {
+    key.rsplit_once('.').expect("three parts").1
+}
+
+impl TestApp {
+    /// Clients on this app's connection with exactly this authorization.
+    pub fn client(&self, auth: Authorization) -> Client {
+        Client {
+            channel: self.channel.clone(),
+            auth,
+        }
+    }
+
+    /// Clients on this app's connection under `key`.
+    pub fn client_as(&self, key: &str) -> Client {
+        self.client(Authorization::bearer(key))
+    }
+
+    /// A new HTTP/2 connection to the server (streams held open on it do not share the flow
+    /// control window of the app's own connection).
+    pub async fn connect(&self) -> Channel {
+        Channel::from_shared(format!("http://{}", self.addr))
+            .expect("uri")
+            .connect()
+            .await
+            .expect("connects")
+    }
+
+    /// The clinic a key belongs to.
+    pub async fn clinic_of(&self, key: &str) -> ClinicId {
+        let store = self.store().await;
+        let record = store
+            .find_api_key(key_id(key))
+            .await
+            .expect("lookup")
+            .expect("the key exists");
+        store.pool().close().await;
+        record.clinic
+    }
+
+    /// Rows of the tables a write can touch: patients, model_versions, idempotency_keys, audit_log.
+    pub async fn counts(&self) -> [i64; 4] {
+        [
+            self.count("patients").await,
+            self.count("model_versions").await,
+            self.count("idempotency_keys").await,
+            self.count("audit_log").await,
+        ]
+    }
+
+    /// Runs `handmodel admin --database <this app's file> <args>` (while the server runs).
+    pub async fn admin(&self, args: &[&str]) -> std::process::Output {
+        let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_handmodel"));
+        command
+            .arg("admin")
+            .arg("--database")
+            .arg(&self.db_path)
+            .args(args)
+            .env_remove("HANDMODEL_DATABASE");
+        tokio::task::spawn_blocking(move || command.output().expect("the binary runs"))
+            .await
+            .expect("joins")
+    }
+}
+
+/// Asserts the code and the ErrorInfo reason (for errors that name no field).
+#[track_caller]
+pub fn assert_reason(status: &tonic::Status, code: tonic::Code, reason: &str) {
+    assert_eq!(status.code(), code, "{status:?}");
+    let details = status.get_error_details();
+    let info = details
+        .error_info()
+        .unwrap_or_else(|| panic!("no ErrorInfo in {status:?}"));
+    assert_eq!(info.reason, reason, "{status:?}");
+    assert_eq!(info.domain, "handmodel.v1");
+}
+
+/// The ErrorInfo reason of a status ("" without one).
+pub fn reason_of(status: &tonic::Status) -> String {
+    status
+        .get_error_details()
+        .error_info()
+        .map(|i| i.reason.clone())
+        .unwrap_or_default()
 }

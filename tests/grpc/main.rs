@@ -1,6 +1,7 @@
 //! Integration tests: the real server on port 0 with a fresh SQLite file, called through the
 //! generated client.
 
+mod auth;
 mod helpers;
 
 use handmodel::proto::{self, model_ref::Source, pose_input::Angles};
