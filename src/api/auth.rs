@@ -254,19 +254,24 @@ where
         }
         let method = methods::lookup(path).unwrap_or(&UNKNOWN_METHOD);
         let auth = self.auth.clone();
+        // The clock starts on arrival: the key lookup (a database read on a cache miss) counts
+        // against the deadline like the rest of the call.
+        let deadline = deadline(req.headers(), auth.settings.request_timeout, Instant::now());
         Box::pin(async move {
-            let caller = match auth.authenticate(method, req.headers()).await {
-                Ok(caller) => caller,
-                Err(e) => {
-                    tracing::info!(method = method.name, error = %e, "rpc refused");
-                    return Ok(Status::from(e).into_http());
-                }
+            let call = async {
+                let caller = match auth.authenticate(method, req.headers()).await {
+                    Ok(caller) => caller,
+                    Err(e) => {
+                        tracing::info!(method = method.name, error = %e, "rpc refused");
+                        return Ok(Status::from(e).into_http());
+                    }
+                };
+                req.extensions_mut().insert(RequestContext { caller, deadline });
+                inner.call(req).await
             };
-            let deadline = deadline(req.headers(), auth.settings.request_timeout, Instant::now());
-            req.extensions_mut().insert(RequestContext { caller, deadline });
             match deadline {
-                None => inner.call(req).await,
-                Some(at) => match tokio::time::timeout_at(at.into(), inner.call(req)).await {
+                None => call.await,
+                Some(at) => match tokio::time::timeout_at(at.into(), call).await {
                     Ok(answer) => answer,
                     Err(_) => Ok(Status::from(ApiError::DeadlineExceeded).into_http()),
                 },

@@ -1370,3 +1370,46 @@ async fn the_servers_request_timeout_bounds_a_call_whatever_the_client_allows() 
     .await
     .expect("a quick call under the server's limit");
 }
+
+/// The server's request timeout also bounds authentication: the key lookup waits behind a held
+/// write lock and 8 busy pool connections, yet the call ends with DEADLINE_EXCEEDED near the
+/// 1 s limit (the clock once started only after the lookup).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_request_timeout_also_bounds_authentication() {
+    let app = TestApp::spawn_with(|c| c.request_timeout_s = 1).await;
+    let patient = app.create_patient("A-0001").await;
+    // Hold SQLite's write lock from outside; 8 writes then wait in BEGIN IMMEDIATE, each holding
+    // one of the server pool's 8 connections, so the next key lookup waits for a connection.
+    let pool = app.db().await;
+    let mut lock = pool.acquire().await.unwrap();
+    sqlx::query("BEGIN IMMEDIATE").execute(&mut *lock).await.unwrap();
+    let writers: Vec<_> = (0..8)
+        .map(|i| {
+            let c = app.client_as(&app.key);
+            tokio::spawn(async move {
+                c.patients()
+                    .create_patient(create_patient_request(&format!("W-{i}"), ""))
+                    .await
+            })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let c = app.client_as(&app.key);
+    let name = patient.name.clone();
+    let reader = tokio::spawn(async move {
+        let start = std::time::Instant::now();
+        (get_patient_as(&c, &name).await, start.elapsed())
+    });
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    sqlx::query("ROLLBACK").execute(&mut *lock).await.unwrap();
+    drop(lock);
+    for w in writers {
+        let e = w.await.unwrap().unwrap_err();
+        assert_reason(&e, Code::DeadlineExceeded, "DEADLINE_EXCEEDED");
+    }
+    let (result, took) = reader.await.unwrap();
+    // Observed: Ok(patient) after 3.04 s.
+    let e = result.expect_err(&format!("answered after {took:?} despite request_timeout_s = 1"));
+    assert_reason(&e, Code::DeadlineExceeded, "DEADLINE_EXCEEDED");
+    assert!(took < Duration::from_millis(2500), "{took:?}");
+}
