@@ -144,7 +144,7 @@ pub async fn run(args: &AdminArgs) -> Result<String, AdminError> {
         .await
         .map_err(|e| AdminError::Failure(format!("cannot open {}: {e}", args.database.display())))?;
     let out = run_on(&store, &args.command).await;
-    store.pool().close().await;
+    store.close().await;
     out
 }
 

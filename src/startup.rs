@@ -228,7 +228,7 @@ impl Application {
         }
         // Closing the pool checkpoints the WAL into the database file, so a stopped server
         // leaves one self-contained file behind.
-        store.pool().close().await;
+        store.close().await;
         Ok(())
     }
 }

@@ -283,6 +283,7 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::store::StoreError;
 
     #[test]
     fn grpc_timeouts_parse_per_spec() {
@@ -293,6 +294,104 @@ mod tests {
         for bad in ["", "m", "100", "123456789m", "1x", "-1S", "1.5S", "１S"] {
             assert_eq!(parse_grpc_timeout(bad), None, "{bad:?}");
         }
+    }
+
+    /// A key store that answers after `delay` (a lookup stuck behind a lock).
+    struct SlowKeys {
+        delay: Duration,
+        key: crate::store::ApiKeyRecord,
+    }
+
+    #[async_trait::async_trait]
+    impl TenancyRepository for SlowKeys {
+        async fn create_clinic(&self, _: &str) -> Result<crate::store::ClinicRecord, StoreError> {
+            unreachable!("not used by the layer")
+        }
+        async fn list_clinics(&self) -> Result<Vec<crate::store::ClinicRecord>, StoreError> {
+            unreachable!("not used by the layer")
+        }
+        async fn create_api_key(
+            &self,
+            _: ClinicId,
+            _: crate::store::NewApiKey,
+        ) -> Result<crate::store::ApiKeyRecord, StoreError> {
+            unreachable!("not used by the layer")
+        }
+        async fn find_api_key(&self, id: ApiKeyId) -> Result<Option<crate::store::ApiKeyRecord>, StoreError> {
+            tokio::time::sleep(self.delay).await;
+            Ok((id == self.key.id).then(|| self.key.clone()))
+        }
+        async fn list_api_keys(&self, _: Option<ClinicId>) -> Result<Vec<crate::store::ApiKeyRecord>, StoreError> {
+            unreachable!("not used by the layer")
+        }
+        async fn revoke_api_key(&self, _: ApiKeyId) -> Result<crate::store::ApiKeyRecord, StoreError> {
+            unreachable!("not used by the layer")
+        }
+        async fn bootstrap(
+            &self,
+            _: &str,
+            _: crate::store::NewApiKey,
+        ) -> Result<Option<crate::store::ClinicRecord>, StoreError> {
+            unreachable!("not used by the layer")
+        }
+        async fn list_audit(
+            &self,
+            _: Option<ClinicId>,
+            _: i64,
+            _: u32,
+        ) -> Result<Vec<crate::store::AuditRecord>, StoreError> {
+            unreachable!("not used by the layer")
+        }
+    }
+
+    /// The deadline runs from the request's arrival, so a slow key lookup counts against it.
+    #[tokio::test]
+    async fn a_slow_key_lookup_still_ends_at_the_deadline() {
+        use tower::{Layer, Service, ServiceExt};
+        let token = ApiKeyToken::generate();
+        let key = crate::store::ApiKeyRecord {
+            id: token.id,
+            clinic: ClinicId(uuid::Uuid::new_v4()),
+            digest: token.digest(),
+            role: Role::ReadWrite,
+            label: String::new(),
+            created_at: 0,
+            revoked_at: None,
+        };
+        let settings = AuthSettings {
+            key_cache_ttl: Duration::ZERO,
+            rate_per_key: None,
+            rate_burst: NonZeroU32::MIN,
+            request_timeout: Some(Duration::from_secs(1)),
+        };
+        let keys = Arc::new(SlowKeys {
+            delay: Duration::from_secs(3),
+            key,
+        });
+        let inner = tower::service_fn(|_: http::Request<()>| async {
+            Ok::<_, std::convert::Infallible>(http::Response::new(String::from("answered")))
+        });
+        let mut service = AuthLayer::new(Arc::new(Authenticator::new(keys, settings))).layer(inner);
+        let request = http::Request::builder()
+            .uri("/handmodel.v1.PatientService/GetPatient")
+            .header("authorization", format!("Bearer {}", token.reveal()))
+            .body(())
+            .expect("request");
+        let start = Instant::now();
+        let response = service
+            .ready()
+            .await
+            .expect("ready")
+            .call(request)
+            .await
+            .expect("answers");
+        let took = start.elapsed();
+        let status = Status::from_header_map(response.headers()).expect("a gRPC status");
+        assert_eq!(status.code(), tonic::Code::DeadlineExceeded, "{status:?}");
+        assert!(response.body().is_empty(), "the handler must not have run");
+        // The lookup takes 3 s; the answer comes at the 1 s deadline (less the margin).
+        assert!(took < Duration::from_millis(2500), "answered after {took:?}");
+        assert!(took >= Duration::from_millis(990), "answered early, after {took:?}");
     }
 
     #[test]

@@ -68,10 +68,17 @@ impl Default for StoreOptions {
     }
 }
 
-/// The SQLite store: a cheap-to-clone handle on a connection pool.
+/// The SQLite store: a cheap-to-clone handle on two connection pools on one file.
+///
+/// Writes go through a pool of one connection: SQLite runs one writer at a time anyway, and
+/// queueing writers in the pool (first come, first served) keeps them out of SQLite's busy
+/// handler, which sleeps in growing steps and, with every connection of a shared pool waiting
+/// in it, left no connection for reads (the soak test saw reads wait 16-18 ms behind writers).
+/// Reads use the other pool and never wait for a writer (WAL).
 #[derive(Debug, Clone)]
 pub struct SqliteStore {
     pool: SqlitePool,
+    writer: SqlitePool,
 }
 
 impl SqliteStore {
@@ -98,17 +105,27 @@ impl SqliteStore {
             .foreign_keys(true)
             .busy_timeout(BUSY_TIMEOUT)
             .synchronous(synchronous);
+        let writer = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(connect.clone())
+            .await?;
+        MIGRATOR.run(&writer).await?;
         let pool = SqlitePoolOptions::new()
             .max_connections(options.max_connections.max(1))
             .connect_with(connect)
             .await?;
-        MIGRATOR.run(&pool).await?;
-        Ok(SqliteStore { pool })
+        Ok(SqliteStore { pool, writer })
     }
 
-    /// The connection pool, for tests and admin tools that read tables directly.
+    /// The read pool, for tests and admin tools that read tables directly.
     pub fn pool(&self) -> &SqlitePool {
         &self.pool
+    }
+
+    /// Closes both pools; the last connection to close checkpoints the WAL into the file.
+    pub async fn close(&self) {
+        self.pool.close().await;
+        self.writer.close().await;
     }
 }
 
@@ -351,7 +368,7 @@ impl PatientRepository for SqliteStore {
         request_id: Option<Uuid>,
     ) -> Result<Created<PatientRecord>, StoreError> {
         let clinic = caller.clinic;
-        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         if let Some(request_id) = request_id
             && let Some(first) = fetch_idempotency_key(&mut *tx, clinic, request_id).await?
         {
@@ -450,7 +467,7 @@ impl PatientRepository for SqliteStore {
         expected_revision: u64,
         patch: PatientPatch,
     ) -> Result<PatientRecord, StoreError> {
-        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let current = fetch_patient(&mut *tx, caller.clinic, id)
             .await?
             .ok_or(StoreError::PatientNotFound(id))?;
@@ -499,7 +516,7 @@ impl PatientRepository for SqliteStore {
         id: Uuid,
         expected_revision: Option<u64>,
     ) -> Result<(), StoreError> {
-        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let revision: Option<i64> = sqlx::query_scalar("SELECT revision FROM patients WHERE id = ? AND clinic_id = ?")
             .bind(uuid_text(id))
             .bind(uuid_text(caller.clinic.0))
@@ -544,7 +561,7 @@ impl ModelRepository for SqliteStore {
         request_id: Option<Uuid>,
     ) -> Result<Created<ModelVersionRecord>, StoreError> {
         let clinic = caller.clinic;
-        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         if !patient_exists(&mut *tx, clinic, patient).await? {
             return Err(StoreError::PatientNotFound(patient));
         }
@@ -730,7 +747,7 @@ impl SecretRepository for SqliteStore {
             return from_db(name, value);
         }
         // Insert-if-absent under the write lock, so concurrent first calls agree on one value.
-        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let stored: Option<Vec<u8>> = sqlx::query_scalar(SELECT).bind(name).fetch_optional(&mut *tx).await?;
         let value = match stored {
             Some(value) => from_db(name, value)?,
@@ -1354,7 +1371,7 @@ mod tests {
         assert_ne!(secret, [0; 32]);
         let other = store.secret("other").await.unwrap();
         assert_ne!(other, secret);
-        store.pool().close().await;
+        store.close().await;
 
         let reopened = SqliteStore::open(&path).await.unwrap();
         assert_eq!(reopened.secret("page-token").await.unwrap(), secret);
@@ -1378,7 +1395,7 @@ mod tests {
             .await
             .unwrap()
             .record;
-        store.pool().close().await;
+        store.close().await;
 
         for _ in 0..2 {
             let reopened = SqliteStore::open(&path).await.unwrap();
@@ -1388,7 +1405,7 @@ mod tests {
                 .await
                 .unwrap();
             assert_eq!(applied, i64::try_from(MIGRATOR.iter().count()).unwrap());
-            reopened.pool().close().await;
+            reopened.close().await;
         }
     }
 

@@ -109,7 +109,7 @@ impl TestApp {
         let store = self.store().await;
         let clinic = store.create_clinic(name).await.expect("clinic");
         let key = self.new_key(&store, clinic.id, role).await;
-        store.pool().close().await;
+        store.close().await;
         (clinic.id, key)
     }
 
@@ -338,7 +338,7 @@ impl TestApp {
             .await
             .expect("lookup")
             .expect("the key exists");
-        store.pool().close().await;
+        store.close().await;
         record.clinic
     }
 

@@ -101,7 +101,7 @@ async fn insert_clinic<'e>(executor: impl sqlx::SqliteExecutor<'e>, name: &str) 
 #[async_trait]
 impl TenancyRepository for SqliteStore {
     async fn create_clinic(&self, name: &str) -> Result<ClinicRecord, StoreError> {
-        insert_clinic(&self.pool, name).await
+        insert_clinic(&self.writer, name).await
     }
 
     async fn list_clinics(&self) -> Result<Vec<ClinicRecord>, StoreError> {
@@ -112,7 +112,7 @@ impl TenancyRepository for SqliteStore {
     }
 
     async fn create_api_key(&self, clinic: ClinicId, key: NewApiKey) -> Result<ApiKeyRecord, StoreError> {
-        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let exists: Option<i64> = sqlx::query_scalar("SELECT 1 FROM clinics WHERE id = ?")
             .bind(uuid_text(clinic.0))
             .fetch_optional(&mut *tx)
@@ -153,7 +153,7 @@ impl TenancyRepository for SqliteStore {
     }
 
     async fn revoke_api_key(&self, id: ApiKeyId) -> Result<ApiKeyRecord, StoreError> {
-        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         sqlx::query("UPDATE api_keys SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
             .bind(now_micros())
             .bind(uuid_text(id.0))
@@ -173,7 +173,7 @@ impl TenancyRepository for SqliteStore {
     }
 
     async fn bootstrap(&self, clinic_name: &str, key: NewApiKey) -> Result<Option<ClinicRecord>, StoreError> {
-        let mut tx = self.pool.begin_with(BEGIN_IMMEDIATE).await?;
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let keys: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM api_keys")
             .fetch_one(&mut *tx)
             .await?;
