@@ -34,6 +34,12 @@ pub struct ServeConfig {
     /// Most samples in one workspace request.
     #[arg(long, env = "HANDMODEL_MAX_WORKSPACE_SAMPLES", default_value_t = 2_000_000)]
     pub max_workspace_samples: usize,
+    /// Most samples in one chunk of a calibration upload.
+    #[arg(long, env = "HANDMODEL_MAX_SAMPLES_PER_CHUNK", default_value_t = 10_000)]
+    pub max_samples_per_chunk: usize,
+    /// Most samples in one calibration recording.
+    #[arg(long, env = "HANDMODEL_MAX_RECORDING_SAMPLES", default_value_t = 200_000)]
+    pub max_recording_samples: usize,
     /// Loaded models kept in memory.
     #[arg(long, env = "HANDMODEL_MODEL_CACHE", default_value_t = 10_000)]
     pub model_cache: usize,
@@ -82,6 +88,8 @@ impl ServeConfig {
             max_message_bytes: 16 * 1024 * 1024,
             max_batch: 100_000,
             max_workspace_samples: 2_000_000,
+            max_samples_per_chunk: 10_000,
+            max_recording_samples: 200_000,
             model_cache: 10_000,
             shutdown_grace_s: 10,
             key_file: None,

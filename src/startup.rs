@@ -12,6 +12,7 @@ use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
 
 use crate::api::auth::{AuthLayer, AuthSettings, Authenticator};
 use crate::api::cache::ModelCache;
+use crate::api::calibration::Calibration;
 use crate::api::kinematics::Kinematics;
 use crate::api::models::Models;
 use crate::api::page_token::PageTokens;
@@ -21,6 +22,7 @@ use crate::api::{AppState, Limits};
 use crate::config::ServeConfig;
 use crate::domain::{ApiKeyToken, Role};
 use crate::proto;
+use crate::proto::calibration_service_server::CalibrationServiceServer;
 use crate::proto::kinematics_service_server::KinematicsServiceServer;
 use crate::proto::model_service_server::ModelServiceServer;
 use crate::proto::patient_service_server::PatientServiceServer;
@@ -141,12 +143,15 @@ impl Application {
         ));
         let state = Arc::new(AppState {
             patients: store_arc.clone(),
-            models: store_arc,
+            models: store_arc.clone(),
+            recordings: store_arc,
             cache: ModelCache::new(config.model_cache),
             tokens: PageTokens::new(key),
             limits: Limits {
                 max_batch: config.max_batch,
                 max_workspace_samples: config.max_workspace_samples,
+                max_samples_per_chunk: config.max_samples_per_chunk,
+                max_recording_samples: config.max_recording_samples,
                 ..Limits::default()
             },
             streams: StreamSlots::new(config.max_streams_per_clinic),
@@ -183,6 +188,9 @@ impl Application {
         health_reporter
             .set_serving::<KinematicsServiceServer<Kinematics>>()
             .await;
+        health_reporter
+            .set_serving::<CalibrationServiceServer<Calibration>>()
+            .await;
         let reflection_v1 = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -195,6 +203,8 @@ impl Application {
         let store = self.store;
         let patients = PatientServiceServer::new(Patients { state: state.clone() }).max_decoding_message_size(max);
         let models = ModelServiceServer::new(Models { state: state.clone() }).max_decoding_message_size(max);
+        let calibration =
+            CalibrationServiceServer::new(Calibration { state: state.clone() }).max_decoding_message_size(max);
         let kinematics = KinematicsServiceServer::new(Kinematics { state })
             .max_decoding_message_size(max)
             .max_encoding_message_size(max);
@@ -213,6 +223,7 @@ impl Application {
             .add_service(patients)
             .add_service(models)
             .add_service(kinematics)
+            .add_service(calibration)
             .serve_with_incoming_shutdown(crate::net::incoming(self.listener), async move {
                 shutdown.await;
                 tracing::info!("shutting down: finishing in-flight calls");

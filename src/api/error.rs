@@ -7,6 +7,7 @@ use std::collections::HashMap;
 use tonic::{Code, Status};
 use tonic_types::{ErrorDetails, StatusExt};
 
+use crate::calibration::identify::CalibrationError;
 use crate::domain::FieldError;
 use crate::kinematics::{BoundSide, RomViolation};
 use crate::store::StoreError;
@@ -44,6 +45,21 @@ pub enum ApiError {
     /// The request's deadline passed before its answer was complete.
     #[error("deadline exceeded before the answer was complete")]
     DeadlineExceeded,
+    /// A stored recording that cannot give an axis (too little motion, no static start, no
+    /// hinge, or too few usable samples).
+    #[error("recording unfit for calibration: {0}")]
+    RecordingUnfit(CalibrationError),
+    /// The request is well-formed but does not fit the stored data (e.g. a model of the other
+    /// hand).
+    #[error("{field}: {reason}")]
+    Precondition {
+        field: String,
+        code: &'static str,
+        reason: String,
+    },
+    /// A client stream failed to deliver a message (transport error, oversized message).
+    #[error("request stream: {}", .0.message())]
+    Stream(Status),
     /// A stored model that no longer builds (a bug or corruption, never the caller's fault).
     #[error("stored model cannot be built: {0}")]
     CorruptModel(String),
@@ -111,6 +127,28 @@ impl From<ApiError> for Status {
                 status(Code::ResourceExhausted, "TOO_MANY_STREAMS", message, meta, None)
             }
             ApiError::DeadlineExceeded => status(Code::DeadlineExceeded, "DEADLINE_EXCEEDED", message, none(), None),
+            ApiError::RecordingUnfit(e) => {
+                let reason = match &e {
+                    CalibrationError::TooLittleMotion { .. } => "TOO_LITTLE_MOTION",
+                    CalibrationError::NoStaticStart { .. } => "NO_STATIC_START",
+                    CalibrationError::NotAHinge { .. } => "NOT_A_HINGE",
+                    CalibrationError::HeadingUnobservable { .. } => "HEADING_UNOBSERVABLE",
+                    CalibrationError::Input { .. } => "RECORDING_UNFIT",
+                };
+                status(Code::FailedPrecondition, reason, message, none(), None)
+            }
+            ApiError::Precondition { field, code, .. } => {
+                let meta = HashMap::from([("field".to_owned(), field.clone())]);
+                status(Code::FailedPrecondition, code, message, meta, Some(&field))
+            }
+            ApiError::Stream(s) => {
+                let (code, reason) = if crate::api::oversize::is_oversize(&s) {
+                    (Code::ResourceExhausted, "MESSAGE_TOO_LARGE")
+                } else {
+                    (s.code(), "STREAM_ERROR")
+                };
+                status(code, reason, message, none(), None)
+            }
             ApiError::BadPageToken => status(
                 Code::InvalidArgument,
                 "PAGE_TOKEN_INVALID",
@@ -124,6 +162,9 @@ impl From<ApiError> for Status {
                     status(Code::NotFound, "MODEL_VERSION_NOT_FOUND", message, none(), None)
                 }
                 StoreError::NoModelForSide { .. } => status(Code::NotFound, "NO_MODEL_FOR_SIDE", message, none(), None),
+                StoreError::RecordingNotFound { .. } => {
+                    status(Code::NotFound, "RECORDING_NOT_FOUND", message, none(), None)
+                }
                 // Not reachable through the RPCs (keys and clinics are managed by the admin CLI).
                 StoreError::ClinicNotFound(_) => status(Code::NotFound, "CLINIC_NOT_FOUND", message, none(), None),
                 StoreError::ApiKeyNotFound(_) => status(Code::NotFound, "API_KEY_NOT_FOUND", message, none(), None),

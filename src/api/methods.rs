@@ -50,6 +50,12 @@ pub const METHODS: &[Method] = methods![
     "KinematicsService" / "BatchForwardKinematics": Read,
     "KinematicsService" / "BatchInverseKinematics": Read,
     "KinematicsService" / "Workspace": Read,
+    "CalibrationService" / "UploadRecording": Write,
+    "CalibrationService" / "GetRecording": Read,
+    "CalibrationService" / "ListRecordings": Read,
+    "CalibrationService" / "DeleteRecording": Write,
+    "CalibrationService" / "IdentifyAxis": Read,
+    "CalibrationService" / "ApplyCalibration": Write,
 ];
 
 /// The method of a request path, if it is one of ours.

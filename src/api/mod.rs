@@ -3,6 +3,7 @@
 
 pub mod auth;
 pub mod cache;
+pub mod calibration;
 pub mod convert;
 pub mod error;
 pub mod kinematics;
@@ -21,7 +22,7 @@ use tonic::{Response, Status};
 use tracing::Instrument;
 
 use crate::domain::PatientId;
-use crate::store::{ModelRepository, PatientRepository};
+use crate::store::{ModelRepository, PatientRepository, RecordingRepository};
 use cache::ModelCache;
 use error::ApiResult;
 use page_token::PageTokens;
@@ -36,6 +37,10 @@ pub struct Limits {
     pub max_workspace_samples: usize,
     /// Results per streamed batch message.
     pub stream_chunk: usize,
+    /// Samples in one uploaded chunk.
+    pub max_samples_per_chunk: usize,
+    /// Samples in one calibration recording.
+    pub max_recording_samples: usize,
 }
 
 impl Default for Limits {
@@ -44,6 +49,8 @@ impl Default for Limits {
             max_batch: 100_000,
             max_workspace_samples: 2_000_000,
             stream_chunk: 1_000,
+            max_samples_per_chunk: 10_000,
+            max_recording_samples: 200_000,
         }
     }
 }
@@ -52,6 +59,7 @@ impl Default for Limits {
 pub struct AppState {
     pub patients: Arc<dyn PatientRepository>,
     pub models: Arc<dyn ModelRepository>,
+    pub recordings: Arc<dyn RecordingRepository>,
     pub cache: ModelCache,
     pub tokens: PageTokens,
     pub limits: Limits,

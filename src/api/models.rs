@@ -24,14 +24,14 @@ pub struct Models {
 /// Free-text provenance fields are bounded (they are for "who/what changed it", not notes).
 const MAX_PROVENANCE_TEXT: usize = 200;
 
-fn decode_record(r: &ModelVersionRecord) -> ApiResult<(ModelSpec, Provenance)> {
+pub(super) fn decode_record(r: &ModelVersionRecord) -> ApiResult<(ModelSpec, Provenance)> {
     let spec: ModelSpec = serde_json::from_str(&r.spec_json).map_err(|e| StoreError::Corrupt(format!("spec: {e}")))?;
     let prov: Provenance =
         serde_json::from_str(&r.provenance_json).map_err(|e| StoreError::Corrupt(format!("provenance: {e}")))?;
     Ok((spec, prov))
 }
 
-fn version_to_proto(r: &ModelVersionRecord) -> ApiResult<proto::ModelVersion> {
+pub(super) fn version_to_proto(r: &ModelVersionRecord) -> ApiResult<proto::ModelVersion> {
     let (spec, p) = decode_record(r)?;
     let name = ModelVersionName {
         patient: PatientId(r.patient_id),
@@ -152,7 +152,7 @@ pub async fn resolve_model(
     }
 }
 
-fn bounded_text(field: &str, s: String) -> ApiResult<String> {
+pub(super) fn bounded_text(field: &str, s: String) -> ApiResult<String> {
     if s.len() > MAX_PROVENANCE_TEXT {
         return Err(ApiError::field(
             field,
@@ -163,7 +163,7 @@ fn bounded_text(field: &str, s: String) -> ApiResult<String> {
     Ok(s)
 }
 
-fn now_micros() -> i64 {
+pub(super) fn now_micros() -> i64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map(|d| d.as_micros() as i64)

@@ -27,7 +27,7 @@ pub struct Oversize<S> {
     inner: S,
 }
 
-fn is_oversize(s: &Status) -> bool {
+pub fn is_oversize(s: &Status) -> bool {
     s.code() == Code::OutOfRange && s.message().contains("message length too large")
 }
 

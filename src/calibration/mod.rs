@@ -1,4 +1,7 @@
-//! Pure math that personalises the model: hand-length scaling (and, in a later release, joint
-//! axes from IMU recordings).
+//! Pure math that personalises the model: hand-length scaling, and joint axes from IMU
+//! recordings (orientation streams or raw gyro/accelerometer samples through a Madgwick filter).
 
+pub mod gyro_hinge;
+pub mod identify;
 pub mod scaling;
+pub mod synth;

@@ -1,6 +1,7 @@
 //! Validated domain types: built only by parsing, so the layers below never see bad input.
 //! Every error names the field and the reason.
 
+pub mod recording;
 pub mod spec;
 pub mod tenancy;
 
@@ -91,6 +92,33 @@ impl ModelVersionName {
 
     pub fn name(&self) -> String {
         format!("patients/{}/models/{}", self.patient.0, self.version)
+    }
+}
+
+/// `patients/{uuid}/recordings/{uuid}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct RecordingName {
+    pub patient: PatientId,
+    pub recording: Uuid,
+}
+
+impl RecordingName {
+    pub fn parse(field: &str, name: &str) -> Result<RecordingName, FieldError> {
+        let (patient, recording) = name.rsplit_once("/recordings/").ok_or_else(|| {
+            FieldError::new(
+                field,
+                "INVALID_NAME",
+                format!("{name:?} is not a recording name (patients/{{id}}/recordings/{{id}})"),
+            )
+        })?;
+        Ok(RecordingName {
+            patient: PatientId::parse_name(field, patient)?,
+            recording: parse_uuid(field, recording)?,
+        })
+    }
+
+    pub fn name(&self) -> String {
+        format!("patients/{}/recordings/{}", self.patient.0, self.recording)
     }
 }
 

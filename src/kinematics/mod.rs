@@ -11,6 +11,7 @@ pub mod ik;
 pub mod joint;
 pub mod model;
 pub mod rom;
+pub mod segment_frame;
 pub mod so3;
 pub mod urdf;
 pub mod workspace;

@@ -24,6 +24,8 @@ pub enum StoreError {
     EtagMismatch { current: String },
     #[error("request_id {0} was already used for a different kind of request")]
     RequestIdReused(Uuid),
+    #[error("recording {recording} of patient {patient} not found")]
+    RecordingNotFound { patient: Uuid, recording: Uuid },
     #[error("clinic {0} not found")]
     ClinicNotFound(Uuid),
     #[error("API key {0} not found")]
@@ -237,4 +239,68 @@ pub trait TenancyRepository: Send + Sync {
         after_seq: i64,
         limit: u32,
     ) -> Result<Vec<AuditRecord>, StoreError>;
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordingRecord {
+    pub id: Uuid,
+    pub patient_id: Uuid,
+    /// `JointId::name()`.
+    pub joint: String,
+    pub side: Side,
+    /// "orientation" or "raw".
+    pub kind: String,
+    pub sample_count: u32,
+    pub duration_s: f64,
+    /// `domain::recording::StoredHeader` as JSON.
+    pub header_json: String,
+    pub created_at: Micros,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewRecording {
+    pub joint: String,
+    pub side: Side,
+    pub kind: String,
+    pub sample_count: u32,
+    pub duration_s: f64,
+    pub header_json: String,
+    /// The compact sample blob (`domain::recording::encode`).
+    pub samples: Vec<u8>,
+}
+
+/// Keyset cursor of a patient's recordings, newest first: creation time, then id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecordingCursor {
+    pub created_at: Micros,
+    pub id: Uuid,
+}
+
+/// Calibration recordings of a clinic's patients (scoped like the patients themselves).
+#[async_trait]
+pub trait RecordingRepository: Send + Sync {
+    /// Stores a recording of the patient; with a request_id seen before, returns that one.
+    async fn create_recording(
+        &self,
+        caller: &Caller,
+        patient: Uuid,
+        new: NewRecording,
+        request_id: Option<Uuid>,
+    ) -> Result<Created<RecordingRecord>, StoreError>;
+    /// The recording's metadata and its sample blob.
+    async fn get_recording(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        id: Uuid,
+    ) -> Result<(RecordingRecord, Vec<u8>), StoreError>;
+    /// Metadata of the patient's recordings before `before`, newest first, at most `limit`.
+    async fn list_recordings(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        before: Option<RecordingCursor>,
+        limit: u32,
+    ) -> Result<Vec<RecordingRecord>, StoreError>;
+    async fn delete_recording(&self, caller: &Caller, patient: Uuid, id: Uuid) -> Result<(), StoreError>;
 }

@@ -33,6 +33,7 @@ use super::{
 use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId};
 use crate::kinematics::Side;
 
+mod recordings;
 mod tenancy;
 
 /// The migrations in `migrations/`, embedded at build time (build.rs reruns when they change).
@@ -47,6 +48,7 @@ const BEGIN_IMMEDIATE: &str = "BEGIN IMMEDIATE";
 
 const KIND_CREATE_PATIENT: &str = "create_patient";
 const KIND_CREATE_MODEL_VERSION: &str = "create_model_version";
+const KIND_CREATE_RECORDING: &str = "create_recording";
 
 /// Options of [`SqliteStore::open_with`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -212,6 +214,7 @@ fn model_version_from_row(row: &SqliteRow) -> Result<ModelVersionRecord, StoreEr
 enum IdempotentResult {
     Patient(Uuid),
     ModelVersion { patient: Uuid, version: u32 },
+    Recording { patient: Uuid, recording: Uuid },
 }
 
 fn idempotent_result_from_row(row: &SqliteRow) -> Result<IdempotentResult, StoreError> {
@@ -219,14 +222,19 @@ fn idempotent_result_from_row(row: &SqliteRow) -> Result<IdempotentResult, Store
     let patient_id: String = row.try_get("patient_id")?;
     let patient = parse_uuid(&patient_id, "idempotency_keys.patient_id")?;
     let version: Option<i64> = row.try_get("version")?;
-    match (kind.as_str(), version) {
-        (KIND_CREATE_PATIENT, None) => Ok(IdempotentResult::Patient(patient)),
-        (KIND_CREATE_MODEL_VERSION, Some(version)) => Ok(IdempotentResult::ModelVersion {
+    let recording: Option<String> = row.try_get("recording_id")?;
+    match (kind.as_str(), version, recording) {
+        (KIND_CREATE_PATIENT, None, None) => Ok(IdempotentResult::Patient(patient)),
+        (KIND_CREATE_MODEL_VERSION, Some(version), None) => Ok(IdempotentResult::ModelVersion {
             patient,
             version: version_from_db(version, "idempotency_keys.version")?,
         }),
-        (kind, version) => Err(StoreError::Corrupt(format!(
-            "idempotency_keys: kind {kind:?} with version {version:?}"
+        (KIND_CREATE_RECORDING, None, Some(recording)) => Ok(IdempotentResult::Recording {
+            patient,
+            recording: parse_uuid(&recording, "idempotency_keys.recording_id")?,
+        }),
+        (kind, version, recording) => Err(StoreError::Corrupt(format!(
+            "idempotency_keys: kind {kind:?} with version {version:?} and recording {recording:?}"
         ))),
     }
 }
@@ -297,8 +305,9 @@ async fn fetch_idempotency_key<'e>(
     clinic: ClinicId,
     request_id: Uuid,
 ) -> Result<Option<IdempotentResult>, StoreError> {
-    let row =
-        sqlx::query("SELECT kind, patient_id, version FROM idempotency_keys WHERE clinic_id = ? AND request_id = ?")
+    let row = sqlx::query(
+        "SELECT kind, patient_id, version, recording_id FROM idempotency_keys WHERE clinic_id = ? AND request_id = ?",
+    )
             .bind(uuid_text(clinic.0))
             .bind(uuid_text(request_id))
             .fetch_optional(executor)
@@ -313,21 +322,25 @@ async fn insert_idempotency_key<'e>(
     result: IdempotentResult,
     now: Micros,
 ) -> Result<(), StoreError> {
-    let (kind, patient, version) = match result {
-        IdempotentResult::Patient(patient) => (KIND_CREATE_PATIENT, patient, None),
+    let (kind, patient, version, recording) = match result {
+        IdempotentResult::Patient(patient) => (KIND_CREATE_PATIENT, patient, None, None),
         IdempotentResult::ModelVersion { patient, version } => {
-            (KIND_CREATE_MODEL_VERSION, patient, Some(i64::from(version)))
+            (KIND_CREATE_MODEL_VERSION, patient, Some(i64::from(version)), None)
+        }
+        IdempotentResult::Recording { patient, recording } => {
+            (KIND_CREATE_RECORDING, patient, None, Some(uuid_text(recording)))
         }
     };
     sqlx::query(
-        "INSERT INTO idempotency_keys (clinic_id, request_id, kind, patient_id, version, created_at) \
-         VALUES (?, ?, ?, ?, ?, ?)",
+        "INSERT INTO idempotency_keys (clinic_id, request_id, kind, patient_id, version, recording_id, created_at) \
+         VALUES (?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(uuid_text(clinic.0))
     .bind(uuid_text(request_id))
     .bind(kind)
     .bind(uuid_text(patient))
     .bind(version)
+    .bind(recording)
     .bind(now)
     .execute(executor)
     .await?;
@@ -534,6 +547,10 @@ impl PatientRepository for SqliteStore {
         // that has foreign keys off (an admin tool, another database engine's defaults).
         let id_text = uuid_text(id);
         sqlx::query("DELETE FROM idempotency_keys WHERE patient_id = ?")
+            .bind(id_text.as_str())
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM recordings WHERE patient_id = ?")
             .bind(id_text.as_str())
             .execute(&mut *tx)
             .await?;

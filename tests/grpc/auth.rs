@@ -4,9 +4,11 @@
 //! CLI, the per-key rate limit, the per-clinic stream cap and deadlines.
 
 use std::collections::BTreeSet;
+use std::sync::LazyLock;
 use std::time::Duration;
 
 use handmodel::api::methods::{Access, METHODS};
+use handmodel::calibration::identify::OrientationRecording;
 use handmodel::domain::{ApiKeyToken, ClinicId, Role};
 use handmodel::proto::{self, model_ref::Source, pose_input::Angles};
 use handmodel::store::TenancyRepository;
@@ -19,20 +21,31 @@ use super::helpers::*;
 // ---------------------------------------------------------------------------------------------
 // Requests
 
-/// What a call names: a patient, one of its (right-hand) model versions and the patient's etag.
+/// What a call names: a patient, one of its (right-hand) model versions, the patient's etag and
+/// one of its recordings.
 #[derive(Debug, Clone)]
 struct Names {
     patient: String,
     version: String,
     etag: String,
+    recording: String,
 }
 
 impl Names {
+    /// The recording is a name under the patient that names nothing until [`Names::with_recording`].
     fn of(patient: &proto::Patient, version: &proto::ModelVersion) -> Names {
         Names {
             patient: patient.name.clone(),
             version: version.name.clone(),
             etag: patient.etag.clone(),
+            recording: format!("{}/recordings/{}", patient.name, Uuid::new_v4()),
+        }
+    }
+
+    fn with_recording(self, recording: &proto::Recording) -> Names {
+        Names {
+            recording: recording.name.clone(),
+            ..self
         }
     }
 
@@ -41,6 +54,7 @@ impl Names {
         let patient = format!("patients/{}", Uuid::new_v4());
         Names {
             version: format!("{patient}/models/1"),
+            recording: format!("{patient}/recordings/{}", Uuid::new_v4()),
             patient,
             etag: "0".to_owned(),
         }
@@ -118,6 +132,24 @@ fn list_patients_request(page_size: i32, page_token: &str) -> proto::ListPatient
         page_size,
         page_token: page_token.to_owned(),
     }
+}
+
+/// A clear hinge motion of the right index PIP (synthetic, made once for all tests).
+static HINGE: LazyLock<OrientationRecording> = LazyLock::new(|| hinge_recording(2));
+
+/// The upload of [`HINGE`] as the right index PIP of `parent`, with `request_id`.
+fn hinge_upload(parent: &str, request_id: &str) -> Vec<proto::UploadRecordingRequest> {
+    let mut header = recording_header(parent, INDEX_PIP, RIGHT);
+    header.request_id = request_id.to_owned();
+    upload_messages(header, orientation_chunks(&HINGE, CHUNK_SAMPLES))
+}
+
+async fn upload_hinge_as(c: &Client, parent: &str) -> proto::Recording {
+    c.calibration()
+        .upload_recording(tokio_stream::iter(hinge_upload(parent, "")))
+        .await
+        .expect("recording uploaded")
+        .into_inner()
 }
 
 /// Reads a server stream to its end; the first error is the call's.
@@ -279,6 +311,57 @@ async fn invoke(c: &Client, method: &str, names: &Names, by: ModelBy) -> Result<
                 .into_inner();
             drain(stream).await.map(drop)
         }
+        "UploadRecording" => c
+            .calibration()
+            .upload_recording(tokio_stream::iter(hinge_upload(
+                &names.patient,
+                &Uuid::new_v4().to_string(),
+            )))
+            .await
+            .map(drop),
+        "GetRecording" => c
+            .calibration()
+            .get_recording(proto::GetRecordingRequest {
+                name: names.recording.clone(),
+            })
+            .await
+            .map(drop),
+        "ListRecordings" => c
+            .calibration()
+            .list_recordings(proto::ListRecordingsRequest {
+                parent: names.patient.clone(),
+                page_size: 10,
+                page_token: String::new(),
+            })
+            .await
+            .map(drop),
+        "DeleteRecording" => c
+            .calibration()
+            .delete_recording(proto::DeleteRecordingRequest {
+                name: names.recording.clone(),
+            })
+            .await
+            .map(drop),
+        "IdentifyAxis" => c
+            .calibration()
+            .identify_axis(proto::IdentifyAxisRequest {
+                name: names.recording.clone(),
+                options: None,
+            })
+            .await
+            .map(drop),
+        // On the latest right-hand version.
+        "ApplyCalibration" => c
+            .calibration()
+            .apply_calibration(proto::ApplyCalibrationRequest {
+                recording: names.recording.clone(),
+                base_version: String::new(),
+                options: None,
+                request_id: Uuid::new_v4().to_string(),
+                changed_by: "auth test".to_owned(),
+            })
+            .await
+            .map(drop),
         other => panic!("no request for {other}: add one to `invoke`"),
     }
 }
@@ -389,6 +472,12 @@ async fn walk_as_another_clinic(other: &Client, owned: &Names) {
         "BatchForwardKinematics",
         "BatchInverseKinematics",
         "Workspace",
+        "UploadRecording",
+        "GetRecording",
+        "ListRecordings",
+        "DeleteRecording",
+        "IdentifyAxis",
+        "ApplyCalibration",
     ] {
         assert!(walked.contains(expected), "{expected} was not walked");
     }
@@ -400,14 +489,16 @@ async fn another_clinics_ids_are_not_found_exactly_like_missing_ones() {
     let a = app.client_as(&app.key);
     let patient = app.create_patient("A-0001").await;
     let version = app.create_model(&patient.name, spec(RIGHT, 0.185)).await;
-    let owned = Names::of(&patient, &version);
+    let recording = upload_hinge_as(&a, &patient.name).await;
+    let owned = Names::of(&patient, &version).with_recording(&recording);
     let (_, b_key) = app.new_clinic("Clinic B", Role::ReadWrite).await;
     let b = app.client_as(&b_key);
     let before = app.counts().await;
 
     // Cold: A's model is in no cache.
     walk_as_another_clinic(&b, &owned).await;
-    // Warm: A has just used its model every way, so the model cache holds it.
+    assert_eq!(app.counts().await, before, "B's refused writes left no trace");
+    // Warm: A has just used its model and its recording every way, so the model cache holds it.
     for by in [ModelBy::Version, ModelBy::Latest] {
         invoke(&a, "ForwardKinematics", &owned, by).await.expect("A's own FK");
         invoke(&a, "BatchInverseKinematics", &owned, by)
@@ -417,6 +508,13 @@ async fn another_clinics_ids_are_not_found_exactly_like_missing_ones() {
     invoke(&a, "ExportUrdf", &owned, ModelBy::Version)
         .await
         .expect("A's own URDF");
+    for method in ["GetRecording", "ListRecordings", "IdentifyAxis", "ApplyCalibration"] {
+        invoke(&a, method, &owned, ModelBy::Version)
+            .await
+            .unwrap_or_else(|e| panic!("A's own {method}: {e:?}"));
+    }
+    // A's calibration made version 2 (and its audit row and request id).
+    let before = app.counts().await;
     walk_as_another_clinic(&b, &owned).await;
 
     // The same through the plain Bearer clients (`as_key`).
@@ -539,6 +637,8 @@ async fn bad_or_revoked_credentials_are_unauthenticated_and_store_nothing() {
             "CreatePatient",
             "UpdatePatient",
             "DeletePatient",
+            "UploadRecording",
+            "IdentifyAxis",
         ] {
             let e = invoke(&c, method, &names, ModelBy::Version)
                 .await
@@ -573,6 +673,9 @@ async fn a_read_only_key_may_call_every_read_and_no_write() {
     let clinic = app.clinic_of(&app.key).await;
     let read_only = app.new_key(&store, clinic, Role::ReadOnly).await;
     store.close().await;
+    let rw = app.client_as(&app.key);
+    let recording = upload_hinge_as(&rw, &patient.name).await;
+    let names = names.with_recording(&recording);
     let c = app.client_as(&read_only);
     let before = app.counts().await;
 
@@ -600,16 +703,31 @@ async fn a_read_only_key_may_call_every_read_and_no_write() {
             }
         }
     }
-    let expected_writes = BTreeSet::from(["CreatePatient", "UpdatePatient", "DeletePatient", "CreateModelVersion"]);
+    let expected_writes = BTreeSet::from([
+        "CreatePatient",
+        "UpdatePatient",
+        "DeletePatient",
+        "CreateModelVersion",
+        "UploadRecording",
+        "DeleteRecording",
+        "ApplyCalibration",
+    ]);
     assert_eq!(writes, expected_writes);
     assert_eq!(reads.len() + writes.len(), METHODS.len());
     assert_eq!(app.counts().await, before, "refused writes store nothing");
     assert_eq!(get_patient_as(&c, &patient.name).await.unwrap(), patient);
 
     // The same requests with the clinic's read-write key are fine: only the role stopped them.
-    let rw = app.client_as(&app.key);
     let mut names = names;
-    for method in ["CreatePatient", "UpdatePatient", "CreateModelVersion", "DeletePatient"] {
+    for method in [
+        "CreatePatient",
+        "UpdatePatient",
+        "CreateModelVersion",
+        "UploadRecording",
+        "ApplyCalibration",
+        "DeleteRecording",
+        "DeletePatient",
+    ] {
         invoke(&rw, method, &names, ModelBy::Version)
             .await
             .unwrap_or_else(|e| panic!("{method} with the read-write key: {e:?}"));
@@ -617,11 +735,12 @@ async fn a_read_only_key_may_call_every_read_and_no_write() {
             names.etag = get_patient_as(&rw, &names.patient).await.unwrap().etag;
         }
     }
-    let [patients, versions, _, audit] = app.counts().await;
+    let [patients, versions, _, audit, recordings] = app.counts().await;
     assert_eq!(
-        (patients, versions, audit),
-        (before[0], before[1] + 1 - 2, before[3] + 4),
-        "one patient created, the other deleted with its 2 versions"
+        (patients, versions, audit, recordings),
+        (before[0], before[1] + 2 - 3, before[3] + 7, before[4] - 1),
+        "one patient created, the other deleted with its 3 versions (one calibrated) and its \
+         recordings (one uploaded, one deleted before)"
     );
 }
 
@@ -1234,7 +1353,12 @@ async fn streams_are_capped_per_clinic() {
     let first = held.message().await.unwrap().expect("a first chunk");
     assert_eq!(first.offset, 0);
 
-    for method in ["BatchForwardKinematics", "BatchInverseKinematics", "Workspace"] {
+    for method in [
+        "BatchForwardKinematics",
+        "BatchInverseKinematics",
+        "Workspace",
+        "UploadRecording",
+    ] {
         let e = invoke(&a, method, &names, ModelBy::Version)
             .await
             .expect_err(&format!("a second stream ({method}) of the clinic"));
@@ -1244,7 +1368,12 @@ async fn streams_are_capped_per_clinic() {
     invoke(&a, "ForwardKinematics", &names, ModelBy::Version)
         .await
         .expect("a unary call while the stream is held");
-    for method in ["BatchForwardKinematics", "BatchInverseKinematics", "Workspace"] {
+    for method in [
+        "BatchForwardKinematics",
+        "BatchInverseKinematics",
+        "Workspace",
+        "UploadRecording",
+    ] {
         invoke(&b, method, &b_names, ModelBy::Version)
             .await
             .unwrap_or_else(|e| panic!("clinic B's {method}: {e:?}"));

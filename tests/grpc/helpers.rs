@@ -3,9 +3,11 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
+use handmodel::calibration::identify::{OrientationRecording, RawRecording, RawSamples};
 use handmodel::client::{AuthChannel, BearerAuth};
 use handmodel::config::ServeConfig;
 use handmodel::domain::{ApiKeyId, ApiKeyToken, ClinicId, Role};
+use handmodel::proto::calibration_service_client::CalibrationServiceClient;
 use handmodel::proto::kinematics_service_client::KinematicsServiceClient;
 use handmodel::proto::model_service_client::ModelServiceClient;
 use handmodel::proto::patient_service_client::PatientServiceClient;
@@ -13,6 +15,7 @@ use handmodel::proto::{self};
 use handmodel::startup::Application;
 use handmodel::store::sqlite::SqliteStore;
 use handmodel::store::{NewApiKey, TenancyRepository};
+use nalgebra::{UnitQuaternion, Vector3};
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
@@ -89,6 +92,21 @@ impl TestApp {
         KinematicsServiceClient::with_interceptor(self.channel.clone(), self.auth())
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20)
+    }
+
+    pub fn calibration(&self) -> CalibrationServiceClient<AuthChannel> {
+        CalibrationServiceClient::with_interceptor(self.channel.clone(), self.auth())
+    }
+
+    /// Uploads a recording (the messages of [`orientation_upload`] / [`raw_upload`], or any).
+    pub async fn upload(
+        &self,
+        messages: Vec<proto::UploadRecordingRequest>,
+    ) -> Result<proto::Recording, tonic::Status> {
+        self.calibration()
+            .upload_recording(tokio_stream::iter(messages))
+            .await
+            .map(tonic::Response::into_inner)
     }
 
     /// The same server as another caller: a copy of this app's handle with `key`.
@@ -213,6 +231,7 @@ pub fn jv(joint: i32, value_rad: f64) -> proto::JointValue {
 pub const INDEX_MCP_FE: i32 = 2;
 pub const INDEX_MCP_AA: i32 = 3;
 pub const INDEX_PIP: i32 = 4;
+pub const INDEX_DIP: i32 = 5;
 pub const LITTLE_CMC: i32 = 16;
 pub const FINGER_INDEX: i32 = 1;
 
@@ -225,6 +244,10 @@ pub struct Caller {
 impl Caller {
     pub fn patients(&self) -> PatientServiceClient<AuthChannel> {
         PatientServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
+    }
+
+    pub fn calibration(&self) -> CalibrationServiceClient<AuthChannel> {
+        CalibrationServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
     }
 
     pub fn models(&self) -> ModelServiceClient<AuthChannel> {
@@ -285,6 +308,10 @@ impl Client {
         PatientServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
     }
 
+    pub fn calibration(&self) -> CalibrationServiceClient<RawChannel> {
+        CalibrationServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
+    }
+
     pub fn models(&self) -> ModelServiceClient<RawChannel> {
         ModelServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
     }
@@ -342,13 +369,15 @@ impl TestApp {
         record.clinic
     }
 
-    /// Rows of the tables a write can touch: patients, model_versions, idempotency_keys, audit_log.
-    pub async fn counts(&self) -> [i64; 4] {
+    /// Rows of the tables a write can touch: patients, model_versions, idempotency_keys,
+    /// audit_log, recordings.
+    pub async fn counts(&self) -> [i64; 5] {
         [
             self.count("patients").await,
             self.count("model_versions").await,
             self.count("idempotency_keys").await,
             self.count("audit_log").await,
+            self.count("recordings").await,
         ]
     }
 
@@ -386,4 +415,143 @@ pub fn reason_of(status: &tonic::Status) -> String {
         .error_info()
         .map(|i| i.reason.clone())
         .unwrap_or_default()
+}
+
+// ---------------------------------------------------------------------------------------------
+// Calibration recordings: synthetic recordings (`handmodel::calibration::synth`) as uploads.
+
+/// Samples per chunk of [`orientation_upload`] and [`raw_upload`].
+pub const CHUNK_SAMPLES: usize = 500;
+
+pub fn quaternion_to_proto(q: &UnitQuaternion<f64>) -> proto::Quaternion {
+    proto::Quaternion {
+        w: q.w,
+        x: q.i,
+        y: q.j,
+        z: q.k,
+    }
+}
+
+pub fn vector_to_proto(v: &Vector3<f64>) -> proto::Vector3 {
+    proto::Vector3 { x: v.x, y: v.y, z: v.z }
+}
+
+/// The header of a recording of `joint` of the `side` hand of `parent` ("patients/{id}"), without
+/// mountings or Madgwick settings.
+pub fn recording_header(parent: &str, joint: i32, side: i32) -> proto::RecordingHeader {
+    proto::RecordingHeader {
+        parent: parent.to_owned(),
+        request_id: String::new(),
+        joint,
+        side,
+        proximal_mounting: None,
+        distal_mounting: None,
+        raw: None,
+    }
+}
+
+/// The samples of an orientation recording in chunks of `chunk` samples (sequence 0, 1, ...).
+pub fn orientation_chunks(rec: &OrientationRecording, chunk: usize) -> Vec<proto::SampleChunk> {
+    let samples: Vec<proto::OrientationSample> = rec
+        .timestamps_s
+        .iter()
+        .zip(&rec.proximal)
+        .zip(&rec.distal)
+        .map(|((&t_s, p), d)| proto::OrientationSample {
+            t_s,
+            proximal: Some(quaternion_to_proto(p)),
+            distal: Some(quaternion_to_proto(d)),
+        })
+        .collect();
+    samples
+        .chunks(chunk)
+        .enumerate()
+        .map(|(i, c)| proto::SampleChunk {
+            sequence: i as u32,
+            orientations: c.to_vec(),
+            raw: Vec::new(),
+        })
+        .collect()
+}
+
+fn imu_sample(s: &RawSamples, i: usize) -> proto::ImuSample {
+    proto::ImuSample {
+        gyro_rad_s: Some(vector_to_proto(&s.gyro_rad_s[i])),
+        accel_m_s2: Some(vector_to_proto(&s.accel_m_s2[i])),
+        mag: s.mag.as_ref().map(|m| vector_to_proto(&m[i])),
+    }
+}
+
+/// The samples of a raw recording in chunks of `chunk` samples (sequence 0, 1, ...).
+pub fn raw_chunks(rec: &RawRecording, chunk: usize) -> Vec<proto::SampleChunk> {
+    let samples: Vec<proto::RawSample> = (0..rec.timestamps_s.len())
+        .map(|i| proto::RawSample {
+            t_s: rec.timestamps_s[i],
+            proximal: Some(imu_sample(&rec.proximal, i)),
+            distal: Some(imu_sample(&rec.distal, i)),
+        })
+        .collect();
+    samples
+        .chunks(chunk)
+        .enumerate()
+        .map(|(i, c)| proto::SampleChunk {
+            sequence: i as u32,
+            orientations: Vec::new(),
+            raw: c.to_vec(),
+        })
+        .collect()
+}
+
+/// The upload stream's messages: the header, then the chunks.
+pub fn upload_messages(
+    header: proto::RecordingHeader,
+    chunks: Vec<proto::SampleChunk>,
+) -> Vec<proto::UploadRecordingRequest> {
+    use proto::upload_recording_request::Part;
+    std::iter::once(Part::Header(header))
+        .chain(chunks.into_iter().map(Part::Chunk))
+        .map(|part| proto::UploadRecordingRequest { part: Some(part) })
+        .collect()
+}
+
+/// An orientation recording as an upload (header with the recording's mountings, chunks of
+/// [`CHUNK_SAMPLES`]).
+pub fn orientation_upload(
+    parent: &str,
+    joint: i32,
+    side: i32,
+    rec: &OrientationRecording,
+) -> Vec<proto::UploadRecordingRequest> {
+    let mut header = recording_header(parent, joint, side);
+    header.proximal_mounting = rec.proximal_mounting.as_ref().map(quaternion_to_proto);
+    header.distal_mounting = rec.distal_mounting.as_ref().map(quaternion_to_proto);
+    upload_messages(header, orientation_chunks(rec, CHUNK_SAMPLES))
+}
+
+/// A raw recording as an upload (header with the mountings and Madgwick settings, chunks of
+/// [`CHUNK_SAMPLES`]).
+pub fn raw_upload(parent: &str, joint: i32, side: i32, rec: &RawRecording) -> Vec<proto::UploadRecordingRequest> {
+    let mut header = recording_header(parent, joint, side);
+    header.proximal_mounting = rec.proximal_mounting.as_ref().map(quaternion_to_proto);
+    header.distal_mounting = rec.distal_mounting.as_ref().map(quaternion_to_proto);
+    header.raw = Some(proto::MadgwickSettings {
+        sample_rate_hz: rec.sample_rate_hz,
+        gain: rec.madgwick_gain,
+    });
+    upload_messages(header, raw_chunks(rec, CHUNK_SAMPLES))
+}
+
+/// The PIP axis Zhu et al. identified (seed 002), (0.998, 0.024, 0.061) normalised, proximal
+/// segment frame.
+pub fn pip_axis() -> nalgebra::Unit<Vector3<f64>> {
+    nalgebra::Unit::new_normalize(Vector3::new(0.998, 0.024, 0.061))
+}
+
+/// A synthetic orientation recording of a clear hinge motion about [`pip_axis`]: 1,000 samples at
+/// 100 Hz, 1 s static start, 60 deg range, 1 deg noise (synth's defaults).
+pub fn hinge_recording(seed: u64) -> OrientationRecording {
+    handmodel::calibration::synth::orientation_recording(&handmodel::calibration::synth::SynthOptions::new(
+        seed,
+        pip_axis(),
+    ))
 }

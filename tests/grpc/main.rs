@@ -2,6 +2,7 @@
 //! generated client.
 
 mod auth;
+mod calibration;
 mod helpers;
 
 use handmodel::proto::{self, model_ref::Source, pose_input::Angles};

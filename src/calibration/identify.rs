@@ -1,0 +1,1182 @@
+//! Joint screw axis from two segments' orientation streams (Zhu et al., seed 002, made robust as
+//! DESIGN.md section 5 says). Pure: no I/O.
+//!
+//! Frames and conventions:
+//! - Orientations are unit quaternions (w, x, y, z), sensor -> world.
+//! - A mounting rotation `M` is the sensor's orientation in its segment's frame, so the segment's
+//!   orientation is `R_segment = R_sensor * M^-1`. Identity when not given.
+//! - The proximal segment frame at neutral: x = the joint's default flexion axis (positive rotation
+//!   flexes), y = along the segment towards distal, z = x cross y.
+//! - The motion since the reference pose, in the proximal frame:
+//!   `R_i = (R_prox,i^T R_dist,i)(R_prox,0^T R_dist,0)^T`, with the reference pose the mean over
+//!   the static stretch at the start.
+//! - The reported axis is in the proximal segment frame, with its sign chosen so that its dot
+//!   product with `default_axis` is positive.
+//!
+//! Method (orientation path, [`identify_axis`]):
+//! 1. Relative orientation of the distal segment in the proximal one per sample,
+//!    `Q_i = M_p R_prox,i^-1 R_dist,i M_d^-1` (the distal mounting cancels out of `R_i`).
+//! 2. Reference `Q_0` = the chordal mean (sign-aligned, normalised sum) of `Q_i` over the static
+//!    stretch (`options.static_s` from the first timestamp). The stretch must hold at least
+//!    [`MIN_STATIC_SAMPLES`] samples, scatter at most [`STATIC_MAX_RMS_RAD`] rms and not drift:
+//!    the mean of each quarter of it may lie at most `max(STATIC_MAX_DRIFT_RAD, 3 s / sqrt(m))` from
+//!    the overall mean (`s` the rms scatter, `m` the samples per quarter: a 1e-7 false alarm rate
+//!    on white noise).
+//! 3. `R_i = Q_i Q_0^-1` for every later sample and its rotation vector `r_i = theta_i a_i` by the
+//!    quaternion log map (`2 atan2(|v|, w)`, full precision near 0 and near pi, unlike
+//!    `acos((tr R - 1) / 2)` of the paper's eq. (8)). Samples with `theta_i < min_angle_rad` are
+//!    dropped (their axis is noise).
+//! 4. Mean axis = the dominant eigenvector of `S = sum theta_i^2 a_i a_i^T = sum r_i r_i^T` (the
+//!    principal direction of the angle-weighted axis vectors; weight `theta^2` because an axis'
+//!    noise falls as 1/theta). Opposite signs do not cancel; the sign is then set by
+//!    `default_axis`. One pass, O(n).
+//! 5. Joint angle per sample = the twist of `R_i` about the mean axis, `2 atan2(v . a, w)`.
+//! 6. Checks, in this order: at least [`MIN_USED_SAMPLES`] samples kept; the joint-angle range
+//!    beyond noise (1st to 99th percentile minus `4.65 sigma`, sigma = the twist scatter in the
+//!    static stretch) at least [`MIN_RANGE_RAD`] ([`CalibrationError::TooLittleMotion`]); the
+//!    off-axis ratio `rho = sqrt((l2 - l3) / (l1 - l3))` of the eigenvalues of `S` (rms rotation
+//!    about a second axis relative to the main one, isotropic noise `l3` removed) at most
+//!    [`MAX_OFF_AXIS_RATIO`] ([`CalibrationError::NotAHinge`]).
+//! 7. Spread: samples are binned by joint angle ([`SPREAD_BIN_RAD`] wide); a bin's axis (the
+//!    instantaneous axis at that joint angle) is the direction of the sum of its sign-aligned
+//!    rotation vectors (repeated passes and white noise average out). `spread_max_rad` = the
+//!    largest angle between a bin axis and the mean axis; `spread_rms_rad` = their rms, weighted
+//!    like the mean (sum of `theta^2` per bin). Only bins the recording resolves count: at least
+//!    [`SPREAD_MIN_BIN_SAMPLES`] samples and an expected axis noise of at most
+//!    [`SPREAD_MAX_BIN_NOISE_RAD`] per component (or twice the best bin's, when none is that
+//!    good), from the static stretch's scatter `s` (`s / sqrt(3)` per sample, `s / sqrt(3 m)` for
+//!    the reference): at small angles the noise would otherwise be reported as spread.
+//! 8. Quality from the range, `rho`, the axis' expected error (noise of `S` and of the reference
+//!    pose) and, for raw recordings, the gyroscope estimate's agreement: see [`Quality`].
+//!
+//! Raw path ([`identify_axis_raw`]): gyro bias = the mean rate over the static stretch; each sensor
+//! through the Madgwick filter (`ahrs` crate, the recording's gain and rate, started from the
+//! static stretch's mean accelerometer (and magnetometer) direction); without magnetometers the two
+//! filters' headings are unrelated, so their relative heading is found as the one that makes the
+//! motion most hinge-like (smallest off-axis energy `tr S - l1`, see [`relative_heading`]); then
+//! the orientation path. Independently, the hinge constraint `|w1 x j1| = |w2 x j2|` is fitted to
+//! the raw rates (Seel et al. 2012, [`crate::calibration::gyro_hinge`]).
+
+use ahrs::{Ahrs, Madgwick};
+use nalgebra::{Matrix3, Quaternion, SymmetricEigen, Unit, UnitQuaternion, Vector3, Vector4};
+
+use crate::calibration::gyro_hinge::{HingeGyroFit, fit_hinge_gyro};
+use crate::kinematics::so3::log_quaternion;
+
+const DEG: f64 = std::f64::consts::PI / 180.0;
+
+/// Quaternions and axes whose norm is within this of 1 are normalised; others are rejected.
+pub const UNIT_NORM_TOLERANCE: f64 = 1e-3;
+/// Fewest samples a recording may have.
+pub const MIN_SAMPLES: usize = 20;
+/// Shortest static stretch at the start (s).
+pub const MIN_STATIC_S: f64 = 0.5;
+/// Fewest samples in the static stretch.
+pub const MIN_STATIC_SAMPLES: usize = 5;
+/// Fewest samples above `min_angle_rad` that define an axis.
+pub const MIN_USED_SAMPLES: usize = 10;
+/// Smallest joint-angle range (beyond noise) that defines an axis.
+pub const MIN_RANGE_RAD: f64 = 10.0 * DEG;
+/// Largest off-axis ratio `rho` (rms rotation about a second axis / about the main one) of a hinge.
+pub const MAX_OFF_AXIS_RATIO: f64 = 0.35;
+/// Largest rms orientation scatter of the joint during the static stretch.
+pub const STATIC_MAX_RMS_RAD: f64 = 12.0 * DEG;
+/// Drift of a quarter of the static stretch from its mean that always counts as still.
+pub const STATIC_MAX_DRIFT_RAD: f64 = 2.0 * DEG;
+/// Width of the joint-angle bins of the spread.
+pub const SPREAD_BIN_RAD: f64 = 5.0 * DEG;
+/// Fewest samples of a bin that counts for the spread.
+pub const SPREAD_MIN_BIN_SAMPLES: usize = 3;
+/// Largest expected noise (per component) of a bin's axis that counts for the spread: bins the
+/// recording does not resolve this well (small angles, few samples) are left out. When no bin is
+/// resolved this well (very noisy recordings), the limit is twice the best bin's noise, and the
+/// spread then contains noise of that order.
+pub const SPREAD_MAX_BIN_NOISE_RAD: f64 = 0.5 * DEG;
+/// Largest rms deviation of a gyroscope from its mean during the static stretch (rad/s).
+pub const STATIC_MAX_GYRO_RMS_RAD_S: f64 = 0.15;
+/// Largest mean gyroscope rate (bias) during the static stretch (rad/s).
+pub const STATIC_MAX_GYRO_BIAS_RAD_S: f64 = 0.2;
+/// Largest standard error of the relative heading found without magnetometers.
+pub const MAX_HEADING_STD_RAD: f64 = 3.0 * DEG;
+/// Largest standard error of the gyroscope fit's proximal axis before it is taken from the
+/// relative orientation instead (see [`GyroEstimate::proximal_via_orientation`]).
+pub const MAX_GYRO_PROXIMAL_STD_RAD: f64 = 5.0 * DEG;
+/// Smallest mean square proximal rate after the static stretch, in units of the gyroscope's
+/// noise variance (from the static stretch), for the rates to determine the proximal axis
+/// (25: an rms rate of 5 x the noise). Below it the gyroscope fit only sees noise there.
+pub const GYRO_MIN_EXCITATION: f64 = 25.0;
+
+/// An orientation recording of one joint: both segments' sensors, sample by sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OrientationRecording {
+    /// Seconds, strictly increasing.
+    pub timestamps_s: Vec<f64>,
+    /// Proximal sensor, sensor -> world.
+    pub proximal: Vec<UnitQuaternion<f64>>,
+    /// Distal sensor, sensor -> world.
+    pub distal: Vec<UnitQuaternion<f64>>,
+    /// Proximal sensor in its segment frame (identity when `None`).
+    pub proximal_mounting: Option<UnitQuaternion<f64>>,
+    /// Distal sensor in its segment frame (cancels out of `R_i`; accepted for completeness).
+    pub distal_mounting: Option<UnitQuaternion<f64>>,
+}
+
+/// Raw inertial samples of one sensor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawSamples {
+    /// rad/s, sensor frame.
+    pub gyro_rad_s: Vec<Vector3<f64>>,
+    /// m/s^2, sensor frame.
+    pub accel_m_s2: Vec<Vector3<f64>>,
+    /// Any unit (only its direction is used), sensor frame; optional.
+    pub mag: Option<Vec<Vector3<f64>>>,
+}
+
+/// A raw recording of one joint: both sensors at one shared sample clock.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawRecording {
+    /// Seconds, strictly increasing.
+    pub timestamps_s: Vec<f64>,
+    pub proximal: RawSamples,
+    pub distal: RawSamples,
+    pub proximal_mounting: Option<UnitQuaternion<f64>>,
+    pub distal_mounting: Option<UnitQuaternion<f64>>,
+    /// Madgwick filter settings.
+    pub sample_rate_hz: f64,
+    pub madgwick_gain: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IdentifyOptions {
+    /// Length of the static stretch at the start that defines the reference pose (>= 0.5 s).
+    pub static_s: f64,
+    /// Samples whose rotation angle is below this are dropped (too small to define an axis).
+    pub min_angle_rad: f64,
+    /// The joint's default axis in the proximal frame (sign reference), normally +x.
+    pub default_axis: Unit<Vector3<f64>>,
+}
+
+impl Default for IdentifyOptions {
+    /// 1 s static start, 5 deg minimum angle, +x default axis.
+    fn default() -> Self {
+        IdentifyOptions {
+            static_s: 1.0,
+            min_angle_rad: 5.0 * DEG,
+            default_axis: Vector3::x_axis(),
+        }
+    }
+}
+
+/// How good a recording was for identifying a hinge axis.
+///
+/// - `Good`: range >= 30 deg, off-axis ratio `rho` <= 0.15, expected axis error <= 1 deg and (raw
+///   recordings) the gyroscope estimate within 3 deg.
+/// - `Acceptable`: range >= 15 deg, `rho` <= 0.25, expected error <= 2.5 deg, gyroscope within 6 deg.
+/// - `Poor`: anything else that still passed the checks.
+///
+/// The expected axis error is `sqrt(2 (l3 / (n sum theta^2) + e0^2 (sum theta / sum theta^2)^2))`
+/// (per-sample noise from the smallest eigenvalue `l3` of `S`, and the reference pose's error
+/// `e0 = s / sqrt(3 m)` from the static stretch's scatter `s` over `m` samples).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Quality {
+    Good,
+    Acceptable,
+    Poor,
+}
+
+/// The second, independent estimate from raw angular rates (hinge constraint, Seel et al. 2012).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GyroEstimate {
+    /// In the proximal segment frame, sign as the main estimate's.
+    pub axis: Unit<Vector3<f64>>,
+    /// RMS of the hinge-constraint residual, rad/s.
+    pub residual_rms_rad_s: f64,
+    /// Angle between this axis and the orientation-based one, rad.
+    pub agreement_rad: f64,
+    /// The proximal segment hardly turned, so the rates fix only the distal sensor's axis; the
+    /// proximal one is then that axis mapped through the filters' relative orientation, and the
+    /// estimate is not independent of the main one for its proximal part.
+    pub proximal_via_orientation: bool,
+}
+
+/// The identified axis and what backs it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AxisEstimate {
+    /// Unit, proximal segment frame.
+    pub axis: Unit<Vector3<f64>>,
+    /// Largest angle between an instantaneous axis and the mean, rad. The instantaneous axis at a
+    /// joint angle is the angle-weighted mean axis of the samples in its 5 deg bin; bins whose
+    /// axis the noise leaves uncertain by more than 0.5 deg are left out (module docs, step 7).
+    pub spread_max_rad: f64,
+    /// RMS angle between the instantaneous (binned) axes and the mean, weighted by theta^2, rad.
+    pub spread_rms_rad: f64,
+    /// Joint angle about the mean axis: smallest and largest seen (1st and 99th percentile of the
+    /// samples after the static stretch, so single noise spikes do not count), rad.
+    pub angle_min_rad: f64,
+    pub angle_max_rad: f64,
+    pub samples_used: usize,
+    pub samples_dropped: usize,
+    /// (timestamp s, joint angle rad about the mean axis) per sample after the static stretch.
+    pub trajectory: Vec<(f64, f64)>,
+    pub quality: Quality,
+    /// Present when identified from a raw recording.
+    pub gyro: Option<GyroEstimate>,
+}
+
+/// Why a recording gives no axis. `Input` variants are malformed data (INVALID_ARGUMENT);
+/// the others are recordings that are well-formed but unfit (FAILED_PRECONDITION).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CalibrationError {
+    #[error("{field}: {reason}")]
+    Input { field: &'static str, reason: String },
+    #[error("too little motion: the joint moved {range_deg:.1} deg, at least {min_deg:.1} deg is needed")]
+    TooLittleMotion { range_deg: f64, min_deg: f64 },
+    #[error("the static stretch at the start is too short or moving: {reason}")]
+    NoStaticStart { reason: String },
+    #[error("not a hinge: {reason}")]
+    NotAHinge { reason: String },
+    /// Raw recordings without magnetometers: the two sensors' relative heading could not be found.
+    #[error("the two sensors' relative heading cannot be found: {reason}")]
+    HeadingUnobservable { reason: String },
+}
+
+fn input(field: &'static str, reason: impl Into<String>) -> CalibrationError {
+    CalibrationError::Input {
+        field,
+        reason: reason.into(),
+    }
+}
+
+/// A unit quaternion from wire components (w, x, y, z): normalised when its norm is within
+/// [`UNIT_NORM_TOLERANCE`] of 1, refused when further off or not finite.
+pub fn unit_quaternion(
+    field: &'static str,
+    w: f64,
+    x: f64,
+    y: f64,
+    z: f64,
+) -> Result<UnitQuaternion<f64>, CalibrationError> {
+    if !(w.is_finite() && x.is_finite() && y.is_finite() && z.is_finite()) {
+        return Err(input(field, format!("quaternion ({w}, {x}, {y}, {z}) is not finite")));
+    }
+    let q = Quaternion::new(w, x, y, z);
+    let n = q.norm();
+    if (n - 1.0).abs() > UNIT_NORM_TOLERANCE {
+        return Err(input(
+            field,
+            format!("quaternion ({w}, {x}, {y}, {z}) has norm {n:.6}, not within {UNIT_NORM_TOLERANCE} of 1"),
+        ));
+    }
+    Ok(UnitQuaternion::new_normalize(q))
+}
+
+/// A unit axis from wire components: normalised when its norm is within [`UNIT_NORM_TOLERANCE`]
+/// of 1, refused when further off or not finite.
+pub fn unit_axis(field: &'static str, x: f64, y: f64, z: f64) -> Result<Unit<Vector3<f64>>, CalibrationError> {
+    if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+        return Err(input(field, format!("axis ({x}, {y}, {z}) is not finite")));
+    }
+    let v = Vector3::new(x, y, z);
+    let n = v.norm();
+    if (n - 1.0).abs() > UNIT_NORM_TOLERANCE {
+        return Err(input(
+            field,
+            format!("axis ({x}, {y}, {z}) has norm {n:.6}, not within {UNIT_NORM_TOLERANCE} of 1"),
+        ));
+    }
+    Ok(Unit::new_normalize(v))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Validation
+
+fn check_options(options: &IdentifyOptions) -> Result<(), CalibrationError> {
+    let s = options.static_s;
+    if !(s.is_finite() && s >= MIN_STATIC_S) {
+        return Err(input(
+            "static_s",
+            format!("{s} s; the static stretch must be at least {MIN_STATIC_S} s"),
+        ));
+    }
+    let a = options.min_angle_rad;
+    if !(a.is_finite() && (0.0..std::f64::consts::FRAC_PI_2).contains(&a)) {
+        return Err(input("min_angle_rad", format!("{a} rad; must be in [0, pi/2)")));
+    }
+    let d = options.default_axis.into_inner();
+    if !(d.iter().all(|c| c.is_finite()) && (d.norm() - 1.0).abs() <= UNIT_NORM_TOLERANCE) {
+        return Err(input(
+            "default_axis",
+            format!("({}, {}, {}) is not a unit vector", d.x, d.y, d.z),
+        ));
+    }
+    Ok(())
+}
+
+fn check_timestamps(ts: &[f64]) -> Result<(), CalibrationError> {
+    if ts.len() < MIN_SAMPLES {
+        return Err(input(
+            "timestamps_s",
+            format!("{} samples; at least {MIN_SAMPLES} are needed", ts.len()),
+        ));
+    }
+    for (i, &t) in ts.iter().enumerate() {
+        if !t.is_finite() {
+            return Err(input("timestamps_s", format!("sample {i}: {t} is not finite")));
+        }
+        if i > 0 && t <= ts[i - 1] {
+            return Err(input(
+                "timestamps_s",
+                format!(
+                    "sample {i}: {t} s does not follow {} s (timestamps must be strictly increasing)",
+                    ts[i - 1]
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn check_quaternions(field: &'static str, qs: &[UnitQuaternion<f64>], n: usize) -> Result<(), CalibrationError> {
+    if qs.len() != n {
+        return Err(input(field, format!("{} orientations for {n} timestamps", qs.len())));
+    }
+    for (i, q) in qs.iter().enumerate() {
+        let c = q.coords;
+        if !c.iter().all(|v| v.is_finite()) {
+            return Err(input(field, format!("sample {i} is not finite")));
+        }
+        if (c.norm() - 1.0).abs() > UNIT_NORM_TOLERANCE {
+            return Err(input(
+                field,
+                format!(
+                    "sample {i} has norm {:.6}, not within {UNIT_NORM_TOLERANCE} of 1",
+                    c.norm()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn check_mounting(
+    field: &'static str,
+    m: &Option<UnitQuaternion<f64>>,
+) -> Result<UnitQuaternion<f64>, CalibrationError> {
+    match m {
+        None => Ok(UnitQuaternion::identity()),
+        Some(q) => {
+            let c = q.coords;
+            if !(c.iter().all(|v| v.is_finite()) && (c.norm() - 1.0).abs() <= UNIT_NORM_TOLERANCE) {
+                return Err(input(field, "not a finite unit quaternion"));
+            }
+            Ok(UnitQuaternion::new_normalize(*q.quaternion()))
+        }
+    }
+}
+
+fn check_vectors(field: &'static str, vs: &[Vector3<f64>], n: usize, nonzero: bool) -> Result<(), CalibrationError> {
+    if vs.len() != n {
+        return Err(input(field, format!("{} samples for {n} timestamps", vs.len())));
+    }
+    for (i, v) in vs.iter().enumerate() {
+        if !v.iter().all(|c| c.is_finite()) {
+            return Err(input(field, format!("sample {i} is not finite")));
+        }
+        if nonzero && v.norm_squared() == 0.0 {
+            return Err(input(field, format!("sample {i} is zero (no direction)")));
+        }
+    }
+    Ok(())
+}
+
+fn check_raw(fields: [&'static str; 3], s: &RawSamples, n: usize) -> Result<(), CalibrationError> {
+    check_vectors(fields[0], &s.gyro_rad_s, n, false)?;
+    check_vectors(fields[1], &s.accel_m_s2, n, true)?;
+    if let Some(m) = &s.mag {
+        check_vectors(fields[2], m, n, true)?;
+    }
+    Ok(())
+}
+
+/// The end (exclusive) of the static stretch: samples within `static_s` of the first timestamp.
+fn static_end(ts: &[f64], static_s: f64) -> Result<usize, CalibrationError> {
+    let t0 = ts[0];
+    let duration = ts[ts.len() - 1] - t0;
+    if duration < static_s {
+        return Err(CalibrationError::NoStaticStart {
+            reason: format!("the recording lasts {duration:.2} s, less than the {static_s:.2} s static stretch"),
+        });
+    }
+    let limit = static_s * (1.0 + 1e-9) + 1e-12;
+    let end = ts.partition_point(|&t| t - t0 <= limit);
+    if end < MIN_STATIC_SAMPLES {
+        return Err(CalibrationError::NoStaticStart {
+            reason: format!(
+                "only {end} samples in the first {static_s:.2} s; at least {MIN_STATIC_SAMPLES} are needed"
+            ),
+        });
+    }
+    Ok(end)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Orientation path
+
+/// The mean identification needs beyond [`AxisEstimate`] (for the verdict).
+struct Core {
+    estimate: AxisEstimate,
+    range_rad: f64,
+    off_axis: f64,
+    expected_error_rad: f64,
+}
+
+/// The mean axis of the distal segment's motion relative to the proximal one.
+pub fn identify_axis(
+    recording: &OrientationRecording,
+    options: &IdentifyOptions,
+) -> Result<AxisEstimate, CalibrationError> {
+    check_options(options)?;
+    let ts = &recording.timestamps_s;
+    check_timestamps(ts)?;
+    let n = ts.len();
+    check_quaternions("proximal", &recording.proximal, n)?;
+    check_quaternions("distal", &recording.distal, n)?;
+    let mp = check_mounting("proximal_mounting", &recording.proximal_mounting)?;
+    let md = check_mounting("distal_mounting", &recording.distal_mounting)?;
+    let end = static_end(ts, options.static_s)?;
+    let md_inv = md.inverse();
+    let rel: Vec<UnitQuaternion<f64>> = recording
+        .proximal
+        .iter()
+        .zip(&recording.distal)
+        .map(|(p, d)| mp * p.inverse() * d * md_inv)
+        .collect();
+    let core = identify_relative(ts, &rel, end, options)?;
+    let mut estimate = core.estimate;
+    estimate.quality = verdict(core.range_rad, core.off_axis, core.expected_error_rad, None);
+    Ok(estimate)
+}
+
+/// Chordal mean of nearby unit quaternions: sign-aligned sum, normalised.
+fn mean_quaternion(qs: &[UnitQuaternion<f64>]) -> UnitQuaternion<f64> {
+    let first = qs[0].coords;
+    let mut sum = Vector4::zeros();
+    for q in qs {
+        let c = q.coords;
+        if c.dot(&first) < 0.0 {
+            sum -= c;
+        } else {
+            sum += c;
+        }
+    }
+    UnitQuaternion::new_normalize(Quaternion::from(sum))
+}
+
+/// Rejects a static stretch that scatters too much or drifts; returns its rms scatter (rad).
+fn check_static(
+    qs: &[UnitQuaternion<f64>],
+    mean: &UnitQuaternion<f64>,
+    static_s: f64,
+) -> Result<f64, CalibrationError> {
+    let inv = mean.inverse();
+    let m = qs.len();
+    let blocks = if m >= 8 { 4 } else { 2 };
+    let mut block_sum = [Vector3::zeros(); 4];
+    let mut block_n = [0usize; 4];
+    let mut ss = 0.0;
+    for (k, q) in qs.iter().enumerate() {
+        let d = log_quaternion(&(inv * q));
+        ss += d.norm_squared();
+        let b = k * blocks / m;
+        block_sum[b] += d;
+        block_n[b] += 1;
+    }
+    let rms = (ss / m as f64).sqrt();
+    if rms > STATIC_MAX_RMS_RAD {
+        return Err(CalibrationError::NoStaticStart {
+            reason: format!(
+                "the joint's orientation scatters {:.1} deg rms over the first {static_s:.2} s (at most {:.1} deg)",
+                rms / DEG,
+                STATIC_MAX_RMS_RAD / DEG
+            ),
+        });
+    }
+    let per_block = (m / blocks).max(1) as f64;
+    let limit = STATIC_MAX_DRIFT_RAD.max(3.0 * rms / per_block.sqrt());
+    let drift = (0..blocks)
+        .map(|b| (block_sum[b] / block_n[b].max(1) as f64).norm())
+        .fold(0.0, f64::max);
+    if drift > limit {
+        return Err(CalibrationError::NoStaticStart {
+            reason: format!(
+                "the joint moved during the first {static_s:.2} s: its mean orientation shifts by {:.1} deg (at most {:.1} deg); keep the joint still at the start",
+                drift / DEG,
+                limit / DEG
+            ),
+        });
+    }
+    Ok(rms)
+}
+
+/// Twist angle about `axis` of the rotation with rotation vector `r`.
+#[inline]
+fn twist(r: &Vector3<f64>, axis: &Vector3<f64>) -> f64 {
+    let th = r.norm();
+    if th == 0.0 {
+        return 0.0;
+    }
+    let (s, c) = (0.5 * th).sin_cos();
+    2.0 * (s * r.dot(axis) / th).atan2(c)
+}
+
+/// The `p`-quantile (nearest rank) of `v`, reordering it.
+fn quantile(v: &mut [f64], p: f64) -> f64 {
+    let k = ((v.len() - 1) as f64 * p).round() as usize;
+    *v.select_nth_unstable_by(k, f64::total_cmp).1
+}
+
+/// Robust range of angles: 1st..99th percentile minus the noise allowance `4.65 sigma`.
+fn robust_range(angles: &mut [f64], sigma: f64) -> (f64, f64, f64) {
+    let lo = quantile(angles, 0.01);
+    let hi = quantile(angles, 0.99);
+    (lo, hi, (hi - lo - 4.65 * sigma).max(0.0))
+}
+
+fn identify_relative(
+    ts: &[f64],
+    rel: &[UnitQuaternion<f64>],
+    end: usize,
+    options: &IdentifyOptions,
+) -> Result<Core, CalibrationError> {
+    let reference = mean_quaternion(&rel[..end]);
+    let static_rms = check_static(&rel[..end], &reference, options.static_s)?;
+    let ref_inv = reference.inverse();
+
+    // Pass 1: rotation vectors and the weighted scatter.
+    let moving = &rel[end..];
+    let mut rotvecs: Vec<Vector3<f64>> = Vec::with_capacity(moving.len());
+    let mut s = Matrix3::zeros();
+    let (mut used, mut sum_th, mut sum_th2) = (0usize, 0.0, 0.0);
+    for q in moving {
+        let r = log_quaternion(&(q * ref_inv));
+        let th = r.norm();
+        if th >= options.min_angle_rad && th > 0.0 {
+            s += r * r.transpose();
+            used += 1;
+            sum_th += th;
+            sum_th2 += th * th;
+        }
+        rotvecs.push(r);
+    }
+    let dropped = moving.len() - used;
+    if used < MIN_USED_SAMPLES {
+        let mut th: Vec<f64> = rotvecs.iter().map(|r| r.norm()).collect();
+        let range = if th.is_empty() { 0.0 } else { quantile(&mut th, 0.99) };
+        return Err(CalibrationError::TooLittleMotion {
+            range_deg: range / DEG,
+            min_deg: (MIN_RANGE_RAD.max(options.min_angle_rad)) / DEG,
+        });
+    }
+
+    let eig = SymmetricEigen::new(s);
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let (l1, l2, l3) = (
+        eig.eigenvalues[order[0]],
+        eig.eigenvalues[order[1]],
+        eig.eigenvalues[order[2]].max(0.0),
+    );
+    let mut axis = eig.eigenvectors.column(order[0]).into_owned().normalize();
+    if axis.dot(&options.default_axis) < 0.0 {
+        axis = -axis;
+    }
+
+    // Joint angles, and the twist noise of the static stretch.
+    let mut angles: Vec<f64> = rotvecs.iter().map(|r| twist(r, &axis)).collect();
+    let trajectory: Vec<(f64, f64)> = ts[end..].iter().copied().zip(angles.iter().copied()).collect();
+    let static_twist = (rel[..end]
+        .iter()
+        .map(|q| twist(&log_quaternion(&(q * ref_inv)), &axis).powi(2))
+        .sum::<f64>()
+        / end as f64)
+        .sqrt();
+    let (angle_min, angle_max, range) = robust_range(&mut angles, static_twist);
+    if range < MIN_RANGE_RAD {
+        return Err(CalibrationError::TooLittleMotion {
+            range_deg: range / DEG,
+            min_deg: MIN_RANGE_RAD / DEG,
+        });
+    }
+
+    let off_axis = ((l2 - l3).max(0.0) / (l1 - l3).max(f64::MIN_POSITIVE)).sqrt();
+    if off_axis > MAX_OFF_AXIS_RATIO {
+        let second = eig.eigenvectors.column(order[1]);
+        return Err(CalibrationError::NotAHinge {
+            reason: format!(
+                "besides the main rotation about ({:.2}, {:.2}, {:.2}) the segment turns about a second axis ({:.2}, {:.2}, {:.2}) by {:.0} % as much (a hinge stays below {:.0} %); was the joint moved in two directions?",
+                axis.x,
+                axis.y,
+                axis.z,
+                second[0],
+                second[1],
+                second[2],
+                off_axis * 100.0,
+                MAX_OFF_AXIS_RATIO * 100.0
+            ),
+        });
+    }
+
+    let n_static = end as f64;
+    let e0 = static_rms / (3.0 * n_static).sqrt();
+    let (spread_max, spread_rms) = spread(&rotvecs, &axis, options.min_angle_rad, static_rms / 3f64.sqrt(), e0);
+
+    let expected_error = (2.0 * (l3 / (used as f64 * sum_th2) + (e0 * sum_th / sum_th2).powi(2))).sqrt();
+
+    Ok(Core {
+        estimate: AxisEstimate {
+            axis: Unit::new_unchecked(axis),
+            spread_max_rad: spread_max,
+            spread_rms_rad: spread_rms,
+            angle_min_rad: angle_min,
+            angle_max_rad: angle_max,
+            samples_used: used,
+            samples_dropped: dropped,
+            trajectory,
+            quality: Quality::Poor,
+            gyro: None,
+        },
+        range_rad: range,
+        off_axis,
+        expected_error_rad: expected_error,
+    })
+}
+
+/// Binned spread of the instantaneous axes about `axis` (see the module docs, step 7).
+/// `sample_noise` is the per-component noise of one rotation vector, `reference_noise` that of the
+/// reference pose (both rad).
+fn spread(
+    rotvecs: &[Vector3<f64>],
+    axis: &Vector3<f64>,
+    min_angle: f64,
+    sample_noise: f64,
+    reference_noise: f64,
+) -> (f64, f64) {
+    const BINS: usize = 73;
+    let mut sum = [Vector3::zeros(); BINS];
+    let mut count = [0usize; BINS];
+    let mut sum_th = [0.0f64; BINS];
+    let mut weight = [0.0f64; BINS];
+    for r in rotvecs {
+        let th = r.norm();
+        if th < min_angle || th == 0.0 {
+            continue;
+        }
+        let signed = r.dot(axis);
+        let aligned = if signed < 0.0 { -r } else { *r };
+        let phi = if signed < 0.0 { -th } else { th };
+        let b = (((phi + std::f64::consts::PI) / SPREAD_BIN_RAD).floor() as usize).min(BINS - 1);
+        sum[b] += aligned;
+        count[b] += 1;
+        sum_th[b] += th;
+        weight[b] += th * th;
+    }
+    // A bin's axis noise per component: sum of n white errors and n times the reference error,
+    // over the sum of the angles.
+    let noise = |b: usize| {
+        let n = count[b] as f64;
+        (sample_noise * sample_noise * n + (n * reference_noise).powi(2)).sqrt() / sum_th[b]
+    };
+    let min_count = if count.iter().any(|&c| c >= SPREAD_MIN_BIN_SAMPLES) {
+        SPREAD_MIN_BIN_SAMPLES
+    } else {
+        1
+    };
+    let best = (0..BINS)
+        .filter(|&b| count[b] >= min_count)
+        .map(noise)
+        .fold(f64::INFINITY, f64::min);
+    let limit = SPREAD_MAX_BIN_NOISE_RAD.max(2.0 * best);
+    let (mut max, mut wsum, mut w2) = (0.0f64, 0.0, 0.0);
+    for b in 0..BINS {
+        if count[b] < min_count || !(noise(b) <= limit) || sum[b].norm_squared() == 0.0 {
+            continue;
+        }
+        let angle = sum[b].cross(axis).norm().atan2(sum[b].dot(axis));
+        max = max.max(angle);
+        wsum += weight[b];
+        w2 += weight[b] * angle * angle;
+    }
+    let rms = if wsum > 0.0 { (w2 / wsum).sqrt() } else { 0.0 };
+    (max, rms)
+}
+
+fn verdict(range: f64, off_axis: f64, expected_error: f64, agreement: Option<f64>) -> Quality {
+    let agree = |limit: f64| agreement.is_none_or(|a| a <= limit);
+    if range >= 30.0 * DEG && off_axis <= 0.15 && expected_error <= 1.0 * DEG && agree(3.0 * DEG) {
+        Quality::Good
+    } else if range >= 15.0 * DEG && off_axis <= 0.25 && expected_error <= 2.5 * DEG && agree(6.0 * DEG) {
+        Quality::Acceptable
+    } else {
+        Quality::Poor
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Raw path
+
+/// The orientation (sensor -> world, world z up, x towards magnetic north when `mag` is given)
+/// whose gravity and field directions are `accel` and `mag` (sensor frame). Without `mag` the
+/// heading is the one of the shortest rotation from the sensor's z to `accel`.
+pub fn initial_orientation(accel: &Vector3<f64>, mag: Option<&Vector3<f64>>) -> UnitQuaternion<f64> {
+    let up = accel.normalize();
+    if let Some(m) = mag {
+        let north = m - up * m.dot(&up);
+        if north.norm() > 1e-9 * m.norm() {
+            let x = north.normalize();
+            let y = up.cross(&x);
+            // Rows of R (sensor -> world) are the world axes in sensor coordinates.
+            let r = Matrix3::from_rows(&[x.transpose(), y.transpose(), up.transpose()]);
+            return UnitQuaternion::from_matrix(&r);
+        }
+    }
+    // R^T e_z = up: the rotation taking `up` (sensor) to world z.
+    UnitQuaternion::rotation_between(&up, &Vector3::z()).unwrap_or_else(|| {
+        // up = -z: half a turn about x.
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+    })
+}
+
+fn run_madgwick(
+    samples: &RawSamples,
+    bias: &Vector3<f64>,
+    sample_rate_hz: f64,
+    gain: f64,
+    initial: UnitQuaternion<f64>,
+    use_mag: bool,
+) -> Result<Vec<UnitQuaternion<f64>>, CalibrationError> {
+    let mut filter = Madgwick::new_with_quat(1.0 / sample_rate_hz, gain, initial);
+    let n = samples.gyro_rad_s.len();
+    let mut out = Vec::with_capacity(n);
+    let mag = if use_mag { samples.mag.as_deref() } else { None };
+    for i in 0..n {
+        let g = samples.gyro_rad_s[i] - bias;
+        let a = &samples.accel_m_s2[i];
+        let q = match mag {
+            Some(m) => filter.update(&g, a, &m[i]),
+            None => filter.update_imu(&g, a),
+        }
+        .map_err(|e| input("accel_m_s2", format!("sample {i}: Madgwick filter refused it ({e:?})")))?;
+        out.push(*q);
+    }
+    Ok(out)
+}
+
+/// Orientations (sensor -> world) of one sensor from raw samples, by the Madgwick filter.
+///
+/// World z is up; with a magnetometer x points to magnetic north, without one the heading is
+/// arbitrary (fixed by the start). The filter starts from the mean accelerometer (and
+/// magnetometer) direction of the first 0.25 s.
+pub fn madgwick_orientations(
+    samples: &RawSamples,
+    sample_rate_hz: f64,
+    gain: f64,
+) -> Result<Vec<UnitQuaternion<f64>>, CalibrationError> {
+    if !(sample_rate_hz.is_finite() && sample_rate_hz > 0.0) {
+        return Err(input(
+            "sample_rate_hz",
+            format!("{sample_rate_hz} Hz; must be positive"),
+        ));
+    }
+    if !(gain.is_finite() && gain >= 0.0) {
+        return Err(input(
+            "madgwick_gain",
+            format!("{gain}; must be finite and not negative"),
+        ));
+    }
+    let n = samples.gyro_rad_s.len();
+    if n == 0 {
+        return Err(input("gyro_rad_s", "no samples"));
+    }
+    check_raw(["gyro_rad_s", "accel_m_s2", "mag"], samples, n)?;
+    let head = ((0.25 * sample_rate_hz).ceil() as usize).clamp(1, n);
+    let initial = initial_from(samples, head);
+    run_madgwick(
+        samples,
+        &Vector3::zeros(),
+        sample_rate_hz,
+        gain,
+        initial,
+        samples.mag.is_some(),
+    )
+}
+
+fn initial_from(samples: &RawSamples, head: usize) -> UnitQuaternion<f64> {
+    let a: Vector3<f64> = samples.accel_m_s2[..head].iter().sum();
+    let m: Option<Vector3<f64>> = samples.mag.as_ref().map(|m| m[..head].iter().sum());
+    initial_orientation(&a, m.as_ref())
+}
+
+/// Mean gyroscope rate over the static stretch, after checking that the sensor was still.
+/// Returns the mean and the rms deviation from it (the gyroscope's noise).
+fn static_gyro_bias(name: &str, gyro: &[Vector3<f64>], static_s: f64) -> Result<(Vector3<f64>, f64), CalibrationError> {
+    let m = gyro.len() as f64;
+    let mean: Vector3<f64> = gyro.iter().sum::<Vector3<f64>>() / m;
+    let rms = (gyro.iter().map(|g| (g - mean).norm_squared()).sum::<f64>() / m).sqrt();
+    if rms > STATIC_MAX_GYRO_RMS_RAD_S {
+        return Err(CalibrationError::NoStaticStart {
+            reason: format!(
+                "the {name} gyroscope varies by {rms:.3} rad/s rms over the first {static_s:.2} s (at most {STATIC_MAX_GYRO_RMS_RAD_S} rad/s): the sensor was moving"
+            ),
+        });
+    }
+    if mean.norm() > STATIC_MAX_GYRO_BIAS_RAD_S {
+        return Err(CalibrationError::NoStaticStart {
+            reason: format!(
+                "the {name} gyroscope reads {:.3} rad/s on average over the first {static_s:.2} s (at most {STATIC_MAX_GYRO_BIAS_RAD_S} rad/s): the sensor was turning",
+                mean.norm()
+            ),
+        });
+    }
+    Ok((mean, rms))
+}
+
+/// The relative heading of two filters without magnetometers: the rotation `Z` about world z
+/// (up) that makes `Q_i(Z) = M_p P_i^-1 Z D_i M_d^-1` most hinge-like, i.e. minimises the
+/// off-axis energy `tr S - l1` of the rotation vectors of `Q_i Q_0^-1` (`S`, `l1` as in the
+/// module docs). `Q_i` is linear in Z's quaternion `(c, 0, 0, s)`: `Q_i = c A_i + s B_i`, so a
+/// candidate costs one product and one log per sample. 36 candidates 10 deg apart, then a
+/// golden-section search; up to 50 static and 200 moving samples (evenly spaced) are used.
+/// The heading's standard error (the larger of the least-squares one, from the cost's curvature
+/// and residual at the minimum, and the scatter of the headings of five contiguous blocks of the
+/// recording) must be at most [`MAX_HEADING_STD_RAD`]: the proximal segment must tilt during the
+/// motion; with a still proximal segment any heading gives a hinge.
+pub fn relative_heading(
+    proximal: &[UnitQuaternion<f64>],
+    distal: &[UnitQuaternion<f64>],
+    proximal_mounting: &UnitQuaternion<f64>,
+    distal_mounting: &UnitQuaternion<f64>,
+    static_end: usize,
+) -> Result<UnitQuaternion<f64>, CalibrationError> {
+    let n = proximal.len().min(distal.len());
+    let k = Quaternion::new(0.0, 0.0, 0.0, 1.0);
+    let mp = *proximal_mounting.quaternion();
+    let md_inv = *distal_mounting.inverse().quaternion();
+    let pair = |i: usize| {
+        let pi = proximal[i].inverse();
+        let d = distal[i].quaternion() * md_inv;
+        let a = mp * pi.quaternion() * d;
+        let b = mp * pi.quaternion() * k * d;
+        (a, b)
+    };
+    let pick = |lo: usize, hi: usize, max: usize| -> Vec<(Quaternion<f64>, Quaternion<f64>)> {
+        let len = hi - lo;
+        let step = len.div_ceil(max).max(1);
+        (lo..hi).step_by(step).map(pair).collect()
+    };
+    let mut stat = pick(0, static_end, 50);
+    // Sign-align the static pairs (the same sign for A and B keeps c A + s B consistent).
+    let first = stat[0].0;
+    for p in &mut stat {
+        if p.0.coords.dot(&first.coords) < 0.0 {
+            p.0 = -p.0;
+            p.1 = -p.1;
+        }
+    }
+    let (mut sa, mut sb) = ([0.0; 4], [0.0; 4]);
+    for (a, b) in &stat {
+        for (k, (x, y)) in wxyz(a).iter().zip(wxyz(b)).enumerate() {
+            sa[k] += x;
+            sb[k] += y;
+        }
+    }
+    // Plain arrays (w, x, y, z) keep the inner loop cheap in debug builds too.
+    let moving: Vec<([f64; 4], [f64; 4])> = pick(static_end, n, 200)
+        .iter()
+        .map(|(a, b)| (wxyz(a), wxyz(b)))
+        .collect();
+    let cost = |delta: f64, moving: &[([f64; 4], [f64; 4])]| -> f64 {
+        let (s, c) = (0.5 * delta).sin_cos();
+        let mut q0 = [0.0; 4];
+        for k in 0..4 {
+            q0[k] = c * sa[k] + s * sb[k];
+        }
+        let norm = q0.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let q0_inv = [q0[0] / norm, -q0[1] / norm, -q0[2] / norm, -q0[3] / norm];
+        let mut m = [0.0f64; 6];
+        for (a, b) in moving {
+            let mut q = [0.0; 4];
+            for k in 0..4 {
+                q[k] = c * a[k] + s * b[k];
+            }
+            let r = log_wxyz(&hamilton(&q, &q0_inv));
+            m[0] += r[0] * r[0];
+            m[1] += r[1] * r[1];
+            m[2] += r[2] * r[2];
+            m[3] += r[0] * r[1];
+            m[4] += r[0] * r[2];
+            m[5] += r[1] * r[2];
+        }
+        let m = Matrix3::new(m[0], m[3], m[4], m[3], m[1], m[5], m[4], m[5], m[2]);
+        let l1 = SymmetricEigen::new(m).eigenvalues.max();
+        (m.trace() - l1).max(0.0)
+    };
+    // Coarse grid over the whole circle, then golden section within one step either side.
+    let step = 10.0 * DEG;
+    let delta = minimise(|d| cost(d, &moving), -std::f64::consts::PI, 36, step);
+    // Standard error, two ways; the larger counts. (1) Least squares: curvature and residual of
+    // the cost at the minimum (assumes white residuals). (2) Five contiguous blocks of the
+    // recording, each searched within 30 deg: the scatter of their headings (captures the
+    // filters' correlated errors, which (1) misses).
+    let c0 = cost(delta, &moving);
+    let h = 2.0 * DEG;
+    let curvature = (cost(delta + h, &moving) + cost(delta - h, &moving) - 2.0 * c0) / (2.0 * h * h);
+    let dof = (2 * moving.len()).saturating_sub(1).max(1) as f64;
+    let fisher = ((c0 / dof) / curvature).sqrt();
+    let blocks = 5;
+    let len = moving.len().div_ceil(blocks).max(1);
+    let local: Vec<f64> = moving
+        .chunks(len)
+        .map(|chunk| {
+            let d = minimise(|d| cost(d, chunk), delta - 30.0 * DEG, 13, 5.0 * DEG);
+            (d - delta + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI
+        })
+        .collect();
+    let b = local.len() as f64;
+    let mean = local.iter().sum::<f64>() / b;
+    let scatter = if local.len() > 1 {
+        (local.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / (b * (b - 1.0))).sqrt()
+    } else {
+        f64::INFINITY
+    };
+    let std = fisher.max(scatter);
+    if !(curvature > 0.0 && std <= MAX_HEADING_STD_RAD) {
+        return Err(CalibrationError::HeadingUnobservable {
+            reason: format!(
+                "without magnetometers it comes from the proximal segment tilting during the motion, which left it uncertain by {:.1} deg (at most {:.1} deg); record with magnetometers, or tilt the whole hand while moving the joint",
+                if std.is_finite() { std / DEG } else { 180.0 },
+                MAX_HEADING_STD_RAD / DEG
+            ),
+        });
+    }
+    Ok(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), delta))
+}
+
+/// The minimum of `f` on the grid `start + k step`, `k < points`, refined by golden section within
+/// one step either side.
+fn minimise(f: impl Fn(f64) -> f64, start: f64, points: usize, step: f64) -> f64 {
+    let (mut best, mut best_cost) = (start, f64::INFINITY);
+    for k in 0..points {
+        let d = start + k as f64 * step;
+        let c = f(d);
+        if c < best_cost {
+            best = d;
+            best_cost = c;
+        }
+    }
+    let (mut lo, mut hi) = (best - step, best + step);
+    let phi = 0.5 * (5f64.sqrt() - 1.0);
+    let (mut x1, mut x2) = (hi - phi * (hi - lo), lo + phi * (hi - lo));
+    let (mut f1, mut f2) = (f(x1), f(x2));
+    while hi - lo > 1e-5 {
+        if f1 < f2 {
+            hi = x2;
+            x2 = x1;
+            f2 = f1;
+            x1 = hi - phi * (hi - lo);
+            f1 = f(x1);
+        } else {
+            lo = x1;
+            x1 = x2;
+            f1 = f2;
+            x2 = lo + phi * (hi - lo);
+            f2 = f(x2);
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+fn wxyz(q: &Quaternion<f64>) -> [f64; 4] {
+    [q.w, q.i, q.j, q.k]
+}
+
+fn hamilton(a: &[f64; 4], b: &[f64; 4]) -> [f64; 4] {
+    [
+        a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+        a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+        a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+        a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
+    ]
+}
+
+/// Rotation vector of a unit quaternion (w, x, y, z), as [`log_quaternion`].
+fn log_wxyz(q: &[f64; 4]) -> [f64; 3] {
+    let sign = if q[0] < 0.0 { -1.0 } else { 1.0 };
+    let (w, v) = (sign * q[0], [sign * q[1], sign * q[2], sign * q[3]]);
+    let s = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    if s < 1e-300 {
+        return [0.0; 3];
+    }
+    let f = 2.0 * s.atan2(w) / s;
+    [v[0] * f, v[1] * f, v[2] * f]
+}
+
+/// Madgwick orientations of both sensors, then [`identify_axis`]; plus the gyro-only estimate.
+pub fn identify_axis_raw(
+    recording: &RawRecording,
+    options: &IdentifyOptions,
+) -> Result<AxisEstimate, CalibrationError> {
+    check_options(options)?;
+    let ts = &recording.timestamps_s;
+    check_timestamps(ts)?;
+    let n = ts.len();
+    check_raw(
+        ["proximal.gyro_rad_s", "proximal.accel_m_s2", "proximal.mag"],
+        &recording.proximal,
+        n,
+    )?;
+    check_raw(
+        ["distal.gyro_rad_s", "distal.accel_m_s2", "distal.mag"],
+        &recording.distal,
+        n,
+    )?;
+    let rate = recording.sample_rate_hz;
+    if !(rate.is_finite() && rate > 0.0) {
+        return Err(input("sample_rate_hz", format!("{rate} Hz; must be positive")));
+    }
+    let mean_dt = (ts[n - 1] - ts[0]) / (n - 1) as f64;
+    if (mean_dt * rate - 1.0).abs() > 0.1 {
+        return Err(input(
+            "sample_rate_hz",
+            format!(
+                "{rate} Hz, but the timestamps are {mean_dt:.5} s apart on average ({:.2} Hz)",
+                1.0 / mean_dt
+            ),
+        ));
+    }
+    let gain = recording.madgwick_gain;
+    if !(gain.is_finite() && gain >= 0.0) {
+        return Err(input(
+            "madgwick_gain",
+            format!("{gain}; must be finite and not negative"),
+        ));
+    }
+    let mp = check_mounting("proximal_mounting", &recording.proximal_mounting)?;
+    let md = check_mounting("distal_mounting", &recording.distal_mounting)?;
+    let end = static_end(ts, options.static_s)?;
+
+    let (prox, dist) = (&recording.proximal, &recording.distal);
+    let (bias_p, noise_p) = static_gyro_bias("proximal", &prox.gyro_rad_s[..end], options.static_s)?;
+    let (bias_d, _) = static_gyro_bias("distal", &dist.gyro_rad_s[..end], options.static_s)?;
+    let use_mag = prox.mag.is_some() && dist.mag.is_some();
+    let init = |s: &RawSamples| {
+        let a: Vector3<f64> = s.accel_m_s2[..end].iter().sum();
+        let m: Option<Vector3<f64>> = if use_mag {
+            s.mag.as_ref().map(|m| m[..end].iter().sum())
+        } else {
+            None
+        };
+        initial_orientation(&a, m.as_ref())
+    };
+    let pq = run_madgwick(prox, &bias_p, rate, gain, init(prox), use_mag)?;
+    let dq = run_madgwick(dist, &bias_d, rate, gain, init(dist), use_mag)?;
+    let heading = if use_mag {
+        UnitQuaternion::identity()
+    } else {
+        relative_heading(&pq, &dq, &mp, &md, end)?
+    };
+    let md_inv = md.inverse();
+    // Sensor-frame relative orientation (distal sensor -> proximal sensor) and the segments'.
+    let sensor_rel: Vec<UnitQuaternion<f64>> = pq.iter().zip(&dq).map(|(p, d)| p.inverse() * heading * d).collect();
+    let rel: Vec<UnitQuaternion<f64>> = sensor_rel.iter().map(|q| mp * q * md_inv).collect();
+    let core = identify_relative(ts, &rel, end, options)?;
+    let mut estimate = core.estimate;
+
+    // The independent estimate from the rates.
+    let w1: Vec<Vector3<f64>> = prox.gyro_rad_s[end..].iter().map(|g| g - bias_p).collect();
+    let w2: Vec<Vector3<f64>> = dist.gyro_rad_s[end..].iter().map(|g| g - bias_d).collect();
+    // The proximal axis is only determined when the proximal sensor turned well beyond its noise.
+    let energy = w1.iter().map(|w| w.norm_squared()).sum::<f64>() / w1.len().max(1) as f64;
+    let excited = energy > 0.0 && energy >= GYRO_MIN_EXCITATION * noise_p * noise_p;
+    estimate.gyro =
+        fit_hinge_gyro(&w1, &w2).map(|fit| gyro_estimate(&fit, excited, &sensor_rel[end..], &mp, &estimate.axis));
+    let agreement = estimate.gyro.as_ref().map(|g| g.agreement_rad);
+    estimate.quality = verdict(core.range_rad, core.off_axis, core.expected_error_rad, agreement);
+    Ok(estimate)
+}
+
+fn gyro_estimate(
+    fit: &HingeGyroFit,
+    excited: bool,
+    sensor_rel: &[UnitQuaternion<f64>],
+    mp: &UnitQuaternion<f64>,
+    main: &Unit<Vector3<f64>>,
+) -> GyroEstimate {
+    let via_orientation = !(excited && fit.j1_std_rad <= MAX_GYRO_PROXIMAL_STD_RAD);
+    let j1 = if via_orientation {
+        // j1 = R_rel j2 at every sample of a hinge; average the sign-aligned images.
+        let mut sum = Vector3::zeros();
+        let first = sensor_rel[0] * fit.j2.into_inner();
+        for q in sensor_rel {
+            let v = q * fit.j2.into_inner();
+            sum += if v.dot(&first) < 0.0 { -v } else { v };
+        }
+        sum.normalize()
+    } else {
+        fit.j1.into_inner()
+    };
+    let mut axis = mp * j1;
+    if axis.dot(main) < 0.0 {
+        axis = -axis;
+    }
+    let agreement = axis.cross(main).norm().atan2(axis.dot(main));
+    GyroEstimate {
+        axis: Unit::new_normalize(axis),
+        residual_rms_rad_s: fit.residual_rms_rad_s,
+        agreement_rad: agreement,
+        proximal_via_orientation: via_orientation,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unit_quaternion_normalises_within_tolerance_and_refuses_beyond() {
+        let q = unit_quaternion("q", 1.0005, 0.0, 0.0, 0.0).unwrap();
+        assert!((q.coords.norm() - 1.0).abs() < 1e-15);
+        assert!(matches!(
+            unit_quaternion("q", 1.01, 0.0, 0.0, 0.0),
+            Err(CalibrationError::Input { field: "q", .. })
+        ));
+        assert!(matches!(
+            unit_quaternion("q", f64::NAN, 0.0, 0.0, 0.0),
+            Err(CalibrationError::Input { field: "q", .. })
+        ));
+        // The paper's own axes (norms 1.00015 and 0.99962) pass.
+        assert!(unit_axis("a", 0.998, 0.024, 0.061).is_ok());
+        assert!(unit_axis("a", 0.955, 0.231, 0.184).is_ok());
+        assert!(unit_axis("a", 0.9, 0.0, 0.0).is_err());
+    }
+
+    #[test]
+    fn initial_orientation_matches_gravity_and_north() {
+        let truth = UnitQuaternion::from_euler_angles(0.3, -0.5, 1.2);
+        let up = truth.inverse() * Vector3::z();
+        let north = truth.inverse() * Vector3::new(0.5, 0.0, -0.8);
+        let q = initial_orientation(&(up * 9.81), Some(&north));
+        assert!(q.angle_to(&truth) < 1e-12, "{}", q.angle_to(&truth));
+        let tilt = initial_orientation(&(up * 9.81), None);
+        assert!((tilt.inverse() * Vector3::z() - up).norm() < 1e-12);
+        let flipped = initial_orientation(&Vector3::new(0.0, 0.0, -1.0), None);
+        assert!((flipped.inverse() * Vector3::z() - Vector3::new(0.0, 0.0, -1.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn twist_is_the_signed_angle_about_the_axis() {
+        let a = Vector3::new(0.6, 0.8, 0.0);
+        for th in [-2.0, -0.3, 0.0, 1e-9, 0.7, 3.0] {
+            assert!((twist(&(a * th), &a) - th).abs() < 1e-12);
+        }
+    }
+}
