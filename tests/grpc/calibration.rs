@@ -700,6 +700,46 @@ async fn unfit_recordings_are_stored_but_identify_nothing() {
         assert_eq!(app.counts().await, before, "{case}: nothing stored");
     }
     assert_eq!(app.count("model_versions").await, 1);
+
+    // Raw samples of a hand held still while the joint moves, without magnetometers: the two
+    // sensors' relative heading is unobservable. With magnetometers the same motion identifies.
+    let mut still_hand = synth(36);
+    still_hand.wander_rad = 0.0;
+    let stored = app
+        .upload(raw_upload(
+            &patient.name,
+            INDEX_PIP,
+            RIGHT,
+            &raw_recording(&still_hand, &RawOptions::default()),
+        ))
+        .await
+        .unwrap();
+    let before = app.counts().await;
+    let e = identify(&app, &stored.name, None).await.unwrap_err();
+    println!("a still hand, raw: {}", e.message());
+    assert_reason(&e, Code::FailedPrecondition, "HEADING_UNOBSERVABLE");
+    let e = apply(&app, apply_request(&stored.name, "")).await.unwrap_err();
+    assert_reason(&e, Code::FailedPrecondition, "HEADING_UNOBSERVABLE");
+    assert_eq!(app.counts().await, before, "nothing stored");
+    let with_mag = RawOptions {
+        magnetometer: true,
+        ..RawOptions::default()
+    };
+    let stored = app
+        .upload(raw_upload(
+            &patient.name,
+            INDEX_PIP,
+            RIGHT,
+            &raw_recording(&still_hand, &with_mag),
+        ))
+        .await
+        .unwrap();
+    let id = identify(&app, &stored.name, None)
+        .await
+        .expect("identified with magnetometers");
+    let error = angle(&v3(id.axis.as_ref()), &pip_axis()).to_degrees();
+    println!("a still hand, raw with magnetometers: axis error {error:.3} deg");
+    assert!(error < 2.0, "{error}");
 }
 
 #[tokio::test]
