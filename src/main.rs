@@ -36,6 +36,9 @@ enum Command {
     Ik(IkArgs),
     /// Sampled reachable workspace of one finger point (seed paper, figure 6).
     Workspace(WorkspaceArgs),
+    /// Print a synthetic calibration recording (a known hinge axis, noisy sensors) as the JSON
+    /// messages of CalibrationService/UploadRecording, one per line, for grpcurl `-d @`.
+    SynthRecording(SynthRecordingArgs),
     /// Run the gRPC service (creates and migrates the database on first start).
     Serve(handmodel::config::ServeConfig),
     /// Ask a running server's grpc.health.v1 service; exit 0 when it is SERVING (for container
@@ -43,6 +46,37 @@ enum Command {
     Health(HealthArgs),
     /// Administration against the database file: clinics, API keys, audit trail, backup.
     Admin(handmodel::admin::AdminArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct SynthRecordingArgs {
+    /// Include the header message for this patient ("patients/{id}"); without it only the
+    /// sample chunks are printed (to follow a header of your own).
+    #[arg(long)]
+    parent: Option<String>,
+    /// The joint (for the header).
+    #[arg(long, value_parser = parse_joint, default_value = "IndexPIP")]
+    joint: JointId,
+    /// The hand (for the header).
+    #[arg(long, value_enum, default_value = "right")]
+    side: SideArg,
+    /// The true axis in the proximal segment frame (normalised); default the paper's PIP axis.
+    #[arg(long, num_args = 3, value_parser = parse_number, default_values = ["0.998", "0.024", "0.061"])]
+    axis: Vec<f64>,
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Samples at 100 Hz (1 s static start, then 3 flexion cycles).
+    #[arg(long, default_value_t = 1000)]
+    samples: usize,
+    /// Joint angle range, degrees.
+    #[arg(long, value_parser = parse_number, default_value = "60")]
+    range_deg: f64,
+    /// Orientation noise per axis on each sensor, degrees.
+    #[arg(long, value_parser = parse_number, default_value = "1")]
+    noise_deg: f64,
+    /// Samples per chunk message.
+    #[arg(long, default_value_t = 250)]
+    chunk: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -305,6 +339,7 @@ fn main() -> ExitCode {
         Command::Fk(a) => run_fk(&a),
         Command::Ik(a) => run_ik(&a),
         Command::Workspace(a) => run_workspace(&a),
+        Command::SynthRecording(a) => run_synth_recording(&a),
         Command::Serve(config) => return serve(config),
         Command::Health(args) => return health(&args),
         Command::Admin(args) => admin(&args),
@@ -325,6 +360,63 @@ fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+/// `synth-recording`: the proto3 JSON of an upload (grpcurl reads one message after another).
+fn run_synth_recording(a: &SynthRecordingArgs) -> Result<String, CliError> {
+    use handmodel::calibration::synth::{SynthOptions, orientation_recording};
+    use serde_json::json;
+    let axis = Vector3::new(a.axis[0], a.axis[1], a.axis[2]);
+    if !(axis.norm() > 1e-6) {
+        return Err(CliError::Input("--axis: a zero axis".to_owned()));
+    }
+    if a.samples < 200 || a.samples > 200_000 || a.chunk == 0 || a.chunk > 10_000 {
+        return Err(CliError::Input("--samples must be 200-200,000 and --chunk 1-10,000".to_owned()));
+    }
+    let mut options = SynthOptions::new(a.seed, nalgebra::Unit::new_normalize(axis));
+    options.samples = a.samples;
+    options.range_rad = a.range_deg.to_radians();
+    options.orientation_noise_rad = a.noise_deg.to_radians();
+    let recording = orientation_recording(&options);
+    let q = |q: &nalgebra::UnitQuaternion<f64>| json!({"w": q.w, "x": q.i, "y": q.j, "z": q.k});
+    let mut out = String::new();
+    if let Some(parent) = &a.parent {
+        let side = match a.side {
+            SideArg::Right => "SIDE_RIGHT",
+            SideArg::Left => "SIDE_LEFT",
+        };
+        let joint = format!("JOINT_ID_{}", to_screaming_snake(a.joint.name()));
+        let header = json!({"header": {"parent": parent, "joint": joint, "side": side}});
+        let _ = writeln!(out, "{header}");
+    }
+    let samples: Vec<_> = (0..recording.timestamps_s.len())
+        .map(|i| {
+            json!({
+                "tS": recording.timestamps_s[i],
+                "proximal": q(&recording.proximal[i]),
+                "distal": q(&recording.distal[i]),
+            })
+        })
+        .collect();
+    for (sequence, chunk) in samples.chunks(a.chunk).enumerate() {
+        let message = json!({"chunk": {"sequence": sequence, "orientations": chunk}});
+        let _ = writeln!(out, "{message}");
+    }
+    Ok(out)
+}
+
+/// `IndexMCP_FE` -> `INDEX_MCP_FE` (the proto enum's spelling).
+fn to_screaming_snake(name: &str) -> String {
+    let mut out = String::new();
+    let mut previous_lower = false;
+    for c in name.chars() {
+        if c.is_ascii_uppercase() && previous_lower {
+            out.push('_');
+        }
+        previous_lower = c.is_ascii_lowercase();
+        out.push(c.to_ascii_uppercase());
+    }
+    out
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -783,6 +783,8 @@ def check_tour(ctx: Ctx):
     check((tour_dir / "handmodel.db.key").is_file(), f"no handmodel.db.key in {tour_dir} for the tour to read")
     env = {k: v for k, v in os.environ.items() if k != "HM_KEY"}
     env["ADDR"] = ctx.addr
+    # The tour's example files, as a user has them in the repository.
+    env["EXAMPLES"] = str(REPO / "examples")
     env["PATH"] = str(Path(grpcurl).parent) + os.pathsep + env.get("PATH", "")
     script = "set -euo pipefail\n" + tour_script()
     r = subprocess.run(["bash", "-c", script], cwd=tour_dir, env=env, capture_output=True, text=True, timeout=120)
@@ -798,6 +800,8 @@ def check_tour(ctx: Ctx):
     check("IK_STATUS_CONVERGED" in out, "tour: the IK answer is not IK_STATUS_CONVERGED")
     check("Code: OutOfRange" in r.stdout + r.stderr and "grpcurl exit code: 75" in out,
           "tour: the out-of-range FK was not refused with OutOfRange")
+    check("CALIBRATION_QUALITY_GOOD" in out and "/models/2" in out,
+          "tour: the calibration step did not identify a good axis and make version 2")
     urdf = tour_dir / "hand.urdf"
     check(urdf.exists() and "<robot" in urdf.read_text(), "tour: hand.urdf was not written")
     import yourdfpy
