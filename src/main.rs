@@ -367,11 +367,13 @@ fn run_synth_recording(a: &SynthRecordingArgs) -> Result<String, CliError> {
     use handmodel::calibration::synth::{SynthOptions, orientation_recording};
     use serde_json::json;
     let axis = Vector3::new(a.axis[0], a.axis[1], a.axis[2]);
-    if !(axis.norm() > 1e-6) {
+    if axis.norm() <= 1e-6 || !axis.norm().is_finite() {
         return Err(CliError::Input("--axis: a zero axis".to_owned()));
     }
     if a.samples < 200 || a.samples > 200_000 || a.chunk == 0 || a.chunk > 10_000 {
-        return Err(CliError::Input("--samples must be 200-200,000 and --chunk 1-10,000".to_owned()));
+        return Err(CliError::Input(
+            "--samples must be 200-200,000 and --chunk 1-10,000".to_owned(),
+        ));
     }
     let mut options = SynthOptions::new(a.seed, nalgebra::Unit::new_normalize(axis));
     options.samples = a.samples;

@@ -38,7 +38,11 @@ fn unit_quaternion(field: impl Fn() -> String, q: Option<&proto::Quaternion>) ->
     let q = q.ok_or_else(|| ApiError::field(field(), "FIELD_REQUIRED", "is required"))?;
     let raw = Quaternion::new(q.w, q.x, q.y, q.z);
     if !raw.coords.iter().all(|v| v.is_finite()) {
-        return Err(ApiError::field(field(), "VALUE_NOT_FINITE", "has a component that is not finite"));
+        return Err(ApiError::field(
+            field(),
+            "VALUE_NOT_FINITE",
+            "has a component that is not finite",
+        ));
     }
     let norm = raw.norm();
     if (norm - 1.0).abs() > 1e-3 {
@@ -55,7 +59,11 @@ fn finite_vector(field: impl Fn() -> String, v: Option<&proto::Vector3>) -> ApiR
     let v = v.ok_or_else(|| ApiError::field(field(), "FIELD_REQUIRED", "is required"))?;
     let out = Vector3::new(v.x, v.y, v.z);
     if !out.iter().all(|c| c.is_finite()) {
-        return Err(ApiError::field(field(), "VALUE_NOT_FINITE", "has a component that is not finite"));
+        return Err(ApiError::field(
+            field(),
+            "VALUE_NOT_FINITE",
+            "has a component that is not finite",
+        ));
     }
     Ok(out)
 }
@@ -78,7 +86,8 @@ fn header(h: proto::RecordingHeader) -> ApiResult<Header> {
     let joint = joint("header.joint", h.joint)?;
     let side = side("header.side", h.side)?;
     let mounting = |name: &'static str, q: Option<&proto::Quaternion>| {
-        q.map(|q| unit_quaternion(|| format!("header.{name}"), Some(q))).transpose()
+        q.map(|q| unit_quaternion(|| format!("header.{name}"), Some(q)))
+            .transpose()
     };
     let proximal_mounting = mounting("proximal_mounting", h.proximal_mounting.as_ref())?;
     let distal_mounting = mounting("distal_mounting", h.distal_mounting.as_ref())?;
@@ -117,7 +126,11 @@ fn header(h: proto::RecordingHeader) -> ApiResult<Header> {
 /// A sample time: finite and after the previous one.
 fn check_time(field: impl Fn() -> String, t: f64, previous: Option<f64>) -> ApiResult<()> {
     if !t.is_finite() {
-        return Err(ApiError::field(field(), "VALUE_NOT_FINITE", format!("{t} is not finite")));
+        return Err(ApiError::field(
+            field(),
+            "VALUE_NOT_FINITE",
+            format!("{t} is not finite"),
+        ));
     }
     match previous {
         Some(last) if t <= last => Err(ApiError::field(
@@ -204,7 +217,8 @@ impl Collecting {
                     check_time(|| f(".t_s"), s.t_s, r.timestamps_s.last().copied())?;
                     let first = r.timestamps_s.is_empty();
                     let sensor = |samples: &mut RawSamples, imu: Option<&proto::ImuSample>, name: &str| {
-                        let imu = imu.ok_or_else(|| ApiError::field(f(&format!(".{name}")), "FIELD_REQUIRED", "is required"))?;
+                        let imu = imu
+                            .ok_or_else(|| ApiError::field(f(&format!(".{name}")), "FIELD_REQUIRED", "is required"))?;
                         let g = finite_vector(|| f(&format!(".{name}.gyro_rad_s")), imu.gyro_rad_s.as_ref())?;
                         let a = finite_vector(|| f(&format!(".{name}.accel_m_s2")), imu.accel_m_s2.as_ref())?;
                         let m = imu
@@ -270,7 +284,8 @@ fn quaternion_to_proto(q: [f64; 4]) -> proto::Quaternion {
 }
 
 fn stored_header(r: &RecordingRecord) -> ApiResult<StoredHeader> {
-    serde_json::from_str(&r.header_json).map_err(|e| ApiError::Store(StoreError::Corrupt(format!("recording header: {e}"))))
+    serde_json::from_str(&r.header_json)
+        .map_err(|e| ApiError::Store(StoreError::Corrupt(format!("recording header: {e}"))))
 }
 
 fn recording_to_proto(r: &RecordingRecord) -> ApiResult<proto::Recording> {
@@ -302,7 +317,11 @@ fn recording_to_proto(r: &RecordingRecord) -> ApiResult<proto::Recording> {
 
 fn identify_options(field: &str, o: Option<&proto::IdentifyOptions>) -> ApiResult<(IdentifyOptions, bool)> {
     let o = o.cloned().unwrap_or_default();
-    let static_s = if o.static_s == 0.0 { DEFAULT_STATIC_S } else { o.static_s };
+    let static_s = if o.static_s == 0.0 {
+        DEFAULT_STATIC_S
+    } else {
+        o.static_s
+    };
     if !(static_s.is_finite() && (0.5..=60.0).contains(&static_s)) {
         return Err(ApiError::field(
             format!("{field}.static_s"),
@@ -422,7 +441,11 @@ impl CalibrationService for Calibration {
                 .ok_or_else(|| ApiError::field("header", "FIELD_REQUIRED", "the stream ended before its header"))?
                 .map_err(ApiError::Stream)?;
             let Some(proto::upload_recording_request::Part::Header(h)) = first.part else {
-                return Err(ApiError::field("header", "FIELD_REQUIRED", "the first message must be the header"));
+                return Err(ApiError::field(
+                    "header",
+                    "FIELD_REQUIRED",
+                    "the first message must be the header",
+                ));
             };
             let h = header(h)?;
             record_patient(&h.patient);
@@ -434,7 +457,11 @@ impl CalibrationService for Calibration {
                 let chunk = match message.part {
                     Some(proto::upload_recording_request::Part::Chunk(c)) => c,
                     Some(proto::upload_recording_request::Part::Header(_)) => {
-                        return Err(ApiError::field(format!("{at}.header"), "HEADER_REPEATED", "only the first message is a header"));
+                        return Err(ApiError::field(
+                            format!("{at}.header"),
+                            "HEADER_REPEATED",
+                            "only the first message is a header",
+                        ));
                     }
                     None => return Err(ApiError::field(at, "FIELD_REQUIRED", "an empty message")),
                 };
@@ -463,7 +490,11 @@ impl CalibrationService for Calibration {
             }
             let samples = collecting.into_samples();
             if samples.len() < 2 {
-                return Err(ApiError::field("chunks", "TOO_FEW_SAMPLES", format!("{} samples; at least 2", samples.len())));
+                return Err(ApiError::field(
+                    "chunks",
+                    "TOO_FEW_SAMPLES",
+                    format!("{} samples; at least 2", samples.len()),
+                ));
             }
             let (stored, blob) = recording::encode(&samples);
             let new = NewRecording {
@@ -534,7 +565,9 @@ impl CalibrationService for Calibration {
                 .list_recordings(ctx.caller.clinic, patient.0, before, limit + 1)
                 .await?;
             let (rows, next_page_token) = split_page(rows, limit, |last| {
-                self.state.tokens.encode(&scope, &format!("{}:{}", last.created_at, last.id))
+                self.state
+                    .tokens
+                    .encode(&scope, &format!("{}:{}", last.created_at, last.id))
             });
             Ok(proto::ListRecordingsResponse {
                 recordings: rows.iter().map(recording_to_proto).collect::<ApiResult<_>>()?,
@@ -603,12 +636,18 @@ impl CalibrationService for Calibration {
             };
             let (record, joint, samples) = load_recording(&self.state, clinic, &name).await?;
             let base = match base_name {
-                Some(b) => self.state.models.get_model_version(clinic, b.patient.0, b.version).await?,
-                None => self
-                    .state
-                    .models
-                    .latest_model_version(clinic, name.patient.0, record.side)
-                    .await?,
+                Some(b) => {
+                    self.state
+                        .models
+                        .get_model_version(clinic, b.patient.0, b.version)
+                        .await?
+                }
+                None => {
+                    self.state
+                        .models
+                        .latest_model_version(clinic, name.patient.0, record.side)
+                        .await?
+                }
             };
             if base.side != record.side {
                 return Err(ApiError::Precondition {

@@ -138,8 +138,11 @@ pub fn encode(samples: &RecordingSamples) -> (StoredHeader, Vec<u8>) {
 
 /// The samples of a stored recording; `Err` names what does not fit (stored data is corrupt).
 pub fn decode(kind: &str, header: &StoredHeader, blob: &[u8]) -> Result<RecordingSamples, String> {
-    if blob.len() % 8 != 0 {
-        return Err(format!("blob of {} bytes is not a whole number of f64 values", blob.len()));
+    if !blob.len().is_multiple_of(8) {
+        return Err(format!(
+            "blob of {} bytes is not a whole number of f64 values",
+            blob.len()
+        ));
     }
     let values: Vec<f64> = blob
         .chunks_exact(8)
@@ -149,7 +152,7 @@ pub fn decode(kind: &str, header: &StoredHeader, blob: &[u8]) -> Result<Recordin
     let distal_mounting = header.distal_mounting.map(unit);
     match kind {
         "orientation" => {
-            if values.len() % 9 != 0 {
+            if !values.len().is_multiple_of(9) {
                 return Err(format!("{} values do not make orientation samples of 9", values.len()));
             }
             let n = values.len() / 9;
@@ -169,7 +172,7 @@ pub fn decode(kind: &str, header: &StoredHeader, blob: &[u8]) -> Result<Recordin
         }
         "raw" => {
             let width = 13 + 3 * (usize::from(header.proximal_mag) + usize::from(header.distal_mag));
-            if values.len() % width != 0 {
+            if !values.len().is_multiple_of(width) {
                 return Err(format!("{} values do not make raw samples of {width}", values.len()));
             }
             let (Some(sample_rate_hz), Some(madgwick_gain)) = (header.sample_rate_hz, header.madgwick_gain) else {
@@ -252,7 +255,12 @@ mod tests {
             match (&samples, &back) {
                 (RecordingSamples::Orientation(a), RecordingSamples::Orientation(b)) => {
                     assert_eq!(a.timestamps_s, b.timestamps_s);
-                    for (x, y) in a.proximal.iter().chain(&a.distal).zip(b.proximal.iter().chain(&b.distal)) {
+                    for (x, y) in a
+                        .proximal
+                        .iter()
+                        .chain(&a.distal)
+                        .zip(b.proximal.iter().chain(&b.distal))
+                    {
                         assert!(x.angle_to(y) < 1e-12);
                     }
                 }
