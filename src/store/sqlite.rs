@@ -308,10 +308,10 @@ async fn fetch_idempotency_key<'e>(
     let row = sqlx::query(
         "SELECT kind, patient_id, version, recording_id FROM idempotency_keys WHERE clinic_id = ? AND request_id = ?",
     )
-            .bind(uuid_text(clinic.0))
-            .bind(uuid_text(request_id))
-            .fetch_optional(executor)
-            .await?;
+    .bind(uuid_text(clinic.0))
+    .bind(uuid_text(request_id))
+    .fetch_optional(executor)
+    .await?;
     row.as_ref().map(idempotent_result_from_row).transpose()
 }
 
