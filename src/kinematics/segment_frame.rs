@@ -59,7 +59,9 @@ pub fn override_from_segment_axis(
         Side::Left => Vector3::new(axis_in_segment.x, -axis_in_segment.y, -axis_in_segment.z),
     };
     let in_hand = segment_frame(right_model, joint)? * a;
-    let neutral = right_model.chain(joint.finger()).neutral_frame(joint.position_in_chain());
+    let neutral = right_model
+        .chain(joint.finger())
+        .neutral_frame(joint.position_in_chain());
     Ok(neutral.rotation.inverse_transform_vector(&in_hand))
 }
 
@@ -88,7 +90,10 @@ mod tests {
             let right = HandModel::builder().build().expect("default right hand");
             let default_local = right.chain(joint.finger()).local_axis(joint.position_in_chain());
             let same = override_from_segment_axis(&right, joint, Side::Right, &Vector3::x()).expect("maps");
-            assert!((same - default_local).norm() < 1e-12, "{joint:?}: x must map to the default axis");
+            assert!(
+                (same - default_local).norm() < 1e-12,
+                "{joint:?}: x must map to the default axis"
+            );
             for side in [Side::Right, Side::Left] {
                 let local = override_from_segment_axis(&right, joint, side, &a).expect("maps");
                 let calibrated = HandModel::builder()

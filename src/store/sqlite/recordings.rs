@@ -143,7 +143,14 @@ impl RecordingRepository for SqliteStore {
             };
             insert_idempotency_key(&mut *tx, clinic, request_id, result, now).await?;
         }
-        insert_audit(&mut *tx, caller, &recording_resource(patient, record.id), request_id, now).await?;
+        insert_audit(
+            &mut *tx,
+            caller,
+            &recording_resource(patient, record.id),
+            request_id,
+            now,
+        )
+        .await?;
         tx.commit().await?;
         Ok(Created {
             record,
