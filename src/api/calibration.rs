@@ -9,7 +9,7 @@ use tonic::{Request, Response, Status, Streaming};
 use super::auth::context;
 use super::convert::{joint, joint_to_proto, side, side_to_proto, timestamp, vector_to_proto};
 use super::error::{ApiError, ApiResult};
-use super::models::{bounded_text, decode_record, now_micros, version_to_proto};
+use super::models::{bounded_text, decode_record, new_version, now_micros, version_to_proto};
 use super::patients::{page_size, split_page};
 use super::{AppState, record_patient, rpc};
 use crate::calibration::identify::{
@@ -23,7 +23,7 @@ use crate::kinematics::segment_frame::override_from_segment_axis;
 use crate::kinematics::{JointId, Side};
 use crate::proto;
 use crate::proto::calibration_service_server::CalibrationService;
-use crate::store::{NewModelVersion, NewRecording, RecordingCursor, RecordingRecord, StoreError};
+use crate::store::{NewRecording, RecordingCursor, RecordingRecord, StoreError};
 
 pub struct Calibration {
     pub state: Arc<AppState>,
@@ -695,11 +695,7 @@ impl CalibrationService for Calibration {
                 ),
                 created_at: now_micros(),
             };
-            let new = NewModelVersion {
-                side: spec.side,
-                spec_json: serde_json::to_string(&spec).map_err(|e| StoreError::Corrupt(e.to_string()))?,
-                provenance_json: serde_json::to_string(&provenance).map_err(|e| StoreError::Corrupt(e.to_string()))?,
-            };
+            let new = new_version(&spec, &provenance)?;
             let created = self
                 .state
                 .models

@@ -152,6 +152,15 @@ pub async fn resolve_model(
     }
 }
 
+/// A version to store: the spec and its provenance as JSON.
+pub(super) fn new_version(spec: &ModelSpec, provenance: &Provenance) -> ApiResult<NewModelVersion> {
+    Ok(NewModelVersion {
+        side: spec.side,
+        spec_json: serde_json::to_string(spec).map_err(|e| StoreError::Corrupt(e.to_string()))?,
+        provenance_json: serde_json::to_string(provenance).map_err(|e| StoreError::Corrupt(e.to_string()))?,
+    })
+}
+
 pub(super) fn bounded_text(field: &str, s: String) -> ApiResult<String> {
     if s.len() > MAX_PROVENANCE_TEXT {
         return Err(ApiError::field(
@@ -200,11 +209,7 @@ impl ModelService for Models {
                 reason,
                 created_at: now_micros(),
             };
-            let new = NewModelVersion {
-                side: spec.side,
-                spec_json: serde_json::to_string(&spec).map_err(|e| StoreError::Corrupt(e.to_string()))?,
-                provenance_json: serde_json::to_string(&provenance).map_err(|e| StoreError::Corrupt(e.to_string()))?,
-            };
+            let new = new_version(&spec, &provenance)?;
             let created = self
                 .state
                 .models
