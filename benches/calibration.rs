@@ -41,11 +41,19 @@ fn identification(c: &mut Criterion) {
             (p, d)
         })
     });
-    let p = madgwick_orientations(&raw.proximal, raw.sample_rate_hz, raw.madgwick_gain).unwrap();
-    let d = madgwick_orientations(&raw.distal, raw.sample_rate_hz, raw.madgwick_gain).unwrap();
+    // The heading search alone, on filters without gyro bias (identify_axis_raw removes it first).
+    let unbiased = raw_recording(
+        &synth(),
+        &RawOptions {
+            gyro_bias_rad_s: 0.0,
+            ..RawOptions::default()
+        },
+    );
+    let p = madgwick_orientations(&unbiased.proximal, raw.sample_rate_hz, raw.madgwick_gain).unwrap();
+    let d = madgwick_orientations(&unbiased.distal, raw.sample_rate_hz, raw.madgwick_gain).unwrap();
     let id = UnitQuaternion::identity();
     g.bench_function("relative_heading_10000_samples", |b| {
-        b.iter(|| relative_heading(black_box(&p), &d, &id, &id, 101).expect("observable"))
+        b.iter(|| relative_heading(&unbiased.timestamps_s, black_box(&p), &d, &id, &id, 101).expect("observable"))
     });
     g.bench_function("gyro_hinge_fit_10000_samples", |b| {
         b.iter(|| {

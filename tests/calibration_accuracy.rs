@@ -4,8 +4,8 @@
 //! of the axis error (`cargo test --test calibration_accuracy -- --nocapture`).
 
 use handmodel::calibration::identify::{
-    AxisEstimate, CalibrationError, IdentifyOptions, MAX_OFF_AXIS_RATIO, MIN_RANGE_RAD, Quality, identify_axis,
-    identify_axis_raw, madgwick_orientations, unit_quaternion,
+    AxisEstimate, CalibrationError, IdentifyOptions, MIN_RANGE_RAD, Quality, identify_axis, identify_axis_raw,
+    madgwick_orientations, unit_quaternion,
 };
 use handmodel::calibration::synth::{RawOptions, SynthOptions, orientation_recording, raw_recording};
 use handmodel::kinematics::chain::{Chain, Frame, MAX_CHAIN};
@@ -335,7 +335,6 @@ fn rotation_about_two_axes_is_not_a_hinge() {
     // A small second component (conjoint rotation) is still a hinge.
     o.second_axis = Some((Vector3::z_axis(), 3f64.to_radians()));
     assert!(identify_axis(&orientation_recording(&o), &options()).is_ok());
-    assert!(MAX_OFF_AXIS_RATIO < 0.5);
 }
 
 #[test]

@@ -49,13 +49,19 @@
 //! 8. Quality from the range, `rho`, the axis' expected error (noise of `S` and of the reference
 //!    pose) and, for raw recordings, the gyroscope estimate's agreement: see [`Quality`].
 //!
-//! Raw path ([`identify_axis_raw`]): gyro bias = the mean rate over the static stretch; each sensor
-//! through the Madgwick filter (`ahrs` crate, the recording's gain and rate, started from the
-//! static stretch's mean accelerometer (and magnetometer) direction); without magnetometers the two
-//! filters' headings are unrelated, so their relative heading is found as the one that makes the
-//! motion most hinge-like (smallest off-axis energy `tr S - l1`, see [`relative_heading`]); then
-//! the orientation path. Independently, the hinge constraint `|w1 x j1| = |w2 x j2|` is fitted to
-//! the raw rates (Seel et al. 2012, [`crate::calibration::gyro_hinge`]).
+//! Raw path ([`identify_axis_raw`]): gyro bias = the mean rate over the static stretch (which must
+//! be still for the gyroscopes too); each sensor through the Madgwick filter (`ahrs` crate, the
+//! recording's gain and rate, started from the static stretch's mean accelerometer (and
+//! magnetometer) direction). With magnetometers on both sensors the filters share north; without,
+//! their headings are unrelated and drift, so the relative heading and its drift are found as the
+//! ones that make the motion most hinge-like (smallest off-axis energy `tr S - l1`, see
+//! [`relative_heading`]; refused as [`CalibrationError::HeadingUnobservable`] when the proximal
+//! segment hardly tilted). Then the orientation path. Independently, the hinge constraint
+//! `|w1 x j1| = |w2 x j2|` is fitted to the raw rates (Seel et al. 2012,
+//! [`crate::calibration::gyro_hinge`]); its proximal axis is only used when the proximal rates
+//! exceed [`GYRO_MIN_EXCITATION`] times the noise and its standard error is at most
+//! [`MAX_GYRO_PROXIMAL_STD_RAD`], otherwise the distal axis is mapped through the filters'
+//! relative orientation ([`GyroEstimate::proximal_via_orientation`]).
 
 use ahrs::{Ahrs, Madgwick};
 use nalgebra::{Matrix3, Quaternion, SymmetricEigen, Unit, UnitQuaternion, Vector3, Vector4};
@@ -570,8 +576,14 @@ fn identify_relative(
     }
     let dropped = moving.len() - used;
     if used < MIN_USED_SAMPLES {
+        // Largest angle beyond noise: the 99th percentile less that of the static scatter's
+        // (3.37 sigma per component for a 3-D normal, = 1.95 x its rms).
         let mut th: Vec<f64> = rotvecs.iter().map(|r| r.norm()).collect();
-        let range = if th.is_empty() { 0.0 } else { quantile(&mut th, 0.99) };
+        let range = if th.is_empty() {
+            0.0
+        } else {
+            (quantile(&mut th, 0.99) - 1.95 * static_rms).max(0.0)
+        };
         return Err(CalibrationError::TooLittleMotion {
             range_deg: range / DEG,
             min_deg: (MIN_RANGE_RAD.max(options.min_angle_rad)) / DEG,
@@ -698,7 +710,7 @@ fn spread(
     let limit = SPREAD_MAX_BIN_NOISE_RAD.max(2.0 * best);
     let (mut max, mut wsum, mut w2) = (0.0f64, 0.0, 0.0);
     for b in 0..BINS {
-        if count[b] < min_count || !(noise(b) <= limit) || sum[b].norm_squared() == 0.0 {
+        if count[b] < min_count || noise(b) > limit || sum[b].norm_squared() == 0.0 {
             continue;
         }
         let angle = sum[b].cross(axis).norm().atan2(sum[b].dot(axis));
@@ -840,73 +852,107 @@ fn static_gyro_bias(name: &str, gyro: &[Vector3<f64>], static_s: f64) -> Result<
     Ok((mean, rms))
 }
 
-/// The relative heading of two filters without magnetometers: the rotation `Z` about world z
-/// (up) that makes `Q_i(Z) = M_p P_i^-1 Z D_i M_d^-1` most hinge-like, i.e. minimises the
-/// off-axis energy `tr S - l1` of the rotation vectors of `Q_i Q_0^-1` (`S`, `l1` as in the
-/// module docs). `Q_i` is linear in Z's quaternion `(c, 0, 0, s)`: `Q_i = c A_i + s B_i`, so a
-/// candidate costs one product and one log per sample. 36 candidates 10 deg apart, then a
-/// golden-section search; up to 50 static and 200 moving samples (evenly spaced) are used.
-/// The heading's standard error (the larger of the least-squares one, from the cost's curvature
-/// and residual at the minimum, and the scatter of the headings of five contiguous blocks of the
-/// recording) must be at most [`MAX_HEADING_STD_RAD`]: the proximal segment must tilt during the
-/// motion; with a still proximal segment any heading gives a hinge.
+/// The relative heading of two Madgwick filters without magnetometers, as a function of time
+/// (each filter's heading drifts with its gyroscope's residual bias): `delta(t) = delta_rad +
+/// drift_rad_s (t - at_s)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RelativeHeading {
+    pub delta_rad: f64,
+    pub drift_rad_s: f64,
+    pub at_s: f64,
+    /// Standard error of `delta(t)`, rad.
+    pub std_rad: f64,
+}
+
+impl RelativeHeading {
+    /// `Z(delta(t))`, the rotation about world z (up) to put between the two filters' frames:
+    /// `R_rel = P^-1 Z D`.
+    pub fn rotation(&self, t: f64) -> UnitQuaternion<f64> {
+        let delta = self.delta_rad + self.drift_rad_s * (t - self.at_s);
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), delta)
+    }
+}
+
+/// Blocks of the recording whose headings are found separately (drift and standard error).
+const HEADING_BLOCKS: usize = 6;
+
+/// The relative heading of two filters without magnetometers: the rotation `Z` about world z (up)
+/// that makes `Q_i(Z) = M_p P_i^-1 Z D_i M_d^-1` most hinge-like, i.e. minimises the off-axis
+/// energy `tr S - l1` of the rotation vectors of `Q_i Q_0^-1` (`S`, `l1` as in the module docs).
+/// `Q_i` is linear in Z's quaternion `(c, 0, 0, s)`: `Q_i = c A_i + s B_i`, so a candidate costs
+/// one product and one log per sample.
+///
+/// 1. A constant heading: 36 candidates 10 deg apart, then golden section (up to 240 moving
+///    samples, evenly spaced, and 50 static ones).
+/// 2. A drifting one, `delta(t) = delta_s + drift (t - t_s)` (`t_s` the static stretch's mean
+///    time, where the reference pose is taken): Newton steps with finite differences on
+///    `(delta_s, drift x duration)` from the constant heading. The drift is kept when it is at
+///    least twice its standard error.
+/// 3. Standard error: the larger of the least-squares one (from the cost's curvature and residual
+///    at the minimum; it assumes white residuals) and the scatter of six contiguous blocks'
+///    headings about the model over `sqrt(6)` (each block's offset searched within 30 deg; it
+///    catches the filters' correlated errors). It must be at most
+///    [`MAX_HEADING_STD_RAD`]: the proximal segment must tilt during the motion; with a still
+///    proximal segment any heading gives a hinge.
 pub fn relative_heading(
+    timestamps_s: &[f64],
     proximal: &[UnitQuaternion<f64>],
     distal: &[UnitQuaternion<f64>],
     proximal_mounting: &UnitQuaternion<f64>,
     distal_mounting: &UnitQuaternion<f64>,
     static_end: usize,
-) -> Result<UnitQuaternion<f64>, CalibrationError> {
-    let n = proximal.len().min(distal.len());
+) -> Result<RelativeHeading, CalibrationError> {
+    type Pair = ([f64; 4], [f64; 4], f64);
+    let n = proximal.len().min(distal.len()).min(timestamps_s.len());
     let k = Quaternion::new(0.0, 0.0, 0.0, 1.0);
     let mp = *proximal_mounting.quaternion();
     let md_inv = *distal_mounting.inverse().quaternion();
-    let pair = |i: usize| {
+    let pair = |i: usize| -> Pair {
         let pi = proximal[i].inverse();
         let d = distal[i].quaternion() * md_inv;
         let a = mp * pi.quaternion() * d;
         let b = mp * pi.quaternion() * k * d;
-        (a, b)
+        (wxyz(&a), wxyz(&b), timestamps_s[i])
     };
-    let pick = |lo: usize, hi: usize, max: usize| -> Vec<(Quaternion<f64>, Quaternion<f64>)> {
-        let len = hi - lo;
-        let step = len.div_ceil(max).max(1);
+    let pick = |lo: usize, hi: usize, max: usize| -> Vec<Pair> {
+        let step = (hi - lo).div_ceil(max).max(1);
         (lo..hi).step_by(step).map(pair).collect()
     };
-    let mut stat = pick(0, static_end, 50);
-    // Sign-align the static pairs (the same sign for A and B keeps c A + s B consistent).
-    let first = stat[0].0;
-    for p in &mut stat {
-        if p.0.coords.dot(&first.coords) < 0.0 {
-            p.0 = -p.0;
-            p.1 = -p.1;
-        }
-    }
+    // Static pairs, sign-aligned (the same sign for A and B keeps c A + s B consistent), summed.
+    let stat = pick(0, static_end, 50);
     let (mut sa, mut sb) = ([0.0; 4], [0.0; 4]);
-    for (a, b) in &stat {
-        for (k, (x, y)) in wxyz(a).iter().zip(wxyz(b)).enumerate() {
-            sa[k] += x;
-            sb[k] += y;
+    let mut t_static = 0.0;
+    for (a, b, t) in &stat {
+        let sign = if a.iter().zip(&stat[0].0).map(|(x, y)| x * y).sum::<f64>() < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
+        for j in 0..4 {
+            sa[j] += sign * a[j];
+            sb[j] += sign * b[j];
         }
+        t_static += t / stat.len() as f64;
     }
-    // Plain arrays (w, x, y, z) keep the inner loop cheap in debug builds too.
-    let moving: Vec<([f64; 4], [f64; 4])> = pick(static_end, n, 200)
-        .iter()
-        .map(|(a, b)| (wxyz(a), wxyz(b)))
-        .collect();
-    let cost = |delta: f64, moving: &[([f64; 4], [f64; 4])]| -> f64 {
+    let reference_inv = |delta: f64| {
         let (s, c) = (0.5 * delta).sin_cos();
         let mut q0 = [0.0; 4];
-        for k in 0..4 {
-            q0[k] = c * sa[k] + s * sb[k];
+        for j in 0..4 {
+            q0[j] = c * sa[j] + s * sb[j];
         }
         let norm = q0.iter().map(|v| v * v).sum::<f64>().sqrt();
-        let q0_inv = [q0[0] / norm, -q0[1] / norm, -q0[2] / norm, -q0[3] / norm];
+        [q0[0] / norm, -q0[1] / norm, -q0[2] / norm, -q0[3] / norm]
+    };
+    // Off-axis energy with the reference at heading `reference` and sample i at
+    // `delta + drift (t_i - t_static)`.
+    let cost = |reference: f64, delta: f64, drift: f64, samples: &[Pair]| -> f64 {
+        let q0_inv = reference_inv(reference);
         let mut m = [0.0f64; 6];
-        for (a, b) in moving {
+        for (a, b, t) in samples {
+            let (s, c) = (0.5 * (delta + drift * (t - t_static))).sin_cos();
             let mut q = [0.0; 4];
-            for k in 0..4 {
-                q[k] = c * a[k] + s * b[k];
+            for j in 0..4 {
+                q[j] = c * a[j] + s * b[j];
             }
             let r = log_wxyz(&hamilton(&q, &q0_inv));
             m[0] += r[0] * r[0];
@@ -920,31 +966,87 @@ pub fn relative_heading(
         let l1 = SymmetricEigen::new(m).eigenvalues.max();
         (m.trace() - l1).max(0.0)
     };
-    // Coarse grid over the whole circle, then golden section within one step either side.
-    let step = 10.0 * DEG;
-    let delta = minimise(|d| cost(d, &moving), -std::f64::consts::PI, 36, step);
-    // Standard error, two ways; the larger counts. (1) Least squares: curvature and residual of
-    // the cost at the minimum (assumes white residuals). (2) Five contiguous blocks of the
-    // recording, each searched within 30 deg: the scatter of their headings (captures the
-    // filters' correlated errors, which (1) misses).
-    let c0 = cost(delta, &moving);
-    let h = 2.0 * DEG;
-    let curvature = (cost(delta + h, &moving) + cost(delta - h, &moving) - 2.0 * c0) / (2.0 * h * h);
-    let dof = (2 * moving.len()).saturating_sub(1).max(1) as f64;
-    let fisher = ((c0 / dof) / curvature).sqrt();
-    let blocks = 5;
-    let len = moving.len().div_ceil(blocks).max(1);
-    let local: Vec<f64> = moving
+    let samples = pick(static_end, n, 240);
+    let duration = (timestamps_s[n - 1] - t_static).max(1e-9);
+    let dof = (2 * samples.len()).saturating_sub(2).max(1) as f64;
+
+    // 1. Constant heading: grid over the circle, then golden section.
+    let constant = |d: f64| cost(d, d, 0.0, &samples);
+    let delta = minimise(constant, -std::f64::consts::PI, 36, 10.0 * DEG);
+    let h = 1.0 * DEG;
+    let c0 = constant(delta);
+    let curvature = (constant(delta + h) + constant(delta - h) - 2.0 * c0) / (2.0 * h * h);
+    let fisher_constant = ((c0 / dof) / curvature).sqrt();
+
+    // 2. Drifting heading: Newton steps (finite differences) on (heading at the static stretch,
+    //    total drift over the recording), from the constant one.
+    let f = |x: f64, y: f64| cost(x, x, y / duration, &samples);
+    let (mut x, mut y) = (delta, 0.0);
+    let mut fxy = c0;
+    let mut hessian = nalgebra::Matrix2::zeros();
+    for _ in 0..12 {
+        let (fxp, fxm, fyp, fym) = (f(x + h, y), f(x - h, y), f(x, y + h), f(x, y - h));
+        let (fpp, fpm, fmp, fmm) = (f(x + h, y + h), f(x + h, y - h), f(x - h, y + h), f(x - h, y - h));
+        let g = nalgebra::Vector2::new((fxp - fxm) / (2.0 * h), (fyp - fym) / (2.0 * h));
+        hessian = nalgebra::Matrix2::new(
+            (fxp - 2.0 * fxy + fxm) / (h * h),
+            (fpp - fpm - fmp + fmm) / (4.0 * h * h),
+            (fpp - fpm - fmp + fmm) / (4.0 * h * h),
+            (fyp - 2.0 * fxy + fym) / (h * h),
+        );
+        let step = match hessian.cholesky() {
+            Some(ch) => -ch.solve(&g),
+            None => -g * (h / g.norm().max(f64::MIN_POSITIVE)),
+        };
+        let mut scale = 1.0;
+        let mut moved = false;
+        for _ in 0..8 {
+            let (nx, ny) = (x + scale * step[0], y + scale * step[1]);
+            let fn_ = f(nx, ny);
+            if fn_ < fxy {
+                (x, y, fxy) = (nx, ny, fn_);
+                moved = true;
+                break;
+            }
+            scale *= 0.5;
+        }
+        if !moved || (scale * step.norm()) < 1e-6 {
+            break;
+        }
+    }
+    // cov = 2 sigma^2 H^-1 (F = sum e^2, so J^T J = H / 2); the heading at time fraction tau is
+    // x + tau y.
+    let cov = hessian.try_inverse().map(|inv| inv * (2.0 * fxy / dof));
+    let drift_std = cov.map_or(f64::INFINITY, |c| c[(1, 1)].max(0.0).sqrt());
+    let drifting = hessian.cholesky().is_some() && y.abs() >= 2.0 * drift_std;
+    let (reference, drift, fisher) = if drifting {
+        let c = cov.unwrap_or_else(nalgebra::Matrix2::zeros);
+        let at = |tau: f64| {
+            (c[(0, 0)] + 2.0 * tau * c[(0, 1)] + tau * tau * c[(1, 1)])
+                .max(0.0)
+                .sqrt()
+        };
+        (x, y / duration, at(0.0).max(at(1.0)))
+    } else {
+        (delta, 0.0, fisher_constant)
+    };
+
+    // 3. Blocks: each block's own heading offset (reference and samples shifted together, the
+    //    drift kept), and their scatter about the model. (Holding the reference instead would pin
+    //    every block to it when the heading is unobservable.)
+    let len = samples.len().div_ceil(HEADING_BLOCKS).max(1);
+    let wrap = |d: f64| (d + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
+    let residuals: Vec<f64> = samples
         .chunks(len)
-        .map(|chunk| {
-            let d = minimise(|d| cost(d, chunk), delta - 30.0 * DEG, 13, 5.0 * DEG);
-            (d - delta + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI
+        .map(|block| {
+            let d = minimise(|d| cost(d, d, drift, block), reference - 30.0 * DEG, 13, 5.0 * DEG);
+            wrap(d - reference)
         })
         .collect();
-    let b = local.len() as f64;
-    let mean = local.iter().sum::<f64>() / b;
-    let scatter = if local.len() > 1 {
-        (local.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / (b * (b - 1.0))).sqrt()
+    let b = residuals.len() as f64;
+    let params = if drifting { 2.0 } else { 1.0 };
+    let scatter = if b > params {
+        (residuals.iter().map(|r| r * r).sum::<f64>() / (b - params)).sqrt() / b.sqrt()
     } else {
         f64::INFINITY
     };
@@ -958,7 +1060,12 @@ pub fn relative_heading(
             ),
         });
     }
-    Ok(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), delta))
+    Ok(RelativeHeading {
+        delta_rad: wrap(reference),
+        drift_rad_s: drift,
+        at_s: t_static,
+        std_rad: std,
+    })
 }
 
 /// The minimum of `f` on the grid `start + k step`, `k < points`, refined by golden section within
@@ -1080,13 +1187,21 @@ pub fn identify_axis_raw(
     let pq = run_madgwick(prox, &bias_p, rate, gain, init(prox), use_mag)?;
     let dq = run_madgwick(dist, &bias_d, rate, gain, init(dist), use_mag)?;
     let heading = if use_mag {
-        UnitQuaternion::identity()
+        None
     } else {
-        relative_heading(&pq, &dq, &mp, &md, end)?
+        Some(relative_heading(ts, &pq, &dq, &mp, &md, end)?)
     };
     let md_inv = md.inverse();
     // Sensor-frame relative orientation (distal sensor -> proximal sensor) and the segments'.
-    let sensor_rel: Vec<UnitQuaternion<f64>> = pq.iter().zip(&dq).map(|(p, d)| p.inverse() * heading * d).collect();
+    let sensor_rel: Vec<UnitQuaternion<f64>> = pq
+        .iter()
+        .zip(&dq)
+        .zip(ts)
+        .map(|((p, d), &t)| match &heading {
+            Some(h) => p.inverse() * h.rotation(t) * d,
+            None => p.inverse() * d,
+        })
+        .collect();
     let rel: Vec<UnitQuaternion<f64>> = sensor_rel.iter().map(|q| mp * q * md_inv).collect();
     let core = identify_relative(ts, &rel, end, options)?;
     let mut estimate = core.estimate;
