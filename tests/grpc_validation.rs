@@ -5,8 +5,8 @@
 //! - the call answers `Ok` or a status whose code is not Unknown / Internal / Unavailable (no
 //!   panic, no dropped connection), and every error carries a `google.rpc.ErrorInfo` with domain
 //!   "handmodel.v1";
-//! - a rejected write stores nothing (row counts of `patients`, `model_versions` and
-//!   `idempotency_keys` unchanged), and read-only RPCs never store anything;
+//! - a rejected write stores nothing (row counts of `patients`, `model_versions`,
+//!   `idempotency_keys` and `recordings` unchanged), and read-only RPCs never store anything;
 //! - the server task is still running afterwards.
 
 #[path = "grpc/helpers.rs"]
@@ -133,6 +133,7 @@ struct Counts {
     patients: i64,
     model_versions: i64,
     idempotency_keys: i64,
+    recordings: i64,
 }
 
 impl Fixture {
@@ -143,8 +144,11 @@ impl Fixture {
     }
 
     async fn counts(&self) -> Counts {
-        let mut n = [0i64; 3];
-        for (i, table) in ["patients", "model_versions", "idempotency_keys"].iter().enumerate() {
+        let mut n = [0i64; 4];
+        for (i, table) in ["patients", "model_versions", "idempotency_keys", "recordings"]
+            .iter()
+            .enumerate()
+        {
             n[i] = sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT COUNT(*) FROM {table}")))
                 .fetch_one(&self.db)
                 .await
@@ -154,6 +158,7 @@ impl Fixture {
             patients: n[0],
             model_versions: n[1],
             idempotency_keys: n[2],
+            recordings: n[3],
         }
     }
 
@@ -1031,6 +1036,197 @@ fn workspace_validates() {
                 )
                 .await?;
                 s.fx.check_read("Workspace", before).await
+            })
+        },
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// CalibrationService
+
+fn orientation_sample() -> BoxedStrategy<proto::OrientationSample> {
+    (
+        any_f64(0.0..20.0),
+        proptest::option::weighted(0.95, quaternion()),
+        proptest::option::weighted(0.95, quaternion()),
+    )
+        .prop_map(|(t_s, proximal, distal)| proto::OrientationSample { t_s, proximal, distal })
+        .boxed()
+}
+
+fn imu_sample() -> BoxedStrategy<proto::ImuSample> {
+    (
+        proptest::option::weighted(0.95, vector3()),
+        proptest::option::weighted(0.95, vector3()),
+        proptest::option::weighted(0.3, vector3()),
+    )
+        .prop_map(|(gyro_rad_s, accel_m_s2, mag)| proto::ImuSample {
+            gyro_rad_s,
+            accel_m_s2,
+            mag,
+        })
+        .boxed()
+}
+
+fn raw_sample() -> BoxedStrategy<proto::RawSample> {
+    (
+        any_f64(0.0..20.0),
+        proptest::option::weighted(0.95, imu_sample()),
+        proptest::option::weighted(0.95, imu_sample()),
+    )
+        .prop_map(|(t_s, proximal, distal)| proto::RawSample { t_s, proximal, distal })
+        .boxed()
+}
+
+fn upload_messages(patients: Vec<String>) -> BoxedStrategy<Vec<proto::UploadRecordingRequest>> {
+    use proto::upload_recording_request::Part;
+    let header = (
+        patient_name(patients),
+        request_id(),
+        joint(),
+        side(),
+        proptest::option::weighted(0.3, quaternion()),
+        proptest::option::weighted(0.3, quaternion()),
+        proptest::option::weighted(
+            0.4,
+            (any_f64(1.0..500.0), any_f64(0.0..1.0))
+                .prop_map(|(sample_rate_hz, gain)| proto::MadgwickSettings { sample_rate_hz, gain }),
+        ),
+    )
+        .prop_map(
+            |(parent, request_id, joint, side, proximal_mounting, distal_mounting, raw)| proto::RecordingHeader {
+                parent,
+                request_id,
+                joint,
+                side,
+                proximal_mounting,
+                distal_mounting,
+                raw,
+            },
+        );
+    let chunk = (0u32..4, vec(orientation_sample(), 0..12), vec(raw_sample(), 0..6)).prop_map(
+        |(sequence, orientations, raw)| proto::SampleChunk {
+            sequence,
+            orientations,
+            raw,
+        },
+    );
+    let part = prop_oneof![
+        1 => header.clone().prop_map(|h| Some(Part::Header(h))),
+        6 => chunk.prop_map(|c| Some(Part::Chunk(c))),
+        1 => Just(None),
+    ];
+    (proptest::option::weighted(0.9, header), vec(part, 0..5))
+        .prop_map(|(first, rest)| {
+            first
+                .map(|h| Some(Part::Header(h)))
+                .into_iter()
+                .chain(rest)
+                .map(|part| proto::UploadRecordingRequest { part })
+                .collect()
+        })
+        .boxed()
+}
+
+fn recording_name(existing: Vec<String>, patients: Vec<String>) -> BoxedStrategy<String> {
+    prop_oneof![
+        2 => proptest::sample::select(existing),
+        1 => (proptest::sample::select(patients), UUID).prop_map(|(p, r)| format!("{p}/recordings/{r}")),
+        1 => text(),
+    ]
+    .boxed()
+}
+
+fn identify_options() -> BoxedStrategy<Option<proto::IdentifyOptions>> {
+    proptest::option::weighted(
+        0.8,
+        (any_f64(0.0..3.0), any_f64(0.0..0.6), any::<bool>()).prop_map(
+            |(static_s, min_angle_rad, include_trajectory)| proto::IdentifyOptions {
+                static_s,
+                min_angle_rad,
+                include_trajectory,
+            },
+        ),
+    )
+    .boxed()
+}
+
+#[test]
+fn upload_recording_validates_and_stores_nothing_on_rejection() {
+    let rt = runtime();
+    let s = rt.block_on(stored(|c| c.max_samples_per_chunk = 8));
+    run(160, upload_messages(s.patients.clone()), |messages| {
+        rt.block_on(async {
+            let before = s.fx.counts().await;
+            let ok = unary(
+                "UploadRecording",
+                s.fx.app.calibration().upload_recording(tokio_stream::iter(messages)),
+            )
+            .await?;
+            s.fx.check_write("UploadRecording", before, ok).await
+        })
+    });
+}
+
+#[test]
+fn identify_and_apply_calibration_validate() {
+    let rt = runtime();
+    let s = rt.block_on(stored(|_| {}));
+    // One genuine recording of the first patient's right hand (it has a right-hand version).
+    let recording = rt.block_on(async {
+        let axis = nalgebra::Unit::new_normalize(nalgebra::Vector3::new(0.998, 0.024, 0.061));
+        let mut options = handmodel::calibration::synth::SynthOptions::new(3, axis);
+        options.samples = 400;
+        let samples = handmodel::calibration::synth::orientation_recording(&options);
+        s.fx.app
+            .upload(orientation_upload(&s.patients[0], INDEX_PIP, RIGHT, &samples))
+            .await
+            .expect("genuine upload")
+            .name
+    });
+    let names = recording_name(vec![recording], s.patients.clone());
+    let strategy = (
+        names,
+        identify_options(),
+        any::<bool>(),
+        prop_oneof![
+            Just(String::new()),
+            version_name(s.versions.clone(), s.patients.clone())
+        ],
+        request_id(),
+        text(),
+    );
+    run(
+        96,
+        strategy,
+        |(name, options, apply, base_version, request_id, changed_by)| {
+            rt.block_on(async {
+                let before = s.fx.counts().await;
+                if apply {
+                    let ok = unary(
+                        "ApplyCalibration",
+                        s.fx.app
+                            .calibration()
+                            .apply_calibration(proto::ApplyCalibrationRequest {
+                                recording: name,
+                                base_version,
+                                options,
+                                request_id,
+                                changed_by,
+                            }),
+                    )
+                    .await?;
+                    s.fx.check_write("ApplyCalibration", before, ok).await
+                } else {
+                    unary(
+                        "IdentifyAxis",
+                        s.fx.app
+                            .calibration()
+                            .identify_axis(proto::IdentifyAxisRequest { name, options }),
+                    )
+                    .await?;
+                    s.fx.check_read("IdentifyAxis", before).await
+                }
             })
         },
     );
