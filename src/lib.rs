@@ -11,6 +11,7 @@ pub mod config;
 pub mod domain;
 pub mod kinematics;
 pub mod net;
+pub mod progress;
 pub mod startup;
 pub mod store;
 pub mod telemetry;
