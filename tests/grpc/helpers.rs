@@ -76,26 +76,20 @@ impl TestApp {
         }
     }
 
-    fn auth(&self) -> BearerAuth {
-        BearerAuth::new(&self.key).expect("key is header-safe")
-    }
-
     pub fn patients(&self) -> PatientServiceClient<AuthChannel> {
-        PatientServiceClient::with_interceptor(self.channel.clone(), self.auth())
+        self.as_key(&self.key).patients()
     }
 
     pub fn models(&self) -> ModelServiceClient<AuthChannel> {
-        ModelServiceClient::with_interceptor(self.channel.clone(), self.auth())
+        self.as_key(&self.key).models()
     }
 
     pub fn kinematics(&self) -> KinematicsServiceClient<AuthChannel> {
-        KinematicsServiceClient::with_interceptor(self.channel.clone(), self.auth())
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20)
+        self.as_key(&self.key).kinematics()
     }
 
     pub fn calibration(&self) -> CalibrationServiceClient<AuthChannel> {
-        CalibrationServiceClient::with_interceptor(self.channel.clone(), self.auth())
+        self.as_key(&self.key).calibration()
     }
 
     /// Uploads a recording (the messages of [`orientation_upload`] / [`raw_upload`], or any).
@@ -235,31 +229,36 @@ pub const INDEX_DIP: i32 = 5;
 pub const LITTLE_CMC: i32 = 16;
 pub const FINGER_INDEX: i32 = 1;
 
-/// Clients of one server under another key.
-pub struct Caller {
+/// The four service clients of one server, each request passing `auth` (an interceptor that
+/// sets the `authorization` metadata).
+#[derive(Clone)]
+pub struct Clients<I> {
     pub channel: Channel,
-    pub auth: BearerAuth,
+    pub auth: I,
 }
 
-impl Caller {
-    pub fn patients(&self) -> PatientServiceClient<AuthChannel> {
+impl<I: Interceptor + Clone> Clients<I> {
+    pub fn patients(&self) -> PatientServiceClient<InterceptedService<Channel, I>> {
         PatientServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
     }
 
-    pub fn calibration(&self) -> CalibrationServiceClient<AuthChannel> {
+    pub fn calibration(&self) -> CalibrationServiceClient<InterceptedService<Channel, I>> {
         CalibrationServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
     }
 
-    pub fn models(&self) -> ModelServiceClient<AuthChannel> {
+    pub fn models(&self) -> ModelServiceClient<InterceptedService<Channel, I>> {
         ModelServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
     }
 
-    pub fn kinematics(&self) -> KinematicsServiceClient<AuthChannel> {
+    pub fn kinematics(&self) -> KinematicsServiceClient<InterceptedService<Channel, I>> {
         KinematicsServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20)
     }
 }
+
+/// Clients of one server under another key.
+pub type Caller = Clients<BearerAuth>;
 
 // ---------------------------------------------------------------------------------------------
 // Authentication tests: arbitrary `authorization` metadata, keys and clinics.
@@ -294,34 +293,8 @@ impl Interceptor for Authorization {
     }
 }
 
-pub type RawChannel = InterceptedService<Channel, Authorization>;
-
 /// Clients of one server with any `authorization` metadata.
-#[derive(Clone)]
-pub struct Client {
-    pub channel: Channel,
-    pub auth: Authorization,
-}
-
-impl Client {
-    pub fn patients(&self) -> PatientServiceClient<RawChannel> {
-        PatientServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
-    }
-
-    pub fn calibration(&self) -> CalibrationServiceClient<RawChannel> {
-        CalibrationServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
-    }
-
-    pub fn models(&self) -> ModelServiceClient<RawChannel> {
-        ModelServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
-    }
-
-    pub fn kinematics(&self) -> KinematicsServiceClient<RawChannel> {
-        KinematicsServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20)
-    }
-}
+pub type Client = Clients<Authorization>;
 
 /// The key id of a key text (`hm1.<id>.<secret>`).
 pub fn key_id(key: &str) -> ApiKeyId {
