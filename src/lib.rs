@@ -12,6 +12,7 @@ pub mod domain;
 pub mod kinematics;
 pub mod net;
 pub mod progress;
+pub mod sessions;
 pub mod startup;
 pub mod store;
 pub mod telemetry;

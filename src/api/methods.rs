@@ -56,6 +56,14 @@ pub const METHODS: &[Method] = methods![
     "CalibrationService" / "DeleteRecording": Write,
     "CalibrationService" / "IdentifyAxis": Read,
     "CalibrationService" / "ApplyCalibration": Write,
+    "SessionService" / "StartSession": Write,
+    "SessionService" / "RecordSamples": Write,
+    "SessionService" / "CloseSession": Write,
+    "SessionService" / "GetSession": Read,
+    "SessionService" / "ListSessions": Read,
+    "SessionService" / "StreamSessionSamples": Read,
+    "SessionService" / "GetProgress": Read,
+    "SessionService" / "RenderProgressChart": Read,
 ];
 
 /// The method of a request path, if it is one of ours.

@@ -44,7 +44,7 @@ pub fn tam_deg(mcp: JointArc, pip: JointArc, dip: JointArc) -> f64 {
 }
 
 /// ASSH grade of a TAM, as a percentage of normal.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize)]
 pub enum TamGrade {
     /// Below 50 % of normal.
     Poor,
@@ -95,7 +95,7 @@ pub fn tam(mcp: JointArc, pip: JointArc, dip: JointArc) -> TamScore {
 }
 
 /// Strickland grade (original Strickland and Glogovac 1980 bands).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize)]
 pub enum StricklandGrade {
     /// Below 50 %.
     Poor,

@@ -1,0 +1,1 @@
+//! placeholder: IMU orientations to joint angles (being written).
