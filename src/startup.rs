@@ -17,6 +17,7 @@ use crate::api::kinematics::Kinematics;
 use crate::api::models::Models;
 use crate::api::page_token::PageTokens;
 use crate::api::patients::Patients;
+use crate::api::sessions::Sessions;
 use crate::api::streams::StreamSlots;
 use crate::api::{AppState, Limits};
 use crate::config::ServeConfig;
@@ -26,6 +27,7 @@ use crate::proto::calibration_service_server::CalibrationServiceServer;
 use crate::proto::kinematics_service_server::KinematicsServiceServer;
 use crate::proto::model_service_server::ModelServiceServer;
 use crate::proto::patient_service_server::PatientServiceServer;
+use crate::proto::session_service_server::SessionServiceServer;
 use crate::store::sqlite::SqliteStore;
 use crate::store::{NewApiKey, SecretRepository, StoreError, TenancyRepository};
 
@@ -144,7 +146,8 @@ impl Application {
         let state = Arc::new(AppState {
             patients: store_arc.clone(),
             models: store_arc.clone(),
-            recordings: store_arc,
+            recordings: store_arc.clone(),
+            sessions: store_arc,
             cache: ModelCache::new(config.model_cache),
             tokens: PageTokens::new(key),
             limits: Limits {
@@ -191,6 +194,7 @@ impl Application {
         health_reporter
             .set_serving::<CalibrationServiceServer<Calibration>>()
             .await;
+        health_reporter.set_serving::<SessionServiceServer<Sessions>>().await;
         let reflection_v1 = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -205,6 +209,9 @@ impl Application {
         let models = ModelServiceServer::new(Models { state: state.clone() }).max_decoding_message_size(max);
         let calibration =
             CalibrationServiceServer::new(Calibration { state: state.clone() }).max_decoding_message_size(max);
+        let sessions = SessionServiceServer::new(Sessions { state: state.clone() })
+            .max_decoding_message_size(max)
+            .max_encoding_message_size(max);
         let kinematics = KinematicsServiceServer::new(Kinematics { state })
             .max_decoding_message_size(max)
             .max_encoding_message_size(max);
@@ -224,6 +231,7 @@ impl Application {
             .add_service(models)
             .add_service(kinematics)
             .add_service(calibration)
+            .add_service(sessions)
             .serve_with_incoming_shutdown(crate::net::incoming(self.listener), async move {
                 shutdown.await;
                 tracing::info!("shutting down: finishing in-flight calls");

@@ -165,6 +165,25 @@ impl From<ApiError> for Status {
                 StoreError::RecordingNotFound { .. } => {
                     status(Code::NotFound, "RECORDING_NOT_FOUND", message, none(), None)
                 }
+                StoreError::SessionNotFound { .. } => {
+                    status(Code::NotFound, "SESSION_NOT_FOUND", message, none(), None)
+                }
+                StoreError::SessionClosed(_) => {
+                    status(Code::FailedPrecondition, "SESSION_CLOSED", message, none(), None)
+                }
+                StoreError::SeqGap { expected, .. } => {
+                    let meta = HashMap::from([("next_seq".to_owned(), expected.to_string())]);
+                    status(Code::FailedPrecondition, "SEQ_GAP", message, meta, Some("seq"))
+                }
+                StoreError::SampleTimeNotIncreasing { .. } => status(
+                    Code::InvalidArgument,
+                    "TIME_NOT_INCREASING",
+                    message,
+                    HashMap::from([("field".to_owned(), "t_s[0]".to_owned())]),
+                    Some("t_s[0]"),
+                ),
+                // Chunks arrived while the metrics were computed (the API retries first).
+                StoreError::SessionChanged(_) => status(Code::Aborted, "SESSION_CHANGED", message, none(), None),
                 // Not reachable through the RPCs (keys and clinics are managed by the admin CLI).
                 StoreError::ClinicNotFound(_) => status(Code::NotFound, "CLINIC_NOT_FOUND", message, none(), None),
                 StoreError::ApiKeyNotFound(_) => status(Code::NotFound, "API_KEY_NOT_FOUND", message, none(), None),

@@ -35,7 +35,7 @@ pub struct Kinematics {
     pub state: Arc<AppState>,
 }
 
-type ResultStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+pub(super) type ResultStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
 /// A validated FK input: full joint angles plus what to echo back.
 struct FkInput {

@@ -12,6 +12,7 @@ pub mod models;
 pub mod oversize;
 pub mod page_token;
 pub mod patients;
+pub mod sessions;
 pub mod streams;
 
 use std::future::Future;
@@ -22,7 +23,7 @@ use tonic::{Response, Status};
 use tracing::Instrument;
 
 use crate::domain::PatientId;
-use crate::store::{ModelRepository, PatientRepository, RecordingRepository};
+use crate::store::{ModelRepository, PatientRepository, RecordingRepository, SessionRepository};
 use cache::ModelCache;
 use error::ApiResult;
 use page_token::PageTokens;
@@ -60,6 +61,7 @@ pub struct AppState {
     pub patients: Arc<dyn PatientRepository>,
     pub models: Arc<dyn ModelRepository>,
     pub recordings: Arc<dyn RecordingRepository>,
+    pub sessions: Arc<dyn SessionRepository>,
     pub cache: ModelCache,
     pub tokens: PageTokens,
     pub limits: Limits,

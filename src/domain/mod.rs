@@ -122,6 +122,33 @@ impl RecordingName {
     }
 }
 
+/// `patients/{uuid}/sessions/{uuid}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct SessionName {
+    pub patient: PatientId,
+    pub session: Uuid,
+}
+
+impl SessionName {
+    pub fn parse(field: &str, name: &str) -> Result<SessionName, FieldError> {
+        let (patient, session) = name.rsplit_once("/sessions/").ok_or_else(|| {
+            FieldError::new(
+                field,
+                "INVALID_NAME",
+                format!("{name:?} is not a session name (patients/{{id}}/sessions/{{id}})"),
+            )
+        })?;
+        Ok(SessionName {
+            patient: PatientId::parse_name(field, patient)?,
+            session: parse_uuid(field, session)?,
+        })
+    }
+
+    pub fn name(&self) -> String {
+        format!("patients/{}/sessions/{}", self.patient.0, self.session)
+    }
+}
+
 fn parse_uuid(field: &str, s: &str) -> Result<Uuid, FieldError> {
     Uuid::try_parse(s).map_err(|_| FieldError::new(field, "INVALID_ID", format!("{s:?} is not a UUID")))
 }

@@ -26,6 +26,16 @@ pub enum StoreError {
     RequestIdReused(Uuid),
     #[error("recording {recording} of patient {patient} not found")]
     RecordingNotFound { patient: Uuid, recording: Uuid },
+    #[error("session {session} of patient {patient} not found")]
+    SessionNotFound { patient: Uuid, session: Uuid },
+    #[error("session {0} is closed")]
+    SessionClosed(Uuid),
+    #[error("seq {got} does not follow the last stored chunk: the next seq is {expected}")]
+    SeqGap { expected: u64, got: u64 },
+    #[error("the chunk's first time {first_t_s} s does not follow the session's last sample at {last_t_s} s")]
+    SampleTimeNotIncreasing { last_t_s: f64, first_t_s: f64 },
+    #[error("session {0} changed while it was being closed")]
+    SessionChanged(Uuid),
     #[error("clinic {0} not found")]
     ClinicNotFound(Uuid),
     #[error("API key {0} not found")]
@@ -303,4 +313,145 @@ pub trait RecordingRepository: Send + Sync {
         limit: u32,
     ) -> Result<Vec<RecordingRecord>, StoreError>;
     async fn delete_recording(&self, caller: &Caller, patient: Uuid, id: Uuid) -> Result<(), StoreError>;
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionRecord {
+    pub id: Uuid,
+    pub patient_id: Uuid,
+    pub model_version: u32,
+    pub side: Side,
+    /// `Modality::name()`.
+    pub modality: String,
+    pub exercise: String,
+    /// `sessions::samples::SampleLayout` as JSON.
+    pub layout_json: String,
+    pub sample_width: u32,
+    pub start_time: Micros,
+    pub closed: bool,
+    pub next_seq: u64,
+    pub sample_count: u64,
+    pub last_t_s: Option<f64>,
+    pub created_at: Micros,
+    pub closed_at: Option<Micros>,
+    /// `sessions::SessionMetrics` as JSON, once closed.
+    pub metrics_json: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewSession {
+    pub model_version: u32,
+    pub side: Side,
+    pub modality: String,
+    pub exercise: String,
+    pub layout_json: String,
+    pub sample_width: u32,
+    pub start_time: Micros,
+}
+
+/// One acknowledged chunk to store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewChunk {
+    pub seq: u64,
+    pub sample_count: u32,
+    pub first_t_s: f64,
+    pub last_t_s: f64,
+    /// `sessions::chunk::encode`.
+    pub data: Vec<u8>,
+}
+
+/// What appending a chunk did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum AppendOutcome {
+    /// Stored and committed; the session now has this many samples.
+    Stored { session_sample_count: u64 },
+    /// A chunk with this seq was stored before: its blob, for the caller to compare.
+    Exists { data: Vec<u8>, session_sample_count: u64 },
+}
+
+/// Keyset cursor of a patient's sessions, newest start first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SessionCursor {
+    pub start_time: Micros,
+    pub id: Uuid,
+}
+
+/// Which sessions a list or progress query covers.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SessionFilter {
+    /// `start_time >= start_after`.
+    pub start_after: Option<Micros>,
+    /// `start_time < start_before`.
+    pub start_before: Option<Micros>,
+    pub side: Option<Side>,
+    pub modality: Option<String>,
+    pub exercise: Option<String>,
+    pub closed_only: bool,
+}
+
+/// Therapy sessions of a clinic's patients and their chunks (scoped like the patients).
+#[async_trait]
+pub trait SessionRepository: Send + Sync {
+    /// Starts a session; with a request_id seen before, returns the one started then.
+    async fn start_session(
+        &self,
+        caller: &Caller,
+        patient: Uuid,
+        new: NewSession,
+        request_id: Option<Uuid>,
+    ) -> Result<Created<SessionRecord>, StoreError>;
+    async fn get_session(&self, clinic: ClinicId, patient: Uuid, id: Uuid) -> Result<SessionRecord, StoreError>;
+    /// Sessions matching `filter` before `before`, newest start first, at most `limit`.
+    async fn list_sessions(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        filter: &SessionFilter,
+        before: Option<SessionCursor>,
+        limit: u32,
+    ) -> Result<Vec<SessionRecord>, StoreError>;
+    /// Closed sessions matching `filter` in start order, with their metrics (no chunk is read).
+    async fn closed_sessions(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        filter: &SessionFilter,
+        limit: u32,
+    ) -> Result<Vec<SessionRecord>, StoreError>;
+    /// Appends the chunk `next_seq` of an open session in one transaction (with its audit row);
+    /// an older seq returns the stored chunk, a later one is `SeqGap`.
+    async fn append_chunk(
+        &self,
+        caller: &Caller,
+        patient: Uuid,
+        session: Uuid,
+        chunk: NewChunk,
+    ) -> Result<AppendOutcome, StoreError>;
+    /// The stored chunk `seq`, if any.
+    async fn get_chunk(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        session: Uuid,
+        seq: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError>;
+    /// Chunks from `from_seq` in order, at most `limit`: (seq, blob).
+    async fn read_chunks(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        session: Uuid,
+        from_seq: u64,
+        limit: u32,
+    ) -> Result<Vec<(u64, Vec<u8>)>, StoreError>;
+    /// Closes an open session with its metrics, if it still has `expected_next_seq` (else
+    /// `SessionChanged`); a closed session is returned as it is.
+    async fn close_session(
+        &self,
+        caller: &Caller,
+        patient: Uuid,
+        session: Uuid,
+        expected_next_seq: u64,
+        metrics_json: String,
+    ) -> Result<SessionRecord, StoreError>;
 }

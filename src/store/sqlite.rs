@@ -34,6 +34,7 @@ use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId};
 use crate::kinematics::Side;
 
 mod recordings;
+mod sessions;
 mod tenancy;
 
 /// The migrations in `migrations/`, embedded at build time (build.rs reruns when they change).
@@ -49,6 +50,7 @@ const BEGIN_IMMEDIATE: &str = "BEGIN IMMEDIATE";
 const KIND_CREATE_PATIENT: &str = "create_patient";
 const KIND_CREATE_MODEL_VERSION: &str = "create_model_version";
 const KIND_CREATE_RECORDING: &str = "create_recording";
+const KIND_START_SESSION: &str = "start_session";
 
 /// Options of [`SqliteStore::open_with`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -215,6 +217,7 @@ enum IdempotentResult {
     Patient(Uuid),
     ModelVersion { patient: Uuid, version: u32 },
     Recording { patient: Uuid, recording: Uuid },
+    Session { patient: Uuid, session: Uuid },
 }
 
 fn idempotent_result_from_row(row: &SqliteRow) -> Result<IdempotentResult, StoreError> {
@@ -223,18 +226,23 @@ fn idempotent_result_from_row(row: &SqliteRow) -> Result<IdempotentResult, Store
     let patient = parse_uuid(&patient_id, "idempotency_keys.patient_id")?;
     let version: Option<i64> = row.try_get("version")?;
     let recording: Option<String> = row.try_get("recording_id")?;
-    match (kind.as_str(), version, recording) {
-        (KIND_CREATE_PATIENT, None, None) => Ok(IdempotentResult::Patient(patient)),
-        (KIND_CREATE_MODEL_VERSION, Some(version), None) => Ok(IdempotentResult::ModelVersion {
+    let session: Option<String> = row.try_get("session_id")?;
+    match (kind.as_str(), version, recording, session) {
+        (KIND_CREATE_PATIENT, None, None, None) => Ok(IdempotentResult::Patient(patient)),
+        (KIND_CREATE_MODEL_VERSION, Some(version), None, None) => Ok(IdempotentResult::ModelVersion {
             patient,
             version: version_from_db(version, "idempotency_keys.version")?,
         }),
-        (KIND_CREATE_RECORDING, None, Some(recording)) => Ok(IdempotentResult::Recording {
+        (KIND_CREATE_RECORDING, None, Some(recording), None) => Ok(IdempotentResult::Recording {
             patient,
             recording: parse_uuid(&recording, "idempotency_keys.recording_id")?,
         }),
-        (kind, version, recording) => Err(StoreError::Corrupt(format!(
-            "idempotency_keys: kind {kind:?} with version {version:?} and recording {recording:?}"
+        (KIND_START_SESSION, None, None, Some(session)) => Ok(IdempotentResult::Session {
+            patient,
+            session: parse_uuid(&session, "idempotency_keys.session_id")?,
+        }),
+        (kind, version, recording, session) => Err(StoreError::Corrupt(format!(
+            "idempotency_keys: kind {kind:?} with version {version:?}, recording {recording:?}, session {session:?}"
         ))),
     }
 }
@@ -306,7 +314,8 @@ async fn fetch_idempotency_key<'e>(
     request_id: Uuid,
 ) -> Result<Option<IdempotentResult>, StoreError> {
     let row = sqlx::query(
-        "SELECT kind, patient_id, version, recording_id FROM idempotency_keys WHERE clinic_id = ? AND request_id = ?",
+        "SELECT kind, patient_id, version, recording_id, session_id FROM idempotency_keys \
+         WHERE clinic_id = ? AND request_id = ?",
     )
     .bind(uuid_text(clinic.0))
     .bind(uuid_text(request_id))
@@ -322,18 +331,21 @@ async fn insert_idempotency_key<'e>(
     result: IdempotentResult,
     now: Micros,
 ) -> Result<(), StoreError> {
-    let (kind, patient, version, recording) = match result {
-        IdempotentResult::Patient(patient) => (KIND_CREATE_PATIENT, patient, None, None),
+    let (kind, patient, version, recording, session) = match result {
+        IdempotentResult::Patient(patient) => (KIND_CREATE_PATIENT, patient, None, None, None),
         IdempotentResult::ModelVersion { patient, version } => {
-            (KIND_CREATE_MODEL_VERSION, patient, Some(i64::from(version)), None)
+            (KIND_CREATE_MODEL_VERSION, patient, Some(i64::from(version)), None, None)
         }
         IdempotentResult::Recording { patient, recording } => {
-            (KIND_CREATE_RECORDING, patient, None, Some(uuid_text(recording)))
+            (KIND_CREATE_RECORDING, patient, None, Some(uuid_text(recording)), None)
+        }
+        IdempotentResult::Session { patient, session } => {
+            (KIND_START_SESSION, patient, None, None, Some(uuid_text(session)))
         }
     };
     sqlx::query(
-        "INSERT INTO idempotency_keys (clinic_id, request_id, kind, patient_id, version, recording_id, created_at) \
-         VALUES (?, ?, ?, ?, ?, ?, ?)",
+        "INSERT INTO idempotency_keys (clinic_id, request_id, kind, patient_id, version, recording_id, session_id, \
+         created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(uuid_text(clinic.0))
     .bind(uuid_text(request_id))
@@ -341,6 +353,7 @@ async fn insert_idempotency_key<'e>(
     .bind(uuid_text(patient))
     .bind(version)
     .bind(recording)
+    .bind(session)
     .bind(now)
     .execute(executor)
     .await?;
@@ -547,6 +560,14 @@ impl PatientRepository for SqliteStore {
         // that has foreign keys off (an admin tool, another database engine's defaults).
         let id_text = uuid_text(id);
         sqlx::query("DELETE FROM idempotency_keys WHERE patient_id = ?")
+            .bind(id_text.as_str())
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM session_chunks WHERE session_id IN (SELECT id FROM sessions WHERE patient_id = ?)")
+            .bind(id_text.as_str())
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM sessions WHERE patient_id = ?")
             .bind(id_text.as_str())
             .execute(&mut *tx)
             .await?;

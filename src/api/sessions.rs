@@ -1,0 +1,1008 @@
+//! `SessionService`: therapy sessions recorded in acknowledged chunks, closed with their metrics,
+//! and compared over time.
+
+use std::sync::Arc;
+
+use nalgebra::{Quaternion, UnitQuaternion};
+use tokio_stream::StreamExt;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+use super::auth::context;
+use super::cache::LoadedModel;
+use super::convert::{
+    finger, finger_to_proto, joint_to_proto, modality, modality_to_proto, optional_side, side_to_proto, timestamp,
+};
+use super::error::{ApiError, ApiResult};
+use super::kinematics::ResultStream;
+use super::models::{bounded_text, load_version, now_micros};
+use super::patients::{page_size, split_page};
+use super::{AppState, record_patient, rpc};
+use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, RequestId, SessionName};
+use crate::kinematics::{Finger, Modality, Side};
+use crate::proto;
+use crate::proto::session_service_server::SessionService;
+use crate::sessions::SessionMetrics;
+use crate::sessions::chunk::{self, ChunkData};
+use crate::sessions::imu::Segment;
+use crate::sessions::metrics::{MetricsContext, SessionSamples, compute_metrics};
+use crate::sessions::samples::{LayoutError, SampleConverter, SampleError, SampleKind, SampleLayout, SensorSpec};
+use crate::store::{AppendOutcome, NewChunk, NewSession, SessionCursor, SessionFilter, SessionRecord, StoreError};
+
+pub struct Sessions {
+    pub state: Arc<AppState>,
+}
+
+/// Free-text exercise labels are bounded like provenance text.
+const EXERCISE_FIELD: &str = "exercise";
+
+/// Chunks read per database round trip when closing or streaming a session.
+const CHUNKS_PER_READ: u32 = 32;
+
+/// Segments in proto order (`Segment` value 1 is the first).
+const SEGMENTS: [Segment; 20] = [
+    Segment::Hand,
+    Segment::IndexMetacarpal,
+    Segment::IndexProximal,
+    Segment::IndexMiddle,
+    Segment::IndexDistal,
+    Segment::MiddleMetacarpal,
+    Segment::MiddleProximal,
+    Segment::MiddleMiddle,
+    Segment::MiddleDistal,
+    Segment::RingMetacarpal,
+    Segment::RingProximal,
+    Segment::RingMiddle,
+    Segment::RingDistal,
+    Segment::LittleMetacarpal,
+    Segment::LittleProximal,
+    Segment::LittleMiddle,
+    Segment::LittleDistal,
+    Segment::ThumbMetacarpal,
+    Segment::ThumbProximal,
+    Segment::ThumbDistal,
+];
+
+fn segment(field: &str, v: i32) -> ApiResult<Segment> {
+    usize::try_from(v)
+        .ok()
+        .and_then(|i| i.checked_sub(1))
+        .and_then(|i| SEGMENTS.get(i).copied())
+        .ok_or_else(|| ApiError::field(field, "SEGMENT_INVALID", format!("{v} is not a segment")))
+}
+
+fn segment_to_proto(s: Segment) -> i32 {
+    SEGMENTS.iter().position(|x| *x == s).map_or(0, |i| i as i32 + 1)
+}
+
+fn sample_kind(field: &str, v: i32) -> ApiResult<SampleKind> {
+    match proto::SampleKind::try_from(v) {
+        Ok(proto::SampleKind::Coordinates) => Ok(SampleKind::Coordinates),
+        Ok(proto::SampleKind::JointAngles) => Ok(SampleKind::JointAngles),
+        Ok(proto::SampleKind::Fingertips) => Ok(SampleKind::Fingertips),
+        Ok(proto::SampleKind::Imu) => Ok(SampleKind::Imu),
+        Ok(proto::SampleKind::Unspecified) => {
+            Err(ApiError::field(field, "FIELD_REQUIRED", "a sample kind is required"))
+        }
+        Err(_) => Err(ApiError::field(
+            field,
+            "SAMPLE_KIND_INVALID",
+            format!("{v} is not a sample kind"),
+        )),
+    }
+}
+
+fn sample_kind_to_proto(k: SampleKind) -> i32 {
+    (match k {
+        SampleKind::Coordinates => proto::SampleKind::Coordinates,
+        SampleKind::JointAngles => proto::SampleKind::JointAngles,
+        SampleKind::Fingertips => proto::SampleKind::Fingertips,
+        SampleKind::Imu => proto::SampleKind::Imu,
+    }) as i32
+}
+
+/// A wire timestamp as microseconds since the epoch (years 1900 to 3000).
+fn micros(field: &str, t: &prost_types::Timestamp) -> ApiResult<i64> {
+    const MIN_S: i64 = -2_208_988_800; // 1900-01-01
+    const MAX_S: i64 = 32_503_680_000; // 3000-01-01
+    if !(MIN_S..MAX_S).contains(&t.seconds) || !(0..1_000_000_000).contains(&t.nanos) {
+        return Err(ApiError::field(
+            field,
+            "TIMESTAMP_INVALID",
+            format!("{}s {}ns is not a time between 1900 and 3000", t.seconds, t.nanos),
+        ));
+    }
+    Ok(t.seconds * 1_000_000 + i64::from(t.nanos) / 1000)
+}
+
+fn optional_micros(field: &str, t: Option<&prost_types::Timestamp>) -> ApiResult<Option<i64>> {
+    t.map(|t| micros(field, t)).transpose()
+}
+
+fn mounting(field: &str, q: Option<&proto::Quaternion>) -> ApiResult<[f64; 4]> {
+    let Some(q) = q else {
+        return Ok([1.0, 0.0, 0.0, 0.0]);
+    };
+    let raw = [q.w, q.x, q.y, q.z];
+    if !raw.iter().all(|v| v.is_finite()) {
+        return Err(ApiError::field(
+            field,
+            "VALUE_NOT_FINITE",
+            "has a component that is not finite",
+        ));
+    }
+    let norm = Quaternion::new(q.w, q.x, q.y, q.z).norm();
+    if (norm - 1.0).abs() > 1e-3 {
+        return Err(ApiError::field(
+            field,
+            "QUATERNION_NOT_UNIT",
+            format!("norm {norm} is not within 1e-3 of 1"),
+        ));
+    }
+    let u = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
+    Ok([u.w, u.i, u.j, u.k])
+}
+
+fn layout_error(e: LayoutError) -> ApiError {
+    match &e {
+        LayoutError::NoFingertips => ApiError::field("fingertips", "FIELD_REQUIRED", e.to_string()),
+        LayoutError::DuplicateFingertip(i, _) => {
+            ApiError::field(format!("fingertips[{i}]"), "FINGER_REPEATED", e.to_string())
+        }
+        LayoutError::UnexpectedFingertips => ApiError::field("fingertips", "FIELD_UNEXPECTED", e.to_string()),
+        LayoutError::UnexpectedSensors => ApiError::field("imu_sensors", "FIELD_UNEXPECTED", e.to_string()),
+        LayoutError::Imu(_) => ApiError::field("imu_sensors", "IMU_LAYOUT_INVALID", e.to_string()),
+        LayoutError::Model(_) => ApiError::CorruptModel(e.to_string()),
+    }
+}
+
+fn sample_error(e: SampleError, width: usize) -> ApiError {
+    let (field, code) = match &e {
+        SampleError::NotFinite { sample, column, .. } => {
+            (format!("values[{}]", sample * width + column), "VALUE_NOT_FINITE")
+        }
+        SampleError::AngleOutOfDomain { sample, column, .. } => {
+            (format!("values[{}]", sample * width + column), "ANGLE_OUT_OF_DOMAIN")
+        }
+        SampleError::TargetTooFar { sample, .. } => (format!("values[{}]", sample * width), "TARGET_TOO_FAR"),
+        SampleError::NotUnit { sample, sensor, .. } => (
+            format!("values[{}]", sample * width + 4 * sensor),
+            "QUATERNION_NOT_UNIT",
+        ),
+        SampleError::Ik { sample, .. } => (format!("values[{}]", sample * width), "IK_FAILED"),
+    };
+    ApiError::field(field, code, e.to_string())
+}
+
+fn stored_layout(r: &SessionRecord) -> ApiResult<SampleLayout> {
+    serde_json::from_str(&r.layout_json)
+        .map_err(|e| ApiError::Store(StoreError::Corrupt(format!("sessions.layout_json: {e}"))))
+}
+
+fn stored_metrics(r: &SessionRecord) -> ApiResult<Option<SessionMetrics>> {
+    r.metrics_json
+        .as_deref()
+        .map(serde_json::from_str)
+        .transpose()
+        .map_err(|e| ApiError::Store(StoreError::Corrupt(format!("sessions.metrics_json: {e}"))))
+}
+
+fn stored_modality(r: &SessionRecord) -> ApiResult<Modality> {
+    r.modality
+        .parse()
+        .map_err(|_| ApiError::Store(StoreError::Corrupt(format!("sessions.modality: {:?}", r.modality))))
+}
+
+fn session_name(r: &SessionRecord) -> SessionName {
+    SessionName {
+        patient: PatientId(r.patient_id),
+        session: r.id,
+    }
+}
+
+fn metrics_to_proto(m: &SessionMetrics) -> proto::SessionMetrics {
+    use crate::progress::{StricklandGrade, TamGrade};
+    let tam_grade = |g: TamGrade| {
+        (match g {
+            TamGrade::Excellent => proto::TamGrade::Excellent,
+            TamGrade::Good => proto::TamGrade::Good,
+            TamGrade::Fair => proto::TamGrade::Fair,
+            TamGrade::Poor => proto::TamGrade::Poor,
+        }) as i32
+    };
+    let strickland_grade = |g: Option<StricklandGrade>| {
+        (match g {
+            None => proto::StricklandGrade::Unspecified,
+            Some(StricklandGrade::Excellent) => proto::StricklandGrade::Excellent,
+            Some(StricklandGrade::Good) => proto::StricklandGrade::Good,
+            Some(StricklandGrade::Fair) => proto::StricklandGrade::Fair,
+            Some(StricklandGrade::Poor) => proto::StricklandGrade::Poor,
+        }) as i32
+    };
+    proto::SessionMetrics {
+        sample_count: m.sample_count,
+        duration_s: m.duration_s,
+        joints: m
+            .joints
+            .iter()
+            .map(|j| proto::JointMetrics {
+                joint: joint_to_proto(j.joint),
+                min_rad: j.min_rad,
+                max_rad: j.max_rad,
+                range_rad: j.range_rad,
+                peak_speed_rad_s: j.peak_speed_rad_s,
+                outside_safe: j.outside_safe,
+                outside_anatomical: j.outside_anatomical,
+            })
+            .collect(),
+        fingers: m
+            .fingers
+            .iter()
+            .map(|f| proto::FingerMetrics {
+                finger: finger_to_proto(f.finger),
+                tam_deg: f.tam_deg,
+                tam_normal_deg: f.tam_normal_deg,
+                normal_from_other_hand: f.normal_from_other_hand,
+                tam_percent_of_normal: f.tam_percent_of_normal,
+                tam_grade: tam_grade(f.tam_grade),
+                strickland_percent: f.strickland_percent.unwrap_or(0.0),
+                strickland_grade: strickland_grade(f.strickland_grade),
+            })
+            .collect(),
+        smoothness: Some(proto::Smoothness {
+            segmentation_rule: m.smoothness.segmentation_rule.clone(),
+            movements: m
+                .smoothness
+                .movements
+                .iter()
+                .map(|v| proto::Movement {
+                    start_s: v.start_s,
+                    end_s: v.end_s,
+                    sparc: v.sparc,
+                    ldlj: v.ldlj,
+                    peak_speed_rad_s: v.peak_speed_rad_s,
+                })
+                .collect(),
+            repetitions: m.smoothness.repetitions,
+            sparc_median: m.smoothness.sparc_median,
+            ldlj_median: m.smoothness.ldlj_median,
+        }),
+        coupling: m
+            .coupling
+            .iter()
+            .map(|c| proto::CouplingFidelity {
+                child: joint_to_proto(c.child),
+                parent: joint_to_proto(c.parent),
+                fitted_ratio: c.fitted_ratio,
+                model_ratio: c.model_ratio,
+                r_squared: c.r_squared,
+            })
+            .collect(),
+        samples_outside_safe: m.samples_outside_safe,
+        samples_outside_anatomical: m.samples_outside_anatomical,
+        ik_residual_max_m: m.ik_residual_max_m,
+        ik_residual_rms_m: m.ik_residual_rms_m,
+    }
+}
+
+fn session_to_proto(r: &SessionRecord) -> ApiResult<proto::Session> {
+    let layout = stored_layout(r)?;
+    let modality = stored_modality(r)?;
+    let metrics = stored_metrics(r)?;
+    Ok(proto::Session {
+        name: session_name(r).name(),
+        model_version: ModelVersionName {
+            patient: PatientId(r.patient_id),
+            version: r.model_version,
+        }
+        .name(),
+        side: side_to_proto(Some(r.side)),
+        modality: modality_to_proto(modality),
+        exercise: r.exercise.clone(),
+        start_time: Some(timestamp(r.start_time)),
+        sample_kind: sample_kind_to_proto(layout.kind),
+        fingertips: layout.fingertips.iter().map(|f| finger_to_proto(*f)).collect(),
+        imu_sensors: layout
+            .sensors
+            .iter()
+            .map(|s| proto::ImuSensor {
+                segment: segment_to_proto(s.segment),
+                mounting: Some(proto::Quaternion {
+                    w: s.mounting[0],
+                    x: s.mounting[1],
+                    y: s.mounting[2],
+                    z: s.mounting[3],
+                }),
+            })
+            .collect(),
+        sample_width: r.sample_width,
+        state: if r.closed {
+            proto::SessionState::Closed
+        } else {
+            proto::SessionState::Open
+        } as i32,
+        next_seq: r.next_seq,
+        sample_count: r.sample_count,
+        last_t_s: r.last_t_s.unwrap_or(0.0),
+        create_time: Some(timestamp(r.created_at)),
+        close_time: r.closed_at.map(timestamp),
+        metrics: metrics.as_ref().map(metrics_to_proto),
+    })
+}
+
+/// The stored session a request names, with its model.
+struct OpenSession {
+    name: SessionName,
+    record: SessionRecord,
+    loaded: Arc<LoadedModel>,
+    modality: Modality,
+    layout: SampleLayout,
+}
+
+async fn open_session(state: &AppState, clinic: ClinicId, field: &str, text: &str) -> ApiResult<OpenSession> {
+    let name = SessionName::parse(field, text)?;
+    record_patient(&name.patient);
+    let record = state.sessions.get_session(clinic, name.patient.0, name.session).await?;
+    let loaded = load_version(
+        state,
+        clinic,
+        ModelVersionName {
+            patient: name.patient,
+            version: record.model_version,
+        },
+    )
+    .await?;
+    let modality = stored_modality(&record)?;
+    let layout = stored_layout(&record)?;
+    Ok(OpenSession {
+        name,
+        record,
+        loaded,
+        modality,
+        layout,
+    })
+}
+
+/// One chunk of the ingest stream, checked before anything is converted.
+fn check_chunk_shape(c: &proto::SessionChunk, width: usize, max_samples: usize) -> ApiResult<()> {
+    let n = c.t_s.len();
+    if n == 0 {
+        return Err(ApiError::field(
+            "t_s",
+            "EMPTY_CHUNK",
+            "a chunk holds at least one sample",
+        ));
+    }
+    if n > max_samples {
+        return Err(ApiError::Limit {
+            field: "t_s".to_owned(),
+            reason: format!("{n} samples; a chunk holds at most {max_samples}"),
+        });
+    }
+    if c.values.len() != n * width {
+        return Err(ApiError::field(
+            "values",
+            "SAMPLE_WIDTH_MISMATCH",
+            format!(
+                "{} values for {n} samples; this session's samples are {width} values wide",
+                c.values.len()
+            ),
+        ));
+    }
+    for (i, t) in c.t_s.iter().enumerate() {
+        if !t.is_finite() {
+            return Err(ApiError::field(
+                format!("t_s[{i}]"),
+                "VALUE_NOT_FINITE",
+                format!("{t} is not finite"),
+            ));
+        }
+        if i > 0 && *t <= c.t_s[i - 1] {
+            return Err(ApiError::field(
+                format!("t_s[{i}]"),
+                "TIME_NOT_INCREASING",
+                format!("{t} s does not follow the previous sample's {} s", c.t_s[i - 1]),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn ack(seq: u64, replayed: bool, session_sample_count: u64, data: Option<&ChunkData>) -> proto::ChunkAck {
+    let (mut anatomical, mut safe, mut residual) = (0, 0, 0.0f64);
+    if let Some(d) = data {
+        anatomical = d.outside_anatomical.iter().filter(|m| **m != 0).count() as u32;
+        safe = d.outside_safe.iter().filter(|m| **m != 0).count() as u32;
+        residual = d.residuals.iter().flatten().copied().fold(0.0, f64::max);
+    }
+    proto::ChunkAck {
+        seq,
+        replayed,
+        session_sample_count,
+        outside_anatomical: anatomical,
+        outside_safe: safe,
+        max_ik_residual_m: residual,
+    }
+}
+
+/// The state of one ingest stream: the session it writes and what it knows of its end.
+struct Ingest {
+    state: Arc<AppState>,
+    caller: Caller,
+    session: Option<(OpenSession, SampleConverter)>,
+}
+
+impl Ingest {
+    async fn chunk(&mut self, c: proto::SessionChunk) -> ApiResult<proto::ChunkAck> {
+        if self.session.is_none() {
+            let open = open_session(&self.state, self.caller.clinic, "session", &c.session).await?;
+            let converter =
+                SampleConverter::new(&open.loaded.model, open.modality, &open.layout).map_err(layout_error)?;
+            self.session = Some((open, converter));
+        }
+        let Some((open, converter)) = self.session.as_mut() else {
+            return Err(ApiError::field("session", "FIELD_REQUIRED", "no session"));
+        };
+        if c.session != open.name.name() {
+            let same = SessionName::parse("session", &c.session).is_ok_and(|n| n == open.name);
+            if !same {
+                return Err(ApiError::field(
+                    "session",
+                    "SESSION_CHANGED_IN_STREAM",
+                    "every chunk of a stream must name the session of its first chunk",
+                ));
+            }
+        }
+        let width = open.record.sample_width as usize;
+        check_chunk_shape(&c, width, self.state.limits.max_samples_per_chunk)?;
+        let (patient, session) = (open.name.patient.0, open.name.session);
+        if c.seq < open.record.next_seq {
+            let stored = self
+                .state
+                .sessions
+                .get_chunk(self.caller.clinic, patient, session, c.seq)
+                .await?
+                .ok_or_else(|| StoreError::Corrupt(format!("session {session} lacks chunk {}", c.seq)))?;
+            return replay(&stored, &c, open.record.sample_count);
+        }
+        if open.record.closed {
+            return Err(StoreError::SessionClosed(session).into());
+        }
+        if c.seq > open.record.next_seq {
+            return Err(StoreError::SeqGap {
+                expected: open.record.next_seq,
+                got: c.seq,
+            }
+            .into());
+        }
+        if let Some(last) = open.record.last_t_s
+            && c.t_s[0] <= last
+        {
+            return Err(StoreError::SampleTimeNotIncreasing {
+                last_t_s: last,
+                first_t_s: c.t_s[0],
+            }
+            .into());
+        }
+        let (first_t_s, last_t_s) = (c.t_s[0], c.t_s[c.t_s.len() - 1]);
+        let data = match open.layout.kind {
+            // Cheap conversions stay on this task; IK and IMU decomposition go to a blocking thread.
+            SampleKind::Coordinates | SampleKind::JointAngles => converter
+                .convert(&open.loaded.model, c.t_s, c.values)
+                .map_err(|e| sample_error(e, width))?,
+            SampleKind::Fingertips | SampleKind::Imu => {
+                let loaded = open.loaded.clone();
+                let mut moved = std::mem::replace(
+                    converter,
+                    SampleConverter::new(&loaded.model, open.modality, &open.layout).map_err(layout_error)?,
+                );
+                let (back, result) = tokio::task::spawn_blocking(move || {
+                    let r = moved.convert(&loaded.model, c.t_s, c.values);
+                    (moved, r)
+                })
+                .await
+                .map_err(|e| StoreError::Corrupt(format!("conversion task: {e}")))?;
+                *converter = back;
+                result.map_err(|e| sample_error(e, width))?
+            }
+        };
+        let blob = chunk::encode(&data);
+        let new = NewChunk {
+            seq: c.seq,
+            sample_count: data.len() as u32,
+            first_t_s,
+            last_t_s,
+            data: blob,
+        };
+        match self
+            .state
+            .sessions
+            .append_chunk(&self.caller, patient, session, new)
+            .await?
+        {
+            AppendOutcome::Stored { session_sample_count } => {
+                open.record.next_seq = c.seq + 1;
+                open.record.sample_count = session_sample_count;
+                open.record.last_t_s = Some(last_t_s);
+                Ok(ack(c.seq, false, session_sample_count, Some(&data)))
+            }
+            // Another stream stored this seq first.
+            AppendOutcome::Exists {
+                data: stored,
+                session_sample_count,
+            } => {
+                if chunk::same_upload(&stored, &data.t, &data.values) {
+                    Ok(ack(
+                        c.seq,
+                        true,
+                        session_sample_count,
+                        chunk::decode(&stored).ok().as_ref(),
+                    ))
+                } else {
+                    Err(chunk_conflict(c.seq))
+                }
+            }
+        }
+    }
+}
+
+fn chunk_conflict(seq: u64) -> ApiError {
+    ApiError::Precondition {
+        field: "seq".to_owned(),
+        code: "CHUNK_CONFLICT",
+        reason: format!("chunk {seq} was stored before with different samples"),
+    }
+}
+
+/// A resent chunk: acknowledged again when it is bit for bit the stored one, else ABORTED.
+fn replay(stored: &[u8], c: &proto::SessionChunk, session_sample_count: u64) -> ApiResult<proto::ChunkAck> {
+    if chunk::same_upload(stored, &c.t_s, &c.values) {
+        Ok(ack(
+            c.seq,
+            true,
+            session_sample_count,
+            chunk::decode(stored).ok().as_ref(),
+        ))
+    } else {
+        Err(chunk_conflict(c.seq))
+    }
+}
+
+/// Reads every chunk of a session and joins them into one series.
+async fn read_all(state: &AppState, clinic: ClinicId, open: &OpenSession) -> ApiResult<Vec<ChunkData>> {
+    let (patient, session) = (open.name.patient.0, open.name.session);
+    let mut chunks = Vec::with_capacity(open.record.next_seq as usize);
+    let mut from = 0;
+    loop {
+        let page = state
+            .sessions
+            .read_chunks(clinic, patient, session, from, CHUNKS_PER_READ)
+            .await?;
+        let done = page.len() < CHUNKS_PER_READ as usize;
+        for (seq, blob) in page {
+            chunks.push(chunk::decode(&blob).map_err(|e| StoreError::Corrupt(format!("chunk {seq}: {e}")))?);
+            from = seq + 1;
+        }
+        if done {
+            return Ok(chunks);
+        }
+    }
+}
+
+/// The TAM of each finger of the other hand in its latest closed session of the same modality and
+/// exercise: the patient's own normal.
+async fn other_hand_tam(state: &AppState, clinic: ClinicId, open: &OpenSession) -> ApiResult<[Option<f64>; 5]> {
+    let filter = SessionFilter {
+        side: Some(match open.record.side {
+            Side::Right => Side::Left,
+            Side::Left => Side::Right,
+        }),
+        modality: Some(open.record.modality.clone()),
+        exercise: Some(open.record.exercise.clone()),
+        ..SessionFilter::default()
+    };
+    let others = state
+        .sessions
+        .closed_sessions(clinic, open.name.patient.0, &filter, u32::MAX)
+        .await?;
+    let mut tam = [None; 5];
+    if let Some(latest) = others.last()
+        && let Some(m) = stored_metrics(latest)?
+    {
+        for f in &m.fingers {
+            tam[f.finger.index()] = Some(f.tam_deg).filter(|v| *v > 0.0);
+        }
+    }
+    Ok(tam)
+}
+
+/// Computes a session's metrics from its stored chunks.
+fn session_metrics(
+    model: &crate::kinematics::HandModel,
+    modality: Modality,
+    measured: u32,
+    other_hand_tam_deg: [Option<f64>; 5],
+    chunks: &[ChunkData],
+) -> ApiResult<SessionMetrics> {
+    let n: usize = chunks.iter().map(ChunkData::len).sum();
+    let mut t = Vec::with_capacity(n);
+    let mut joints = Vec::with_capacity(n * crate::kinematics::JOINT_COUNT);
+    let mut anatomical = Vec::with_capacity(n);
+    let mut safe = Vec::with_capacity(n);
+    let fingertips = chunks.first().is_some_and(|c| c.residuals.is_some());
+    let mut residuals = Vec::with_capacity(if fingertips { n } else { 0 });
+    for c in chunks {
+        t.extend_from_slice(&c.t);
+        joints.extend_from_slice(c.joint_angles());
+        anatomical.extend_from_slice(&c.outside_anatomical);
+        safe.extend_from_slice(&c.outside_safe);
+        if let Some(r) = &c.residuals {
+            residuals.extend_from_slice(r);
+        }
+    }
+    let ctx = MetricsContext {
+        model,
+        modality,
+        measured,
+        other_hand_tam_deg,
+    };
+    let samples = SessionSamples {
+        t: &t,
+        joints: &joints,
+        outside_anatomical: &anatomical,
+        outside_safe: &safe,
+        ik_residual: fingertips.then_some(residuals.as_slice()),
+    };
+    compute_metrics(&ctx, &samples).map_err(|e| ApiError::Store(StoreError::Corrupt(format!("stored samples: {e}"))))
+}
+
+/// The filter and page-token scope of a list or progress request.
+fn time_filter(
+    after: Option<&prost_types::Timestamp>,
+    before: Option<&prost_types::Timestamp>,
+) -> ApiResult<SessionFilter> {
+    let start_after = optional_micros("start_after", after)?;
+    let start_before = optional_micros("start_before", before)?;
+    if let (Some(a), Some(b)) = (start_after, start_before)
+        && a >= b
+    {
+        return Err(ApiError::field(
+            "start_before",
+            "TIME_RANGE_EMPTY",
+            "must be after start_after",
+        ));
+    }
+    Ok(SessionFilter {
+        start_after,
+        start_before,
+        ..SessionFilter::default()
+    })
+}
+
+#[tonic::async_trait]
+impl SessionService for Sessions {
+    async fn start_session(
+        &self,
+        req: Request<proto::StartSessionRequest>,
+    ) -> Result<Response<proto::Session>, Status> {
+        rpc("StartSession", async {
+            let ctx = context(&req)?;
+            let r = req.into_inner();
+            let patient = PatientId::parse_name("parent", &r.parent)?;
+            record_patient(&patient);
+            let request_id = RequestId::parse_optional("request_id", &r.request_id)?;
+            let side = optional_side("side", r.side)?;
+            let modality = modality("modality", r.modality)?;
+            let exercise = bounded_text(EXERCISE_FIELD, r.exercise)?;
+            let start_time = match r.start_time.as_ref() {
+                Some(t) => micros("start_time", t)?,
+                None => now_micros(),
+            };
+            let kind = sample_kind("sample_kind", r.sample_kind)?;
+            let fingertips = r
+                .fingertips
+                .iter()
+                .enumerate()
+                .map(|(i, f)| finger(&format!("fingertips[{i}]"), *f))
+                .collect::<ApiResult<Vec<Finger>>>()?;
+            let sensors = r
+                .imu_sensors
+                .iter()
+                .enumerate()
+                .map(|(i, s)| {
+                    Ok(SensorSpec {
+                        segment: segment(&format!("imu_sensors[{i}].segment"), s.segment)?,
+                        mounting: mounting(&format!("imu_sensors[{i}].mounting"), s.mounting.as_ref())?,
+                    })
+                })
+                .collect::<ApiResult<Vec<SensorSpec>>>()?;
+            let layout = SampleLayout {
+                kind,
+                fingertips,
+                sensors,
+            };
+            let version = if r.model_version.is_empty() {
+                let side = side.ok_or_else(|| {
+                    ApiError::field(
+                        "side",
+                        "FIELD_REQUIRED",
+                        "a side is required when model_version is empty",
+                    )
+                })?;
+                self.state
+                    .models
+                    .latest_model_version(ctx.caller.clinic, patient.0, side)
+                    .await?
+                    .version
+            } else {
+                let name = ModelVersionName::parse("model_version", &r.model_version)?;
+                if name.patient != patient {
+                    return Err(ApiError::field(
+                        "model_version",
+                        "PATIENT_MISMATCH",
+                        "names a version of another patient than parent",
+                    ));
+                }
+                name.version
+            };
+            let loaded = load_version(&self.state, ctx.caller.clinic, ModelVersionName { patient, version }).await?;
+            let model_side = loaded.model.side();
+            if side.is_some_and(|s| s != model_side) {
+                return Err(ApiError::Precondition {
+                    field: "side".to_owned(),
+                    code: "SIDE_MISMATCH",
+                    reason: format!("the model version is of the {model_side:?} hand"),
+                });
+            }
+            let converter = SampleConverter::new(&loaded.model, modality, &layout).map_err(layout_error)?;
+            let new = NewSession {
+                model_version: version,
+                side: model_side,
+                modality: modality.name().to_owned(),
+                exercise,
+                layout_json: serde_json::to_string(&layout).map_err(|e| StoreError::Corrupt(e.to_string()))?,
+                sample_width: converter.width() as u32,
+                start_time,
+            };
+            let created = self
+                .state
+                .sessions
+                .start_session(&ctx.caller, patient.0, new, request_id.map(|r| r.0))
+                .await?;
+            session_to_proto(&created.record)
+        })
+        .await
+    }
+
+    type RecordSamplesStream = ResultStream<proto::ChunkAck>;
+
+    async fn record_samples(
+        &self,
+        req: Request<Streaming<proto::SessionChunk>>,
+    ) -> Result<Response<Self::RecordSamplesStream>, Status> {
+        rpc("RecordSamples", async {
+            let ctx = context(&req)?;
+            let slot = self.state.streams.acquire(ctx.caller.clinic)?;
+            let mut inbound = req.into_inner();
+            let mut ingest = Ingest {
+                state: self.state.clone(),
+                caller: ctx.caller,
+                session: None,
+            };
+            // Acks go back through a small channel: a client that stops reading them stops the
+            // ingest after a few chunks instead of letting acknowledged work pile up.
+            let (tx, rx) = tokio::sync::mpsc::channel(8);
+            tokio::spawn(async move {
+                let _slot = slot;
+                while let Some(message) = inbound.next().await {
+                    let result = match message {
+                        Ok(c) => ingest.chunk(c).await,
+                        Err(s) => Err(ApiError::Stream(s)),
+                    };
+                    let failed = result.is_err();
+                    if tx.send(result.map_err(Status::from)).await.is_err() || failed {
+                        return;
+                    }
+                }
+            });
+            let stream: Self::RecordSamplesStream = Box::pin(ReceiverStream::new(rx));
+            Ok(stream)
+        })
+        .await
+    }
+
+    async fn close_session(
+        &self,
+        req: Request<proto::CloseSessionRequest>,
+    ) -> Result<Response<proto::Session>, Status> {
+        rpc("CloseSession", async {
+            let ctx = context(&req)?;
+            let r = req.into_inner();
+            // Chunks that land while the metrics are computed make the close retry.
+            for _ in 0..3 {
+                let open = open_session(&self.state, ctx.caller.clinic, "name", &r.name).await?;
+                if open.record.closed {
+                    return session_to_proto(&open.record);
+                }
+                let measured = SampleConverter::new(&open.loaded.model, open.modality, &open.layout)
+                    .map_err(layout_error)?
+                    .measured();
+                let other = other_hand_tam(&self.state, ctx.caller.clinic, &open).await?;
+                let chunks = read_all(&self.state, ctx.caller.clinic, &open).await?;
+                let loaded = open.loaded.clone();
+                let modality = open.modality;
+                let metrics = tokio::task::spawn_blocking(move || {
+                    session_metrics(&loaded.model, modality, measured, other, &chunks)
+                })
+                .await
+                .map_err(|e| StoreError::Corrupt(format!("metrics task: {e}")))??;
+                let json = serde_json::to_string(&metrics).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+                match self
+                    .state
+                    .sessions
+                    .close_session(
+                        &ctx.caller,
+                        open.name.patient.0,
+                        open.name.session,
+                        open.record.next_seq,
+                        json,
+                    )
+                    .await
+                {
+                    Ok(record) => return session_to_proto(&record),
+                    Err(StoreError::SessionChanged(_)) => continue,
+                    Err(e) => return Err(e.into()),
+                }
+            }
+            Err(ApiError::Store(StoreError::SessionChanged(uuid::Uuid::nil())))
+        })
+        .await
+    }
+
+    async fn get_session(&self, req: Request<proto::GetSessionRequest>) -> Result<Response<proto::Session>, Status> {
+        rpc("GetSession", async {
+            let ctx = context(&req)?;
+            let name = SessionName::parse("name", &req.get_ref().name)?;
+            record_patient(&name.patient);
+            let record = self
+                .state
+                .sessions
+                .get_session(ctx.caller.clinic, name.patient.0, name.session)
+                .await?;
+            session_to_proto(&record)
+        })
+        .await
+    }
+
+    async fn list_sessions(
+        &self,
+        req: Request<proto::ListSessionsRequest>,
+    ) -> Result<Response<proto::ListSessionsResponse>, Status> {
+        rpc("ListSessions", async {
+            let ctx = context(&req)?;
+            let r = req.into_inner();
+            let patient = PatientId::parse_name("parent", &r.parent)?;
+            record_patient(&patient);
+            let limit = page_size("page_size", r.page_size)?;
+            let filter = time_filter(r.start_after.as_ref(), r.start_before.as_ref())?;
+            let scope = format!(
+                "sessions:{}:{}:{}:{}",
+                ctx.caller.clinic.0,
+                patient.0,
+                filter.start_after.map_or(String::new(), |t| t.to_string()),
+                filter.start_before.map_or(String::new(), |t| t.to_string())
+            );
+            let before = if r.page_token.is_empty() {
+                None
+            } else {
+                let payload = self.state.tokens.decode(&scope, &r.page_token)?;
+                let (t, id) = payload.split_once(',').ok_or(ApiError::BadPageToken)?;
+                Some(SessionCursor {
+                    start_time: t.parse().map_err(|_| ApiError::BadPageToken)?,
+                    id: uuid::Uuid::try_parse(id).map_err(|_| ApiError::BadPageToken)?,
+                })
+            };
+            let rows = self
+                .state
+                .sessions
+                .list_sessions(ctx.caller.clinic, patient.0, &filter, before, limit + 1)
+                .await?;
+            let (rows, next_page_token) = split_page(rows, limit, |last| {
+                self.state
+                    .tokens
+                    .encode(&scope, &format!("{},{}", last.start_time, last.id))
+            });
+            Ok(proto::ListSessionsResponse {
+                sessions: rows.iter().map(session_to_proto).collect::<ApiResult<_>>()?,
+                next_page_token,
+            })
+        })
+        .await
+    }
+
+    type StreamSessionSamplesStream = ResultStream<proto::SessionSamples>;
+
+    async fn stream_session_samples(
+        &self,
+        req: Request<proto::StreamSessionSamplesRequest>,
+    ) -> Result<Response<Self::StreamSessionSamplesStream>, Status> {
+        rpc("StreamSessionSamples", async {
+            let ctx = context(&req)?;
+            let slot = self.state.streams.acquire(ctx.caller.clinic)?;
+            let r = req.into_inner();
+            let name = SessionName::parse("name", &r.name)?;
+            record_patient(&name.patient);
+            let clinic = ctx.caller.clinic;
+            // Checks the session exists before the stream starts (NOT_FOUND as the call's status).
+            self.state
+                .sessions
+                .get_session(clinic, name.patient.0, name.session)
+                .await?;
+            let state = self.state.clone();
+            let (tx, rx) = tokio::sync::mpsc::channel(4);
+            tokio::spawn(async move {
+                let _slot = slot;
+                let mut from = r.from_seq;
+                loop {
+                    let page = match state
+                        .sessions
+                        .read_chunks(clinic, name.patient.0, name.session, from, CHUNKS_PER_READ)
+                        .await
+                    {
+                        Ok(page) => page,
+                        Err(e) => {
+                            let _ = tx.send(Err(Status::from(ApiError::from(e)))).await;
+                            return;
+                        }
+                    };
+                    let done = page.len() < CHUNKS_PER_READ as usize;
+                    for (seq, blob) in page {
+                        let message = chunk::decode(&blob).map(|d| samples_to_proto(seq, d)).map_err(|e| {
+                            Status::from(ApiError::from(StoreError::Corrupt(format!("chunk {seq}: {e}"))))
+                        });
+                        if tx.send(message).await.is_err() {
+                            return;
+                        }
+                        from = seq + 1;
+                    }
+                    if done {
+                        return;
+                    }
+                }
+            });
+            let stream: Self::StreamSessionSamplesStream = Box::pin(ReceiverStream::new(rx));
+            Ok(stream)
+        })
+        .await
+    }
+
+    async fn get_progress(
+        &self,
+        _req: Request<proto::GetProgressRequest>,
+    ) -> Result<Response<proto::Progress>, Status> {
+        Err(Status::unimplemented("progress"))
+    }
+
+    async fn render_progress_chart(
+        &self,
+        _req: Request<proto::RenderProgressChartRequest>,
+    ) -> Result<Response<proto::ProgressChart>, Status> {
+        Err(Status::unimplemented("chart"))
+    }
+}
+
+fn samples_to_proto(seq: u64, d: ChunkData) -> proto::SessionSamples {
+    let joint_angles = match d.joints {
+        Some(j) => j,
+        None => d.values.clone(),
+    };
+    proto::SessionSamples {
+        seq,
+        t_s: d.t,
+        values: d.values,
+        joint_angles,
+        outside_anatomical: d.outside_anatomical,
+        outside_safe: d.outside_safe,
+        ik_residual_m: d.residuals.unwrap_or_default(),
+    }
+}

@@ -1,0 +1,465 @@
+//! SQLite implementation of [`SessionRepository`]: sessions and their chunk blobs.
+
+use async_trait::async_trait;
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+use uuid::Uuid;
+
+use super::{
+    BEGIN_IMMEDIATE, IdempotentResult, SqliteStore, fetch_idempotency_key, insert_audit, insert_idempotency_key,
+    now_micros, parse_side, parse_uuid, patient_exists, side_text, uuid_text, version_from_db,
+};
+use crate::domain::{Caller, ClinicId, PatientId};
+use crate::store::{
+    AppendOutcome, Created, NewChunk, NewSession, SessionCursor, SessionFilter, SessionRecord, SessionRepository,
+    StoreError,
+};
+
+/// Sessions read through their patient (`p`), so that the clinic filter applies.
+macro_rules! select_sessions {
+    ($rest:literal) => {
+        concat!(
+            "SELECT s.id AS id, s.patient_id AS patient_id, s.model_version AS model_version, s.side AS side, \
+             s.modality AS modality, s.exercise AS exercise, s.layout_json AS layout_json, \
+             s.sample_width AS sample_width, s.start_time AS start_time, s.state AS state, s.next_seq AS next_seq, \
+             s.sample_count AS sample_count, s.last_t_s AS last_t_s, s.created_at AS created_at, \
+             s.closed_at AS closed_at, s.metrics_json AS metrics_json \
+             FROM sessions s JOIN patients p ON p.id = s.patient_id ",
+            $rest
+        )
+    };
+}
+
+fn non_negative(value: i64, column: &str) -> Result<u64, StoreError> {
+    u64::try_from(value).map_err(|_| StoreError::Corrupt(format!("{column}: {value}")))
+}
+
+fn to_db(value: u64) -> Result<i64, StoreError> {
+    i64::try_from(value).map_err(|_| StoreError::Corrupt(format!("counter {value} exceeds the database range")))
+}
+
+fn session_from_row(row: &SqliteRow) -> Result<SessionRecord, StoreError> {
+    let id: String = row.try_get("id")?;
+    let patient: String = row.try_get("patient_id")?;
+    let side: String = row.try_get("side")?;
+    let state: String = row.try_get("state")?;
+    let width: i64 = row.try_get("sample_width")?;
+    Ok(SessionRecord {
+        id: parse_uuid(&id, "sessions.id")?,
+        patient_id: parse_uuid(&patient, "sessions.patient_id")?,
+        model_version: version_from_db(row.try_get("model_version")?, "sessions.model_version")?,
+        side: parse_side(&side, "sessions.side")?,
+        modality: row.try_get("modality")?,
+        exercise: row.try_get("exercise")?,
+        layout_json: row.try_get("layout_json")?,
+        sample_width: u32::try_from(width)
+            .map_err(|_| StoreError::Corrupt(format!("sessions.sample_width: {width}")))?,
+        start_time: row.try_get("start_time")?,
+        closed: match state.as_str() {
+            "open" => false,
+            "closed" => true,
+            other => return Err(StoreError::Corrupt(format!("sessions.state: {other:?}"))),
+        },
+        next_seq: non_negative(row.try_get("next_seq")?, "sessions.next_seq")?,
+        sample_count: non_negative(row.try_get("sample_count")?, "sessions.sample_count")?,
+        last_t_s: row.try_get("last_t_s")?,
+        created_at: row.try_get("created_at")?,
+        closed_at: row.try_get("closed_at")?,
+        metrics_json: row.try_get("metrics_json")?,
+    })
+}
+
+async fn fetch_session<'e>(
+    executor: impl sqlx::SqliteExecutor<'e>,
+    clinic: ClinicId,
+    patient: Uuid,
+    id: Uuid,
+) -> Result<Option<SessionRecord>, StoreError> {
+    let row = sqlx::query(select_sessions!(
+        "WHERE s.id = ? AND s.patient_id = ? AND p.clinic_id = ?"
+    ))
+    .bind(uuid_text(id))
+    .bind(uuid_text(patient))
+    .bind(uuid_text(clinic.0))
+    .fetch_optional(executor)
+    .await?;
+    row.as_ref().map(session_from_row).transpose()
+}
+
+/// `SessionNotFound` or, when the patient is not the clinic's either, `PatientNotFound`.
+async fn missing_session<'e>(
+    executor: impl sqlx::SqliteExecutor<'e>,
+    clinic: ClinicId,
+    patient: Uuid,
+    session: Uuid,
+) -> StoreError {
+    match patient_exists(executor, clinic, patient).await {
+        Ok(true) => StoreError::SessionNotFound { patient, session },
+        Ok(false) => StoreError::PatientNotFound(patient),
+        Err(e) => e,
+    }
+}
+
+/// `patients/{p}/sessions/{s}` (the audit trail's resource name).
+pub fn session_resource(patient: Uuid, id: Uuid) -> String {
+    format!("{}/sessions/{id}", PatientId(patient).name())
+}
+
+/// The dynamic part of a session query: filter conditions appended to a static prefix, each
+/// value bound in order. Only fixed SQL fragments are concatenated, never input.
+struct FilterSql {
+    conditions: String,
+}
+
+impl FilterSql {
+    fn new(filter: &SessionFilter) -> FilterSql {
+        let mut conditions = String::new();
+        if filter.start_after.is_some() {
+            conditions.push_str(" AND s.start_time >= ?");
+        }
+        if filter.start_before.is_some() {
+            conditions.push_str(" AND s.start_time < ?");
+        }
+        if filter.side.is_some() {
+            conditions.push_str(" AND s.side = ?");
+        }
+        if filter.modality.is_some() {
+            conditions.push_str(" AND s.modality = ?");
+        }
+        if filter.exercise.is_some() {
+            conditions.push_str(" AND s.exercise = ?");
+        }
+        if filter.closed_only {
+            conditions.push_str(" AND s.state = 'closed'");
+        }
+        FilterSql { conditions }
+    }
+}
+
+fn bind_filter<'q>(
+    mut query: sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
+    filter: &'q SessionFilter,
+) -> sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
+    if let Some(t) = filter.start_after {
+        query = query.bind(t);
+    }
+    if let Some(t) = filter.start_before {
+        query = query.bind(t);
+    }
+    if let Some(side) = filter.side {
+        query = query.bind(side_text(side));
+    }
+    if let Some(m) = &filter.modality {
+        query = query.bind(m.as_str());
+    }
+    if let Some(e) = &filter.exercise {
+        query = query.bind(e.as_str());
+    }
+    query
+}
+
+#[async_trait]
+impl SessionRepository for SqliteStore {
+    async fn start_session(
+        &self,
+        caller: &Caller,
+        patient: Uuid,
+        new: NewSession,
+        request_id: Option<Uuid>,
+    ) -> Result<Created<SessionRecord>, StoreError> {
+        let clinic = caller.clinic;
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        if !patient_exists(&mut *tx, clinic, patient).await? {
+            return Err(StoreError::PatientNotFound(patient));
+        }
+        if let Some(request_id) = request_id
+            && let Some(first) = fetch_idempotency_key(&mut *tx, clinic, request_id).await?
+        {
+            let IdempotentResult::Session {
+                patient: first_patient,
+                session,
+            } = first
+            else {
+                return Err(StoreError::RequestIdReused(request_id));
+            };
+            if first_patient != patient {
+                return Err(StoreError::RequestIdReused(request_id));
+            }
+            let record = fetch_session(&mut *tx, clinic, patient, session)
+                .await?
+                .ok_or_else(|| StoreError::Corrupt(format!("request id {request_id} names missing session")))?;
+            tx.commit().await?;
+            return Ok(Created { record, replayed: true });
+        }
+        let now = now_micros();
+        let record = SessionRecord {
+            id: Uuid::new_v4(),
+            patient_id: patient,
+            model_version: new.model_version,
+            side: new.side,
+            modality: new.modality,
+            exercise: new.exercise,
+            layout_json: new.layout_json,
+            sample_width: new.sample_width,
+            start_time: new.start_time,
+            closed: false,
+            next_seq: 0,
+            sample_count: 0,
+            last_t_s: None,
+            created_at: now,
+            closed_at: None,
+            metrics_json: None,
+        };
+        sqlx::query(
+            "INSERT INTO sessions (id, patient_id, model_version, side, modality, exercise, layout_json, \
+             sample_width, start_time, state, next_seq, sample_count, last_t_s, created_at, closed_at, metrics_json) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'open', 0, 0, NULL, ?, NULL, NULL)",
+        )
+        .bind(uuid_text(record.id))
+        .bind(uuid_text(patient))
+        .bind(i64::from(record.model_version))
+        .bind(side_text(record.side))
+        .bind(record.modality.as_str())
+        .bind(record.exercise.as_str())
+        .bind(record.layout_json.as_str())
+        .bind(i64::from(record.sample_width))
+        .bind(record.start_time)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        if let Some(request_id) = request_id {
+            let result = IdempotentResult::Session {
+                patient,
+                session: record.id,
+            };
+            insert_idempotency_key(&mut *tx, clinic, request_id, result, now).await?;
+        }
+        insert_audit(&mut *tx, caller, &session_resource(patient, record.id), request_id, now).await?;
+        tx.commit().await?;
+        Ok(Created {
+            record,
+            replayed: false,
+        })
+    }
+
+    async fn get_session(&self, clinic: ClinicId, patient: Uuid, id: Uuid) -> Result<SessionRecord, StoreError> {
+        match fetch_session(&self.pool, clinic, patient, id).await? {
+            Some(found) => Ok(found),
+            None => Err(missing_session(&self.pool, clinic, patient, id).await),
+        }
+    }
+
+    async fn list_sessions(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        filter: &SessionFilter,
+        before: Option<SessionCursor>,
+        limit: u32,
+    ) -> Result<Vec<SessionRecord>, StoreError> {
+        let conditions = FilterSql::new(filter).conditions;
+        let cursor = if before.is_some() {
+            " AND s.start_time <= ? AND (s.start_time < ? OR (s.start_time = ? AND s.id < ?))"
+        } else {
+            ""
+        };
+        let sql = format!(
+            "{}WHERE s.patient_id = ? AND p.clinic_id = ?{conditions}{cursor} \
+             ORDER BY s.start_time DESC, s.id DESC LIMIT ?",
+            select_sessions!("")
+        );
+        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(uuid_text(patient))
+            .bind(uuid_text(clinic.0));
+        query = bind_filter(query, filter);
+        if let Some(c) = before {
+            query = query
+                .bind(c.start_time)
+                .bind(c.start_time)
+                .bind(c.start_time)
+                .bind(uuid_text(c.id));
+        }
+        let rows = query.bind(i64::from(limit)).fetch_all(&self.pool).await?;
+        if rows.is_empty() && !patient_exists(&self.pool, clinic, patient).await? {
+            return Err(StoreError::PatientNotFound(patient));
+        }
+        rows.iter().map(session_from_row).collect()
+    }
+
+    async fn closed_sessions(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        filter: &SessionFilter,
+        limit: u32,
+    ) -> Result<Vec<SessionRecord>, StoreError> {
+        let filter = SessionFilter {
+            closed_only: true,
+            ..filter.clone()
+        };
+        let conditions = FilterSql::new(&filter).conditions;
+        let sql = format!(
+            "{}WHERE s.patient_id = ? AND p.clinic_id = ?{conditions} ORDER BY s.start_time, s.id LIMIT ?",
+            select_sessions!("")
+        );
+        let query = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(uuid_text(patient))
+            .bind(uuid_text(clinic.0));
+        let rows = bind_filter(query, &filter)
+            .bind(i64::from(limit))
+            .fetch_all(&self.pool)
+            .await?;
+        if rows.is_empty() && !patient_exists(&self.pool, clinic, patient).await? {
+            return Err(StoreError::PatientNotFound(patient));
+        }
+        rows.iter().map(session_from_row).collect()
+    }
+
+    async fn append_chunk(
+        &self,
+        caller: &Caller,
+        patient: Uuid,
+        session: Uuid,
+        chunk: NewChunk,
+    ) -> Result<AppendOutcome, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let Some(current) = fetch_session(&mut *tx, caller.clinic, patient, session).await? else {
+            return Err(missing_session(&mut *tx, caller.clinic, patient, session).await);
+        };
+        if chunk.seq < current.next_seq {
+            let data: Vec<u8> = sqlx::query_scalar("SELECT data FROM session_chunks WHERE session_id = ? AND seq = ?")
+                .bind(uuid_text(session))
+                .bind(to_db(chunk.seq)?)
+                .fetch_optional(&mut *tx)
+                .await?
+                .ok_or_else(|| StoreError::Corrupt(format!("session {session} lacks chunk {}", chunk.seq)))?;
+            return Ok(AppendOutcome::Exists {
+                data,
+                session_sample_count: current.sample_count,
+            });
+        }
+        if current.closed {
+            return Err(StoreError::SessionClosed(session));
+        }
+        if chunk.seq > current.next_seq {
+            return Err(StoreError::SeqGap {
+                expected: current.next_seq,
+                got: chunk.seq,
+            });
+        }
+        if let Some(last_t_s) = current.last_t_s
+            && chunk.first_t_s <= last_t_s
+        {
+            return Err(StoreError::SampleTimeNotIncreasing {
+                last_t_s,
+                first_t_s: chunk.first_t_s,
+            });
+        }
+        let seq = to_db(chunk.seq)?;
+        sqlx::query("INSERT INTO session_chunks (session_id, seq, sample_count, data) VALUES (?, ?, ?, ?)")
+            .bind(uuid_text(session))
+            .bind(seq)
+            .bind(i64::from(chunk.sample_count))
+            .bind(chunk.data.as_slice())
+            .execute(&mut *tx)
+            .await?;
+        let session_sample_count = current.sample_count + u64::from(chunk.sample_count);
+        sqlx::query("UPDATE sessions SET next_seq = ?, sample_count = ?, last_t_s = ? WHERE id = ?")
+            .bind(seq + 1)
+            .bind(to_db(session_sample_count)?)
+            .bind(chunk.last_t_s)
+            .bind(uuid_text(session))
+            .execute(&mut *tx)
+            .await?;
+        insert_audit(
+            &mut *tx,
+            caller,
+            &session_resource(patient, session),
+            None,
+            now_micros(),
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(AppendOutcome::Stored { session_sample_count })
+    }
+
+    async fn get_chunk(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        session: Uuid,
+        seq: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError> {
+        let mut chunks = self.read_chunks(clinic, patient, session, seq, 1).await?;
+        Ok(match chunks.pop() {
+            Some((found, data)) if found == seq => Some(data),
+            _ => None,
+        })
+    }
+
+    async fn read_chunks(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        session: Uuid,
+        from_seq: u64,
+        limit: u32,
+    ) -> Result<Vec<(u64, Vec<u8>)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT c.seq AS seq, c.data AS data FROM session_chunks c JOIN sessions s ON s.id = c.session_id \
+             JOIN patients p ON p.id = s.patient_id \
+             WHERE c.session_id = ? AND s.patient_id = ? AND p.clinic_id = ? AND c.seq >= ? ORDER BY c.seq LIMIT ?",
+        )
+        .bind(uuid_text(session))
+        .bind(uuid_text(patient))
+        .bind(uuid_text(clinic.0))
+        .bind(to_db(from_seq)?)
+        .bind(i64::from(limit))
+        .fetch_all(&self.pool)
+        .await?;
+        if rows.is_empty() && fetch_session(&self.pool, clinic, patient, session).await?.is_none() {
+            return Err(missing_session(&self.pool, clinic, patient, session).await);
+        }
+        rows.iter()
+            .map(|row| {
+                Ok((
+                    non_negative(row.try_get("seq")?, "session_chunks.seq")?,
+                    row.try_get("data")?,
+                ))
+            })
+            .collect()
+    }
+
+    async fn close_session(
+        &self,
+        caller: &Caller,
+        patient: Uuid,
+        session: Uuid,
+        expected_next_seq: u64,
+        metrics_json: String,
+    ) -> Result<SessionRecord, StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        let Some(mut current) = fetch_session(&mut *tx, caller.clinic, patient, session).await? else {
+            return Err(missing_session(&mut *tx, caller.clinic, patient, session).await);
+        };
+        if current.closed {
+            return Ok(current);
+        }
+        if current.next_seq != expected_next_seq {
+            return Err(StoreError::SessionChanged(session));
+        }
+        let now = now_micros();
+        sqlx::query("UPDATE sessions SET state = 'closed', closed_at = ?, metrics_json = ? WHERE id = ?")
+            .bind(now)
+            .bind(metrics_json.as_str())
+            .bind(uuid_text(session))
+            .execute(&mut *tx)
+            .await?;
+        insert_audit(&mut *tx, caller, &session_resource(patient, session), None, now).await?;
+        tx.commit().await?;
+        current.closed = true;
+        current.closed_at = Some(now);
+        current.metrics_json = Some(metrics_json);
+        Ok(current)
+    }
+}
