@@ -66,6 +66,10 @@ pub struct ServeConfig {
     /// Streaming calls one clinic may have open at once.
     #[arg(long, env = "HANDMODEL_MAX_STREAMS_PER_CLINIC", default_value_t = 8)]
     pub max_streams_per_clinic: usize,
+    /// `synchronous = FULL`: every acknowledged write is fsynced, so it survives a power loss or an
+    /// OS crash too (the default, NORMAL, survives a crash of the server process).
+    #[arg(long, env = "HANDMODEL_SYNCHRONOUS_FULL")]
+    pub synchronous_full: bool,
     /// PEM certificate chain: serve TLS (with --tls-key).
     #[arg(long, env = "HANDMODEL_TLS_CERT", requires = "tls_key")]
     pub tls_cert: Option<PathBuf>,
@@ -99,6 +103,7 @@ impl ServeConfig {
             rate_limit_burst: 2_000,
             request_timeout_s: 300,
             max_streams_per_clinic: 8,
+            synchronous_full: false,
             tls_cert: None,
             tls_key: None,
             tls_client_ca: None,

@@ -130,7 +130,11 @@ impl Application {
     /// Opens (creating and migrating) the database and binds the listener.
     pub async fn build(config: ServeConfig) -> Result<Application, StartupError> {
         let tls = tls_config(&config)?;
-        let store = SqliteStore::open(&config.database).await?;
+        let options = crate::store::sqlite::StoreOptions {
+            synchronous_full: config.synchronous_full,
+            ..Default::default()
+        };
+        let store = SqliteStore::open_with(&config.database, options).await?;
         let first_key_file = bootstrap_first_key(&store, &config.key_file_path()).await?;
         let key = store.secret("page_tokens").await?;
         let store_arc = Arc::new(store.clone());

@@ -12,6 +12,7 @@ pub mod models;
 pub mod oversize;
 pub mod page_token;
 pub mod patients;
+pub mod progress;
 pub mod sessions;
 pub mod streams;
 

@@ -179,7 +179,7 @@ fn stored_layout(r: &SessionRecord) -> ApiResult<SampleLayout> {
         .map_err(|e| ApiError::Store(StoreError::Corrupt(format!("sessions.layout_json: {e}"))))
 }
 
-fn stored_metrics(r: &SessionRecord) -> ApiResult<Option<SessionMetrics>> {
+pub(super) fn stored_metrics(r: &SessionRecord) -> ApiResult<Option<SessionMetrics>> {
     r.metrics_json
         .as_deref()
         .map(serde_json::from_str)
@@ -657,7 +657,7 @@ fn session_metrics(
 }
 
 /// The filter and page-token scope of a list or progress request.
-fn time_filter(
+pub(super) fn time_filter(
     after: Option<&prost_types::Timestamp>,
     before: Option<&prost_types::Timestamp>,
 ) -> ApiResult<SessionFilter> {
@@ -976,18 +976,23 @@ impl SessionService for Sessions {
         .await
     }
 
-    async fn get_progress(
-        &self,
-        _req: Request<proto::GetProgressRequest>,
-    ) -> Result<Response<proto::Progress>, Status> {
-        Err(Status::unimplemented("progress"))
+    async fn get_progress(&self, req: Request<proto::GetProgressRequest>) -> Result<Response<proto::Progress>, Status> {
+        rpc("GetProgress", async {
+            let ctx = context(&req)?;
+            super::progress::progress(&self.state, ctx.caller.clinic, req.get_ref()).await
+        })
+        .await
     }
 
     async fn render_progress_chart(
         &self,
-        _req: Request<proto::RenderProgressChartRequest>,
+        req: Request<proto::RenderProgressChartRequest>,
     ) -> Result<Response<proto::ProgressChart>, Status> {
-        Err(Status::unimplemented("chart"))
+        rpc("RenderProgressChart", async {
+            let ctx = context(&req)?;
+            super::progress::chart(&self.state, ctx.caller.clinic, req.get_ref()).await
+        })
+        .await
     }
 }
 
