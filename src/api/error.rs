@@ -57,6 +57,13 @@ pub enum ApiError {
         code: &'static str,
         reason: String,
     },
+    /// The request contradicts what was stored before (e.g. a resent chunk with other samples).
+    #[error("{field}: {reason}")]
+    Conflict {
+        field: String,
+        code: &'static str,
+        reason: String,
+    },
     /// A client stream failed to deliver a message (transport error, oversized message).
     #[error("request stream: {}", .0.message())]
     Stream(Status),
@@ -140,6 +147,10 @@ impl From<ApiError> for Status {
             ApiError::Precondition { field, code, .. } => {
                 let meta = HashMap::from([("field".to_owned(), field.clone())]);
                 status(Code::FailedPrecondition, code, message, meta, Some(&field))
+            }
+            ApiError::Conflict { field, code, .. } => {
+                let meta = HashMap::from([("field".to_owned(), field.clone())]);
+                status(Code::Aborted, code, message, meta, Some(&field))
             }
             ApiError::Stream(s) => {
                 let (code, reason) = if crate::api::oversize::is_oversize(&s) {

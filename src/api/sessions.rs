@@ -547,7 +547,7 @@ impl Ingest {
 }
 
 fn chunk_conflict(seq: u64) -> ApiError {
-    ApiError::Precondition {
+    ApiError::Conflict {
         field: "seq".to_owned(),
         code: "CHUNK_CONFLICT",
         reason: format!("chunk {seq} was stored before with different samples"),
