@@ -10,6 +10,7 @@ use tonic::{Request, Status};
 use crate::proto::kinematics_service_client::KinematicsServiceClient;
 use crate::proto::model_service_client::ModelServiceClient;
 use crate::proto::patient_service_client::PatientServiceClient;
+use crate::proto::session_service_client::SessionServiceClient;
 
 /// Adds the API key to each request.
 #[derive(Clone)]
@@ -32,12 +33,13 @@ impl Interceptor for BearerAuth {
 /// A channel that authenticates every call.
 pub type AuthChannel = InterceptedService<Channel, BearerAuth>;
 
-/// The three handmodel clients on one channel and key.
+/// The handmodel clients on one channel and key.
 #[derive(Clone)]
 pub struct Clients {
     pub patients: PatientServiceClient<AuthChannel>,
     pub models: ModelServiceClient<AuthChannel>,
     pub kinematics: KinematicsServiceClient<AuthChannel>,
+    pub sessions: SessionServiceClient<AuthChannel>,
 }
 
 impl Clients {
@@ -47,7 +49,10 @@ impl Clients {
             patients: PatientServiceClient::with_interceptor(channel.clone(), auth.clone()),
             models: ModelServiceClient::with_interceptor(channel.clone(), auth.clone())
                 .max_decoding_message_size(max_message_bytes),
-            kinematics: KinematicsServiceClient::with_interceptor(channel, auth)
+            kinematics: KinematicsServiceClient::with_interceptor(channel.clone(), auth.clone())
+                .max_decoding_message_size(max_message_bytes)
+                .max_encoding_message_size(max_message_bytes),
+            sessions: SessionServiceClient::with_interceptor(channel, auth)
                 .max_decoding_message_size(max_message_bytes)
                 .max_encoding_message_size(max_message_bytes),
         }

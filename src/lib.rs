@@ -6,6 +6,7 @@
 pub mod admin;
 pub mod api;
 pub mod calibration;
+pub mod chart_command;
 pub mod client;
 pub mod config;
 pub mod domain;

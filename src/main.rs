@@ -46,6 +46,8 @@ enum Command {
     Health(HealthArgs),
     /// Administration against the database file: clinics, API keys, audit trail, backup.
     Admin(handmodel::admin::AdminArgs),
+    /// A patient's progress chart (SVG) from a running server or a database file.
+    Chart(handmodel::chart_command::ChartArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -305,6 +307,20 @@ fn admin(args: &handmodel::admin::AdminArgs) -> Result<String, CliError> {
     })
 }
 
+/// `chart ...`: see `handmodel::chart_command`.
+fn chart(args: &handmodel::chart_command::ChartArgs) -> Result<String, CliError> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| CliError::Failure(format!("cannot start the runtime: {e}")))?;
+    runtime
+        .block_on(handmodel::chart_command::run(args))
+        .map_err(|e| match e {
+            handmodel::chart_command::ChartCommandError::Input(msg) => CliError::Input(msg),
+            handmodel::chart_command::ChartCommandError::Failure(msg) => CliError::Failure(msg),
+        })
+}
+
 /// Runs the service until SIGINT/SIGTERM.
 fn serve(config: handmodel::config::ServeConfig) -> ExitCode {
     handmodel::telemetry::init(config.log_format, &config.log_level);
@@ -343,6 +359,7 @@ fn main() -> ExitCode {
         Command::Serve(config) => return serve(config),
         Command::Health(args) => return health(&args),
         Command::Admin(args) => admin(&args),
+        Command::Chart(args) => chart(&args),
     };
     match result {
         Ok(out) => {

@@ -979,7 +979,7 @@ impl SessionService for Sessions {
     async fn get_progress(&self, req: Request<proto::GetProgressRequest>) -> Result<Response<proto::Progress>, Status> {
         rpc("GetProgress", async {
             let ctx = context(&req)?;
-            super::progress::progress(&self.state, ctx.caller.clinic, req.get_ref()).await
+            super::progress::progress(self.state.sessions.as_ref(), ctx.caller.clinic, req.get_ref()).await
         })
         .await
     }
@@ -990,7 +990,7 @@ impl SessionService for Sessions {
     ) -> Result<Response<proto::ProgressChart>, Status> {
         rpc("RenderProgressChart", async {
             let ctx = context(&req)?;
-            super::progress::chart(&self.state, ctx.caller.clinic, req.get_ref()).await
+            super::progress::chart(self.state.sessions.as_ref(), ctx.caller.clinic, req.get_ref()).await
         })
         .await
     }

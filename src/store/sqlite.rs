@@ -126,6 +126,18 @@ impl SqliteStore {
         &self.pool
     }
 
+    /// The clinic of a patient, for tools that work on the database file as its operator (e.g.
+    /// `handmodel chart --database`); the API never asks this (its caller names the clinic).
+    pub async fn clinic_of_patient(&self, id: Uuid) -> Result<Option<ClinicId>, StoreError> {
+        let clinic: Option<String> = sqlx::query_scalar("SELECT clinic_id FROM patients WHERE id = ?")
+            .bind(uuid_text(id))
+            .fetch_optional(&self.pool)
+            .await?;
+        clinic
+            .map(|c| parse_uuid(&c, "patients.clinic_id").map(ClinicId))
+            .transpose()
+    }
+
     /// Closes both pools; the last connection to close checkpoints the WAL into the file.
     pub async fn close(&self) {
         self.pool.close().await;

@@ -1,0 +1,272 @@
+//! `handmodel chart`: a patient's progress chart (SVG) from a running server or, for the
+//! operator, straight from a database file. Both paths answer the same RenderProgressChart query.
+
+use std::path::PathBuf;
+use std::str::FromStr;
+
+use crate::client::{BearerAuth, Clients};
+use crate::domain::PatientId;
+use crate::kinematics::{Finger, JointId, Modality};
+use crate::proto;
+use crate::store::sqlite::SqliteStore;
+
+#[derive(Debug, clap::Args)]
+pub struct ChartArgs {
+    /// The patient: "patients/{id}".
+    #[arg(long)]
+    pub patient: String,
+    /// Which hand's sessions: right or left.
+    #[arg(long, default_value = "right")]
+    pub side: String,
+    /// A metric to draw, `KIND[:JOINT|FINGER]`, e.g. `tam_percent:index`, `joint_range:IndexPIP`,
+    /// `sparc`; repeat for more. Kinds: joint_range, joint_min, joint_max, joint_peak_speed, tam,
+    /// tam_percent, strickland_percent, sparc, ldlj, repetitions, samples_outside_safe,
+    /// coupling_ratio. None: every metric (narrowed by --finger / --joint).
+    #[arg(long = "metric")]
+    pub metrics: Vec<String>,
+    #[arg(long)]
+    pub finger: Option<String>,
+    #[arg(long)]
+    pub joint: Option<String>,
+    /// Only sessions of this modality (circular, prismatic, index_exercise, ...).
+    #[arg(long)]
+    pub modality: Option<String>,
+    /// Only sessions with this exercise label.
+    #[arg(long)]
+    pub exercise: Option<String>,
+    /// Sessions starting on or after this day (YYYY-MM-DD, UTC).
+    #[arg(long)]
+    pub after: Option<String>,
+    /// Sessions starting before this day (YYYY-MM-DD, UTC).
+    #[arg(long)]
+    pub before: Option<String>,
+    #[arg(long, default_value_t = 800)]
+    pub width: u32,
+    #[arg(long, default_value_t = 480)]
+    pub height: u32,
+    /// Write the SVG here (default: standard output).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Ask this server (with --key-file).
+    #[arg(long, conflicts_with = "database", required_unless_present = "database")]
+    pub addr: Option<String>,
+    /// File holding the API key for --addr.
+    #[arg(long, requires = "addr")]
+    pub key_file: Option<PathBuf>,
+    /// Read this database file instead of asking a server (as its operator).
+    #[arg(long)]
+    pub database: Option<PathBuf>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ChartCommandError {
+    /// The arguments are wrong (exit 2).
+    #[error("{0}")]
+    Input(String),
+    /// The server, the database or the file failed (exit 1).
+    #[error("{0}")]
+    Failure(String),
+}
+
+fn input(msg: impl ToString) -> ChartCommandError {
+    ChartCommandError::Input(msg.to_string())
+}
+
+const KINDS: [(&str, proto::MetricKind); 12] = [
+    ("joint_range", proto::MetricKind::JointRange),
+    ("joint_min", proto::MetricKind::JointMin),
+    ("joint_max", proto::MetricKind::JointMax),
+    ("joint_peak_speed", proto::MetricKind::JointPeakSpeed),
+    ("tam", proto::MetricKind::Tam),
+    ("tam_percent", proto::MetricKind::TamPercent),
+    ("strickland_percent", proto::MetricKind::StricklandPercent),
+    ("sparc", proto::MetricKind::Sparc),
+    ("ldlj", proto::MetricKind::Ldlj),
+    ("repetitions", proto::MetricKind::Repetitions),
+    ("samples_outside_safe", proto::MetricKind::SamplesOutsideSafe),
+    ("coupling_ratio", proto::MetricKind::CouplingRatio),
+];
+
+fn joint_number(name: &str) -> Result<i32, ChartCommandError> {
+    JointId::from_str(name)
+        .map(crate::api::convert::joint_to_proto)
+        .map_err(|_| input(format!("{name:?} is not a joint (e.g. IndexPIP)")))
+}
+
+fn finger_number(name: &str) -> Result<i32, ChartCommandError> {
+    Finger::from_str(name)
+        .map(crate::api::convert::finger_to_proto)
+        .map_err(|_| input(format!("{name:?} is not a finger (index, middle, ring, little, thumb)")))
+}
+
+fn metric(spec: &str) -> Result<proto::MetricSelector, ChartCommandError> {
+    let (kind, target) = match spec.split_once(':') {
+        Some((k, t)) => (k, Some(t)),
+        None => (spec, None),
+    };
+    let kind = KINDS
+        .iter()
+        .find(|(name, _)| name.eq_ignore_ascii_case(kind))
+        .map(|(_, k)| *k)
+        .ok_or_else(|| input(format!("--metric {spec:?}: unknown kind {kind:?}")))?;
+    let mut selector = proto::MetricSelector {
+        kind: kind as i32,
+        ..Default::default()
+    };
+    if let Some(t) = target {
+        match joint_number(t) {
+            Ok(j) => selector.joint = j,
+            Err(_) => selector.finger = finger_number(t)?,
+        }
+    }
+    Ok(selector)
+}
+
+/// Days since 1970-01-01 of a proleptic Gregorian date (Howard Hinnant's algorithm).
+fn days_from_civil(y: i64, m: i64, d: i64) -> i64 {
+    let y = if m <= 2 { y - 1 } else { y };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let mp = (m + 9) % 12;
+    let doy = (153 * mp + 2) / 5 + d - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    era * 146_097 + doe - 719_468
+}
+
+fn day(flag: &str, text: &str) -> Result<prost_types::Timestamp, ChartCommandError> {
+    let bad = || input(format!("{flag} {text:?}: expected YYYY-MM-DD"));
+    let mut parts = text.splitn(3, '-');
+    let mut next = |lo: i64, hi: i64| -> Result<i64, ChartCommandError> {
+        let v: i64 = parts.next().ok_or_else(bad)?.parse().map_err(|_| bad())?;
+        if (lo..=hi).contains(&v) { Ok(v) } else { Err(bad()) }
+    };
+    let (y, m, d) = (next(1900, 2999)?, next(1, 12)?, next(1, 31)?);
+    Ok(prost_types::Timestamp {
+        seconds: days_from_civil(y, m, d) * 86_400,
+        nanos: 0,
+    })
+}
+
+/// The RenderProgressChart request the arguments describe.
+pub fn request(a: &ChartArgs) -> Result<proto::RenderProgressChartRequest, ChartCommandError> {
+    let patient = PatientId::parse_name("--patient", &a.patient).map_err(|e| input(e.to_string()))?;
+    let side = match a.side.to_ascii_lowercase().as_str() {
+        "right" => proto::Side::Right,
+        "left" => proto::Side::Left,
+        other => return Err(input(format!("--side {other:?}: right or left"))),
+    };
+    let modality = match &a.modality {
+        None => 0,
+        Some(m) => Modality::from_str(m)
+            .map(crate::api::convert::modality_to_proto)
+            .map_err(|_| input(format!("--modality {m:?} is not a modality")))?,
+    };
+    Ok(proto::RenderProgressChartRequest {
+        query: Some(proto::GetProgressRequest {
+            parent: patient.name(),
+            side: side as i32,
+            start_after: a.after.as_deref().map(|t| day("--after", t)).transpose()?,
+            start_before: a.before.as_deref().map(|t| day("--before", t)).transpose()?,
+            modality,
+            exercise: a.exercise.clone().unwrap_or_default(),
+            metrics: a.metrics.iter().map(|m| metric(m)).collect::<Result<_, _>>()?,
+            finger: a.finger.as_deref().map(finger_number).transpose()?.unwrap_or(0),
+            joint: a.joint.as_deref().map(joint_number).transpose()?.unwrap_or(0),
+        }),
+        width: a.width,
+        height: a.height,
+    })
+}
+
+async fn from_server(addr: &str, key: &str, r: proto::RenderProgressChartRequest) -> Result<String, ChartCommandError> {
+    let auth = BearerAuth::new(key).ok_or_else(|| input("the API key holds characters a header cannot carry"))?;
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+        .map_err(|e| input(format!("--addr: {e}")))?
+        .connect()
+        .await
+        .map_err(|e| ChartCommandError::Failure(format!("cannot connect to {addr}: {e}")))?;
+    let mut clients = Clients::new(channel, auth, 64 * 1024 * 1024);
+    let chart = clients
+        .sessions
+        .render_progress_chart(r)
+        .await
+        .map_err(|s| ChartCommandError::Failure(format!("{:?}: {}", s.code(), s.message())))?;
+    Ok(chart.into_inner().svg)
+}
+
+async fn from_database(
+    path: &std::path::Path,
+    r: proto::RenderProgressChartRequest,
+) -> Result<String, ChartCommandError> {
+    if !path.exists() {
+        return Err(input(format!("--database {}: no such file", path.display())));
+    }
+    let store = SqliteStore::open(path)
+        .await
+        .map_err(|e| ChartCommandError::Failure(format!("cannot open {}: {e}", path.display())))?;
+    let parent = r.query.as_ref().map(|q| q.parent.clone()).unwrap_or_default();
+    let patient = PatientId::parse_name("--patient", &parent).map_err(|e| input(e.to_string()))?;
+    let result = async {
+        let clinic = store
+            .clinic_of_patient(patient.0)
+            .await
+            .map_err(|e| ChartCommandError::Failure(e.to_string()))?
+            .ok_or_else(|| input(format!("no patient {} in this database", patient.0)))?;
+        let chart = crate::api::progress::chart(&store, clinic, &r)
+            .await
+            .map_err(|e| input(e.to_string()))?;
+        Ok(chart.svg)
+    }
+    .await;
+    store.close().await;
+    result
+}
+
+/// Runs `chart` and returns the SVG (or writes it to --out and returns a line saying so).
+pub async fn run(a: &ChartArgs) -> Result<String, ChartCommandError> {
+    let r = request(a)?;
+    let svg = match (&a.database, &a.addr) {
+        (Some(db), _) => from_database(db, r).await?,
+        (None, Some(addr)) => {
+            let key_file = a.key_file.as_ref().ok_or_else(|| input("--addr needs --key-file"))?;
+            let key = std::fs::read_to_string(key_file)
+                .map_err(|e| input(format!("--key-file {}: {e}", key_file.display())))?;
+            from_server(addr, key.trim(), r).await?
+        }
+        (None, None) => return Err(input("give --addr (with --key-file) or --database")),
+    };
+    match &a.out {
+        None => Ok(svg),
+        Some(path) => {
+            std::fs::write(path, &svg)
+                .map_err(|e| ChartCommandError::Failure(format!("cannot write {}: {e}", path.display())))?;
+            Ok(format!("wrote {} ({} bytes)\n", path.display(), svg.len()))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn civil_days_match_known_dates() {
+        assert_eq!(days_from_civil(1970, 1, 1), 0);
+        assert_eq!(days_from_civil(2000, 3, 1), 11_017);
+        assert_eq!(days_from_civil(2026, 12, 17), 20_804);
+    }
+
+    #[test]
+    fn metric_specs_name_kind_and_target() {
+        let s = metric("tam_percent:index").unwrap();
+        assert_eq!(
+            (s.kind, s.finger, s.joint),
+            (proto::MetricKind::TamPercent as i32, 1, 0)
+        );
+        let s = metric("joint_range:IndexPIP").unwrap();
+        assert_eq!(s.joint, proto::JointId::IndexPip as i32);
+        assert!(metric("speed").is_err());
+        assert!(metric("tam:wrist").is_err());
+        assert!(day("--after", "2026-13-01").is_err());
+    }
+}
