@@ -39,40 +39,8 @@ const EXERCISE_FIELD: &str = "exercise";
 /// Chunks read per database round trip when closing or streaming a session.
 const CHUNKS_PER_READ: u32 = 32;
 
-/// Segments in proto order (`Segment` value 1 is the first).
-const SEGMENTS: [Segment; 20] = [
-    Segment::Hand,
-    Segment::IndexMetacarpal,
-    Segment::IndexProximal,
-    Segment::IndexMiddle,
-    Segment::IndexDistal,
-    Segment::MiddleMetacarpal,
-    Segment::MiddleProximal,
-    Segment::MiddleMiddle,
-    Segment::MiddleDistal,
-    Segment::RingMetacarpal,
-    Segment::RingProximal,
-    Segment::RingMiddle,
-    Segment::RingDistal,
-    Segment::LittleMetacarpal,
-    Segment::LittleProximal,
-    Segment::LittleMiddle,
-    Segment::LittleDistal,
-    Segment::ThumbMetacarpal,
-    Segment::ThumbProximal,
-    Segment::ThumbDistal,
-];
-
 fn segment(field: &str, v: i32) -> ApiResult<Segment> {
-    usize::try_from(v)
-        .ok()
-        .and_then(|i| i.checked_sub(1))
-        .and_then(|i| SEGMENTS.get(i).copied())
-        .ok_or_else(|| ApiError::field(field, "SEGMENT_INVALID", format!("{v} is not a segment")))
-}
-
-fn segment_to_proto(s: Segment) -> i32 {
-    SEGMENTS.iter().position(|x| *x == s).map_or(0, |i| i as i32 + 1)
+    Segment::from_number(v).ok_or_else(|| ApiError::field(field, "SEGMENT_INVALID", format!("{v} is not a segment")))
 }
 
 fn sample_kind(field: &str, v: i32) -> ApiResult<SampleKind> {
@@ -156,7 +124,9 @@ fn layout_error(e: LayoutError) -> ApiError {
     }
 }
 
-fn sample_error(e: SampleError, width: usize) -> ApiError {
+/// The field of a refused sample: the value at fault (a far fingertip: its x, in the order of the
+/// session's `fingertips`).
+fn sample_error(e: SampleError, layout: &SampleLayout, width: usize) -> ApiError {
     let (field, code) = match &e {
         SampleError::NotFinite { sample, column, .. } => {
             (format!("values[{}]", sample * width + column), "VALUE_NOT_FINITE")
@@ -164,12 +134,16 @@ fn sample_error(e: SampleError, width: usize) -> ApiError {
         SampleError::AngleOutOfDomain { sample, column, .. } => {
             (format!("values[{}]", sample * width + column), "ANGLE_OUT_OF_DOMAIN")
         }
-        SampleError::TargetTooFar { sample, .. } => (format!("values[{}]", sample * width), "TARGET_TOO_FAR"),
+        SampleError::TargetTooFar { sample, finger, .. } => {
+            let k = layout.fingertips.iter().position(|f| f == finger).unwrap_or(0);
+            (format!("values[{}]", sample * width + 3 * k), "TARGET_TOO_FAR")
+        }
         SampleError::NotUnit { sample, sensor, .. } => (
             format!("values[{}]", sample * width + 4 * sensor),
             "QUATERNION_NOT_UNIT",
         ),
         SampleError::Ik { sample, .. } => (format!("values[{}]", sample * width), "IK_FAILED"),
+        SampleError::Imu { sample, .. } => (format!("values[{}]", sample * width), "IMU_SAMPLE_INVALID"),
     };
     ApiError::field(field, code, e.to_string())
 }
@@ -306,7 +280,7 @@ fn session_to_proto(r: &SessionRecord) -> ApiResult<proto::Session> {
             .sensors
             .iter()
             .map(|s| proto::ImuSensor {
-                segment: segment_to_proto(s.segment),
+                segment: s.segment.number(),
                 mounting: Some(proto::Quaternion {
                     w: s.mounting[0],
                     x: s.mounting[1],
@@ -489,7 +463,7 @@ impl Ingest {
             // Cheap conversions stay on this task; IK and IMU decomposition go to a blocking thread.
             SampleKind::Coordinates | SampleKind::JointAngles => converter
                 .convert(&open.loaded.model, c.t_s, c.values)
-                .map_err(|e| sample_error(e, width))?,
+                .map_err(|e| sample_error(e, &open.layout, width))?,
             SampleKind::Fingertips | SampleKind::Imu => {
                 let loaded = open.loaded.clone();
                 let mut moved = std::mem::replace(
@@ -503,7 +477,7 @@ impl Ingest {
                 .await
                 .map_err(|e| StoreError::Corrupt(format!("conversion task: {e}")))?;
                 *converter = back;
-                result.map_err(|e| sample_error(e, width))?
+                result.map_err(|e| sample_error(e, &open.layout, width))?
             }
         };
         let blob = chunk::encode(&data);

@@ -58,7 +58,7 @@ pub const MOUNTING_NORM_TOLERANCE: f64 = 1e-3;
 
 /// The segment a sensor sits on, numbered as the proto enum `Segment` (`SEGMENT_UNSPECIFIED = 0`
 /// has no counterpart here).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 pub enum Segment {
     /// The metacarpus: the hand (Wrist) frame itself.
     Hand = 1,

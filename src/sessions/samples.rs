@@ -95,6 +95,8 @@ pub enum SampleError {
     },
     #[error("sample {sample} sensor {sensor}: quaternion norm {norm} is not within 1e-3 of 1")]
     NotUnit { sample: usize, sensor: usize, norm: f64 },
+    #[error("sample {sample}: the IMU orientations do not fit the layout: {reason}")]
+    Imu { sample: usize, reason: String },
     #[error("sample {sample}: the fingertip IK failed: {reason}")]
     Ik { sample: usize, reason: String },
 }
@@ -342,7 +344,12 @@ impl SampleConverter {
                         *slot = UnitQuaternion::from_quaternion(raw);
                     }
                     theta = [0.0; JOINT_COUNT];
-                    layout.joint_angles(orientations, &mut theta);
+                    layout
+                        .joint_angles(orientations, &mut theta)
+                        .map_err(|e| SampleError::Imu {
+                            sample,
+                            reason: e.to_string(),
+                        })?;
                     for (child, parent, k, b) in derived.iter() {
                         theta[child.index()] = k * theta[parent.index()] + b;
                     }
