@@ -9,14 +9,23 @@
 //! * [`clinical`]: per joint active range and peak angular speed, per finger TAM with the ASSH
 //!   grade, and the Strickland PIP+DIP score.
 //! * [`trend`]: the least squares trend per week of a metric series, with its standard error.
+//! * [`series`]: progress series of stored session metrics (baseline, change, weekly trend, band).
+//! * [`chart`]: an SVG chart of progress series (plotters, in memory).
 
+pub mod chart;
 pub mod clinical;
+pub mod series;
 pub mod smoothness;
 pub mod trend;
 
+pub use chart::{ChartError, render_svg};
 pub use clinical::{
     JointArc, JointRange, STRICKLAND_NORMAL_DEG, StricklandGrade, StricklandScore, TAM_NORMAL_DEG, TamGrade, TamScore,
     joint_range, strickland, tam, tam_deg, tam_grade,
+};
+pub use series::{
+    MetricKind, MetricScope, MetricSelector, MetricSeries, SelectorError, SeriesPoint, SessionPoint, WeeklyTrend,
+    build_series,
 };
 pub use smoothness::{
     LDLJ_RESAMPLE_HZ, MovementSmoothness, Resampled, SparcParams, dimensionless_jerk, ldlj, movement_smoothness,
