@@ -165,7 +165,9 @@ fn micros_of(t_s: f64) -> i64 {
     (t_s * 1e6).round() as i64
 }
 
-fn series_to_proto(s: &MetricSeries) -> proto::MetricSeries {
+/// Consumes the series so that each point's session name moves into the answer (one string per
+/// point is most of the cost of a large progress answer).
+fn series_to_proto(s: MetricSeries) -> proto::MetricSeries {
     proto::MetricSeries {
         metric: Some(proto::MetricSelector {
             kind: metric_kind_to_proto(s.metric.kind),
@@ -175,9 +177,9 @@ fn series_to_proto(s: &MetricSeries) -> proto::MetricSeries {
         unit: s.unit.to_owned(),
         points: s
             .points
-            .iter()
+            .into_iter()
             .map(|p| proto::ProgressPoint {
-                session: p.session.clone(),
+                session: p.session,
                 start_time: Some(timestamp(micros_of(p.start_time_s))),
                 value: p.value,
             })
@@ -204,7 +206,7 @@ pub async fn progress(
     super::record_patient(&q.patient);
     let (series, session_count) = series(sessions, clinic, &q).await?;
     Ok(proto::Progress {
-        series: series.iter().map(series_to_proto).collect(),
+        series: series.into_iter().map(series_to_proto).collect(),
         session_count,
     })
 }
