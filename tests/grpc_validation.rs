@@ -6,7 +6,8 @@
 //!   panic, no dropped connection), and every error carries a `google.rpc.ErrorInfo` with domain
 //!   "handmodel.v1";
 //! - a rejected write stores nothing (row counts of `patients`, `model_versions`,
-//!   `idempotency_keys` and `recordings` unchanged), and read-only RPCs never store anything;
+//!   `idempotency_keys`, `recordings`, `sessions` and `session_chunks` unchanged), and read-only
+//!   RPCs never store anything;
 //! - the server task is still running afterwards.
 
 #[path = "grpc/helpers.rs"]
@@ -134,6 +135,8 @@ struct Counts {
     model_versions: i64,
     idempotency_keys: i64,
     recordings: i64,
+    sessions: i64,
+    session_chunks: i64,
 }
 
 impl Fixture {
@@ -144,10 +147,17 @@ impl Fixture {
     }
 
     async fn counts(&self) -> Counts {
-        let mut n = [0i64; 4];
-        for (i, table) in ["patients", "model_versions", "idempotency_keys", "recordings"]
-            .iter()
-            .enumerate()
+        let mut n = [0i64; 6];
+        for (i, table) in [
+            "patients",
+            "model_versions",
+            "idempotency_keys",
+            "recordings",
+            "sessions",
+            "session_chunks",
+        ]
+        .iter()
+        .enumerate()
         {
             n[i] = sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT COUNT(*) FROM {table}")))
                 .fetch_one(&self.db)
@@ -159,6 +169,8 @@ impl Fixture {
             model_versions: n[1],
             idempotency_keys: n[2],
             recordings: n[3],
+            sessions: n[4],
+            session_chunks: n[5],
         }
     }
 

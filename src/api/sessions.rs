@@ -430,6 +430,15 @@ impl Ingest {
         let width = open.record.sample_width as usize;
         check_chunk_shape(&c, width, self.state.limits.max_samples_per_chunk)?;
         let (patient, session) = (open.name.patient.0, open.name.session);
+        if c.seq > open.record.next_seq {
+            // Another stream of the session (the client's previous connection, still finishing)
+            // may have stored chunks since this one read the session.
+            open.record = self
+                .state
+                .sessions
+                .get_session(self.caller.clinic, patient, session)
+                .await?;
+        }
         if c.seq < open.record.next_seq {
             let stored = self
                 .state
@@ -452,11 +461,11 @@ impl Ingest {
         if let Some(last) = open.record.last_t_s
             && c.t_s[0] <= last
         {
-            return Err(StoreError::SampleTimeNotIncreasing {
-                last_t_s: last,
-                first_t_s: c.t_s[0],
-            }
-            .into());
+            return Err(ApiError::field(
+                "t_s[0]",
+                "TIME_NOT_INCREASING",
+                format!("{} s does not follow the session's last sample at {last} s", c.t_s[0]),
+            ));
         }
         let (first_t_s, last_t_s) = (c.t_s[0], c.t_s[c.t_s.len() - 1]);
         let data = match open.layout.kind {
@@ -500,11 +509,16 @@ impl Ingest {
                 open.record.last_t_s = Some(last_t_s);
                 Ok(ack(c.seq, false, session_sample_count, Some(&data)))
             }
-            // Another stream stored this seq first.
+            // Another stream stored this seq first: what this one knows of the session is old.
             AppendOutcome::Exists {
                 data: stored,
                 session_sample_count,
             } => {
+                open.record = self
+                    .state
+                    .sessions
+                    .get_session(self.caller.clinic, patient, session)
+                    .await?;
                 if chunk::same_upload(&stored, &data.t, &data.values) {
                     Ok(ack(
                         c.seq,

@@ -21,24 +21,27 @@ use super::helpers::*;
 // ---------------------------------------------------------------------------------------------
 // Requests
 
-/// What a call names: a patient, one of its (right-hand) model versions, the patient's etag and
-/// one of its recordings.
+/// What a call names: a patient, one of its (right-hand) model versions, the patient's etag, one
+/// of its recordings and one of its (joint-angle) sessions.
 #[derive(Debug, Clone)]
 struct Names {
     patient: String,
     version: String,
     etag: String,
     recording: String,
+    session: String,
 }
 
 impl Names {
-    /// The recording is a name under the patient that names nothing until [`Names::with_recording`].
+    /// The recording and the session are names under the patient that name nothing until
+    /// [`Names::with_recording`] and [`Names::with_session`].
     fn of(patient: &proto::Patient, version: &proto::ModelVersion) -> Names {
         Names {
             patient: patient.name.clone(),
             version: version.name.clone(),
             etag: patient.etag.clone(),
             recording: format!("{}/recordings/{}", patient.name, Uuid::new_v4()),
+            session: format!("{}/sessions/{}", patient.name, Uuid::new_v4()),
         }
     }
 
@@ -49,12 +52,20 @@ impl Names {
         }
     }
 
+    fn with_session(self, session: &proto::Session) -> Names {
+        Names {
+            session: session.name.clone(),
+            ..self
+        }
+    }
+
     /// Ids nobody has.
     fn nonexistent() -> Names {
         let patient = format!("patients/{}", Uuid::new_v4());
         Names {
             version: format!("{patient}/models/1"),
             recording: format!("{patient}/recordings/{}", Uuid::new_v4()),
+            session: format!("{patient}/sessions/{}", Uuid::new_v4()),
             patient,
             etag: "0".to_owned(),
         }
@@ -142,6 +153,42 @@ fn hinge_upload(parent: &str, request_id: &str) -> Vec<proto::UploadRecordingReq
     let mut header = recording_header(parent, INDEX_PIP, RIGHT);
     header.request_id = request_id.to_owned();
     upload_messages(header, orientation_chunks(&HINGE, CHUNK_SAMPLES))
+}
+
+/// A StartSession request for a joint-angle session of `parent`, on its named version or on
+/// its latest right-hand one.
+fn start_session_request(names: &Names, by: ModelBy, request_id: &str) -> proto::StartSessionRequest {
+    proto::StartSessionRequest {
+        request_id: request_id.to_owned(),
+        model_version: match by {
+            ModelBy::Version => names.version.clone(),
+            ModelBy::Latest => String::new(),
+        },
+        ..start_request(&names.patient, KIND_JOINT_ANGLES)
+    }
+}
+
+/// The first chunk of a joint-angle session: always the same, so that calling it again is a
+/// resend.
+fn first_chunk(session: &str) -> proto::SessionChunk {
+    joint_angle_chunks(session, 0..1, 10).remove(0)
+}
+
+/// A progress query of the patient's right hand.
+fn progress_request(names: &Names) -> proto::GetProgressRequest {
+    proto::GetProgressRequest {
+        parent: names.patient.clone(),
+        side: RIGHT,
+        ..Default::default()
+    }
+}
+
+async fn start_session_as(c: &Client, names: &Names) -> proto::Session {
+    c.sessions()
+        .start_session(start_session_request(names, ModelBy::Latest, ""))
+        .await
+        .expect("session started")
+        .into_inner()
 }
 
 async fn upload_hinge_as(c: &Client, parent: &str) -> proto::Recording {
@@ -362,6 +409,49 @@ async fn invoke(c: &Client, method: &str, names: &Names, by: ModelBy) -> Result<
             })
             .await
             .map(drop),
+        "StartSession" => c
+            .sessions()
+            .start_session(start_session_request(names, by, &Uuid::new_v4().to_string()))
+            .await
+            .map(drop),
+        "RecordSamples" => {
+            let (_, end) = record_as(c, vec![first_chunk(&names.session)]).await;
+            end.map_or(Ok(()), Err)
+        }
+        "CloseSession" => c
+            .sessions()
+            .close_session(proto::CloseSessionRequest {
+                name: names.session.clone(),
+            })
+            .await
+            .map(drop),
+        "GetSession" => c
+            .sessions()
+            .get_session(proto::GetSessionRequest {
+                name: names.session.clone(),
+            })
+            .await
+            .map(drop),
+        "ListSessions" => c
+            .sessions()
+            .list_sessions(proto::ListSessionsRequest {
+                parent: names.patient.clone(),
+                page_size: 10,
+                ..Default::default()
+            })
+            .await
+            .map(drop),
+        "StreamSessionSamples" => samples_as(c, &names.session, 0).await.map(drop),
+        "GetProgress" => c.sessions().get_progress(progress_request(names)).await.map(drop),
+        "RenderProgressChart" => c
+            .sessions()
+            .render_progress_chart(proto::RenderProgressChartRequest {
+                query: Some(progress_request(names)),
+                width: 0,
+                height: 0,
+            })
+            .await
+            .map(drop),
         other => panic!("no request for {other}: add one to `invoke`"),
     }
 }
@@ -370,9 +460,9 @@ fn is_kinematics(method: &handmodel::api::methods::Method) -> bool {
     method.path.starts_with("/handmodel.v1.KinematicsService/")
 }
 
-/// The ways a method can name its model (kinematics: by version and by latest).
+/// The ways a method can name its model (kinematics and StartSession: by version and by latest).
 fn ways(method: &handmodel::api::methods::Method) -> &'static [ModelBy] {
-    if is_kinematics(method) {
+    if is_kinematics(method) || method.name == "StartSession" {
         &[ModelBy::Version, ModelBy::Latest]
     } else {
         &[ModelBy::Version]
@@ -478,6 +568,14 @@ async fn walk_as_another_clinic(other: &Client, owned: &Names) {
         "DeleteRecording",
         "IdentifyAxis",
         "ApplyCalibration",
+        "StartSession",
+        "RecordSamples",
+        "CloseSession",
+        "GetSession",
+        "ListSessions",
+        "StreamSessionSamples",
+        "GetProgress",
+        "RenderProgressChart",
     ] {
         assert!(walked.contains(expected), "{expected} was not walked");
     }
@@ -491,6 +589,11 @@ async fn another_clinics_ids_are_not_found_exactly_like_missing_ones() {
     let version = app.create_model(&patient.name, spec(RIGHT, 0.185)).await;
     let recording = upload_hinge_as(&a, &patient.name).await;
     let owned = Names::of(&patient, &version).with_recording(&recording);
+    let session = start_session_as(&a, &owned).await;
+    let owned = owned.with_session(&session);
+    invoke(&a, "RecordSamples", &owned, ModelBy::Version)
+        .await
+        .expect("A's own first chunk");
     let (_, b_key) = app.new_clinic("Clinic B", Role::ReadWrite).await;
     let b = app.client_as(&b_key);
     let before = app.counts().await;
@@ -508,12 +611,28 @@ async fn another_clinics_ids_are_not_found_exactly_like_missing_ones() {
     invoke(&a, "ExportUrdf", &owned, ModelBy::Version)
         .await
         .expect("A's own URDF");
-    for method in ["GetRecording", "ListRecordings", "IdentifyAxis", "ApplyCalibration"] {
+    for method in [
+        "GetRecording",
+        "ListRecordings",
+        "IdentifyAxis",
+        "ApplyCalibration",
+        "GetSession",
+        "ListSessions",
+        "StreamSessionSamples",
+        "RecordSamples",
+        "CloseSession",
+        "GetProgress",
+        "RenderProgressChart",
+    ] {
         invoke(&a, method, &owned, ModelBy::Version)
             .await
             .unwrap_or_else(|e| panic!("A's own {method}: {e:?}"));
     }
-    // A's calibration made version 2 (and its audit row and request id).
+    for by in [ModelBy::Version, ModelBy::Latest] {
+        invoke(&a, "StartSession", &owned, by).await.expect("A's own session");
+    }
+    // A's calibration made version 2 (and its audit row and request id), A closed its session
+    // and started two more.
     let before = app.counts().await;
     walk_as_another_clinic(&b, &owned).await;
 
@@ -639,6 +758,9 @@ async fn bad_or_revoked_credentials_are_unauthenticated_and_store_nothing() {
             "DeletePatient",
             "UploadRecording",
             "IdentifyAxis",
+            "StartSession",
+            "RecordSamples",
+            "StreamSessionSamples",
         ] {
             let e = invoke(&c, method, &names, ModelBy::Version)
                 .await
@@ -676,6 +798,8 @@ async fn a_read_only_key_may_call_every_read_and_no_write() {
     let rw = app.client_as(&app.key);
     let recording = upload_hinge_as(&rw, &patient.name).await;
     let names = names.with_recording(&recording);
+    let session = start_session_as(&rw, &names).await;
+    let names = names.with_session(&session);
     let c = app.client_as(&read_only);
     let before = app.counts().await;
 
@@ -711,6 +835,9 @@ async fn a_read_only_key_may_call_every_read_and_no_write() {
         "UploadRecording",
         "DeleteRecording",
         "ApplyCalibration",
+        "StartSession",
+        "RecordSamples",
+        "CloseSession",
     ]);
     assert_eq!(writes, expected_writes);
     assert_eq!(reads.len() + writes.len(), METHODS.len());
@@ -726,6 +853,9 @@ async fn a_read_only_key_may_call_every_read_and_no_write() {
         "UploadRecording",
         "ApplyCalibration",
         "DeleteRecording",
+        "StartSession",
+        "RecordSamples",
+        "CloseSession",
         "DeletePatient",
     ] {
         invoke(&rw, method, &names, ModelBy::Version)
@@ -735,12 +865,20 @@ async fn a_read_only_key_may_call_every_read_and_no_write() {
             names.etag = get_patient_as(&rw, &names.patient).await.unwrap().etag;
         }
     }
-    let [patients, versions, _, audit, recordings] = app.counts().await;
+    let [patients, versions, _, audit, recordings, sessions, chunks] = app.counts().await;
     assert_eq!(
-        (patients, versions, audit, recordings),
-        (before[0], before[1] + 2 - 3, before[3] + 7, before[4] - 1),
-        "one patient created, the other deleted with its 3 versions (one calibrated) and its \
-         recordings (one uploaded, one deleted before)"
+        (patients, versions, audit, recordings, sessions, chunks),
+        (
+            before[0],
+            before[1] + 2 - 3,
+            before[3] + 10,
+            before[4] - 1,
+            before[5] - 1,
+            before[6]
+        ),
+        "one patient created, the other deleted with its 3 versions (one calibrated), its \
+         recordings (one uploaded, one deleted before) and its 2 sessions (one started, one \
+         chunk recorded, closed)"
     );
 }
 

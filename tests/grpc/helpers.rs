@@ -11,6 +11,7 @@ use handmodel::proto::calibration_service_client::CalibrationServiceClient;
 use handmodel::proto::kinematics_service_client::KinematicsServiceClient;
 use handmodel::proto::model_service_client::ModelServiceClient;
 use handmodel::proto::patient_service_client::PatientServiceClient;
+use handmodel::proto::session_service_client::SessionServiceClient;
 use handmodel::proto::{self};
 use handmodel::startup::Application;
 use handmodel::store::sqlite::SqliteStore;
@@ -90,6 +91,10 @@ impl TestApp {
 
     pub fn calibration(&self) -> CalibrationServiceClient<AuthChannel> {
         self.as_key(&self.key).calibration()
+    }
+
+    pub fn sessions(&self) -> SessionServiceClient<AuthChannel> {
+        self.as_key(&self.key).sessions()
     }
 
     /// Uploads a recording (the messages of [`orientation_upload`] / [`raw_upload`], or any).
@@ -255,6 +260,12 @@ impl<I: Interceptor + Clone> Clients<I> {
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20)
     }
+
+    pub fn sessions(&self) -> SessionServiceClient<InterceptedService<Channel, I>> {
+        SessionServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20)
+    }
 }
 
 /// Clients of one server under another key.
@@ -343,14 +354,16 @@ impl TestApp {
     }
 
     /// Rows of the tables a write can touch: patients, model_versions, idempotency_keys,
-    /// audit_log, recordings.
-    pub async fn counts(&self) -> [i64; 5] {
+    /// audit_log, recordings, sessions, session_chunks.
+    pub async fn counts(&self) -> [i64; 7] {
         [
             self.count("patients").await,
             self.count("model_versions").await,
             self.count("idempotency_keys").await,
             self.count("audit_log").await,
             self.count("recordings").await,
+            self.count("sessions").await,
+            self.count("session_chunks").await,
         ]
     }
 
@@ -527,4 +540,141 @@ pub fn hinge_recording(seed: u64) -> OrientationRecording {
         seed,
         pip_axis(),
     ))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Therapy sessions
+
+/// Proto `SampleKind` numbers.
+pub const KIND_COORDINATES: i32 = 1;
+pub const KIND_JOINT_ANGLES: i32 = 2;
+pub const KIND_FINGERTIPS: i32 = 3;
+/// Proto `SessionState` numbers.
+pub const STATE_OPEN: i32 = 1;
+pub const STATE_CLOSED: i32 = 2;
+/// Joint angles per sample.
+pub const JOINTS: usize = 24;
+
+/// A StartSession request of `kind` on the latest right-hand version of `parent` (CIRCULAR,
+/// started now, no request id).
+pub fn start_request(parent: &str, kind: i32) -> proto::StartSessionRequest {
+    proto::StartSessionRequest {
+        parent: parent.to_owned(),
+        side: RIGHT,
+        exercise: "fist-open".to_owned(),
+        sample_kind: kind,
+        ..Default::default()
+    }
+}
+
+pub fn session_chunk(session: &str, seq: u64, t_s: Vec<f64>, values: Vec<f64>) -> proto::SessionChunk {
+    proto::SessionChunk {
+        session: session.to_owned(),
+        seq,
+        t_s,
+        values,
+    }
+}
+
+/// `n` samples of all 24 joint angles from `t0` on, about 100 Hz (with a little jitter so that the
+/// times use every bit), each joint moving slowly between 20 % and 80 % of its anatomical range.
+pub fn joint_angle_samples(t0: f64, n: usize) -> (Vec<f64>, Vec<f64>) {
+    let model = handmodel::kinematics::HandModel::default_median_male();
+    let anatomical = model.limits().anatomical;
+    let mut t = Vec::with_capacity(n);
+    let mut values = Vec::with_capacity(n * JOINTS);
+    for i in 0..n {
+        let ti = t0 + 0.01 * i as f64 + 1e-7 * ((i * 7919) % 13) as f64;
+        t.push(ti);
+        for (j, (lo, hi)) in anatomical.iter().enumerate() {
+            let phase = (0.7 * ti + 0.3 * j as f64).sin();
+            values.push(lo + (hi - lo) * (0.5 + 0.3 * phase));
+        }
+    }
+    (t, values)
+}
+
+/// Chunks `seq_from..` of `session`, each `per_chunk` joint-angle samples of
+/// [`joint_angle_samples`] continuing the times (chunk k starts at `k * per_chunk * 0.01` s).
+pub fn joint_angle_chunks(session: &str, seqs: std::ops::Range<u64>, per_chunk: usize) -> Vec<proto::SessionChunk> {
+    seqs.map(|seq| {
+        let (t, values) = joint_angle_samples(seq as f64 * per_chunk as f64 * 0.01, per_chunk);
+        session_chunk(session, seq, t, values)
+    })
+    .collect()
+}
+
+/// Sends `chunks` on one RecordSamples stream (all of them at once, ahead of the acks) and reads
+/// the acks to the stream's end: the acks, and the status that ended the stream if not OK (also
+/// when the call itself was refused).
+pub async fn record_as<I: Interceptor + Clone>(
+    c: &Clients<I>,
+    chunks: Vec<proto::SessionChunk>,
+) -> (Vec<proto::ChunkAck>, Option<tonic::Status>) {
+    let mut stream = match c.sessions().record_samples(tokio_stream::iter(chunks)).await {
+        Ok(r) => r.into_inner(),
+        Err(status) => return (Vec::new(), Some(status)),
+    };
+    let mut acks = Vec::new();
+    loop {
+        match stream.message().await {
+            Ok(Some(ack)) => acks.push(ack),
+            Ok(None) => return (acks, None),
+            Err(status) => return (acks, Some(status)),
+        }
+    }
+}
+
+/// Reads a session's stored chunks from `from_seq` on.
+pub async fn samples_as<I: Interceptor + Clone>(
+    c: &Clients<I>,
+    name: &str,
+    from_seq: u64,
+) -> Result<Vec<proto::SessionSamples>, tonic::Status> {
+    let mut stream = c
+        .sessions()
+        .stream_session_samples(proto::StreamSessionSamplesRequest {
+            name: name.to_owned(),
+            from_seq,
+        })
+        .await?
+        .into_inner();
+    let mut out = Vec::new();
+    while let Some(m) = stream.message().await? {
+        out.push(m);
+    }
+    Ok(out)
+}
+
+/// The bits of each value (NaN payloads and -0.0 included), to compare bit for bit.
+pub fn bits(values: &[f64]) -> Vec<u64> {
+    values.iter().map(|v| v.to_bits()).collect()
+}
+
+impl TestApp {
+    pub async fn start_session(&self, request: proto::StartSessionRequest) -> proto::Session {
+        self.sessions()
+            .start_session(request)
+            .await
+            .expect("session started")
+            .into_inner()
+    }
+
+    pub async fn get_session(&self, name: &str) -> proto::Session {
+        self.sessions()
+            .get_session(proto::GetSessionRequest { name: name.to_owned() })
+            .await
+            .expect("session read")
+            .into_inner()
+    }
+
+    /// [`record_as`] with the first clinic's key.
+    pub async fn record(&self, chunks: Vec<proto::SessionChunk>) -> (Vec<proto::ChunkAck>, Option<tonic::Status>) {
+        record_as(&self.as_key(&self.key), chunks).await
+    }
+
+    /// [`samples_as`] with the first clinic's key.
+    pub async fn samples(&self, name: &str, from_seq: u64) -> Result<Vec<proto::SessionSamples>, tonic::Status> {
+        samples_as(&self.as_key(&self.key), name, from_seq).await
+    }
 }

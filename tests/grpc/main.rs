@@ -4,6 +4,7 @@
 mod auth;
 mod calibration;
 mod helpers;
+mod sessions;
 
 use handmodel::proto::{self, model_ref::Source, pose_input::Angles};
 use helpers::*;
