@@ -34,7 +34,7 @@ pub struct ServeConfig {
     /// Most samples in one workspace request.
     #[arg(long, env = "HANDMODEL_MAX_WORKSPACE_SAMPLES", default_value_t = 2_000_000)]
     pub max_workspace_samples: usize,
-    /// Most samples in one chunk of a calibration upload.
+    /// Most samples in one chunk of a calibration upload or a session.
     #[arg(long, env = "HANDMODEL_MAX_SAMPLES_PER_CHUNK", default_value_t = 10_000)]
     pub max_samples_per_chunk: usize,
     /// Most samples in one calibration recording.

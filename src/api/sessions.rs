@@ -403,7 +403,8 @@ fn ack(seq: u64, replayed: bool, session_sample_count: u64, data: Option<&ChunkD
 struct Ingest {
     state: Arc<AppState>,
     caller: Caller,
-    session: Option<(OpenSession, SampleConverter)>,
+    /// The converter is shared with the blocking thread that runs IK / IMU conversions.
+    session: Option<(OpenSession, Arc<std::sync::Mutex<SampleConverter>>)>,
 }
 
 impl Ingest {
@@ -412,7 +413,7 @@ impl Ingest {
             let open = open_session(&self.state, self.caller.clinic, "session", &c.session).await?;
             let converter =
                 SampleConverter::new(&open.loaded.model, open.modality, &open.layout).map_err(layout_error)?;
-            self.session = Some((open, converter));
+            self.session = Some((open, Arc::new(std::sync::Mutex::new(converter))));
         }
         let Some((open, converter)) = self.session.as_mut() else {
             return Err(ApiError::field("session", "FIELD_REQUIRED", "no session"));
@@ -470,23 +471,17 @@ impl Ingest {
         let (first_t_s, last_t_s) = (c.t_s[0], c.t_s[c.t_s.len() - 1]);
         let data = match open.layout.kind {
             // Cheap conversions stay on this task; IK and IMU decomposition go to a blocking thread.
-            SampleKind::Coordinates | SampleKind::JointAngles => converter
+            SampleKind::Coordinates | SampleKind::JointAngles => lock(converter)
                 .convert(&open.loaded.model, c.t_s, c.values)
                 .map_err(|e| sample_error(e, &open.layout, width))?,
             SampleKind::Fingertips | SampleKind::Imu => {
                 let loaded = open.loaded.clone();
-                let mut moved = std::mem::replace(
-                    converter,
-                    SampleConverter::new(&loaded.model, open.modality, &open.layout).map_err(layout_error)?,
-                );
-                let (back, result) = tokio::task::spawn_blocking(move || {
-                    let r = moved.convert(&loaded.model, c.t_s, c.values);
-                    (moved, r)
-                })
-                .await
-                .map_err(|e| StoreError::Corrupt(format!("conversion task: {e}")))?;
-                *converter = back;
-                result.map_err(|e| sample_error(e, &open.layout, width))?
+                let shared = converter.clone();
+                let (t_s, values) = (c.t_s, c.values);
+                tokio::task::spawn_blocking(move || lock(&shared).convert(&loaded.model, t_s, values))
+                    .await
+                    .map_err(|e| StoreError::Corrupt(format!("conversion task: {e}")))?
+                    .map_err(|e| sample_error(e, &open.layout, width))?
             }
         };
         let blob = chunk::encode(&data);
@@ -532,6 +527,11 @@ impl Ingest {
             }
         }
     }
+}
+
+/// The stream's converter (a poisoned lock is still a valid converter: conversions do not panic).
+fn lock(m: &std::sync::Mutex<SampleConverter>) -> std::sync::MutexGuard<'_, SampleConverter> {
+    m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
 fn chunk_conflict(seq: u64) -> ApiError {

@@ -280,6 +280,9 @@ impl SampleConverter {
         let resolved = model.modality(self.modality).resolved();
         let limits = model.limits();
         let mut theta = [0.0; JOINT_COUNT];
+        // The IK seed of the next sample; the stream's seed moves on only with an accepted chunk,
+        // so a refused chunk leaves no trace in the angles of the next one.
+        let mut chunk_seed: Option<Vec<f64>> = None;
         for (sample, row) in values.chunks_exact(width.max(1)).take(n).enumerate() {
             match &mut self.conversion {
                 Conversion::JointAngles | Conversion::Coordinates => {
@@ -316,12 +319,17 @@ impl SampleConverter {
                         target.position = p;
                     }
                     let solution = anatomical
-                        .inverse(self.modality, targets, seed.as_deref(), &fingertip_ik_options())
+                        .inverse(
+                            self.modality,
+                            targets,
+                            chunk_seed.as_deref().or(seed.as_deref()),
+                            &fingertip_ik_options(),
+                        )
                         .map_err(|e| SampleError::Ik {
                             sample,
                             reason: e.to_string(),
                         })?;
-                    *seed = Some(solution.q().to_vec());
+                    chunk_seed = Some(solution.q().to_vec());
                     theta = solution.theta.0;
                     if let Some(j) = joints.as_mut() {
                         j.extend_from_slice(&theta);
@@ -361,6 +369,9 @@ impl SampleConverter {
             let (anatomical, safe) = limit_flags(limits, &theta, self.measured);
             outside_anatomical.push(anatomical);
             outside_safe.push(safe);
+        }
+        if let (Conversion::Fingertips { seed, .. }, Some(last)) = (&mut self.conversion, chunk_seed) {
+            *seed = Some(last);
         }
         Ok(ChunkData {
             t,

@@ -32,7 +32,7 @@ pub enum StoreError {
     SessionClosed(Uuid),
     #[error("seq {got} does not follow the last stored chunk: the next seq is {expected}")]
     SeqGap { expected: u64, got: u64 },
-    #[error("the chunk's first time {first_t_s} s does not follow the session's last sample at {last_t_s} s")]
+    #[error("t_s[0]: the chunk's first time {first_t_s} s does not follow the session's last sample at {last_t_s} s")]
     SampleTimeNotIncreasing { last_t_s: f64, first_t_s: f64 },
     #[error("session {0} changed while it was being closed")]
     SessionChanged(Uuid),
