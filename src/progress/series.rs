@@ -1200,33 +1200,4 @@ pub(crate) mod tests {
         assert!(out.iter().all(|s| s.points.len() == 100));
         assert!(all_finite(&out));
     }
-
-    /// `cargo test --release --lib progress::series -- --ignored --nocapture`
-    #[test]
-    #[ignore = "timing, run in release"]
-    fn time_a_hundred_sessions() {
-        let (names, times, metrics) = hundred_sessions();
-        let pts = points(&names, &times, &metrics);
-        let _ = build_series(&pts, &[], None, None);
-        let runs = 200;
-        let mut built = Vec::with_capacity(runs);
-        let mut dropped = Vec::with_capacity(runs);
-        for _ in 0..runs {
-            let start = std::time::Instant::now();
-            let out = build_series(&pts, &[], None, None);
-            built.push(start.elapsed().as_secs_f64());
-            assert_eq!(out.len(), 123);
-            drop(out);
-            dropped.push(start.elapsed().as_secs_f64());
-        }
-        built.sort_by(f64::total_cmp);
-        dropped.sort_by(f64::total_cmp);
-        println!(
-            "build_series, 100 sessions x 123 series (12,300 points): median {:.0} us (min {:.0} us), \
-             with dropping the result {:.0} us",
-            built[runs / 2] * 1e6,
-            built[0] * 1e6,
-            dropped[runs / 2] * 1e6
-        );
-    }
 }
