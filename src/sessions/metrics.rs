@@ -114,6 +114,11 @@ pub const MOVEMENT_MIN_DURATION_S: f64 = 0.2;
 /// Stretches above the threshold separated by less than this are one movement, seconds.
 pub const MOVEMENT_MERGE_GAP_S: f64 = 0.1;
 
+/// A movement longer than this (continuous motion without a pause) is split at its slowest
+/// point, seconds. Repetitions of finger exercises last a few seconds; this also bounds the
+/// cost of SPARC, whose FFT grows with the movement's length.
+pub const MOVEMENT_MAX_DURATION_S: f64 = 10.0;
+
 /// The samples of a session, already turned into joint angles.
 #[derive(Debug, Clone, Copy)]
 pub struct SessionSamples<'a> {
@@ -155,18 +160,20 @@ pub fn segmentation_rule(coordinates: &[JointId]) -> String {
     };
     format!(
         "speed = norm of the velocity (central differences) of the modality's measured independent \
-         coordinates ({speed_of}), linearly resampled to {hz} Hz; reference speed = the highest speed \
-         sustained for {min_s} s (maximum over {min_s} s windows of the window's minimum); threshold = \
-         max({pct} % of the reference, {floor} rad/s); a movement is a maximal stretch above the \
-         threshold, stretches less than {gap} s apart merged, kept when it lasts at least {min_s} s, \
-         then extended on each side to the nearest local minimum of the speed; SPARC (fc {fc} Hz, \
-         threshold {amp}, pad level {pad}) and LDLJ on each movement's {hz} Hz speed; repetitions = \
-         number of movements",
+         coordinates ({speed_of}), linearly resampled to {hz} Hz; reference speed = the highest \
+         speed sustained for {min_s} s (maximum over {min_s} s windows of the window's minimum); \
+         threshold = max({pct} % of the reference, {floor} rad/s); a movement is a maximal stretch \
+         above the threshold, stretches less than {gap} s apart merged, kept when it lasts at least \
+         {min_s} s, then extended on each side to the nearest local minimum of the speed; a movement \
+         longer than {max_s} s is split at the lowest speed of its middle half, repeatedly, until no \
+         part exceeds {max_s} s; SPARC (fc {fc} Hz, threshold {amp}, pad level {pad}) and LDLJ on \
+         each movement's {hz} Hz speed; repetitions = number of movements",
         hz = SEGMENTATION_HZ,
         min_s = MOVEMENT_MIN_DURATION_S,
         pct = MOVEMENT_THRESHOLD_FRACTION * 100.0,
         floor = MOVEMENT_MIN_THRESHOLD_RAD_S,
         gap = MOVEMENT_MERGE_GAP_S,
+        max_s = MOVEMENT_MAX_DURATION_S,
         fc = SparcParams::default().fc,
         amp = SparcParams::default().amp_threshold,
         pad = SparcParams::default().pad_level,
@@ -179,21 +186,9 @@ pub fn segmentation_rule(coordinates: &[JointId]) -> String {
 /// gives zero ranges and speeds and no movements. Every value is finite. Errors only for
 /// malformed input: slices of disagreeing lengths, times not strictly increasing, a non-finite
 /// time, angle or residual.
-fn cpu() -> f64 {
-    std::fs::read_to_string("/proc/thread-self/schedstat")
-        .unwrap()
-        .split_whitespace()
-        .next()
-        .unwrap()
-        .parse::<f64>()
-        .unwrap()
-        * 1e-6
-}
 pub fn compute_metrics(ctx: &MetricsContext, s: &SessionSamples) -> Result<SessionMetrics, MetricsError> {
     let n = s.t.len();
-    let t0 = cpu();
     validate(s)?;
-    eprintln!("validate {:.1}", cpu() - t0);
     let measured: Vec<JointId> = JointId::ALL
         .into_iter()
         .filter(|j| is_measured(ctx.measured, *j))
@@ -227,21 +222,18 @@ pub fn compute_metrics(ctx: &MetricsContext, s: &SessionSamples) -> Result<Sessi
         }
     }
 
-    eprintln!("joints {:.1}", cpu() - t0);
     let fingers = Finger::ALL
         .into_iter()
         .filter_map(|f| finger_metrics(f, &ranges, ctx.other_hand_tam_deg[f.index()]))
         .collect();
 
     let smoothness = smoothness(s.t, s.joints, &speed_coordinates)?;
-    eprintln!("smooth {:.1}", cpu() - t0);
     let coupling = if n > 0 {
         coupling_fidelity(ctx.measured, s.joints, modality)
     } else {
         Vec::new()
     };
 
-    eprintln!("coupling {:.1}", cpu() - t0);
     let (ik_residual_max_m, ik_residual_rms_m) = match s.ik_residual {
         Some(r) if !r.is_empty() => {
             let max = r.iter().fold(0.0_f64, |m, x| m.max(x.abs()));
@@ -269,7 +261,7 @@ pub fn compute_metrics(ctx: &MetricsContext, s: &SessionSamples) -> Result<Sessi
 /// joints at a time (one cache-friendly pass over the rows per group): a small reused buffer
 /// rather than a transposed copy of the whole session.
 fn joint_ranges(t: &[f64], joints: &[f64], measured: &[JointId]) -> Result<Vec<(JointId, JointRange)>, MetricsError> {
-    const GROUP: usize = 24;
+    const GROUP: usize = 4;
     const BLOCK: usize = 256;
     let n = t.len();
     let mut out = Vec::with_capacity(measured.len());
@@ -322,10 +314,7 @@ fn validate(s: &SessionSamples) -> Result<(), MetricsError> {
         return Err(MetricsError::TimesNotIncreasing { index });
     }
     // Branch-free per block so that the common all-finite case is a vectorised pass.
-    if !s
-        .joints
-        .chunks(4096)
-        .all(|b| b.iter().fold(true, |ok, x| ok & x.is_finite()))
+    if !s.joints.chunks(4096).all(|b| b.iter().fold(true, |ok, x| ok & x.is_finite()))
         && let Some(k) = s.joints.iter().position(|x| !x.is_finite())
     {
         return Err(MetricsError::NonFinite { index: k / JOINT_COUNT });
@@ -417,12 +406,9 @@ fn smoothness(t: &[f64], joints: &[f64], coordinates: &[JointId]) -> Result<Smoo
     if t.len() < 2 || coordinates.is_empty() {
         return Ok(none(segmentation_rule));
     }
-    let t0 = cpu();
     let speed = coordinate_speed(t, joints, coordinates);
     let uniform = resample_uniform(t, &speed, SEGMENTATION_HZ)?;
-    eprintln!(" speed+resample {:.1}", cpu() - t0);
     let segments = segment_movements(&uniform.v, SEGMENTATION_HZ);
-    eprintln!(" segmented {:.1}", cpu() - t0);
     let movements: Vec<Movement> = segments
         .iter()
         .map(|&(a, b)| {
@@ -516,7 +502,27 @@ fn segment_movements(speed: &[f64], hz: f64) -> Vec<(usize, usize)> {
         }
         previous_end = *b;
     }
-    stretches
+
+    // Split the long ones at the lowest speed of their middle half until no part is too long.
+    let max_len = (MOVEMENT_MAX_DURATION_S * hz).round() as usize;
+    let mut movements = Vec::with_capacity(stretches.len());
+    let mut pending = Vec::new();
+    for stretch in stretches {
+        pending.push(stretch);
+        while let Some((a, b)) = pending.pop() {
+            if b - a <= max_len {
+                movements.push((a, b));
+                continue;
+            }
+            let quarter = (b - a) / 4;
+            let (lo, hi) = (a + quarter, b - quarter);
+            let split = (lo..=hi).fold(lo, |m, i| if speed[i] < speed[m] { i } else { m });
+            // The right part waits under the left one: movements come out in time order.
+            pending.push((split, b));
+            pending.push((a, split));
+        }
+    }
+    movements
 }
 
 /// Median of finite values; 0 when there are none.
@@ -608,8 +614,7 @@ fn fit_lines(joints: &[f64], pairs: &[(JointId, JointId)]) -> Vec<(f64, f64)> {
 fn line_fit(n: usize, sxx: f64, syy: f64, sxy: f64) -> (f64, f64) {
     const SPREAD: f64 = 1e-12;
     let floor = n as f64 * SPREAD * SPREAD;
-    // NaN sums count as no spread.
-    if sxx.is_nan() || sxx <= floor {
+    if !(sxx > floor) {
         return (0.0, 0.0);
     }
     let slope = sxy / sxx;
@@ -849,11 +854,7 @@ mod tests {
         let m = compute(&c, &index_ramp_session());
         assert!(m.joints.is_empty() && m.fingers.is_empty() && m.coupling.is_empty());
         assert_eq!(m.smoothness.repetitions, 0);
-        assert!(
-            m.smoothness
-                .segmentation_rule
-                .contains("no measured independent coordinate")
-        );
+        assert!(m.smoothness.segmentation_rule.contains("no measured independent coordinate"));
     }
 
     /// Raised-cosine speed bump of duration `d` and area 1 rad: the angle moved `u` s after its
@@ -872,11 +873,7 @@ mod tests {
             let start = 1.0 + 2.0 * k;
             let within = bump_angle(t - start, 1.0);
             // Even movements flex 0 -> 1 rad, odd ones extend back.
-            let angle = if (k as usize).is_multiple_of(2) {
-                within
-            } else {
-                1.0 - within
-            };
+            let angle = if (k as usize) % 2 == 0 { within } else { 1.0 - within };
             q[JointId::IndexMCP_FE.index()] = if t < 1.0 { 0.0 } else { angle };
         })
     }
@@ -894,25 +891,14 @@ mod tests {
         let analytic_sparc = sparc(&bump, HZ, SparcParams::default());
         // The speed is the central difference of the angles: 8.8e-5 away from the analytic
         // bump (one more sample of near-zero speed at each end, O(h^2) shape error).
-        assert!(
-            close(one.sparc, analytic_sparc, 2e-4),
-            "{} vs {analytic_sparc}",
-            one.sparc
-        );
+        assert!(close(one.sparc, analytic_sparc, 2e-4), "{} vs {analytic_sparc}", one.sparc);
         // The movement spans the bump, extended to the rest on both sides: the central
         // difference sees the motion one sample before it starts and after it ends.
-        assert!(
-            close(one.start_s, 0.99, 1e-9) && close(one.end_s, 2.01, 1e-9),
-            "{one:?}"
-        );
+        assert!(close(one.start_s, 0.99, 1e-9) && close(one.end_s, 2.01, 1e-9), "{one:?}");
         // Peak speed of a unit-area 1 s raised cosine is 2 rad/s; by central differences over
         // h = 0.01 s it is 1 + sin(2 pi h) / (2 pi h).
         let h = 2.0 * PI / HZ;
-        assert!(
-            close(one.peak_speed_rad_s, 1.0 + h.sin() / h, 1e-9),
-            "{}",
-            one.peak_speed_rad_s
-        );
+        assert!(close(one.peak_speed_rad_s, 1.0 + h.sin() / h, 1e-9), "{}", one.peak_speed_rad_s);
 
         for reps in [2, 5, 8] {
             let m = compute(&c, &repetitions_session(reps));
@@ -921,10 +907,7 @@ mod tests {
             assert_eq!(sm.movements.len(), reps);
             for (k, mv) in sm.movements.iter().enumerate() {
                 let start = 1.0 + 2.0 * k as f64;
-                assert!(
-                    close(mv.start_s, start - 0.01, 1e-9) && close(mv.end_s, start + 1.01, 1e-9),
-                    "{mv:?}"
-                );
+                assert!(close(mv.start_s, start - 0.01, 1e-9) && close(mv.end_s, start + 1.01, 1e-9), "{mv:?}");
                 assert!(close(mv.sparc, one.sparc, 1e-9), "{} vs {}", mv.sparc, one.sparc);
                 assert!(close(mv.ldlj, one.ldlj, 1e-9), "{} vs {}", mv.ldlj, one.ldlj);
             }
@@ -950,7 +933,10 @@ mod tests {
     #[test]
     fn segmentation_merges_close_stretches_and_drops_short_ones() {
         let profile = |parts: &[(usize, f64)]| -> Vec<f64> {
-            parts.iter().flat_map(|&(len, v)| std::iter::repeat_n(v, len)).collect()
+            parts
+                .iter()
+                .flat_map(|&(len, v)| std::iter::repeat_n(v, len))
+                .collect()
         };
         // Two 0.5 s stretches 0.05 s apart: one movement; 0.1 s apart or more: two.
         let close_pair = profile(&[(30, 0.0), (50, 1.0), (6, 0.0), (50, 1.0), (30, 0.0)]);
@@ -963,21 +949,43 @@ mod tests {
         let merged = profile(&[(30, 0.0), (50, 1.0), (8, 0.0), (50, 1.0), (30, 0.0)]);
         assert_eq!(segment_movements(&merged, HZ).len(), 1);
         // A stretch shorter than 0.2 s next to a long one is dropped; exactly 0.2 s is kept.
-        let short = profile(&[
-            (30, 0.0),
-            (50, 1.0),
-            (30, 0.0),
-            (20, 1.0),
-            (30, 0.0),
-            (21, 1.0),
-            (30, 0.0),
-        ]);
+        let short = profile(&[(30, 0.0), (50, 1.0), (30, 0.0), (20, 1.0), (30, 0.0), (21, 1.0), (30, 0.0)]);
         assert_eq!(segment_movements(&short, HZ), [(29, 80), (159, 181)]);
         // Below the absolute floor nothing moves, whatever the relative threshold.
         let still = profile(&[(30, 0.0), (50, 0.009), (30, 0.0)]);
         assert!(segment_movements(&still, HZ).is_empty());
         assert!(segment_movements(&[], HZ).is_empty());
         assert!(segment_movements(&[1.0; 20], HZ).is_empty());
+    }
+
+    #[test]
+    fn long_movements_are_split_at_their_slowest_point() {
+        // Three 4 s repetitions whose speed dips to 0.3 between them, above the threshold:
+        // one 12 s stretch, split at the first dip of its middle half (4 s); the 8 s rest stays.
+        let mut speed = vec![0.0; 100];
+        for i in 0..1200 {
+            let u = (i % 400) as f64 / 400.0;
+            speed.push(0.3 + 0.7 * (PI * u).sin());
+        }
+        speed.extend([0.0; 100]);
+        let got = segment_movements(&speed, HZ);
+        assert_eq!(got, [(99, 500), (500, 1300)]);
+
+        // Continuous motion for 60 s (constant speed with a slow ripple): parts of at most 10 s
+        // covering the whole motion, in time order, each starting where the previous ended.
+        let mut speed = vec![0.0; 50];
+        speed.extend((0..6000).map(|i| 1.0 + 0.1 * (i as f64 * 0.0123).sin()));
+        speed.extend([0.0; 50]);
+        let parts = segment_movements(&speed, HZ);
+        assert!(parts.len() >= 6, "{parts:?}");
+        assert_eq!(parts[0].0, 49);
+        assert_eq!(parts[parts.len() - 1].1, 6050);
+        for w in parts.windows(2) {
+            assert_eq!(w[0].1, w[1].0);
+        }
+        for &(a, b) in &parts {
+            assert!(b - a <= 1000 && b - a >= 250, "{parts:?}");
+        }
     }
 
     #[test]
@@ -990,20 +998,14 @@ mod tests {
             "0.01 rad/s",
             "0.2 s",
             "0.1 s apart merged",
+            "longer than 10 s is split",
             "fc 10 Hz",
             "threshold 0.05",
             "pad level 4",
         ] {
             assert!(rule.contains(part), "{part:?} not in {rule:?}");
         }
-        assert_eq!(
-            SparcParams::default(),
-            SparcParams {
-                fc: 10.0,
-                amp_threshold: 0.05,
-                pad_level: 4
-            }
-        );
+        assert_eq!(SparcParams::default(), SparcParams { fc: 10.0, amp_threshold: 0.05, pad_level: 4 });
     }
 
     #[test]
@@ -1092,16 +1094,10 @@ mod tests {
         let got: Vec<(JointId, JointId, f64)> = m.coupling.iter().map(|c| (c.child, c.parent, c.model_ratio)).collect();
         assert_eq!(
             got,
-            [
-                (JointId::ThumbTMC_FE, JointId::ThumbMCP, 1.1),
-                (JointId::ThumbIP, JointId::ThumbMCP, 1.25)
-            ]
+            [(JointId::ThumbTMC_FE, JointId::ThumbMCP, 1.1), (JointId::ThumbIP, JointId::ThumbMCP, 1.25)]
         );
         for c in &m.coupling {
-            assert!(
-                close(c.fitted_ratio, c.model_ratio, 1e-12) && close(c.r_squared, 1.0, 1e-12),
-                "{c:?}"
-            );
+            assert!(close(c.fitted_ratio, c.model_ratio, 1e-12) && close(c.r_squared, 1.0, 1e-12), "{c:?}");
         }
     }
 
@@ -1152,27 +1148,9 @@ mod tests {
         s.anatomical[3] = 1 << 30; // not a joint bit: ignored
         let m = compute(&c, &s);
         let by = |j: JointId| m.joints.iter().find(|x| x.joint == j).unwrap();
-        assert_eq!(
-            (
-                by(JointId::IndexPIP).outside_safe,
-                by(JointId::IndexPIP).outside_anatomical
-            ),
-            (11, 6)
-        );
-        assert_eq!(
-            (
-                by(JointId::IndexDIP).outside_safe,
-                by(JointId::IndexDIP).outside_anatomical
-            ),
-            (6, 6)
-        );
-        assert_eq!(
-            (
-                by(JointId::IndexMCP_FE).outside_safe,
-                by(JointId::IndexMCP_FE).outside_anatomical
-            ),
-            (0, 0)
-        );
+        assert_eq!((by(JointId::IndexPIP).outside_safe, by(JointId::IndexPIP).outside_anatomical), (11, 6));
+        assert_eq!((by(JointId::IndexDIP).outside_safe, by(JointId::IndexDIP).outside_anatomical), (6, 6));
+        assert_eq!((by(JointId::IndexMCP_FE).outside_safe, by(JointId::IndexMCP_FE).outside_anatomical), (0, 0));
         assert_eq!(m.samples_outside_safe, 11 + 4);
         assert_eq!(m.samples_outside_anatomical, 6);
     }
@@ -1206,11 +1184,7 @@ mod tests {
         assert!(m.smoothness.movements.is_empty());
         assert_eq!((m.smoothness.sparc_median, m.smoothness.ldlj_median), (0.0, 0.0));
         assert_eq!(m.fingers.len(), 5);
-        assert!(
-            m.fingers
-                .iter()
-                .all(|f| f.tam_deg <= 0.0 && f.tam_grade == TamGrade::Poor)
-        );
+        assert!(m.fingers.iter().all(|f| f.tam_deg <= 0.0 && f.tam_grade == TamGrade::Poor));
         // A constant parent gives no ratio rather than NaN.
         assert!(m.coupling.iter().all(|c| c.fitted_ratio == 0.0 && c.r_squared == 0.0));
 
@@ -1220,10 +1194,7 @@ mod tests {
         assert_eq!(m.sample_count, 1);
         assert_eq!(m.duration_s, 0.0);
         let mcp = m.joints.iter().find(|j| j.joint == JointId::IndexMCP_FE).unwrap();
-        assert_eq!(
-            (mcp.min_rad, mcp.max_rad, mcp.range_rad, mcp.peak_speed_rad_s),
-            (0.5, 0.5, 0.0, 0.0)
-        );
+        assert_eq!((mcp.min_rad, mcp.max_rad, mcp.range_rad, mcp.peak_speed_rad_s), (0.5, 0.5, 0.0, 0.0));
         assert_eq!(m.smoothness.repetitions, 0);
 
         // Two samples, and no samples at all.
@@ -1277,60 +1248,95 @@ mod tests {
             joints: &s.joints[..s.joints.len() - 1],
             ..ok
         };
-        assert!(matches!(
-            compute_metrics(&c, &short_joints),
-            Err(MetricsError::InvalidParameter(_))
-        ));
+        assert!(matches!(compute_metrics(&c, &short_joints), Err(MetricsError::InvalidParameter(_))));
         let short_flags = SessionSamples {
             outside_safe: &s.safe[..100],
             ..ok
         };
         assert_eq!(
             compute_metrics(&c, &short_flags),
-            Err(MetricsError::LengthMismatch {
-                times: 101,
-                values: 100
-            })
+            Err(MetricsError::LengthMismatch { times: 101, values: 100 })
         );
         let short_anatomical = SessionSamples {
             outside_anatomical: &s.anatomical[..1],
             ..ok
         };
-        assert!(matches!(
-            compute_metrics(&c, &short_anatomical),
-            Err(MetricsError::LengthMismatch { .. })
-        ));
+        assert!(matches!(compute_metrics(&c, &short_anatomical), Err(MetricsError::LengthMismatch { .. })));
         let residual = vec![0.0; 5];
         let short_residual = SessionSamples {
             ik_residual: Some(&residual),
             ..ok
         };
-        assert!(matches!(
-            compute_metrics(&c, &short_residual),
-            Err(MetricsError::LengthMismatch { .. })
-        ));
+        assert!(matches!(compute_metrics(&c, &short_residual), Err(MetricsError::LengthMismatch { .. })));
 
         let mut t = s.t.clone();
         t[40] = t[39];
         let repeated = SessionSamples { t: &t, ..ok };
-        assert_eq!(
-            compute_metrics(&c, &repeated),
-            Err(MetricsError::TimesNotIncreasing { index: 40 })
-        );
+        assert_eq!(compute_metrics(&c, &repeated), Err(MetricsError::TimesNotIncreasing { index: 40 }));
         t[40] = f64::NAN;
         let nan_time = SessionSamples { t: &t, ..ok };
-        assert_eq!(
-            compute_metrics(&c, &nan_time),
-            Err(MetricsError::NonFinite { index: 40 })
-        );
+        assert_eq!(compute_metrics(&c, &nan_time), Err(MetricsError::NonFinite { index: 40 }));
 
         let mut joints = s.joints.clone();
         joints[7 * JOINT_COUNT + 23] = f64::INFINITY;
         let bad_angle = SessionSamples { joints: &joints, ..ok };
-        assert_eq!(
-            compute_metrics(&c, &bad_angle),
-            Err(MetricsError::NonFinite { index: 7 })
-        );
+        assert_eq!(compute_metrics(&c, &bad_angle), Err(MetricsError::NonFinite { index: 7 }));
         assert!(compute_metrics(&c, &ok).is_ok());
+    }
+
+    /// The size of a 30-minute 100 Hz session. Run in release:
+    /// `cargo test --release --lib sessions::metrics -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "timing; run in release"]
+    fn thirty_minute_session_is_fast() {
+        let model = HandModel::default_median_male();
+        let all: Vec<JointId> = JointId::ALL.to_vec();
+        let c = ctx(&model, Modality::Circular, &all);
+        // 450 repetitions of 2 s flexion + 2 s rest of every joint.
+        let s = Session::from_fn(180_000, |t, q| {
+            let cycle = (t / 4.0).floor();
+            let u = t - 4.0 * cycle;
+            let b = bump_angle(u, 2.0);
+            let a = if cycle as u64 % 2 == 0 { b } else { 1.0 - b };
+            for (k, v) in q.iter_mut().enumerate() {
+                *v = (0.5 + 0.02 * k as f64) * a;
+            }
+        });
+        let samples = s.samples();
+        let (mut best_wall, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
+        let mut m = None;
+        for _ in 0..5 {
+            let (wall, cpu) = (std::time::Instant::now(), thread_cpu_s());
+            m = Some(compute_metrics(&c, &samples).expect("well formed"));
+            best_wall = best_wall.min(wall.elapsed().as_secs_f64());
+            best_cpu = best_cpu.min(thread_cpu_s() - cpu);
+        }
+        let m = m.unwrap();
+        println!(
+            "compute_metrics, 180000 samples x 24 joints: best of 5 {:.1} ms wall, {:.1} ms on CPU; \
+             {} movements, {} couplings",
+            best_wall * 1e3,
+            best_cpu * 1e3,
+            m.smoothness.repetitions,
+            m.coupling.len()
+        );
+        assert_eq!(m.smoothness.repetitions, 450);
+        // On a busy machine the wall time includes waiting for a CPU; the thread's CPU time
+        // is what the computation costs.
+        assert!(best_cpu < 0.1, "{best_cpu} s");
+    }
+
+    /// CPU time of the calling thread, seconds (Linux `schedstat`; wall-clock elsewhere).
+    fn thread_cpu_s() -> f64 {
+        std::fs::read_to_string("/proc/thread-self/schedstat")
+            .ok()
+            .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+            .map_or_else(
+                || {
+                    static START: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+                    START.get_or_init(std::time::Instant::now).elapsed().as_secs_f64()
+                },
+                |ns| ns * 1e-9,
+            )
     }
 }
