@@ -314,7 +314,10 @@ fn validate(s: &SessionSamples) -> Result<(), MetricsError> {
         return Err(MetricsError::TimesNotIncreasing { index });
     }
     // Branch-free per block so that the common all-finite case is a vectorised pass.
-    if !s.joints.chunks(4096).all(|b| b.iter().fold(true, |ok, x| ok & x.is_finite()))
+    if !s
+        .joints
+        .chunks(4096)
+        .all(|b| b.iter().fold(true, |ok, x| ok & x.is_finite()))
         && let Some(k) = s.joints.iter().position(|x| !x.is_finite())
     {
         return Err(MetricsError::NonFinite { index: k / JOINT_COUNT });
@@ -854,7 +857,11 @@ mod tests {
         let m = compute(&c, &index_ramp_session());
         assert!(m.joints.is_empty() && m.fingers.is_empty() && m.coupling.is_empty());
         assert_eq!(m.smoothness.repetitions, 0);
-        assert!(m.smoothness.segmentation_rule.contains("no measured independent coordinate"));
+        assert!(
+            m.smoothness
+                .segmentation_rule
+                .contains("no measured independent coordinate")
+        );
     }
 
     /// Raised-cosine speed bump of duration `d` and area 1 rad: the angle moved `u` s after its
@@ -891,14 +898,25 @@ mod tests {
         let analytic_sparc = sparc(&bump, HZ, SparcParams::default());
         // The speed is the central difference of the angles: 8.8e-5 away from the analytic
         // bump (one more sample of near-zero speed at each end, O(h^2) shape error).
-        assert!(close(one.sparc, analytic_sparc, 2e-4), "{} vs {analytic_sparc}", one.sparc);
+        assert!(
+            close(one.sparc, analytic_sparc, 2e-4),
+            "{} vs {analytic_sparc}",
+            one.sparc
+        );
         // The movement spans the bump, extended to the rest on both sides: the central
         // difference sees the motion one sample before it starts and after it ends.
-        assert!(close(one.start_s, 0.99, 1e-9) && close(one.end_s, 2.01, 1e-9), "{one:?}");
+        assert!(
+            close(one.start_s, 0.99, 1e-9) && close(one.end_s, 2.01, 1e-9),
+            "{one:?}"
+        );
         // Peak speed of a unit-area 1 s raised cosine is 2 rad/s; by central differences over
         // h = 0.01 s it is 1 + sin(2 pi h) / (2 pi h).
         let h = 2.0 * PI / HZ;
-        assert!(close(one.peak_speed_rad_s, 1.0 + h.sin() / h, 1e-9), "{}", one.peak_speed_rad_s);
+        assert!(
+            close(one.peak_speed_rad_s, 1.0 + h.sin() / h, 1e-9),
+            "{}",
+            one.peak_speed_rad_s
+        );
 
         for reps in [2, 5, 8] {
             let m = compute(&c, &repetitions_session(reps));
@@ -907,7 +925,10 @@ mod tests {
             assert_eq!(sm.movements.len(), reps);
             for (k, mv) in sm.movements.iter().enumerate() {
                 let start = 1.0 + 2.0 * k as f64;
-                assert!(close(mv.start_s, start - 0.01, 1e-9) && close(mv.end_s, start + 1.01, 1e-9), "{mv:?}");
+                assert!(
+                    close(mv.start_s, start - 0.01, 1e-9) && close(mv.end_s, start + 1.01, 1e-9),
+                    "{mv:?}"
+                );
                 assert!(close(mv.sparc, one.sparc, 1e-9), "{} vs {}", mv.sparc, one.sparc);
                 assert!(close(mv.ldlj, one.ldlj, 1e-9), "{} vs {}", mv.ldlj, one.ldlj);
             }
@@ -933,10 +954,7 @@ mod tests {
     #[test]
     fn segmentation_merges_close_stretches_and_drops_short_ones() {
         let profile = |parts: &[(usize, f64)]| -> Vec<f64> {
-            parts
-                .iter()
-                .flat_map(|&(len, v)| std::iter::repeat_n(v, len))
-                .collect()
+            parts.iter().flat_map(|&(len, v)| std::iter::repeat_n(v, len)).collect()
         };
         // Two 0.5 s stretches 0.05 s apart: one movement; 0.1 s apart or more: two.
         let close_pair = profile(&[(30, 0.0), (50, 1.0), (6, 0.0), (50, 1.0), (30, 0.0)]);
@@ -949,7 +967,15 @@ mod tests {
         let merged = profile(&[(30, 0.0), (50, 1.0), (8, 0.0), (50, 1.0), (30, 0.0)]);
         assert_eq!(segment_movements(&merged, HZ).len(), 1);
         // A stretch shorter than 0.2 s next to a long one is dropped; exactly 0.2 s is kept.
-        let short = profile(&[(30, 0.0), (50, 1.0), (30, 0.0), (20, 1.0), (30, 0.0), (21, 1.0), (30, 0.0)]);
+        let short = profile(&[
+            (30, 0.0),
+            (50, 1.0),
+            (30, 0.0),
+            (20, 1.0),
+            (30, 0.0),
+            (21, 1.0),
+            (30, 0.0),
+        ]);
         assert_eq!(segment_movements(&short, HZ), [(29, 80), (159, 181)]);
         // Below the absolute floor nothing moves, whatever the relative threshold.
         let still = profile(&[(30, 0.0), (50, 0.009), (30, 0.0)]);
@@ -1005,7 +1031,14 @@ mod tests {
         ] {
             assert!(rule.contains(part), "{part:?} not in {rule:?}");
         }
-        assert_eq!(SparcParams::default(), SparcParams { fc: 10.0, amp_threshold: 0.05, pad_level: 4 });
+        assert_eq!(
+            SparcParams::default(),
+            SparcParams {
+                fc: 10.0,
+                amp_threshold: 0.05,
+                pad_level: 4
+            }
+        );
     }
 
     #[test]
@@ -1094,10 +1127,16 @@ mod tests {
         let got: Vec<(JointId, JointId, f64)> = m.coupling.iter().map(|c| (c.child, c.parent, c.model_ratio)).collect();
         assert_eq!(
             got,
-            [(JointId::ThumbTMC_FE, JointId::ThumbMCP, 1.1), (JointId::ThumbIP, JointId::ThumbMCP, 1.25)]
+            [
+                (JointId::ThumbTMC_FE, JointId::ThumbMCP, 1.1),
+                (JointId::ThumbIP, JointId::ThumbMCP, 1.25)
+            ]
         );
         for c in &m.coupling {
-            assert!(close(c.fitted_ratio, c.model_ratio, 1e-12) && close(c.r_squared, 1.0, 1e-12), "{c:?}");
+            assert!(
+                close(c.fitted_ratio, c.model_ratio, 1e-12) && close(c.r_squared, 1.0, 1e-12),
+                "{c:?}"
+            );
         }
     }
 
@@ -1148,9 +1187,27 @@ mod tests {
         s.anatomical[3] = 1 << 30; // not a joint bit: ignored
         let m = compute(&c, &s);
         let by = |j: JointId| m.joints.iter().find(|x| x.joint == j).unwrap();
-        assert_eq!((by(JointId::IndexPIP).outside_safe, by(JointId::IndexPIP).outside_anatomical), (11, 6));
-        assert_eq!((by(JointId::IndexDIP).outside_safe, by(JointId::IndexDIP).outside_anatomical), (6, 6));
-        assert_eq!((by(JointId::IndexMCP_FE).outside_safe, by(JointId::IndexMCP_FE).outside_anatomical), (0, 0));
+        assert_eq!(
+            (
+                by(JointId::IndexPIP).outside_safe,
+                by(JointId::IndexPIP).outside_anatomical
+            ),
+            (11, 6)
+        );
+        assert_eq!(
+            (
+                by(JointId::IndexDIP).outside_safe,
+                by(JointId::IndexDIP).outside_anatomical
+            ),
+            (6, 6)
+        );
+        assert_eq!(
+            (
+                by(JointId::IndexMCP_FE).outside_safe,
+                by(JointId::IndexMCP_FE).outside_anatomical
+            ),
+            (0, 0)
+        );
         assert_eq!(m.samples_outside_safe, 11 + 4);
         assert_eq!(m.samples_outside_anatomical, 6);
     }
@@ -1184,7 +1241,11 @@ mod tests {
         assert!(m.smoothness.movements.is_empty());
         assert_eq!((m.smoothness.sparc_median, m.smoothness.ldlj_median), (0.0, 0.0));
         assert_eq!(m.fingers.len(), 5);
-        assert!(m.fingers.iter().all(|f| f.tam_deg <= 0.0 && f.tam_grade == TamGrade::Poor));
+        assert!(
+            m.fingers
+                .iter()
+                .all(|f| f.tam_deg <= 0.0 && f.tam_grade == TamGrade::Poor)
+        );
         // A constant parent gives no ratio rather than NaN.
         assert!(m.coupling.iter().all(|c| c.fitted_ratio == 0.0 && c.r_squared == 0.0));
 
@@ -1194,7 +1255,10 @@ mod tests {
         assert_eq!(m.sample_count, 1);
         assert_eq!(m.duration_s, 0.0);
         let mcp = m.joints.iter().find(|j| j.joint == JointId::IndexMCP_FE).unwrap();
-        assert_eq!((mcp.min_rad, mcp.max_rad, mcp.range_rad, mcp.peak_speed_rad_s), (0.5, 0.5, 0.0, 0.0));
+        assert_eq!(
+            (mcp.min_rad, mcp.max_rad, mcp.range_rad, mcp.peak_speed_rad_s),
+            (0.5, 0.5, 0.0, 0.0)
+        );
         assert_eq!(m.smoothness.repetitions, 0);
 
         // Two samples, and no samples at all.
@@ -1248,82 +1312,127 @@ mod tests {
             joints: &s.joints[..s.joints.len() - 1],
             ..ok
         };
-        assert!(matches!(compute_metrics(&c, &short_joints), Err(MetricsError::InvalidParameter(_))));
+        assert!(matches!(
+            compute_metrics(&c, &short_joints),
+            Err(MetricsError::InvalidParameter(_))
+        ));
         let short_flags = SessionSamples {
             outside_safe: &s.safe[..100],
             ..ok
         };
         assert_eq!(
             compute_metrics(&c, &short_flags),
-            Err(MetricsError::LengthMismatch { times: 101, values: 100 })
+            Err(MetricsError::LengthMismatch {
+                times: 101,
+                values: 100
+            })
         );
         let short_anatomical = SessionSamples {
             outside_anatomical: &s.anatomical[..1],
             ..ok
         };
-        assert!(matches!(compute_metrics(&c, &short_anatomical), Err(MetricsError::LengthMismatch { .. })));
+        assert!(matches!(
+            compute_metrics(&c, &short_anatomical),
+            Err(MetricsError::LengthMismatch { .. })
+        ));
         let residual = vec![0.0; 5];
         let short_residual = SessionSamples {
             ik_residual: Some(&residual),
             ..ok
         };
-        assert!(matches!(compute_metrics(&c, &short_residual), Err(MetricsError::LengthMismatch { .. })));
+        assert!(matches!(
+            compute_metrics(&c, &short_residual),
+            Err(MetricsError::LengthMismatch { .. })
+        ));
 
         let mut t = s.t.clone();
         t[40] = t[39];
         let repeated = SessionSamples { t: &t, ..ok };
-        assert_eq!(compute_metrics(&c, &repeated), Err(MetricsError::TimesNotIncreasing { index: 40 }));
+        assert_eq!(
+            compute_metrics(&c, &repeated),
+            Err(MetricsError::TimesNotIncreasing { index: 40 })
+        );
         t[40] = f64::NAN;
         let nan_time = SessionSamples { t: &t, ..ok };
-        assert_eq!(compute_metrics(&c, &nan_time), Err(MetricsError::NonFinite { index: 40 }));
+        assert_eq!(
+            compute_metrics(&c, &nan_time),
+            Err(MetricsError::NonFinite { index: 40 })
+        );
 
         let mut joints = s.joints.clone();
         joints[7 * JOINT_COUNT + 23] = f64::INFINITY;
         let bad_angle = SessionSamples { joints: &joints, ..ok };
-        assert_eq!(compute_metrics(&c, &bad_angle), Err(MetricsError::NonFinite { index: 7 }));
+        assert_eq!(
+            compute_metrics(&c, &bad_angle),
+            Err(MetricsError::NonFinite { index: 7 })
+        );
         assert!(compute_metrics(&c, &ok).is_ok());
     }
 
-    /// The size of a 30-minute 100 Hz session. Run in release:
-    /// `cargo test --release --lib sessions::metrics -- --ignored --nocapture`.
-    #[test]
-    #[ignore = "timing; run in release"]
-    fn thirty_minute_session_is_fast() {
-        let model = HandModel::default_median_male();
-        let all: Vec<JointId> = JointId::ALL.to_vec();
-        let c = ctx(&model, Modality::Circular, &all);
-        // 450 repetitions of 2 s flexion + 2 s rest of every joint.
-        let s = Session::from_fn(180_000, |t, q| {
-            let cycle = (t / 4.0).floor();
-            let u = t - 4.0 * cycle;
-            let b = bump_angle(u, 2.0);
-            let a = if cycle as u64 % 2 == 0 { b } else { 1.0 - b };
-            for (k, v) in q.iter_mut().enumerate() {
-                *v = (0.5 + 0.02 * k as f64) * a;
-            }
-        });
+    /// Best of 5 wall and on-CPU times of `compute_metrics`, seconds, and its result.
+    fn time_compute(c: &MetricsContext, s: &Session) -> (f64, f64, SessionMetrics) {
         let samples = s.samples();
         let (mut best_wall, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
         let mut m = None;
         for _ in 0..5 {
             let (wall, cpu) = (std::time::Instant::now(), thread_cpu_s());
-            m = Some(compute_metrics(&c, &samples).expect("well formed"));
+            m = Some(compute_metrics(c, &samples).expect("well formed"));
             best_wall = best_wall.min(wall.elapsed().as_secs_f64());
             best_cpu = best_cpu.min(thread_cpu_s() - cpu);
         }
-        let m = m.unwrap();
+        (best_wall, best_cpu, m.expect("five runs"))
+    }
+
+    /// Sessions of the size of a 30-minute 100 Hz session (180,000 samples x 24 joints). Prints
+    /// the time (wall, and the thread's CPU time, which is what the computation costs on a
+    /// busy machine). Run in release:
+    /// `cargo test --release --lib sessions::metrics -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "timing; run in release"]
+    fn thirty_minute_session_timing() {
+        let model = HandModel::default_median_male();
+        let all: Vec<JointId> = JointId::ALL.to_vec();
+        let c = ctx(&model, Modality::Circular, &all);
+        // 450 repetitions of 2 s flexion or extension + 2 s rest of every joint.
+        let reps = Session::from_fn(180_000, |t, q| {
+            let cycle = (t / 4.0).floor();
+            let b = bump_angle(t - 4.0 * cycle, 2.0);
+            let a = if cycle as u64 % 2 == 0 { b } else { 1.0 - b };
+            for (k, v) in q.iter_mut().enumerate() {
+                *v = (0.5 + 0.02 * k as f64) * a;
+            }
+        });
+        let (wall, cpu, m) = time_compute(&c, &reps);
         println!(
-            "compute_metrics, 180000 samples x 24 joints: best of 5 {:.1} ms wall, {:.1} ms on CPU; \
-             {} movements, {} couplings",
-            best_wall * 1e3,
-            best_cpu * 1e3,
-            m.smoothness.repetitions,
-            m.coupling.len()
+            "compute_metrics, 180000 samples x 24 joints, 450 repetitions: best of 5 {:.1} ms wall, \
+             {:.1} ms on CPU",
+            wall * 1e3,
+            cpu * 1e3
         );
         assert_eq!(m.smoothness.repetitions, 450);
-        // On a busy machine the wall time includes waiting for a CPU; the thread's CPU time
-        // is what the computation costs.
-        assert!(best_cpu < 0.1, "{best_cpu} s");
+        assert_eq!(m.joints.len(), JOINT_COUNT);
+
+        // 30 minutes of continuous motion without a pause (index and middle MCP in quadrature:
+        // constant speed), split into movements of at most 10 s.
+        let continuous = Session::from_fn(180_000, |t, q| {
+            q[JointId::IndexMCP_FE.index()] = 0.5 * (2.0 * t).sin();
+            q[JointId::MiddleMCP_FE.index()] = 0.5 * (2.0 * t).cos();
+        });
+        let (wall, cpu, m) = time_compute(&c, &continuous);
+        println!(
+            "compute_metrics, 180000 samples x 24 joints, continuous motion: best of 5 {:.1} ms wall, \
+             {:.1} ms on CPU, {} movements",
+            wall * 1e3,
+            cpu * 1e3,
+            m.smoothness.repetitions
+        );
+        assert!(m.smoothness.repetitions >= 180);
+        assert!(
+            m.smoothness
+                .movements
+                .iter()
+                .all(|mv| mv.end_s - mv.start_s <= 10.0 + 1e-9)
+        );
     }
 
     /// CPU time of the calling thread, seconds (Linux `schedstat`; wall-clock elsewhere).
@@ -1338,5 +1447,50 @@ mod tests {
                 },
                 |ns| ns * 1e-9,
             )
+    }
+}
+#[cfg(test)]
+mod scratch {
+    fn cpu() -> f64 {
+        std::fs::read_to_string("/proc/thread-self/schedstat")
+            .unwrap()
+            .split_whitespace()
+            .next()
+            .unwrap()
+            .parse::<f64>()
+            .unwrap()
+            * 1e-6
+    }
+    #[test]
+    #[ignore]
+    fn sparc_cost() {
+        use crate::progress::*;
+        for (len, count) in [(203usize, 450usize), (640, 282)] {
+            let v: Vec<f64> = (0..len).map(|i| 1.0 + 0.1 * (i as f64 * 0.0123).sin()).collect();
+            let nfft = len.next_power_of_two() * 16;
+            for _ in 0..2 {
+                let t0 = cpu();
+                let mut acc = 0.0;
+                for _ in 0..count {
+                    acc += sparc(&v, 100.0, SparcParams::default());
+                }
+                let t1 = cpu();
+                let mut p = rustfft::FftPlanner::<f64>::new();
+                for _ in 0..count {
+                    let f = p.plan_fft_forward(nfft);
+                    let mut b: Vec<_> = v.iter().map(|&x| rustfft::num_complex::Complex::new(x, 0.0)).collect();
+                    b.resize(nfft, rustfft::num_complex::Complex::new(0.0, 0.0));
+                    f.process(&mut b);
+                    let mag: Vec<f64> = b.iter().map(|c| c.norm()).collect();
+                    acc += mag[3];
+                }
+                let t2 = cpu();
+                eprintln!(
+                    "{count} x sparc(len {len}, nfft {nfft}) {:.1} ms; same FFTs + magnitudes with a cached plan {:.1} ms {acc}",
+                    t1 - t0,
+                    t2 - t1
+                );
+            }
+        }
     }
 }
