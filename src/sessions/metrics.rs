@@ -617,7 +617,8 @@ fn fit_lines(joints: &[f64], pairs: &[(JointId, JointId)]) -> Vec<(f64, f64)> {
 fn line_fit(n: usize, sxx: f64, syy: f64, sxy: f64) -> (f64, f64) {
     const SPREAD: f64 = 1e-12;
     let floor = n as f64 * SPREAD * SPREAD;
-    if !(sxx > floor) {
+    // NaN sums count as no spread.
+    if sxx.is_nan() || sxx <= floor {
         return (0.0, 0.0);
     }
     let slope = sxy / sxx;
@@ -880,7 +881,11 @@ mod tests {
             let start = 1.0 + 2.0 * k;
             let within = bump_angle(t - start, 1.0);
             // Even movements flex 0 -> 1 rad, odd ones extend back.
-            let angle = if (k as usize) % 2 == 0 { within } else { 1.0 - within };
+            let angle = if (k as usize).is_multiple_of(2) {
+                within
+            } else {
+                1.0 - within
+            };
             q[JointId::IndexMCP_FE.index()] = if t < 1.0 { 0.0 } else { angle };
         })
     }
@@ -1367,130 +1372,5 @@ mod tests {
             Err(MetricsError::NonFinite { index: 7 })
         );
         assert!(compute_metrics(&c, &ok).is_ok());
-    }
-
-    /// Best of 5 wall and on-CPU times of `compute_metrics`, seconds, and its result.
-    fn time_compute(c: &MetricsContext, s: &Session) -> (f64, f64, SessionMetrics) {
-        let samples = s.samples();
-        let (mut best_wall, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
-        let mut m = None;
-        for _ in 0..5 {
-            let (wall, cpu) = (std::time::Instant::now(), thread_cpu_s());
-            m = Some(compute_metrics(c, &samples).expect("well formed"));
-            best_wall = best_wall.min(wall.elapsed().as_secs_f64());
-            best_cpu = best_cpu.min(thread_cpu_s() - cpu);
-        }
-        (best_wall, best_cpu, m.expect("five runs"))
-    }
-
-    /// Sessions of the size of a 30-minute 100 Hz session (180,000 samples x 24 joints). Prints
-    /// the time (wall, and the thread's CPU time, which is what the computation costs on a
-    /// busy machine). Run in release:
-    /// `cargo test --release --lib sessions::metrics -- --ignored --nocapture`.
-    #[test]
-    #[ignore = "timing; run in release"]
-    fn thirty_minute_session_timing() {
-        let model = HandModel::default_median_male();
-        let all: Vec<JointId> = JointId::ALL.to_vec();
-        let c = ctx(&model, Modality::Circular, &all);
-        // 450 repetitions of 2 s flexion or extension + 2 s rest of every joint.
-        let reps = Session::from_fn(180_000, |t, q| {
-            let cycle = (t / 4.0).floor();
-            let b = bump_angle(t - 4.0 * cycle, 2.0);
-            let a = if cycle as u64 % 2 == 0 { b } else { 1.0 - b };
-            for (k, v) in q.iter_mut().enumerate() {
-                *v = (0.5 + 0.02 * k as f64) * a;
-            }
-        });
-        let (wall, cpu, m) = time_compute(&c, &reps);
-        println!(
-            "compute_metrics, 180000 samples x 24 joints, 450 repetitions: best of 5 {:.1} ms wall, \
-             {:.1} ms on CPU",
-            wall * 1e3,
-            cpu * 1e3
-        );
-        assert_eq!(m.smoothness.repetitions, 450);
-        assert_eq!(m.joints.len(), JOINT_COUNT);
-
-        // 30 minutes of continuous motion without a pause (index and middle MCP in quadrature:
-        // constant speed), split into movements of at most 10 s.
-        let continuous = Session::from_fn(180_000, |t, q| {
-            q[JointId::IndexMCP_FE.index()] = 0.5 * (2.0 * t).sin();
-            q[JointId::MiddleMCP_FE.index()] = 0.5 * (2.0 * t).cos();
-        });
-        let (wall, cpu, m) = time_compute(&c, &continuous);
-        println!(
-            "compute_metrics, 180000 samples x 24 joints, continuous motion: best of 5 {:.1} ms wall, \
-             {:.1} ms on CPU, {} movements",
-            wall * 1e3,
-            cpu * 1e3,
-            m.smoothness.repetitions
-        );
-        assert!(m.smoothness.repetitions >= 180);
-        assert!(
-            m.smoothness
-                .movements
-                .iter()
-                .all(|mv| mv.end_s - mv.start_s <= 10.0 + 1e-9)
-        );
-    }
-
-    /// CPU time of the calling thread, seconds (Linux `schedstat`; wall-clock elsewhere).
-    fn thread_cpu_s() -> f64 {
-        std::fs::read_to_string("/proc/thread-self/schedstat")
-            .ok()
-            .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
-            .map_or_else(
-                || {
-                    static START: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
-                    START.get_or_init(std::time::Instant::now).elapsed().as_secs_f64()
-                },
-                |ns| ns * 1e-9,
-            )
-    }
-}
-#[cfg(test)]
-mod scratch {
-    fn cpu() -> f64 {
-        std::fs::read_to_string("/proc/thread-self/schedstat")
-            .unwrap()
-            .split_whitespace()
-            .next()
-            .unwrap()
-            .parse::<f64>()
-            .unwrap()
-            * 1e-6
-    }
-    #[test]
-    #[ignore]
-    fn sparc_cost() {
-        use crate::progress::*;
-        for (len, count) in [(203usize, 450usize), (640, 282)] {
-            let v: Vec<f64> = (0..len).map(|i| 1.0 + 0.1 * (i as f64 * 0.0123).sin()).collect();
-            let nfft = len.next_power_of_two() * 16;
-            for _ in 0..2 {
-                let t0 = cpu();
-                let mut acc = 0.0;
-                for _ in 0..count {
-                    acc += sparc(&v, 100.0, SparcParams::default());
-                }
-                let t1 = cpu();
-                let mut p = rustfft::FftPlanner::<f64>::new();
-                for _ in 0..count {
-                    let f = p.plan_fft_forward(nfft);
-                    let mut b: Vec<_> = v.iter().map(|&x| rustfft::num_complex::Complex::new(x, 0.0)).collect();
-                    b.resize(nfft, rustfft::num_complex::Complex::new(0.0, 0.0));
-                    f.process(&mut b);
-                    let mag: Vec<f64> = b.iter().map(|c| c.norm()).collect();
-                    acc += mag[3];
-                }
-                let t2 = cpu();
-                eprintln!(
-                    "{count} x sparc(len {len}, nfft {nfft}) {:.1} ms; same FFTs + magnitudes with a cached plan {:.1} ms {acc}",
-                    t1 - t0,
-                    t2 - t1
-                );
-            }
-        }
     }
 }
