@@ -3,6 +3,15 @@
 //!
 //! Angles are radians except the clinical scores (TAM, Strickland), which are degrees and
 //! percent as clinics use them.
+//!
+//! [`compute_metrics`] is pure: the session's samples (already joint angles) and the model in,
+//! [`SessionMetrics`] out, built on the functions of [`crate::progress`] (`joint_range`, TAM and
+//! Strickland, `resample_uniform`, `sparc`, `ldlj`). Per measured joint: range and peak speed
+//! and its limit flags; per finger whose TAM joints are measured: TAM against 260 deg (thumb:
+//! 140 deg) or the other hand, ASSH grade, Strickland; the movements of the speed of the
+//! modality's independent coordinates, found by the rule [`segmentation_rule`] states (stored
+//! with the values), with SPARC and LDLJ each; the least squares ratios of coupled joints
+//! against the model's K. One pass per joint group over the rows and no allocation per sample.
 
 use serde::{Deserialize, Serialize};
 
@@ -93,8 +102,8 @@ pub struct CouplingFidelity {
 // Computation
 // ---------------------------------------------------------------------------------------------
 
-/// Normal thumb TAM: MCP 60 deg + IP 80 deg of active flexion (the thumb has no third flexor
-/// joint in the TAM; its TMC joint is left out as in the clinical score).
+/// Normal thumb TAM, degrees: MCP 60 + IP 80 of active flexion. The thumb's TAM is MCP + IP
+/// (flexion minus extension deficits); the TMC joint is not part of it.
 pub const THUMB_TAM_NORMAL_DEG: f64 = 140.0;
 
 /// Rate the speed profile is resampled to before segmentation, SPARC and LDLJ.
@@ -265,6 +274,9 @@ fn joint_ranges(t: &[f64], joints: &[f64], measured: &[JointId]) -> Result<Vec<(
     const BLOCK: usize = 256;
     let n = t.len();
     let mut out = Vec::with_capacity(measured.len());
+    if n == 0 {
+        return Ok(out);
+    }
     let mut buffer = vec![0.0; n * GROUP.min(measured.len())];
     for group in measured.chunks(GROUP) {
         let mut cols: Vec<&mut [f64]> = buffer.chunks_exact_mut(n).take(group.len()).collect();
