@@ -1,0 +1,139 @@
+#!/usr/bin/env bash
+# SessionService benchmarks on loopback (issue 6, "Speed (benchmarks)"): builds the release
+# binaries, starts `handmodel serve` on a fresh database in a temporary directory with
+# `--synchronous-full` (every acknowledged chunk fsynced), no effective rate limit and 32 streams
+# per clinic, waits until it answers SERVING, runs `sessionload` (ingest on one stream and on 16,
+# CloseSession of 30-minute sessions, GetProgress over 100 sessions; it prints a table of the
+# figures against the targets), then stops the server with SIGTERM and deletes the directory.
+# Exits non-zero when a correctness check of sessionload failed or the server misbehaved (a
+# missed target is reported in the table, not an error).
+#
+#   bash scripts/sessionload.sh
+#   SESSIONLOAD_ARGS="--phases ingest --samples 200000" bash scripts/sessionload.sh
+#
+# Environment (defaults): SESSIONLOAD_ARGS (extra sessionload arguments, e.g. --phases, --samples,
+# --window, --channels), SESSIONLOAD_SERVER_LOG (tracing filter of the server),
+# SESSIONLOAD_KEEP=1 keeps the temporary directory (database, key, server log),
+# TMPDIR (where the temporary directory goes: the database's disk is the one measured; the
+# default run writes about 1 GB).
+set -euo pipefail
+
+SERVER_LOG=${SESSIONLOAD_SERVER_LOG:-warn,handmodel=info,handmodel::api=warn}
+# Word-split on purpose: a list of arguments.
+read -r -a extra_args <<<"${SESSIONLOAD_ARGS:-}"
+
+log() { printf 'sessionload.sh: %s\n' "$*" >&2; }
+die() {
+    log "FAIL: $*"
+    exit 1
+}
+
+cd "$(dirname "$0")/.."
+t_start=$(date +%s)
+
+log "building: cargo build --release --bins"
+cargo build --release --bins
+bin_dir="${CARGO_TARGET_DIR:-target}/release"
+handmodel="$bin_dir/handmodel"
+sessionload="$bin_dir/sessionload"
+[ -x "$handmodel" ] && [ -x "$sessionload" ] || die "binaries not found in $bin_dir"
+t_built=$(date +%s)
+
+tmp=$(mktemp -d "${TMPDIR:-/tmp}/handmodel-sessionload.XXXXXX")
+server_pid=""
+load_pid=""
+
+stop_server() {
+    # SIGTERM, then up to 20 s for the graceful shutdown; SIGKILL after that.
+    local pid=$1 i
+    kill -TERM "$pid" 2>/dev/null || return 0
+    for ((i = 0; i < 200; i++)); do
+        kill -0 "$pid" 2>/dev/null || return 0
+        sleep 0.1
+    done
+    log "server $pid did not stop within 20 s of SIGTERM: SIGKILL"
+    kill -KILL "$pid" 2>/dev/null || true
+}
+
+cleanup() {
+    local rc=$?
+    if [ -n "$load_pid" ]; then
+        kill -TERM "$load_pid" 2>/dev/null || true
+        wait "$load_pid" 2>/dev/null || true
+    fi
+    if [ -n "$server_pid" ]; then
+        stop_server "$server_pid"
+        wait "$server_pid" 2>/dev/null || true
+    fi
+    if [ "${SESSIONLOAD_KEEP:-0}" = 1 ]; then
+        log "kept $tmp (database, key, server log)"
+    else
+        if [ "$rc" -ne 0 ] && [ -f "$tmp/server.log" ]; then
+            log "last lines of the server log:"
+            tail -n 20 "$tmp/server.log" >&2 || true
+        fi
+        rm -rf "$tmp"
+    fi
+    exit "$rc"
+}
+trap cleanup EXIT
+trap 'exit 130' INT
+trap 'exit 143' TERM
+
+db="$tmp/handmodel.db"
+# Port 0: the server picks a free loopback port and logs it. Its first start writes the first
+# clinic's key to "$db.key".
+"$handmodel" serve --listen 127.0.0.1:0 --database "$db" --synchronous-full \
+    --rate-limit-per-key 1000000 --rate-limit-burst 1000000 --max-streams-per-clinic 32 \
+    --log-format json --log-level "$SERVER_LOG" \
+    >"$tmp/server.out" 2>"$tmp/server.log" &
+server_pid=$!
+
+addr=""
+for ((i = 0; i < 300; i++)); do
+    addr=$(grep -o '"addr":"127\.0\.0\.1:[0-9]*"' "$tmp/server.log" 2>/dev/null | head -n 1 | cut -d'"' -f4 || true)
+    [ -n "$addr" ] && break
+    kill -0 "$server_pid" 2>/dev/null || die "the server exited during startup"
+    sleep 0.1
+done
+[ -n "$addr" ] || die "the server did not report its address within 30 s"
+
+healthy=0
+for ((i = 0; i < 60; i++)); do
+    if "$handmodel" health --addr "$addr" --timeout-s 1 >/dev/null 2>&1; then
+        healthy=1
+        break
+    fi
+    kill -0 "$server_pid" 2>/dev/null || die "the server exited before it was healthy"
+    sleep 0.5
+done
+[ "$healthy" = 1 ] || die "the server at $addr did not answer SERVING within 30 s"
+[ -s "$db.key" ] || die "the server's first start wrote no key file $db.key"
+log "server $server_pid SERVING on $addr (synchronous=FULL, database in $tmp); load average $(cut -d' ' -f1-3 /proc/loadavg)"
+
+t_load=$(date +%s)
+load_rc=0
+# In the background so that a signal to this script is handled at once (the trap stops both).
+"$sessionload" --addr "$addr" --key-file "$db.key" "${extra_args[@]}" &
+load_pid=$!
+wait "$load_pid" || load_rc=$?
+load_pid=""
+t_loaded=$(date +%s)
+log "database after the run: $(du -sh "$tmp" | cut -f1)"
+
+kill -0 "$server_pid" 2>/dev/null || die "the server died during the run"
+pid=$server_pid
+stop_server "$pid"
+server_rc=0
+wait "$pid" || server_rc=$?
+server_pid=""
+t_end=$(date +%s)
+
+log "timings: build $((t_built - t_start)) s, sessionload $((t_loaded - t_load)) s, total $((t_end - t_start)) s"
+[ "$load_rc" -eq 0 ] || die "sessionload failed (exit code $load_rc)"
+[ "$server_rc" -eq 0 ] || die "the server exited with $server_rc after SIGTERM (expected 0)"
+if grep -q '"level":"ERROR"' "$tmp/server.log"; then
+    grep '"level":"ERROR"' "$tmp/server.log" | head -n 5 >&2
+    die "the server logged errors"
+fi
+log "PASS (correctness checks; see the table for the targets)"
