@@ -318,6 +318,8 @@ async fn acknowledged_chunks_survive_kill_9_and_the_stream_resumes_exactly() {
     let mut from = 0;
     // The highest seq the client knows is stored (acknowledged).
     let mut acknowledged: Option<u64> = None;
+    // The session's samples when the round started.
+    let mut stored_at_resume = 0;
     for (round, kill) in plan.into_iter().enumerate() {
         let running = server.take().expect("a running server");
         let (acks, sent, still_running) = run(running, &mut sessions, &name, from, kill).await;
@@ -326,7 +328,15 @@ async fn acknowledged_chunks_survive_kill_9_and_the_stream_resumes_exactly() {
         for (k, ack) in acks.iter().enumerate() {
             let seq = from + k as u64;
             assert_eq!(ack.seq, seq, "{what}");
-            assert_eq!(ack.session_sample_count, (seq + 1) * PER_CHUNK as u64, "{what}");
+            // A replayed ack counts the session's samples when it was resent (what was stored
+            // before the kill, which may be more than one chunk past the last ack read), a new one
+            // the samples through it.
+            let count = if ack.replayed {
+                stored_at_resume
+            } else {
+                (seq + 1) * PER_CHUNK as u64
+            };
+            assert_eq!(ack.session_sample_count, count, "{what}: seq {seq}");
             assert_eq!(
                 ack.replayed,
                 acknowledged.is_some_and(|a| seq <= a),
@@ -372,6 +382,7 @@ async fn acknowledged_chunks_survive_kill_9_and_the_stream_resumes_exactly() {
             _ => next,
         };
         acknowledged = (next > 0).then(|| next - 1);
+        stored_at_resume = now.sample_count;
         server = Some(restarted);
     }
 

@@ -1,6 +1,11 @@
 //! `SessionService.GetProgress` and `RenderProgressChart`: series of the stored metrics of closed
 //! sessions (no sample is read). Also used by `handmodel chart` against a database file.
 
+use std::collections::HashMap;
+use std::sync::{Arc, LazyLock, Mutex};
+
+use uuid::Uuid;
+
 use super::convert::{finger, finger_to_proto, joint, joint_to_proto, modality, side, timestamp};
 use super::error::{ApiError, ApiResult};
 use super::models::bounded_text;
@@ -10,7 +15,7 @@ use crate::progress::chart::{DEFAULT_HEIGHT, DEFAULT_WIDTH};
 use crate::progress::{ChartError, MetricKind, MetricSelector, MetricSeries, SessionPoint, build_series, render_svg};
 use crate::proto;
 use crate::sessions::SessionMetrics;
-use crate::store::{SessionRepository, StoreError};
+use crate::store::{SessionRecord, SessionRepository, StoreError};
 
 /// Selectors one query may name.
 const MAX_SELECTORS: usize = 64;
@@ -127,16 +132,46 @@ fn query(prefix: &str, r: &proto::GetProgressRequest) -> ApiResult<Query> {
     })
 }
 
+/// Parsed metrics of closed sessions, by session and close time: a closed session's metrics
+/// never change, so each stored JSON is parsed once rather than on every progress query. The
+/// store still names the sessions (and applies the clinic and patient scope) on every query; a
+/// deleted session is simply never asked for again. Bounded: emptied when full.
+static METRICS_CACHE: LazyLock<Mutex<HashMap<(Uuid, i64), Arc<SessionMetrics>>>> =
+    LazyLock::new(|| Mutex::new(HashMap::new()));
+
+/// Sessions whose parsed metrics are kept (a few KB each).
+const METRICS_CACHE_SESSIONS: usize = 4096;
+
+fn parsed_metrics(r: &SessionRecord) -> ApiResult<Arc<SessionMetrics>> {
+    let key = r.closed_at.map(|at| (r.id, at));
+    let cache = || METRICS_CACHE.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some(key) = key
+        && let Some(m) = cache().get(&key)
+    {
+        return Ok(m.clone());
+    }
+    let m = Arc::new(
+        stored_metrics(r)?.ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", r.id)))?,
+    );
+    if let Some(key) = key {
+        let mut cache = cache();
+        if cache.len() >= METRICS_CACHE_SESSIONS {
+            cache.clear();
+        }
+        cache.insert(key, m.clone());
+    }
+    Ok(m)
+}
+
 /// The series of a query and the number of sessions behind them.
 async fn series(sessions: &dyn SessionRepository, clinic: ClinicId, q: &Query) -> ApiResult<(Vec<MetricSeries>, u32)> {
     let records = sessions
         .closed_sessions(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
         .await?;
     let mut names = Vec::with_capacity(records.len());
-    let mut metrics: Vec<(f64, SessionMetrics)> = Vec::with_capacity(records.len());
+    let mut metrics: Vec<(f64, Arc<SessionMetrics>)> = Vec::with_capacity(records.len());
     for r in &records {
-        let m =
-            stored_metrics(r)?.ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", r.id)))?;
+        let m = parsed_metrics(r)?;
         names.push(
             SessionName {
                 patient: q.patient,
@@ -152,7 +187,7 @@ async fn series(sessions: &dyn SessionRepository, clinic: ClinicId, q: &Query) -
         .map(|(name, (t, m))| SessionPoint {
             session: name,
             start_time_s: *t,
-            metrics: m,
+            metrics: m.as_ref(),
         })
         .collect();
     Ok((

@@ -23,7 +23,7 @@ use crate::kinematics::{Finger, Modality, Side};
 use crate::proto;
 use crate::proto::session_service_server::SessionService;
 use crate::sessions::SessionMetrics;
-use crate::sessions::chunk::{self, ChunkData};
+use crate::sessions::chunk::{self, ChunkData, JoinedSamples};
 use crate::sessions::imu::Segment;
 use crate::sessions::metrics::{MetricsContext, SessionSamples, compute_metrics};
 use crate::sessions::samples::{LayoutError, SampleConverter, SampleError, SampleKind, SampleLayout, SensorSpec};
@@ -38,6 +38,23 @@ const EXERCISE_FIELD: &str = "exercise";
 
 /// Chunks read per database round trip when closing or streaming a session.
 const CHUNKS_PER_READ: u32 = 32;
+
+/// Chunks of one stream written in one transaction at most (about 200 KB each at 1,000 samples
+/// of 24 angles).
+const MAX_CHUNKS_PER_COMMIT: usize = 16;
+
+/// The stream's next message if it has already arrived: `Some(None)` at its end, `None` when
+/// nothing is waiting.
+async fn arrived<T>(inbound: &mut Streaming<T>) -> Option<Option<Result<T, Status>>> {
+    use tokio_stream::Stream;
+    std::future::poll_fn(|cx| {
+        std::task::Poll::Ready(match std::pin::Pin::new(&mut *inbound).poll_next(cx) {
+            std::task::Poll::Ready(message) => Some(message),
+            std::task::Poll::Pending => None,
+        })
+    })
+    .await
+}
 
 fn segment(field: &str, v: i32) -> ApiResult<Segment> {
     Segment::from_number(v).ok_or_else(|| ApiError::field(field, "SEGMENT_INVALID", format!("{v} is not a segment")))
@@ -407,8 +424,119 @@ struct Ingest {
     session: Option<(OpenSession, Arc<std::sync::Mutex<SampleConverter>>)>,
 }
 
+/// A new chunk, converted and encoded, waiting for its transaction.
+struct Prepared {
+    seq: u64,
+    last_t_s: f64,
+    data: ChunkData,
+    new: NewChunk,
+}
+
+/// What a chunk needs after its checks.
+enum Step {
+    /// Answered without a write (a resent chunk).
+    Ready(proto::ChunkAck),
+    Append(Prepared),
+}
+
 impl Ingest {
-    async fn chunk(&mut self, c: proto::SessionChunk) -> ApiResult<proto::ChunkAck> {
+    /// The chunks that had arrived together, in order: their acks, up to and including the first
+    /// error (after which the stream ends). Consecutive new chunks are written in one
+    /// transaction; a chunk that is not the next one of what is pending (a resend, a gap, an
+    /// error) first has the pending ones committed and acknowledged.
+    async fn chunks(&mut self, batch: Vec<Result<proto::SessionChunk, Status>>) -> Vec<ApiResult<proto::ChunkAck>> {
+        let mut out = Vec::with_capacity(batch.len());
+        let mut pending: Vec<Prepared> = Vec::new();
+        for message in batch {
+            let c = match message {
+                Ok(c) => c,
+                Err(s) => {
+                    self.flush(&mut pending, &mut out).await;
+                    out.push(Err(ApiError::Stream(s)));
+                    return out;
+                }
+            };
+            // The chunks pending are counted in the record's next_seq / last_t_s already.
+            let follows = self.session.as_ref().is_some_and(|(o, _)| c.seq == o.record.next_seq);
+            if !follows && !self.flush(&mut pending, &mut out).await {
+                return out;
+            }
+            match self.prepare(c).await {
+                Ok(Step::Ready(ack)) => {
+                    if !self.flush(&mut pending, &mut out).await {
+                        return out;
+                    }
+                    out.push(Ok(ack));
+                }
+                Ok(Step::Append(p)) => {
+                    if let Some((open, _)) = self.session.as_mut() {
+                        open.record.next_seq = p.seq + 1;
+                        open.record.last_t_s = Some(p.last_t_s);
+                    }
+                    pending.push(p);
+                }
+                Err(e) => {
+                    self.flush(&mut pending, &mut out).await;
+                    out.push(Err(e));
+                    return out;
+                }
+            }
+        }
+        self.flush(&mut pending, &mut out).await;
+        out
+    }
+
+    /// Commits the pending chunks in one transaction and adds their acks to `out`; false when
+    /// that failed (the error is in `out`, the stream ends).
+    async fn flush(&mut self, pending: &mut Vec<Prepared>, out: &mut Vec<ApiResult<proto::ChunkAck>>) -> bool {
+        if pending.is_empty() {
+            return true;
+        }
+        let batch = std::mem::take(pending);
+        let Some((open, _)) = self.session.as_mut() else {
+            out.push(Err(ApiError::field("session", "FIELD_REQUIRED", "no session")));
+            return false;
+        };
+        let (patient, session) = (open.name.patient.0, open.name.session);
+        if batch.len() > 1 {
+            let chunks: Vec<NewChunk> = batch.iter().map(|p| p.new.clone()).collect();
+            match self
+                .state
+                .sessions
+                .append_chunks(&self.caller, patient, session, chunks)
+                .await
+            {
+                Ok(AppendOutcome::Stored { session_sample_count }) => {
+                    let total: u64 = batch.iter().map(|p| u64::from(p.new.sample_count)).sum();
+                    let mut count = session_sample_count.saturating_sub(total);
+                    for p in &batch {
+                        count += u64::from(p.new.sample_count);
+                        out.push(Ok(ack(p.seq, false, count, Some(&p.data))));
+                    }
+                    open.record.sample_count = session_sample_count;
+                    return true;
+                }
+                // Another stream of the session stored the first one: chunk by chunk, as below.
+                Ok(AppendOutcome::Exists { .. }) => {}
+                Err(e) => {
+                    out.push(Err(e.into()));
+                    return false;
+                }
+            }
+        }
+        for p in batch {
+            let result = self.store_one(p).await;
+            let failed = result.is_err();
+            out.push(result);
+            if failed {
+                return false;
+            }
+        }
+        true
+    }
+
+    /// The checks of a chunk against what the stream knows of the session, then its conversion.
+    async fn prepare(&mut self, c: proto::SessionChunk) -> ApiResult<Step> {
         if self.session.is_none() {
             let open = open_session(&self.state, self.caller.clinic, "session", &c.session).await?;
             let converter =
@@ -447,7 +575,7 @@ impl Ingest {
                 .get_chunk(self.caller.clinic, patient, session, c.seq)
                 .await?
                 .ok_or_else(|| StoreError::Corrupt(format!("session {session} lacks chunk {}", c.seq)))?;
-            return replay(&stored, &c, open.record.sample_count);
+            return replay(&stored, &c, open.record.sample_count).map(Step::Ready);
         }
         if open.record.closed {
             return Err(StoreError::SessionClosed(session).into());
@@ -492,6 +620,26 @@ impl Ingest {
             last_t_s,
             data: blob,
         };
+        Ok(Step::Append(Prepared {
+            seq: c.seq,
+            last_t_s,
+            data,
+            new,
+        }))
+    }
+
+    /// Writes one prepared chunk in its own transaction.
+    async fn store_one(&mut self, p: Prepared) -> ApiResult<proto::ChunkAck> {
+        let Some((open, _)) = self.session.as_mut() else {
+            return Err(ApiError::field("session", "FIELD_REQUIRED", "no session"));
+        };
+        let (patient, session) = (open.name.patient.0, open.name.session);
+        let Prepared {
+            seq,
+            last_t_s,
+            data,
+            new,
+        } = p;
         match self
             .state
             .sessions
@@ -499,10 +647,10 @@ impl Ingest {
             .await?
         {
             AppendOutcome::Stored { session_sample_count } => {
-                open.record.next_seq = c.seq + 1;
+                open.record.next_seq = seq + 1;
                 open.record.sample_count = session_sample_count;
                 open.record.last_t_s = Some(last_t_s);
-                Ok(ack(c.seq, false, session_sample_count, Some(&data)))
+                Ok(ack(seq, false, session_sample_count, Some(&data)))
             }
             // Another stream stored this seq first: what this one knows of the session is old.
             AppendOutcome::Exists {
@@ -516,13 +664,13 @@ impl Ingest {
                     .await?;
                 if chunk::same_upload(&stored, &data.t, &data.values) {
                     Ok(ack(
-                        c.seq,
+                        seq,
                         true,
                         session_sample_count,
                         chunk::decode(&stored).ok().as_ref(),
                     ))
                 } else {
-                    Err(chunk_conflict(c.seq))
+                    Err(chunk_conflict(seq))
                 }
             }
         }
@@ -556,10 +704,11 @@ fn replay(stored: &[u8], c: &proto::SessionChunk, session_sample_count: u64) -> 
     }
 }
 
-/// Reads every chunk of a session and joins them into one series.
-async fn read_all(state: &AppState, clinic: ClinicId, open: &OpenSession) -> ApiResult<Vec<ChunkData>> {
+/// Reads every chunk of a session and joins them into one series (decoded straight into it).
+async fn read_all(state: &AppState, clinic: ClinicId, open: &OpenSession) -> ApiResult<JoinedSamples> {
     let (patient, session) = (open.name.patient.0, open.name.session);
-    let mut chunks = Vec::with_capacity(open.record.next_seq as usize);
+    let capacity = usize::try_from(open.record.sample_count).unwrap_or(0);
+    let mut joined = JoinedSamples::with_capacity(capacity, open.layout.kind == SampleKind::Fingertips);
     let mut from = 0;
     loop {
         let page = state
@@ -568,11 +717,11 @@ async fn read_all(state: &AppState, clinic: ClinicId, open: &OpenSession) -> Api
             .await?;
         let done = page.len() < CHUNKS_PER_READ as usize;
         for (seq, blob) in page {
-            chunks.push(chunk::decode(&blob).map_err(|e| StoreError::Corrupt(format!("chunk {seq}: {e}")))?);
+            chunk::decode_append(&blob, &mut joined).map_err(|e| StoreError::Corrupt(format!("chunk {seq}: {e}")))?;
             from = seq + 1;
         }
         if done {
-            return Ok(chunks);
+            return Ok(joined);
         }
     }
 }
@@ -610,24 +759,8 @@ fn session_metrics(
     modality: Modality,
     measured: u32,
     other_hand_tam_deg: [Option<f64>; 5],
-    chunks: &[ChunkData],
+    joined: &JoinedSamples,
 ) -> ApiResult<SessionMetrics> {
-    let n: usize = chunks.iter().map(ChunkData::len).sum();
-    let mut t = Vec::with_capacity(n);
-    let mut joints = Vec::with_capacity(n * crate::kinematics::JOINT_COUNT);
-    let mut anatomical = Vec::with_capacity(n);
-    let mut safe = Vec::with_capacity(n);
-    let fingertips = chunks.first().is_some_and(|c| c.residuals.is_some());
-    let mut residuals = Vec::with_capacity(if fingertips { n } else { 0 });
-    for c in chunks {
-        t.extend_from_slice(&c.t);
-        joints.extend_from_slice(c.joint_angles());
-        anatomical.extend_from_slice(&c.outside_anatomical);
-        safe.extend_from_slice(&c.outside_safe);
-        if let Some(r) = &c.residuals {
-            residuals.extend_from_slice(r);
-        }
-    }
     let ctx = MetricsContext {
         model,
         modality,
@@ -635,11 +768,11 @@ fn session_metrics(
         other_hand_tam_deg,
     };
     let samples = SessionSamples {
-        t: &t,
-        joints: &joints,
-        outside_anatomical: &anatomical,
-        outside_safe: &safe,
-        ik_residual: fingertips.then_some(residuals.as_slice()),
+        t: &joined.t,
+        joints: &joined.joints,
+        outside_anatomical: &joined.outside_anatomical,
+        outside_safe: &joined.outside_safe,
+        ik_residual: joined.residuals.as_deref(),
     };
     compute_metrics(&ctx, &samples).map_err(|e| ApiError::Store(StoreError::Corrupt(format!("stored samples: {e}"))))
 }
@@ -782,14 +915,29 @@ impl SessionService for Sessions {
             let (tx, rx) = tokio::sync::mpsc::channel(8);
             tokio::spawn(async move {
                 let _slot = slot;
-                while let Some(message) = inbound.next().await {
-                    let result = match message {
-                        Ok(c) => ingest.chunk(c).await,
-                        Err(s) => Err(ApiError::Stream(s)),
-                    };
-                    let failed = result.is_err();
-                    if tx.send(result.map_err(Status::from)).await.is_err() || failed {
+                let mut ended = false;
+                while !ended {
+                    let Some(first) = inbound.next().await else {
                         return;
+                    };
+                    // Group commit: the chunks that arrived while the last commit ran go into one
+                    // transaction; each ack still follows the commit that holds its chunk.
+                    let mut batch = vec![first];
+                    while batch.len() < MAX_CHUNKS_PER_COMMIT {
+                        match arrived(&mut inbound).await {
+                            Some(Some(message)) => batch.push(message),
+                            Some(None) => {
+                                ended = true;
+                                break;
+                            }
+                            None => break,
+                        }
+                    }
+                    for result in ingest.chunks(batch).await {
+                        let failed = result.is_err();
+                        if tx.send(result.map_err(Status::from)).await.is_err() || failed {
+                            return;
+                        }
                     }
                 }
             });

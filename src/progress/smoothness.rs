@@ -9,6 +9,8 @@
 //! Both metrics assume uniform sampling; use [`resample_uniform`] (at [`LDLJ_RESAMPLE_HZ`]) first
 //! for irregular timestamps, or [`movement_smoothness`] which does both.
 
+use std::cell::RefCell;
+
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
 
@@ -65,33 +67,104 @@ pub fn sparc(speed: &[f64], fs: f64, params: SparcParams) -> f64 {
     let Some(nfft) = 1usize.checked_shl(exponent) else {
         return f64::NAN;
     };
-    let mut buf: Vec<Complex<f64>> = speed.iter().map(|&x| Complex::new(x, 0.0)).collect();
-    buf.resize(nfft, Complex::new(0.0, 0.0));
-    FftPlanner::<f64>::new().plan_fft_forward(nfft).process(&mut buf);
-    let mag: Vec<f64> = buf.iter().map(|c| c.norm()).collect();
-    let peak = mag.iter().copied().fold(0.0, f64::max);
-    if !peak.is_finite() || peak <= 0.0 {
-        return f64::NAN;
+    SPARC_SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut scratch) => scratch.sparc(speed, nfft, fs, params),
+        // Not reentrant in practice; a fresh scratch keeps it correct if it ever were.
+        Err(_) => SparcScratch::default().sparc(speed, nfft, fs, params),
+    })
+}
+
+thread_local! {
+    /// Per thread: planning an FFT (twiddles) costs more than running it, and a session has
+    /// hundreds of movements of a few lengths; the planner caches one plan per length.
+    static SPARC_SCRATCH: RefCell<SparcScratch> = RefCell::new(SparcScratch::default());
+}
+
+/// The planner and the buffers [`sparc`] reuses between calls on one thread.
+struct SparcScratch {
+    planner: FftPlanner<f64>,
+    buf: Vec<Complex<f64>>,
+    fft_scratch: Vec<Complex<f64>>,
+    sel: Vec<(f64, f64)>,
+}
+
+impl Default for SparcScratch {
+    fn default() -> Self {
+        SparcScratch {
+            planner: FftPlanner::new(),
+            buf: Vec::new(),
+            fft_scratch: Vec::new(),
+            sel: Vec::new(),
+        }
     }
-    // numpy's arange(0, fs, fs / nfft): f_k = k * step, k < nfft.
-    let step = fs / nfft as f64;
-    let sel: Vec<(f64, f64)> = (0..nfft)
-        .map(|k| (k as f64 * step, mag[k] / peak))
-        .take_while(|&(f, _)| f <= params.fc)
-        .collect();
-    let above = |&(_, m): &(f64, f64)| m >= params.amp_threshold;
-    let (Some(first), Some(last)) = (sel.iter().position(above), sel.iter().rposition(above)) else {
-        return 0.0;
-    };
-    let sel = &sel[first..=last];
-    let span = sel[sel.len() - 1].0 - sel[0].0;
-    -sel.windows(2)
-        .map(|w| {
-            let df = (w[1].0 - w[0].0) / span;
-            let dm = w[1].1 - w[0].1;
-            (df * df + dm * dm).sqrt()
-        })
-        .sum::<f64>()
+}
+
+impl SparcScratch {
+    fn sparc(&mut self, speed: &[f64], nfft: usize, fs: f64, params: SparcParams) -> f64 {
+        let fft = self.planner.plan_fft_forward(nfft);
+        self.buf.clear();
+        self.buf.extend(speed.iter().map(|&x| Complex::new(x, 0.0)));
+        self.buf.resize(nfft, Complex::new(0.0, 0.0));
+        self.fft_scratch
+            .resize(fft.get_inplace_scratch_len(), Complex::new(0.0, 0.0));
+        fft.process_with_scratch(&mut self.buf, &mut self.fft_scratch);
+        let peak = peak_magnitude(&self.buf);
+        if !peak.is_finite() || peak <= 0.0 {
+            return f64::NAN;
+        }
+        // numpy's arange(0, fs, fs / nfft): f_k = k * step, k < nfft.
+        let step = fs / nfft as f64;
+        self.sel.clear();
+        self.sel.extend(
+            self.buf
+                .iter()
+                .enumerate()
+                .map(|(k, c)| (k as f64 * step, c))
+                .take_while(|&(f, _)| f <= params.fc)
+                .map(|(f, c)| (f, c.norm() / peak)),
+        );
+        let sel = &self.sel;
+        let above = |&(_, m): &(f64, f64)| m >= params.amp_threshold;
+        let (Some(first), Some(last)) = (sel.iter().position(above), sel.iter().rposition(above)) else {
+            return 0.0;
+        };
+        let sel = &sel[first..=last];
+        let span = sel[sel.len() - 1].0 - sel[0].0;
+        -sel.windows(2)
+            .map(|w| {
+                let df = (w[1].0 - w[0].0) / span;
+                let dm = w[1].1 - w[0].1;
+                (df * df + dm * dm).sqrt()
+            })
+            .sum::<f64>()
+    }
+}
+
+/// `max |X_k|` exactly as the maximum of every bin's `norm()` (hypot), without a hypot per bin:
+/// the squared magnitudes find the bins within rounding of the largest, and only those are
+/// measured with `norm()`. Falls back to every bin when a square is not finite (overflow, NaN).
+fn peak_magnitude(spectrum: &[Complex<f64>]) -> f64 {
+    let full = || spectrum.iter().map(|c| c.norm()).fold(0.0, f64::max);
+    let mut top = 0.0_f64;
+    for c in spectrum {
+        let sq = c.norm_sqr();
+        if !sq.is_finite() {
+            return full();
+        }
+        top = top.max(sq);
+    }
+    // Squares near the subnormal range lose their relative precision.
+    if top < 1e-280 {
+        return full();
+    }
+    // The squares are within a few ulps of the exact |X_k|^2, hypot within one ulp of |X_k|:
+    // a bin below this bound cannot have the largest norm().
+    let bound = top * (1.0 - 1e-12);
+    spectrum
+        .iter()
+        .filter(|c| c.norm_sqr() >= bound)
+        .map(|c| c.norm())
+        .fold(0.0, f64::max)
 }
 
 /// Dimensionless jerk of a uniformly sampled speed profile (`<= 0`):

@@ -173,6 +173,106 @@ pub fn decode(bytes: &[u8]) -> Result<ChunkData, ChunkCodecError> {
     })
 }
 
+/// The samples of consecutive chunks joined into one series, as the metrics read them.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct JoinedSamples {
+    pub t: Vec<f64>,
+    /// 24 joint angles per sample (derived or uploaded).
+    pub joints: Vec<f64>,
+    pub outside_anatomical: Vec<u32>,
+    pub outside_safe: Vec<u32>,
+    /// Present when every chunk so far carried residuals (fingertip sessions).
+    pub residuals: Option<Vec<f64>>,
+}
+
+impl JoinedSamples {
+    /// Room for `samples` samples; `residuals` as the session's layout says.
+    pub fn with_capacity(samples: usize, residuals: bool) -> JoinedSamples {
+        JoinedSamples {
+            t: Vec::with_capacity(samples),
+            joints: Vec::with_capacity(samples * JOINT_COUNT),
+            outside_anatomical: Vec::with_capacity(samples),
+            outside_safe: Vec::with_capacity(samples),
+            residuals: residuals.then(|| Vec::with_capacity(samples)),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.t.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.t.is_empty()
+    }
+}
+
+fn extend_f64s(out: &mut Vec<f64>, bytes: &[u8]) {
+    out.extend(
+        bytes
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])),
+    );
+}
+
+fn extend_u32s(out: &mut Vec<u32>, bytes: &[u8]) {
+    out.extend(
+        bytes
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+    );
+}
+
+/// Decodes a blob written by [`encode`] straight onto the end of `out` (no per-chunk vectors;
+/// the uploaded values are skipped when joint angles were derived from them). The blob is
+/// checked as [`decode`] checks it; on error `out` is left as it was. A blob whose residuals
+/// disagree with the series so far (some chunks with, some without) is malformed.
+pub fn decode_append(bytes: &[u8], out: &mut JoinedSamples) -> Result<usize, ChunkCodecError> {
+    let mut r = Reader { bytes };
+    let head = r.take(2)?;
+    if head[0] != VERSION {
+        return Err(ChunkCodecError::Version(head[0]));
+    }
+    let flags = head[1];
+    let n = r.u32()? as usize;
+    let width = r.u32()? as usize;
+    let len = |count: usize, size: usize| {
+        count
+            .checked_mul(size)
+            .ok_or(ChunkCodecError::Malformed("length overflows"))
+    };
+    let t = r.take(len(n, 8)?)?;
+    let values = r.take(len(len(n, width)?, 8)?)?;
+    let joints = if flags & HAS_JOINTS != 0 {
+        r.take(len(len(n, JOINT_COUNT)?, 8)?)?
+    } else {
+        if width != JOINT_COUNT {
+            return Err(ChunkCodecError::Malformed("no joint angles and the width is not 24"));
+        }
+        values
+    };
+    let anatomical = r.take(len(n, 4)?)?;
+    let safe = r.take(len(n, 4)?)?;
+    let residuals = if flags & HAS_RESIDUALS != 0 {
+        Some(r.take(len(n, 8)?)?)
+    } else {
+        None
+    };
+    if !r.bytes.is_empty() {
+        return Err(ChunkCodecError::Malformed("trailing bytes"));
+    }
+    if residuals.is_some() != out.residuals.is_some() {
+        return Err(ChunkCodecError::Malformed("residuals in some chunks only"));
+    }
+    extend_f64s(&mut out.t, t);
+    extend_f64s(&mut out.joints, joints);
+    extend_u32s(&mut out.outside_anatomical, anatomical);
+    extend_u32s(&mut out.outside_safe, safe);
+    if let (Some(dst), Some(src)) = (out.residuals.as_mut(), residuals) {
+        extend_f64s(dst, src);
+    }
+    Ok(n)
+}
+
 /// Whether a stored blob holds exactly these uploaded times and values (bit for bit), without
 /// decoding the rest: the test for a resent chunk.
 pub fn same_upload(bytes: &[u8], t: &[f64], values: &[f64]) -> bool {
@@ -224,6 +324,49 @@ mod tests {
             assert!(same_upload(&blob, &c.t, &c.values));
             assert_eq!(decode(&blob).map(|d| d.joint_angles().len()), Ok(3 * JOINT_COUNT));
         }
+    }
+
+    #[test]
+    fn decode_append_joins_what_decode_reads() {
+        for joints in [true, false] {
+            let (a, mut b) = (sample_chunk(joints), sample_chunk(joints));
+            b.t = vec![0.03, 0.04, 0.05];
+            b.outside_safe = vec![7, 0, 1];
+            let mut out = JoinedSamples::with_capacity(6, joints);
+            assert_eq!(decode_append(&encode(&a), &mut out), Ok(3));
+            assert_eq!(decode_append(&encode(&b), &mut out), Ok(3));
+            let mut expected = JoinedSamples::with_capacity(0, joints);
+            for c in [&a, &b] {
+                expected.t.extend_from_slice(&c.t);
+                expected.joints.extend_from_slice(c.joint_angles());
+                expected.outside_anatomical.extend_from_slice(&c.outside_anatomical);
+                expected.outside_safe.extend_from_slice(&c.outside_safe);
+                if let (Some(d), Some(r)) = (expected.residuals.as_mut(), &c.residuals) {
+                    d.extend_from_slice(r);
+                }
+            }
+            assert_eq!(out, expected);
+            assert_eq!(out.len(), 6);
+        }
+    }
+
+    #[test]
+    fn decode_append_refuses_what_decode_refuses_and_leaves_the_series_alone() {
+        let blob = encode(&sample_chunk(true));
+        let mut out = JoinedSamples::with_capacity(0, true);
+        for cut in 0..blob.len() {
+            assert!(decode_append(&blob[..cut], &mut out).is_err(), "cut at {cut}");
+        }
+        let mut long = blob.clone();
+        long.push(0);
+        assert_eq!(
+            decode_append(&long, &mut out),
+            Err(ChunkCodecError::Malformed("trailing bytes"))
+        );
+        let mut without = JoinedSamples::with_capacity(0, false);
+        assert!(decode_append(&blob, &mut without).is_err());
+        assert_eq!(out, JoinedSamples::with_capacity(0, true));
+        assert!(without.is_empty());
     }
 
     #[test]

@@ -426,6 +426,20 @@ pub trait SessionRepository: Send + Sync {
         patient: Uuid,
         session: Uuid,
         chunk: NewChunk,
+    ) -> Result<AppendOutcome, StoreError> {
+        self.append_chunks(caller, patient, session, vec![chunk]).await
+    }
+    /// Appends consecutive chunks (seqs `next_seq`, `next_seq + 1`, ...; times increasing) in
+    /// one transaction, each with its audit row: all are committed or none. `Stored` counts the
+    /// samples after the last. When the first seq is older than `next_seq`, nothing is written
+    /// and `Exists` carries that first chunk's stored blob; a gap or a time that does not
+    /// increase anywhere in the run is the error `append_chunk` gives for it.
+    async fn append_chunks(
+        &self,
+        caller: &Caller,
+        patient: Uuid,
+        session: Uuid,
+        chunks: Vec<NewChunk>,
     ) -> Result<AppendOutcome, StoreError>;
     /// The stored chunk `seq`, if any.
     async fn get_chunk(

@@ -15,6 +15,7 @@
 //! PostgreSQL), `MAX` and `LIMIT`; no `ON CONFLICT`, `RETURNING`, `INSERT OR ...` or row values.
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use async_trait::async_trait;
@@ -46,6 +47,32 @@ pub const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// Takes the write lock at the start of the transaction (see the module documentation).
 const BEGIN_IMMEDIATE: &str = "BEGIN IMMEDIATE";
+
+/// The WAL size (pages) at which a commit on the writer checkpoints by itself. SQLite's default
+/// (1000 pages, about 4 MB) made every twentieth chunk commit wait for a checkpoint of the
+/// previous ones (writes and an fsync of the database file) before its ack.
+const WRITER_AUTOCHECKPOINT_PAGES: u32 = 8192;
+
+/// How often the checkpointer copies committed WAL frames into the database file.
+const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(200);
+
+/// Copies the WAL into the database file with PASSIVE checkpoints on a reader connection (they
+/// never block the writer or readers, and a committed frame is durable in the WAL whether or not
+/// it was copied yet), so that the writer's own checkpoints have little left to do. Ends when
+/// the pool is closed.
+async fn checkpointer(pool: SqlitePool) {
+    let mut tick = tokio::time::interval(CHECKPOINT_INTERVAL);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    while !pool.is_closed() {
+        tick.tick().await;
+        if pool.is_closed() {
+            return;
+        }
+        if let Err(e) = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)").execute(&pool).await {
+            tracing::debug!(error = %e, "background WAL checkpoint failed");
+        }
+    }
+}
 
 const KIND_CREATE_PATIENT: &str = "create_patient";
 const KIND_CREATE_MODEL_VERSION: &str = "create_model_version";
@@ -83,6 +110,18 @@ impl Default for StoreOptions {
 pub struct SqliteStore {
     pool: SqlitePool,
     writer: SqlitePool,
+    /// Stops the checkpointer when the last handle goes.
+    _checkpointer: Arc<TaskGuard>,
+}
+
+/// Aborts its task when dropped.
+#[derive(Debug)]
+struct TaskGuard(tokio::task::JoinHandle<()>);
+
+impl Drop for TaskGuard {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
 }
 
 impl SqliteStore {
@@ -109,16 +148,27 @@ impl SqliteStore {
             .foreign_keys(true)
             .busy_timeout(BUSY_TIMEOUT)
             .synchronous(synchronous);
+        // The writer checkpoints only as a backstop (a WAL of WRITER_AUTOCHECKPOINT_PAGES); the
+        // checkpointer task copies the WAL into the file off the commit path (see below).
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
-            .connect_with(connect.clone())
+            .connect_with(
+                connect
+                    .clone()
+                    .pragma("wal_autocheckpoint", WRITER_AUTOCHECKPOINT_PAGES.to_string()),
+            )
             .await?;
         MIGRATOR.run(&writer).await?;
         let pool = SqlitePoolOptions::new()
             .max_connections(options.max_connections.max(1))
             .connect_with(connect)
             .await?;
-        Ok(SqliteStore { pool, writer })
+        let checkpointer = Arc::new(TaskGuard(tokio::spawn(checkpointer(pool.clone()))));
+        Ok(SqliteStore {
+            pool,
+            writer,
+            _checkpointer: checkpointer,
+        })
     }
 
     /// The read pool, for tests and admin tools that read tables directly.

@@ -315,24 +315,29 @@ impl SessionRepository for SqliteStore {
         rows.iter().map(session_from_row).collect()
     }
 
-    async fn append_chunk(
+    async fn append_chunks(
         &self,
         caller: &Caller,
         patient: Uuid,
         session: Uuid,
-        chunk: NewChunk,
+        chunks: Vec<NewChunk>,
     ) -> Result<AppendOutcome, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let Some(current) = fetch_session(&mut *tx, caller.clinic, patient, session).await? else {
             return Err(missing_session(&mut *tx, caller.clinic, patient, session).await);
         };
-        if chunk.seq < current.next_seq {
+        let Some(first) = chunks.first() else {
+            return Ok(AppendOutcome::Stored {
+                session_sample_count: current.sample_count,
+            });
+        };
+        if first.seq < current.next_seq {
             let data: Vec<u8> = sqlx::query_scalar("SELECT data FROM session_chunks WHERE session_id = ? AND seq = ?")
                 .bind(uuid_text(session))
-                .bind(to_db(chunk.seq)?)
+                .bind(to_db(first.seq)?)
                 .fetch_optional(&mut *tx)
                 .await?
-                .ok_or_else(|| StoreError::Corrupt(format!("session {session} lacks chunk {}", chunk.seq)))?;
+                .ok_or_else(|| StoreError::Corrupt(format!("session {session} lacks chunk {}", first.seq)))?;
             return Ok(AppendOutcome::Exists {
                 data,
                 session_sample_count: current.sample_count,
@@ -341,46 +346,48 @@ impl SessionRepository for SqliteStore {
         if current.closed {
             return Err(StoreError::SessionClosed(session));
         }
-        if chunk.seq > current.next_seq {
-            return Err(StoreError::SeqGap {
-                expected: current.next_seq,
-                got: chunk.seq,
-            });
+        let (session_id, resource) = (uuid_text(session), session_resource(patient, session));
+        let (mut next_seq, mut sample_count, mut last_t_s) = (current.next_seq, current.sample_count, current.last_t_s);
+        let now = now_micros();
+        for chunk in &chunks {
+            if chunk.seq != next_seq {
+                return Err(StoreError::SeqGap {
+                    expected: next_seq,
+                    got: chunk.seq,
+                });
+            }
+            if let Some(last) = last_t_s
+                && chunk.first_t_s <= last
+            {
+                return Err(StoreError::SampleTimeNotIncreasing {
+                    last_t_s: last,
+                    first_t_s: chunk.first_t_s,
+                });
+            }
+            sqlx::query("INSERT INTO session_chunks (session_id, seq, sample_count, data) VALUES (?, ?, ?, ?)")
+                .bind(session_id.as_str())
+                .bind(to_db(chunk.seq)?)
+                .bind(i64::from(chunk.sample_count))
+                .bind(chunk.data.as_slice())
+                .execute(&mut *tx)
+                .await?;
+            // One audit row per chunk, as when each chunk had its own transaction.
+            insert_audit(&mut *tx, caller, &resource, None, now).await?;
+            next_seq += 1;
+            sample_count += u64::from(chunk.sample_count);
+            last_t_s = Some(chunk.last_t_s);
         }
-        if let Some(last_t_s) = current.last_t_s
-            && chunk.first_t_s <= last_t_s
-        {
-            return Err(StoreError::SampleTimeNotIncreasing {
-                last_t_s,
-                first_t_s: chunk.first_t_s,
-            });
-        }
-        let seq = to_db(chunk.seq)?;
-        sqlx::query("INSERT INTO session_chunks (session_id, seq, sample_count, data) VALUES (?, ?, ?, ?)")
-            .bind(uuid_text(session))
-            .bind(seq)
-            .bind(i64::from(chunk.sample_count))
-            .bind(chunk.data.as_slice())
-            .execute(&mut *tx)
-            .await?;
-        let session_sample_count = current.sample_count + u64::from(chunk.sample_count);
         sqlx::query("UPDATE sessions SET next_seq = ?, sample_count = ?, last_t_s = ? WHERE id = ?")
-            .bind(seq + 1)
-            .bind(to_db(session_sample_count)?)
-            .bind(chunk.last_t_s)
-            .bind(uuid_text(session))
+            .bind(to_db(next_seq)?)
+            .bind(to_db(sample_count)?)
+            .bind(last_t_s)
+            .bind(session_id.as_str())
             .execute(&mut *tx)
             .await?;
-        insert_audit(
-            &mut *tx,
-            caller,
-            &session_resource(patient, session),
-            None,
-            now_micros(),
-        )
-        .await?;
         tx.commit().await?;
-        Ok(AppendOutcome::Stored { session_sample_count })
+        Ok(AppendOutcome::Stored {
+            session_sample_count: sample_count,
+        })
     }
 
     async fn get_chunk(
