@@ -15,7 +15,7 @@ use crate::progress::chart::{DEFAULT_HEIGHT, DEFAULT_WIDTH};
 use crate::progress::{ChartError, MetricKind, MetricSelector, MetricSeries, SessionPoint, build_series, render_svg};
 use crate::proto;
 use crate::sessions::SessionMetrics;
-use crate::store::{SessionRecord, SessionRepository, StoreError};
+use crate::store::{Micros, SessionRepository, StoreError};
 
 /// Selectors one query may name.
 const MAX_SELECTORS: usize = 64;
@@ -134,65 +134,87 @@ fn query(prefix: &str, r: &proto::GetProgressRequest) -> ApiResult<Query> {
 
 /// Parsed metrics of closed sessions, by session and close time: a closed session's metrics
 /// never change, so each stored JSON is parsed once rather than on every progress query. The
-/// store still names the sessions (and applies the clinic and patient scope) on every query; a
+/// store still lists the sessions (and applies the clinic and patient scope) on every query; a
 /// deleted session is simply never asked for again. Bounded: emptied when full.
-static METRICS_CACHE: LazyLock<Mutex<HashMap<(Uuid, i64), Arc<SessionMetrics>>>> =
-    LazyLock::new(|| Mutex::new(HashMap::new()));
+static METRICS_CACHE: LazyLock<Mutex<MetricsCache>> = LazyLock::new(|| Mutex::new(HashMap::new()));
+
+/// Parsed metrics by (session, close time).
+type MetricsCache = HashMap<(Uuid, Micros), Arc<SessionMetrics>>;
 
 /// Sessions whose parsed metrics are kept (a few KB each).
 const METRICS_CACHE_SESSIONS: usize = 4096;
 
-fn parsed_metrics(r: &SessionRecord) -> ApiResult<Arc<SessionMetrics>> {
-    let key = r.closed_at.map(|at| (r.id, at));
-    let cache = || METRICS_CACHE.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-    if let Some(key) = key
-        && let Some(m) = cache().get(&key)
-    {
-        return Ok(m.clone());
+fn metrics_cache() -> std::sync::MutexGuard<'static, MetricsCache> {
+    METRICS_CACHE.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// The sessions of a query with their metrics, in start order: from the cache when it has every
+/// one of them, else read and parsed (and cached).
+async fn session_metrics(
+    sessions: &dyn SessionRepository,
+    clinic: ClinicId,
+    q: &Query,
+) -> ApiResult<Vec<(Uuid, Micros, Arc<SessionMetrics>)>> {
+    let keys = sessions
+        .closed_session_keys(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
+        .await?;
+    let cached: Option<Vec<_>> = {
+        let cache = metrics_cache();
+        keys.iter()
+            .map(|k| {
+                let m = cache.get(&(k.id, k.closed_at?))?;
+                Some((k.id, k.start_time, m.clone()))
+            })
+            .collect()
+    };
+    if let Some(found) = cached {
+        return Ok(found);
     }
-    let m = Arc::new(
-        stored_metrics(r)?.ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", r.id)))?,
-    );
-    if let Some(key) = key {
-        let mut cache = cache();
-        if cache.len() >= METRICS_CACHE_SESSIONS {
-            cache.clear();
+    let records = sessions
+        .closed_sessions(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
+        .await?;
+    let mut out = Vec::with_capacity(records.len());
+    for r in &records {
+        let m = Arc::new(
+            stored_metrics(r)?.ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", r.id)))?,
+        );
+        if let Some(at) = r.closed_at {
+            let mut cache = metrics_cache();
+            if cache.len() >= METRICS_CACHE_SESSIONS {
+                cache.clear();
+            }
+            cache.insert((r.id, at), m.clone());
         }
-        cache.insert(key, m.clone());
+        out.push((r.id, r.start_time, m));
     }
-    Ok(m)
+    Ok(out)
 }
 
 /// The series of a query and the number of sessions behind them.
 async fn series(sessions: &dyn SessionRepository, clinic: ClinicId, q: &Query) -> ApiResult<(Vec<MetricSeries>, u32)> {
-    let records = sessions
-        .closed_sessions(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
-        .await?;
-    let mut names = Vec::with_capacity(records.len());
-    let mut metrics: Vec<(f64, Arc<SessionMetrics>)> = Vec::with_capacity(records.len());
-    for r in &records {
-        let m = parsed_metrics(r)?;
-        names.push(
+    let found = session_metrics(sessions, clinic, q).await?;
+    let names: Vec<String> = found
+        .iter()
+        .map(|(id, _, _)| {
             SessionName {
                 patient: q.patient,
-                session: r.id,
+                session: *id,
             }
-            .name(),
-        );
-        metrics.push((r.start_time as f64 / 1e6, m));
-    }
+            .name()
+        })
+        .collect();
     let points: Vec<SessionPoint> = names
         .iter()
-        .zip(&metrics)
-        .map(|(name, (t, m))| SessionPoint {
+        .zip(&found)
+        .map(|(name, (_, start, m))| SessionPoint {
             session: name,
-            start_time_s: *t,
+            start_time_s: *start as f64 / 1e6,
             metrics: m.as_ref(),
         })
         .collect();
     Ok((
         build_series(&points, &q.selectors, q.finger, q.joint),
-        records.len() as u32,
+        found.len() as u32,
     ))
 }
 

@@ -369,6 +369,14 @@ pub enum AppendOutcome {
     Exists { data: Vec<u8>, session_sample_count: u64 },
 }
 
+/// A closed session as [`SessionRepository::closed_session_keys`] lists it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ClosedSessionKey {
+    pub id: Uuid,
+    pub start_time: Micros,
+    pub closed_at: Option<Micros>,
+}
+
 /// Keyset cursor of a patient's sessions, newest start first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SessionCursor {
@@ -418,6 +426,15 @@ pub trait SessionRepository: Send + Sync {
         filter: &SessionFilter,
         limit: u32,
     ) -> Result<Vec<SessionRecord>, StoreError>;
+    /// What [`SessionRepository::closed_sessions`] lists, without the session's texts: for a
+    /// caller that has the (immutable) metrics of closed sessions already.
+    async fn closed_session_keys(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        filter: &SessionFilter,
+        limit: u32,
+    ) -> Result<Vec<ClosedSessionKey>, StoreError>;
     /// Appends the chunk `next_seq` of an open session in one transaction (with its audit row);
     /// an older seq returns the stored chunk, a later one is `SeqGap`.
     async fn append_chunk(

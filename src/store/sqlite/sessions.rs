@@ -11,8 +11,8 @@ use super::{
 };
 use crate::domain::{Caller, ClinicId, PatientId};
 use crate::store::{
-    AppendOutcome, Created, NewChunk, NewSession, SessionCursor, SessionFilter, SessionRecord, SessionRepository,
-    StoreError,
+    AppendOutcome, ClosedSessionKey, Created, NewChunk, NewSession, SessionCursor, SessionFilter, SessionRecord,
+    SessionRepository, StoreError,
 };
 
 /// Sessions read through their patient (`p`), so that the clinic filter applies.
@@ -313,6 +313,45 @@ impl SessionRepository for SqliteStore {
             return Err(StoreError::PatientNotFound(patient));
         }
         rows.iter().map(session_from_row).collect()
+    }
+
+    async fn closed_session_keys(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        filter: &SessionFilter,
+        limit: u32,
+    ) -> Result<Vec<ClosedSessionKey>, StoreError> {
+        let filter = SessionFilter {
+            closed_only: true,
+            ..filter.clone()
+        };
+        let conditions = FilterSql::new(&filter).conditions;
+        let sql = format!(
+            "SELECT s.id AS id, s.start_time AS start_time, s.closed_at AS closed_at \
+             FROM sessions s JOIN patients p ON p.id = s.patient_id \
+             WHERE s.patient_id = ? AND p.clinic_id = ?{conditions} ORDER BY s.start_time, s.id LIMIT ?"
+        );
+        let query = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(uuid_text(patient))
+            .bind(uuid_text(clinic.0));
+        let rows = bind_filter(query, &filter)
+            .bind(i64::from(limit))
+            .fetch_all(&self.pool)
+            .await?;
+        if rows.is_empty() && !patient_exists(&self.pool, clinic, patient).await? {
+            return Err(StoreError::PatientNotFound(patient));
+        }
+        rows.iter()
+            .map(|row| {
+                let id: String = row.try_get("id")?;
+                Ok(ClosedSessionKey {
+                    id: parse_uuid(&id, "sessions.id")?,
+                    start_time: row.try_get("start_time")?,
+                    closed_at: row.try_get("closed_at")?,
+                })
+            })
+            .collect()
     }
 
     async fn append_chunks(
