@@ -1612,4 +1612,114 @@ mod tests {
         ));
         assert!(matches!(store.secret("short").await, Err(StoreError::Corrupt(_))));
     }
+
+    fn chunk_at(seq: u64, first_t_s: f64) -> crate::store::NewChunk {
+        crate::store::NewChunk {
+            seq,
+            sample_count: 10,
+            first_t_s,
+            last_t_s: first_t_s + 0.09,
+            data: vec![u8::try_from(seq).unwrap_or(0); 16],
+        }
+    }
+
+    #[tokio::test]
+    async fn append_chunks_commits_a_run_whole_or_not_at_all() {
+        use crate::store::{AppendOutcome, NewSession, SessionFilter, SessionRepository};
+        let (_dir, store) = fresh().await;
+        let patient = store
+            .create_patient(&me(), new_patient("P-1"), None)
+            .await
+            .unwrap()
+            .record
+            .id;
+        store
+            .create_model_version(&me(), patient, new_model(Side::Right, "a"), None)
+            .await
+            .unwrap();
+        let new = NewSession {
+            model_version: 1,
+            side: Side::Right,
+            modality: "circular".to_owned(),
+            exercise: "fist".to_owned(),
+            layout_json: "{}".to_owned(),
+            sample_width: 24,
+            start_time: 0,
+        };
+        let session = store.start_session(&me(), patient, new, None).await.unwrap().record.id;
+        let audit = || async {
+            sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM audit_log")
+                .fetch_one(store.pool())
+                .await
+                .unwrap()
+        };
+        let before = audit().await;
+        let run = vec![chunk_at(0, 0.0), chunk_at(1, 0.1), chunk_at(2, 0.2)];
+        assert_eq!(
+            store.append_chunks(&me(), patient, session, run).await.unwrap(),
+            AppendOutcome::Stored {
+                session_sample_count: 30
+            }
+        );
+        assert_eq!(audit().await, before + 3, "one audit row per chunk");
+
+        // A gap or a time going back inside a run: nothing of it is stored.
+        let gap = vec![chunk_at(3, 0.3), chunk_at(5, 0.5)];
+        assert!(matches!(
+            store.append_chunks(&me(), patient, session, gap).await,
+            Err(StoreError::SeqGap { expected: 4, got: 5 })
+        ));
+        let back = vec![chunk_at(3, 0.3), chunk_at(4, 0.3)];
+        assert!(matches!(
+            store.append_chunks(&me(), patient, session, back).await,
+            Err(StoreError::SampleTimeNotIncreasing { .. })
+        ));
+        let record = store.get_session(me().clinic, patient, session).await.unwrap();
+        assert_eq!(
+            (record.next_seq, record.sample_count, record.last_t_s),
+            (3, 30, Some(0.29))
+        );
+        assert_eq!(audit().await, before + 3);
+
+        // A run starting at a stored seq writes nothing and returns that chunk.
+        let old = vec![chunk_at(1, 0.1), chunk_at(2, 0.2), chunk_at(3, 0.3)];
+        assert_eq!(
+            store.append_chunks(&me(), patient, session, old).await.unwrap(),
+            AppendOutcome::Exists {
+                data: vec![1; 16],
+                session_sample_count: 30
+            }
+        );
+        assert_eq!(
+            store
+                .read_chunks(me().clinic, patient, session, 0, 10)
+                .await
+                .unwrap()
+                .len(),
+            3
+        );
+
+        // The keys of closed sessions are those closed_sessions lists.
+        store
+            .close_session(&me(), patient, session, 3, "{}".to_owned())
+            .await
+            .unwrap();
+        let filter = SessionFilter::default();
+        let keys = store
+            .closed_session_keys(me().clinic, patient, &filter, 10)
+            .await
+            .unwrap();
+        let full = store.closed_sessions(me().clinic, patient, &filter, 10).await.unwrap();
+        assert_eq!(keys.len(), 1);
+        assert_eq!(
+            (keys[0].id, keys[0].start_time, keys[0].closed_at),
+            (full[0].id, full[0].start_time, full[0].closed_at)
+        );
+        assert!(matches!(
+            store
+                .closed_session_keys(me().clinic, Uuid::new_v4(), &filter, 10)
+                .await,
+            Err(StoreError::PatientNotFound(_))
+        ));
+    }
 }
