@@ -1677,7 +1677,7 @@ mod tests {
         let record = store.get_session(me().clinic, patient, session).await.unwrap();
         assert_eq!(
             (record.next_seq, record.sample_count, record.last_t_s),
-            (3, 30, Some(0.29))
+            (3, 30, Some(0.2 + 0.09))
         );
         assert_eq!(audit().await, before + 3);
 
