@@ -44,30 +44,30 @@ struct FkInput {
     clamped: Vec<proto::Clamped>,
 }
 
-fn joint_values(field: &str, values: &[proto::JointValue]) -> ApiResult<Vec<(JointId, f64)>> {
+/// `field` names the list; it is formatted only on the error paths (this runs for every FK call).
+fn joint_values(field: impl Fn() -> String, values: &[proto::JointValue]) -> ApiResult<Vec<(JointId, f64)>> {
     let mut seen = [false; JOINT_COUNT];
-    // Field paths are formatted only on the error paths: this runs for every FK call.
     values
         .iter()
         .enumerate()
         .map(|(i, v)| {
             let j = joint("", v.joint).map_err(|_| {
                 ApiError::field(
-                    format!("{field}[{i}].joint"),
+                    format!("{}[{i}].joint", field()),
                     "JOINT_INVALID",
                     format!("{} is not a joint (1-24)", v.joint),
                 )
             })?;
             if std::mem::replace(&mut seen[j.index()], true) {
                 return Err(ApiError::field(
-                    format!("{field}[{i}]"),
+                    format!("{}[{i}]", field()),
                     "JOINT_DUPLICATE",
                     format!("{j} is given twice"),
                 ));
             }
             if !v.value_rad.is_finite() {
                 return Err(ApiError::field(
-                    format!("{field}[{i}].value_rad"),
+                    format!("{}[{i}].value_rad", field()),
                     "VALUE_NOT_FINITE",
                     format!("{j} = {} is not a finite angle", v.value_rad),
                 ));
@@ -78,13 +78,13 @@ fn joint_values(field: &str, values: &[proto::JointValue]) -> ApiResult<Vec<(Joi
 }
 
 /// Coordinates by joint; unlisted ones at the centre of their effective range.
-fn coordinates(m: &ModalityModel, field: &str, values: &[proto::JointValue]) -> ApiResult<Vec<f64>> {
+fn coordinates(m: &ModalityModel, field: impl Fn() -> String, values: &[proto::JointValue]) -> ApiResult<Vec<f64>> {
     let mut q = m.centre();
-    for (i, (j, v)) in joint_values(field, values)?.into_iter().enumerate() {
+    for (i, (j, v)) in joint_values(&field, values)?.into_iter().enumerate() {
         let k = m.resolved().coordinate_index(j).ok_or_else(|| {
             let names: Vec<&str> = m.coordinates().iter().map(|c| c.name()).collect();
             ApiError::field(
-                format!("{field}[{i}].joint"),
+                format!("{}[{i}].joint", field()),
                 "NOT_A_COORDINATE",
                 format!(
                     "{j} is not an independent coordinate of {} (they are: {})",
@@ -111,12 +111,16 @@ fn fk_input(
         .ok_or_else(|| ApiError::field(field, "FIELD_REQUIRED", "q or joints is required"))?;
     match angles {
         Angles::Q(c) => {
-            let field = format!("{field}.q.values");
-            let mut q = coordinates(m, &field, &c.values)?;
+            // Field paths are formatted only on the error paths: this runs for every FK call.
+            let field_of = || format!("{field}.q.values");
+            let mut q = coordinates(m, field_of, &c.values)?;
             let mut clamped = Vec::new();
             if let Err(violation) = crate::kinematics::rom::check_coordinates(m.bounds(), &q) {
                 if !clamp {
-                    return Err(ApiError::OutOfRom { field, violation });
+                    return Err(ApiError::OutOfRom {
+                        field: field_of(),
+                        violation,
+                    });
                 }
                 let before = q.clone();
                 m.clamp(&mut q);
@@ -138,15 +142,18 @@ fn fk_input(
             })
         }
         Angles::Joints(a) => {
-            let field = format!("{field}.joints.values");
+            let field_of = || format!("{field}.joints.values");
             let mut theta = JointAngles::ZERO;
-            for (j, v) in joint_values(&field, &a.values)? {
+            for (j, v) in joint_values(field_of, &a.values)? {
                 theta.set(j, v);
             }
             let mut clamped = Vec::new();
             if let Err(violation) = model.check_joint_angles(&theta) {
                 if !clamp {
-                    return Err(ApiError::OutOfRom { field, violation });
+                    return Err(ApiError::OutOfRom {
+                        field: field_of(),
+                        violation,
+                    });
                 }
                 let before = theta;
                 model.clamp_joint_angles(&mut theta);
@@ -213,10 +220,11 @@ fn fk_answer(
     };
     proto::ForwardKinematicsResponse {
         model_version: version.to_owned(),
-        q: input
-            .q
-            .map(|q| values(m.coordinates().iter().copied().zip(q)))
-            .unwrap_or_default(),
+        // What was used is sent back only on request: the answer of a plain call is the tips.
+        q: match input.q {
+            Some(q) if angles => values(m.coordinates().iter().copied().zip(q)),
+            _ => Vec::new(),
+        },
         joint_angles: if angles {
             values(JointId::ALL.iter().map(|j| (*j, input.theta.get(*j))))
         } else {
@@ -281,7 +289,7 @@ fn ik_input(m: &ModalityModel, field: &str, p: Option<&proto::IkProblem>) -> Api
         None
     } else {
         // A seed is a hint: values outside the range are pulled inside.
-        let mut q = coordinates(m, &format!("{field}.seed"), &p.seed)?;
+        let mut q = coordinates(m, || format!("{field}.seed"), &p.seed)?;
         m.clamp(&mut q);
         Some(q)
     };

@@ -539,13 +539,19 @@ async fn forward_kinematics_by_version_latest_and_inline_agree() {
     assert_eq!(by_latest.model_version, version, "latest reports the version it used");
     assert_eq!(by_latest.tips, by_version.tips);
     assert_eq!(by_latest.joint_frames.len(), 24);
-    let mut req = fk_request(&version, q);
+    let mut req = fk_request(&version, q.clone());
     req.model = Some(proto::ModelRef {
         source: Some(Source::InlineSpec(spec(RIGHT, 0.185))),
     });
     let inline = app.kinematics().forward_kinematics(req).await.unwrap().into_inner();
     assert_eq!(inline.tips, by_version.tips);
     assert_eq!(inline.model_version, "");
+    // A plain call answers the tips only; what was used comes with include_joint_angles.
+    let mut req = fk_request(&version, q);
+    req.include_joint_angles = false;
+    let plain = app.kinematics().forward_kinematics(req).await.unwrap().into_inner();
+    assert_eq!(plain.tips, by_version.tips);
+    assert!(plain.q.is_empty() && plain.joint_angles.is_empty(), "{plain:?}");
 }
 
 #[tokio::test]

@@ -83,7 +83,7 @@ async fn coordinates(app: &TestApp, version: &str, modality: i32) -> (Vec<i32>, 
             }),
             clamp: false,
             include_joint_frames: false,
-            include_joint_angles: false,
+            include_joint_angles: true,
         })
         .await
         .expect("FK at the centre")
