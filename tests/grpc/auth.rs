@@ -1378,8 +1378,10 @@ fn rate_limited_delay(e: &tonic::Status) -> Duration {
 
 #[tokio::test]
 async fn the_rate_limit_is_per_key() {
+    // 1/s refills slowly enough that a loaded machine (slow calls, slow key setup) still sees
+    // the first key over its rate; the burst of 5 is what the calls below use up.
     let app = TestApp::spawn_with(|c| {
-        c.rate_limit_per_key = 5;
+        c.rate_limit_per_key = 1;
         c.rate_limit_burst = 5;
     })
     .await;
@@ -1395,9 +1397,9 @@ async fn the_rate_limit_is_per_key() {
         }
     }
     assert!(ok >= 5, "the burst passes: {ok} ok, {limited} limited");
-    assert!(limited >= 1, "20 quick calls exceed 5/s with a burst of 5: {ok} ok");
+    assert!(limited >= 1, "20 quick calls exceed 1/s with a burst of 5: {ok} ok");
     assert_eq!(ok + limited, 20);
-    assert!(delay <= Duration::from_secs(1), "one call's worth at 5/s: {delay:?}");
+    assert!(delay <= Duration::from_secs(1), "one call's worth at 1/s: {delay:?}");
 
     // Another key of the same clinic has its own full burst.
     let store = app.store().await;
@@ -1411,12 +1413,16 @@ async fn the_rate_limit_is_per_key() {
             .await
             .unwrap_or_else(|e| panic!("call {i} of the second key: {e:?}"));
     }
-    // The first key is still over its rate, with a RetryInfo delay to wait.
-    let e = a
-        .patients()
-        .list_patients(list_patients_request(10, ""))
-        .await
-        .unwrap_err();
+    // The first key is still over its rate, with a RetryInfo delay to wait (a token it regained
+    // while the second key was set up is used up first: at most one per second went by).
+    let mut refused = None;
+    for _ in 0..5 {
+        if let Err(e) = a.patients().list_patients(list_patients_request(10, "")).await {
+            refused = Some(e);
+            break;
+        }
+    }
+    let e = refused.expect("the first key over its rate again after at most a few calls");
     let wait = rate_limited_delay(&e);
     // After the advertised delay the first key may call again.
     tokio::time::sleep(wait + Duration::from_millis(50)).await;
