@@ -12,7 +12,9 @@
 #   SESSIONLOAD_ARGS="--phases ingest --samples 200000" bash scripts/sessionload.sh
 #
 # Environment (defaults): SESSIONLOAD_ARGS (extra sessionload arguments, e.g. --phases, --samples,
-# --window, --channels), SESSIONLOAD_SERVER_LOG (tracing filter of the server),
+# --window, --channels), SESSIONLOAD_BIN_DIR (a directory holding `handmodel` and `sessionload`
+# to run instead of building this tree's: how a baseline is measured in the same sitting),
+# SESSIONLOAD_SERVER_LOG (tracing filter of the server),
 # SESSIONLOAD_KEEP=1 keeps the temporary directory (database, key, server log),
 # TMPDIR (where the temporary directory goes: the database's disk is the one measured; the
 # default run writes about 1 GB).
@@ -31,9 +33,15 @@ die() {
 cd "$(dirname "$0")/.."
 t_start=$(date +%s)
 
-log "building: cargo build --release --bins"
-cargo build --release --bins
-bin_dir="${CARGO_TARGET_DIR:-target}/release"
+if [ -n "${SESSIONLOAD_BIN_DIR:-}" ]; then
+    # Binaries built elsewhere (e.g. a baseline commit's), used as they are.
+    bin_dir=$SESSIONLOAD_BIN_DIR
+    log "using the binaries in $bin_dir (no build)"
+else
+    log "building: cargo build --release --bins"
+    cargo build --release --bins
+    bin_dir="${CARGO_TARGET_DIR:-target}/release"
+fi
 handmodel="$bin_dir/handmodel"
 sessionload="$bin_dir/sessionload"
 [ -x "$handmodel" ] && [ -x "$sessionload" ] || die "binaries not found in $bin_dir"
