@@ -97,7 +97,25 @@ struct Reader<'a> {
     bytes: &'a [u8],
 }
 
+/// The fixed start of a blob: format flags, sample count and sample width.
+struct Header {
+    flags: u8,
+    n: usize,
+    width: usize,
+}
+
 impl<'a> Reader<'a> {
+    fn header(&mut self) -> Result<Header, ChunkCodecError> {
+        let head = self.take(2)?;
+        if head[0] != VERSION {
+            return Err(ChunkCodecError::Version(head[0]));
+        }
+        let flags = head[1];
+        let n = self.u32()? as usize;
+        let width = self.u32()? as usize;
+        Ok(Header { flags, n, width })
+    }
+
     fn take(&mut self, n: usize) -> Result<&'a [u8], ChunkCodecError> {
         if self.bytes.len() < n {
             return Err(ChunkCodecError::Malformed("truncated"));
@@ -132,13 +150,7 @@ impl<'a> Reader<'a> {
 /// Decodes a blob written by [`encode`].
 pub fn decode(bytes: &[u8]) -> Result<ChunkData, ChunkCodecError> {
     let mut r = Reader { bytes };
-    let head = r.take(2)?;
-    if head[0] != VERSION {
-        return Err(ChunkCodecError::Version(head[0]));
-    }
-    let flags = head[1];
-    let n = r.u32()? as usize;
-    let width = r.u32()? as usize;
+    let Header { flags, n, width } = r.header()?;
     let t = r.f64s(n)?;
     let values = r.f64s(
         n.checked_mul(width)
@@ -228,13 +240,7 @@ fn extend_u32s(out: &mut Vec<u32>, bytes: &[u8]) {
 /// disagree with the series so far (some chunks with, some without) is malformed.
 pub fn decode_append(bytes: &[u8], out: &mut JoinedSamples) -> Result<usize, ChunkCodecError> {
     let mut r = Reader { bytes };
-    let head = r.take(2)?;
-    if head[0] != VERSION {
-        return Err(ChunkCodecError::Version(head[0]));
-    }
-    let flags = head[1];
-    let n = r.u32()? as usize;
-    let width = r.u32()? as usize;
+    let Header { flags, n, width } = r.header()?;
     let len = |count: usize, size: usize| {
         count
             .checked_mul(size)

@@ -136,6 +136,41 @@ impl FilterSql {
     }
 }
 
+/// A patient's closed sessions matching a filter, in start order: what `closed_sessions` and
+/// `closed_session_keys` read, each with its own columns.
+struct ClosedSessionsQuery<'a> {
+    clinic: ClinicId,
+    patient: Uuid,
+    filter: &'a SessionFilter,
+    limit: u32,
+}
+
+impl ClosedSessionsQuery<'_> {
+    /// The rows of `select` (a `SELECT ... FROM sessions s JOIN patients p ...` head);
+    /// `PatientNotFound` when there are none because the clinic has no such patient.
+    async fn rows(&self, pool: &sqlx::SqlitePool, select: &str) -> Result<Vec<SqliteRow>, StoreError> {
+        let filter = SessionFilter {
+            closed_only: true,
+            ..self.filter.clone()
+        };
+        let conditions = FilterSql::new(&filter).conditions;
+        let sql = format!(
+            "{select}WHERE s.patient_id = ? AND p.clinic_id = ?{conditions} ORDER BY s.start_time, s.id LIMIT ?"
+        );
+        let query = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(uuid_text(self.patient))
+            .bind(uuid_text(self.clinic.0));
+        let rows = bind_filter(query, &filter)
+            .bind(i64::from(self.limit))
+            .fetch_all(pool)
+            .await?;
+        if rows.is_empty() && !patient_exists(pool, self.clinic, self.patient).await? {
+            return Err(StoreError::PatientNotFound(self.patient));
+        }
+        Ok(rows)
+    }
+}
+
 fn bind_filter<'q>(
     mut query: sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
     filter: &'q SessionFilter,
@@ -293,25 +328,13 @@ impl SessionRepository for SqliteStore {
         filter: &SessionFilter,
         limit: u32,
     ) -> Result<Vec<SessionRecord>, StoreError> {
-        let filter = SessionFilter {
-            closed_only: true,
-            ..filter.clone()
+        let query = ClosedSessionsQuery {
+            clinic,
+            patient,
+            filter,
+            limit,
         };
-        let conditions = FilterSql::new(&filter).conditions;
-        let sql = format!(
-            "{}WHERE s.patient_id = ? AND p.clinic_id = ?{conditions} ORDER BY s.start_time, s.id LIMIT ?",
-            select_sessions!("")
-        );
-        let query = sqlx::query(sqlx::AssertSqlSafe(sql))
-            .bind(uuid_text(patient))
-            .bind(uuid_text(clinic.0));
-        let rows = bind_filter(query, &filter)
-            .bind(i64::from(limit))
-            .fetch_all(&self.pool)
-            .await?;
-        if rows.is_empty() && !patient_exists(&self.pool, clinic, patient).await? {
-            return Err(StoreError::PatientNotFound(patient));
-        }
+        let rows = query.rows(&self.pool, select_sessions!("")).await?;
         rows.iter().map(session_from_row).collect()
     }
 
@@ -322,26 +345,15 @@ impl SessionRepository for SqliteStore {
         filter: &SessionFilter,
         limit: u32,
     ) -> Result<Vec<ClosedSessionKey>, StoreError> {
-        let filter = SessionFilter {
-            closed_only: true,
-            ..filter.clone()
+        let query = ClosedSessionsQuery {
+            clinic,
+            patient,
+            filter,
+            limit,
         };
-        let conditions = FilterSql::new(&filter).conditions;
-        let sql = format!(
-            "SELECT s.id AS id, s.start_time AS start_time, s.closed_at AS closed_at \
-             FROM sessions s JOIN patients p ON p.id = s.patient_id \
-             WHERE s.patient_id = ? AND p.clinic_id = ?{conditions} ORDER BY s.start_time, s.id LIMIT ?"
-        );
-        let query = sqlx::query(sqlx::AssertSqlSafe(sql))
-            .bind(uuid_text(patient))
-            .bind(uuid_text(clinic.0));
-        let rows = bind_filter(query, &filter)
-            .bind(i64::from(limit))
-            .fetch_all(&self.pool)
-            .await?;
-        if rows.is_empty() && !patient_exists(&self.pool, clinic, patient).await? {
-            return Err(StoreError::PatientNotFound(patient));
-        }
+        let select = "SELECT s.id AS id, s.start_time AS start_time, s.closed_at AS closed_at \
+                      FROM sessions s JOIN patients p ON p.id = s.patient_id ";
+        let rows = query.rows(&self.pool, select).await?;
         rows.iter()
             .map(|row| {
                 let id: String = row.try_get("id")?;
