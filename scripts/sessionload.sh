@@ -20,15 +20,13 @@
 # default run writes about 1 GB).
 set -euo pipefail
 
+SCRIPT_NAME=sessionload.sh
+# shellcheck source=lib/server.sh
+source "$(dirname "$0")/lib/server.sh"
+
 SERVER_LOG=${SESSIONLOAD_SERVER_LOG:-warn,handmodel=info,handmodel::api=warn}
 # Word-split on purpose: a list of arguments.
 read -r -a extra_args <<<"${SESSIONLOAD_ARGS:-}"
-
-log() { printf 'sessionload.sh: %s\n' "$*" >&2; }
-die() {
-    log "FAIL: $*"
-    exit 1
-}
 
 cd "$(dirname "$0")/.."
 t_start=$(date +%s)
@@ -50,18 +48,6 @@ t_built=$(date +%s)
 tmp=$(mktemp -d "${TMPDIR:-/tmp}/handmodel-sessionload.XXXXXX")
 server_pid=""
 load_pid=""
-
-stop_server() {
-    # SIGTERM, then up to 20 s for the graceful shutdown; SIGKILL after that.
-    local pid=$1 i
-    kill -TERM "$pid" 2>/dev/null || return 0
-    for ((i = 0; i < 200; i++)); do
-        kill -0 "$pid" 2>/dev/null || return 0
-        sleep 0.1
-    done
-    log "server $pid did not stop within 20 s of SIGTERM: SIGKILL"
-    kill -KILL "$pid" 2>/dev/null || true
-}
 
 cleanup() {
     local rc=$?
@@ -97,25 +83,7 @@ db="$tmp/handmodel.db"
     >"$tmp/server.out" 2>"$tmp/server.log" &
 server_pid=$!
 
-addr=""
-for ((i = 0; i < 300; i++)); do
-    addr=$(grep -o '"addr":"127\.0\.0\.1:[0-9]*"' "$tmp/server.log" 2>/dev/null | head -n 1 | cut -d'"' -f4 || true)
-    [ -n "$addr" ] && break
-    kill -0 "$server_pid" 2>/dev/null || die "the server exited during startup"
-    sleep 0.1
-done
-[ -n "$addr" ] || die "the server did not report its address within 30 s"
-
-healthy=0
-for ((i = 0; i < 60; i++)); do
-    if "$handmodel" health --addr "$addr" --timeout-s 1 >/dev/null 2>&1; then
-        healthy=1
-        break
-    fi
-    kill -0 "$server_pid" 2>/dev/null || die "the server exited before it was healthy"
-    sleep 0.5
-done
-[ "$healthy" = 1 ] || die "the server at $addr did not answer SERVING within 30 s"
+wait_for_server "$handmodel" "$server_pid" "$tmp/server.log"
 [ -s "$db.key" ] || die "the server's first start wrote no key file $db.key"
 log "server $server_pid SERVING on $addr (synchronous=FULL, database in $tmp); load average $(cut -d' ' -f1-3 /proc/loadavg)"
 
@@ -140,8 +108,5 @@ t_end=$(date +%s)
 log "timings: build $((t_built - t_start)) s, sessionload $((t_loaded - t_load)) s, total $((t_end - t_start)) s"
 [ "$load_rc" -eq 0 ] || die "sessionload failed (exit code $load_rc)"
 [ "$server_rc" -eq 0 ] || die "the server exited with $server_rc after SIGTERM (expected 0)"
-if grep -q '"level":"ERROR"' "$tmp/server.log"; then
-    grep '"level":"ERROR"' "$tmp/server.log" | head -n 5 >&2
-    die "the server logged errors"
-fi
+fail_on_logged_errors "$tmp/server.log"
 log "PASS (correctness checks; see the table for the targets)"

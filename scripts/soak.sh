@@ -15,6 +15,10 @@
 # SOAK_KEEP=1 keeps the temporary directory (database, keys, server log).
 set -euo pipefail
 
+SCRIPT_NAME=soak.sh
+# shellcheck source=lib/server.sh
+source "$(dirname "$0")/lib/server.sh"
+
 SECONDS_LOAD=${SOAK_SECONDS:-60}
 PROFILE=${SOAK_PROFILE:-release}
 CLIENTS=${SOAK_CLIENTS:-64}
@@ -25,12 +29,6 @@ RATE_BURST=${SOAK_RATE_BURST:-50}
 FANOUT=${SOAK_FANOUT:-$((3 * RATE_BURST))}
 # Startup and warnings; not one line per refused or failed call.
 SERVER_LOG=${SOAK_SERVER_LOG:-warn,handmodel=info,handmodel::api=warn}
-
-log() { printf 'soak.sh: %s\n' "$*" >&2; }
-die() {
-    log "FAIL: $*"
-    exit 1
-}
 
 case "$SECONDS_LOAD" in
 '' | *[!0-9]*) die "SOAK_SECONDS must be a whole number of seconds (got '$SECONDS_LOAD')" ;;
@@ -55,18 +53,6 @@ t_built=$(date +%s)
 tmp=$(mktemp -d "${TMPDIR:-/tmp}/handmodel-soak.XXXXXX")
 server_pid=""
 soak_pid=""
-
-stop_server() {
-    # SIGTERM, then up to 20 s for the graceful shutdown; SIGKILL after that.
-    local pid=$1 i
-    kill -TERM "$pid" 2>/dev/null || return 0
-    for ((i = 0; i < 200; i++)); do
-        kill -0 "$pid" 2>/dev/null || return 0
-        sleep 0.1
-    done
-    log "server $pid did not stop within 20 s of SIGTERM: SIGKILL"
-    kill -KILL "$pid" 2>/dev/null || true
-}
 
 cleanup() {
     local rc=$?
@@ -109,25 +95,7 @@ done
     >"$tmp/server.out" 2>"$tmp/server.log" &
 server_pid=$!
 
-addr=""
-for ((i = 0; i < 300; i++)); do
-    addr=$(grep -o '"addr":"127\.0\.0\.1:[0-9]*"' "$tmp/server.log" 2>/dev/null | head -n 1 | cut -d'"' -f4 || true)
-    [ -n "$addr" ] && break
-    kill -0 "$server_pid" 2>/dev/null || die "the server exited during startup"
-    sleep 0.1
-done
-[ -n "$addr" ] || die "the server did not report its address within 30 s"
-
-healthy=0
-for ((i = 0; i < 60; i++)); do
-    if "$handmodel" health --addr "$addr" --timeout-s 1 >/dev/null 2>&1; then
-        healthy=1
-        break
-    fi
-    kill -0 "$server_pid" 2>/dev/null || die "the server exited before it was healthy"
-    sleep 0.5
-done
-[ "$healthy" = 1 ] || die "the server at $addr did not answer SERVING within 30 s"
+wait_for_server "$handmodel" "$server_pid" "$tmp/server.log"
 log "server $server_pid SERVING on $addr (rate limit $RATE_LIMIT/s per key, burst $RATE_BURST)"
 
 soak_args=(--addr "$addr" --keys-dir "$tmp/keys" --clients "$CLIENTS" --seconds "$SECONDS_LOAD"
@@ -157,8 +125,5 @@ log "timings: build $((t_built - t_start)) s, soak $((t_soaked - t_soak)) s, tot
 [ "$soak_rc" -eq 124 ] && die "soak did not finish within $limit s"
 [ "$soak_rc" -eq 0 ] || die "soak failed (exit code $soak_rc)"
 [ "$server_rc" -eq 0 ] || die "the server exited with $server_rc after SIGTERM (expected 0)"
-if grep -q '"level":"ERROR"' "$tmp/server.log"; then
-    grep '"level":"ERROR"' "$tmp/server.log" | head -n 5 >&2
-    die "the server logged errors"
-fi
+fail_on_logged_errors "$tmp/server.log"
 log "PASS"

@@ -30,7 +30,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use clap::Parser;
 use handmodel::api::convert::{finger_to_proto, joint_to_proto};
-use handmodel::client::{AuthChannel, BearerAuth};
+use handmodel::client::{AuthChannel, BearerAuth, run_load_tool};
 use handmodel::config::{LogFormat, ServeConfig};
 use handmodel::kinematics::grid::{PAPER_GRID_LEN, paper_grid_q};
 use handmodel::kinematics::{Finger, HandModel, JointId, Modality};
@@ -114,26 +114,8 @@ fn main() -> ExitCode {
         eprintln!("loadgen: --concurrency and --channels must be >= 1, --seconds > 0, --warmup >= 0");
         return ExitCode::from(2);
     }
-    let mut builder = tokio::runtime::Builder::new_multi_thread();
-    builder.enable_all();
-    if let Some(n) = args.threads {
-        builder.worker_threads(n.max(1));
-    }
-    let runtime = match builder.build() {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("loadgen: cannot start the runtime: {e}");
-            return ExitCode::FAILURE;
-        }
-    };
-    match runtime.block_on(run(args)) {
-        Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::FAILURE,
-        Err(e) => {
-            eprintln!("loadgen: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    let threads = args.threads;
+    run_load_tool("loadgen", threads, run(args))
 }
 
 /// Removes the temporary database (its WAL files, and the key file of its first start) when

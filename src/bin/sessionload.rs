@@ -41,7 +41,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use clap::Parser;
-use handmodel::client::{AuthChannel, BearerAuth};
+use handmodel::client::{AuthChannel, BearerAuth, run_load_tool};
 use handmodel::kinematics::{HandModel, JOINT_COUNT, JointId};
 use handmodel::proto;
 use handmodel::proto::model_service_client::ModelServiceClient;
@@ -152,26 +152,8 @@ fn main() -> ExitCode {
         eprintln!("sessionload: every count must be >= 1");
         return ExitCode::from(2);
     }
-    let mut builder = tokio::runtime::Builder::new_multi_thread();
-    builder.enable_all();
-    if let Some(n) = args.threads {
-        builder.worker_threads(n.max(1));
-    }
-    let runtime = match builder.build() {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("sessionload: cannot start the runtime: {e}");
-            return ExitCode::FAILURE;
-        }
-    };
-    match runtime.block_on(run(args)) {
-        Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::FAILURE,
-        Err(e) => {
-            eprintln!("sessionload: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    let threads = args.threads;
+    run_load_tool("sessionload", threads, run(args))
 }
 
 fn read_key(args: &Args) -> Result<(String, String), BoxError> {

@@ -54,7 +54,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use clap::Parser;
 use handmodel::api::convert::{finger_to_proto, model_spec};
 use handmodel::calibration::scaling::build_model;
-use handmodel::client::{BearerAuth, Clients};
+use handmodel::client::{BearerAuth, Clients, run_load_tool};
 use handmodel::kinematics::{Finger, Modality};
 use handmodel::proto;
 use rand::rngs::StdRng;
@@ -145,21 +145,7 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("soak: cannot start the runtime: {e}");
-            return ExitCode::FAILURE;
-        }
-    };
-    match runtime.block_on(run(args, keys)) {
-        Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::FAILURE,
-        Err(e) => {
-            eprintln!("soak: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    run_load_tool("soak", None, run(args, keys))
 }
 
 /// (label, key) per clinic.

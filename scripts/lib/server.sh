@@ -1,0 +1,53 @@
+# Shared by the scripts that run a load tool against a fresh `handmodel serve` (soak.sh,
+# sessionload.sh): logging, waiting for the server to come up, stopping it. Sourced, not run;
+# the sourcing script sets SCRIPT_NAME (the prefix of its log lines) first.
+
+log() { printf '%s: %s\n' "${SCRIPT_NAME:-script}" "$*" >&2; }
+die() {
+    log "FAIL: $*"
+    exit 1
+}
+
+# wait_for_server HANDMODEL PID LOG_FILE: waits until the server (started with --listen
+# 127.0.0.1:0 --log-format json, stderr to LOG_FILE) has logged its address and answers
+# SERVING; sets `addr`. Dies if the server exits first or takes over 30 s for either step.
+wait_for_server() {
+    local handmodel=$1 pid=$2 log_file=$3 i healthy=0
+    addr=""
+    for ((i = 0; i < 300; i++)); do
+        addr=$(grep -o '"addr":"127\.0\.0\.1:[0-9]*"' "$log_file" 2>/dev/null | head -n 1 | cut -d'"' -f4 || true)
+        [ -n "$addr" ] && break
+        kill -0 "$pid" 2>/dev/null || die "the server exited during startup"
+        sleep 0.1
+    done
+    [ -n "$addr" ] || die "the server did not report its address within 30 s"
+    for ((i = 0; i < 60; i++)); do
+        if "$handmodel" health --addr "$addr" --timeout-s 1 >/dev/null 2>&1; then
+            healthy=1
+            break
+        fi
+        kill -0 "$pid" 2>/dev/null || die "the server exited before it was healthy"
+        sleep 0.5
+    done
+    [ "$healthy" = 1 ] || die "the server at $addr did not answer SERVING within 30 s"
+}
+
+# stop_server PID: SIGTERM, then up to 20 s for the graceful shutdown; SIGKILL after that.
+stop_server() {
+    local pid=$1 i
+    kill -TERM "$pid" 2>/dev/null || return 0
+    for ((i = 0; i < 200; i++)); do
+        kill -0 "$pid" 2>/dev/null || return 0
+        sleep 0.1
+    done
+    log "server $pid did not stop within 20 s of SIGTERM: SIGKILL"
+    kill -KILL "$pid" 2>/dev/null || true
+}
+
+# fail_on_logged_errors LOG_FILE: dies when the server's JSON log holds an ERROR line.
+fail_on_logged_errors() {
+    if grep -q '"level":"ERROR"' "$1"; then
+        grep '"level":"ERROR"' "$1" | head -n 5 >&2
+        die "the server logged errors"
+    fi
+}
