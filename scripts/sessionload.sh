@@ -51,14 +51,7 @@ load_pid=""
 
 cleanup() {
     local rc=$?
-    if [ -n "$load_pid" ]; then
-        kill -TERM "$load_pid" 2>/dev/null || true
-        wait "$load_pid" 2>/dev/null || true
-    fi
-    if [ -n "$server_pid" ]; then
-        stop_server "$server_pid"
-        wait "$server_pid" 2>/dev/null || true
-    fi
+    stop_run "$load_pid" "$server_pid"
     if [ "${SESSIONLOAD_KEEP:-0}" = 1 ]; then
         log "kept $tmp (database, key, server log)"
     else

@@ -56,14 +56,7 @@ soak_pid=""
 
 cleanup() {
     local rc=$?
-    if [ -n "$soak_pid" ]; then
-        kill -TERM "$soak_pid" 2>/dev/null || true
-        wait "$soak_pid" 2>/dev/null || true
-    fi
-    if [ -n "$server_pid" ]; then
-        stop_server "$server_pid"
-        wait "$server_pid" 2>/dev/null || true
-    fi
+    stop_run "$soak_pid" "$server_pid"
     if [ "${SOAK_KEEP:-0}" = 1 ] || [ "$rc" -ne 0 ]; then
         log "kept $tmp (database, keys, server log)"
         if [ "$rc" -ne 0 ] && [ -f "$tmp/server.log" ]; then

@@ -44,6 +44,20 @@ stop_server() {
     kill -KILL "$pid" 2>/dev/null || true
 }
 
+# stop_run LOAD_PID SERVER_PID: what a script's exit trap stops, either pid possibly empty: the
+# load tool with SIGTERM, then the server as stop_server does; waits for both.
+stop_run() {
+    local load=$1 server=$2
+    if [ -n "$load" ]; then
+        kill -TERM "$load" 2>/dev/null || true
+        wait "$load" 2>/dev/null || true
+    fi
+    if [ -n "$server" ]; then
+        stop_server "$server"
+        wait "$server" 2>/dev/null || true
+    fi
+}
+
 # fail_on_logged_errors LOG_FILE: dies when the server's JSON log holds an ERROR line.
 fail_on_logged_errors() {
     if grep -q '"level":"ERROR"' "$1"; then
