@@ -185,8 +185,9 @@ impl Application {
         })
     }
 
-    /// Serves until `shutdown` resolves, then stops accepting and lets in-flight calls finish
-    /// (up to the configured grace period).
+    /// Serves until `shutdown` resolves, then stops accepting and lets in-flight calls and the
+    /// workers of streaming calls finish (up to the configured grace period), then closes the
+    /// store.
     pub async fn run_until(self, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<(), StartupError> {
         let max = self.config.max_message_bytes;
         let (health_reporter, health_service) = tonic_health::server::health_reporter();
@@ -208,6 +209,7 @@ impl Application {
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
             .build_v1alpha()?;
         let state = self.state;
+        let streams = state.streams.clone();
         let store = self.store;
         let patients = PatientServiceServer::new(Patients { state: state.clone() }).max_decoding_message_size(max);
         let models = ModelServiceServer::new(Models { state: state.clone() }).max_decoding_message_size(max);
@@ -241,9 +243,15 @@ impl Application {
                 tracing::info!("shutting down: finishing in-flight calls");
                 let _ = stop_tx.send(());
             });
-        tokio::pin!(server);
+        // In-flight calls, then the workers of streaming calls whose client has gone (an ingest
+        // may still be committing chunks it received): only then is the store closed.
+        let drained = async {
+            server.await?;
+            streams.all_closed().await;
+            Ok::<(), StartupError>(())
+        };
         tokio::select! {
-            r = &mut server => r?,
+            r = drained => r?,
             _ = async {
                 let _ = stop_rx.await;
                 tokio::time::sleep(grace).await;
