@@ -14,6 +14,7 @@ use crate::api::auth::{AuthLayer, AuthSettings, Authenticator};
 use crate::api::cache::ModelCache;
 use crate::api::calibration::Calibration;
 use crate::api::kinematics::Kinematics;
+use crate::api::metrics_cache::MetricsCache;
 use crate::api::models::Models;
 use crate::api::page_token::PageTokens;
 use crate::api::patients::Patients;
@@ -153,6 +154,7 @@ impl Application {
             recordings: store_arc.clone(),
             sessions: store_arc,
             cache: ModelCache::new(config.model_cache),
+            metrics: MetricsCache::default(),
             tokens: PageTokens::new(key),
             limits: Limits {
                 max_batch: config.max_batch,

@@ -8,6 +8,7 @@ pub mod convert;
 pub mod error;
 pub mod kinematics;
 pub mod methods;
+pub mod metrics_cache;
 pub mod models;
 pub mod oversize;
 pub mod page_token;
@@ -27,6 +28,7 @@ use crate::domain::PatientId;
 use crate::store::{ModelRepository, PatientRepository, RecordingRepository, SessionRepository};
 use cache::ModelCache;
 use error::ApiResult;
+use metrics_cache::MetricsCache;
 use page_token::PageTokens;
 use streams::StreamSlots;
 
@@ -64,6 +66,8 @@ pub struct AppState {
     pub recordings: Arc<dyn RecordingRepository>,
     pub sessions: Arc<dyn SessionRepository>,
     pub cache: ModelCache,
+    /// Parsed metrics of closed sessions (GetProgress, RenderProgressChart).
+    pub metrics: MetricsCache,
     pub tokens: PageTokens,
     pub limits: Limits,
     pub streams: Arc<StreamSlots>,

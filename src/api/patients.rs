@@ -209,6 +209,7 @@ impl PatientService for Patients {
             };
             self.state.patients.delete_patient(&ctx.caller, id.0, expected).await?;
             self.state.cache.forget_patient(id);
+            self.state.metrics.forget_patient(id);
             Ok(())
         })
         .await

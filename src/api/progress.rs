@@ -1,13 +1,13 @@
 //! `SessionService.GetProgress` and `RenderProgressChart`: series of the stored metrics of closed
 //! sessions (no sample is read). Also used by `handmodel chart` against a database file.
 
-use std::collections::HashMap;
-use std::sync::{Arc, LazyLock, Mutex};
+use std::sync::Arc;
 
 use uuid::Uuid;
 
 use super::convert::{finger, finger_to_proto, joint, joint_to_proto, modality, side, timestamp};
 use super::error::{ApiError, ApiResult};
+use super::metrics_cache::MetricsCache;
 use super::models::bounded_text;
 use super::sessions::{stored_metrics, time_filter};
 use crate::domain::{ClinicId, PatientId, SessionName};
@@ -132,43 +132,21 @@ fn query(prefix: &str, r: &proto::GetProgressRequest) -> ApiResult<Query> {
     })
 }
 
-/// Parsed metrics of closed sessions, by session and close time: a closed session's metrics
-/// never change, so each stored JSON is parsed once rather than on every progress query. The
-/// store still lists the sessions (and applies the clinic and patient scope) on every query; a
-/// deleted session is simply never asked for again. Bounded: emptied when full.
-static METRICS_CACHE: LazyLock<Mutex<MetricsCache>> = LazyLock::new(|| Mutex::new(HashMap::new()));
-
-/// Parsed metrics by (session, close time).
-type MetricsCache = HashMap<(Uuid, Micros), Arc<SessionMetrics>>;
-
-/// Sessions whose parsed metrics are kept (a few KB each).
-const METRICS_CACHE_SESSIONS: usize = 4096;
-
-fn metrics_cache() -> std::sync::MutexGuard<'static, MetricsCache> {
-    METRICS_CACHE.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-
 /// The sessions of a query with their metrics, in start order: from the cache when it has every
 /// one of them, else read and parsed (and cached).
 async fn session_metrics(
     sessions: &dyn SessionRepository,
+    cache: &MetricsCache,
     clinic: ClinicId,
     q: &Query,
 ) -> ApiResult<Vec<(Uuid, Micros, Arc<SessionMetrics>)>> {
     let keys = sessions
         .closed_session_keys(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
         .await?;
-    let cached: Option<Vec<_>> = {
-        let cache = metrics_cache();
-        keys.iter()
-            .map(|k| {
-                let m = cache.get(&(k.id, k.closed_at?))?;
-                Some((k.id, k.start_time, m.clone()))
-            })
-            .collect()
-    };
-    if let Some(found) = cached {
-        return Ok(found);
+    // A closed session always has a close time; one without is read from the store.
+    let cache_keys: Option<Vec<_>> = keys.iter().map(|k| Some((q.patient, k.id, k.closed_at?))).collect();
+    if let Some(found) = cache_keys.and_then(|ks| cache.get_all(ks)) {
+        return Ok(keys.iter().zip(found).map(|(k, m)| (k.id, k.start_time, m)).collect());
     }
     let records = sessions
         .closed_sessions(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
@@ -179,11 +157,7 @@ async fn session_metrics(
             stored_metrics(r)?.ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", r.id)))?,
         );
         if let Some(at) = r.closed_at {
-            let mut cache = metrics_cache();
-            if cache.len() >= METRICS_CACHE_SESSIONS {
-                cache.clear();
-            }
-            cache.insert((r.id, at), m.clone());
+            cache.insert((q.patient, r.id, at), m.clone());
         }
         out.push((r.id, r.start_time, m));
     }
@@ -191,8 +165,13 @@ async fn session_metrics(
 }
 
 /// The series of a query and the number of sessions behind them.
-async fn series(sessions: &dyn SessionRepository, clinic: ClinicId, q: &Query) -> ApiResult<(Vec<MetricSeries>, u32)> {
-    let found = session_metrics(sessions, clinic, q).await?;
+async fn series(
+    sessions: &dyn SessionRepository,
+    cache: &MetricsCache,
+    clinic: ClinicId,
+    q: &Query,
+) -> ApiResult<(Vec<MetricSeries>, u32)> {
+    let found = session_metrics(sessions, cache, clinic, q).await?;
     let names: Vec<String> = found
         .iter()
         .map(|(id, _, _)| {
@@ -256,12 +235,13 @@ fn series_to_proto(s: MetricSeries) -> proto::MetricSeries {
 /// GetProgress against any session store (the server's, or a database file's for the CLI).
 pub async fn progress(
     sessions: &dyn SessionRepository,
+    cache: &MetricsCache,
     clinic: ClinicId,
     r: &proto::GetProgressRequest,
 ) -> ApiResult<proto::Progress> {
     let q = query("", r)?;
     super::record_patient(&q.patient);
-    let (series, session_count) = series(sessions, clinic, &q).await?;
+    let (series, session_count) = series(sessions, cache, clinic, &q).await?;
     Ok(proto::Progress {
         series: series.into_iter().map(series_to_proto).collect(),
         session_count,
@@ -287,6 +267,7 @@ fn size(field: &str, v: u32, default: u32) -> ApiResult<u32> {
 /// RenderProgressChart against any session store.
 pub async fn chart(
     sessions: &dyn SessionRepository,
+    cache: &MetricsCache,
     clinic: ClinicId,
     r: &proto::RenderProgressChartRequest,
 ) -> ApiResult<proto::ProgressChart> {
@@ -298,7 +279,7 @@ pub async fn chart(
         .ok_or_else(|| ApiError::field("query", "FIELD_REQUIRED", "the progress query is required"))?;
     let q = query("query.", request)?;
     super::record_patient(&q.patient);
-    let (series, _) = series(sessions, clinic, &q).await?;
+    let (series, _) = series(sessions, cache, clinic, &q).await?;
     let side = if request.side == proto::Side::Left as i32 {
         "left"
     } else {

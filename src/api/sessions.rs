@@ -1115,7 +1115,13 @@ impl SessionService for Sessions {
     async fn get_progress(&self, req: Request<proto::GetProgressRequest>) -> Result<Response<proto::Progress>, Status> {
         rpc("GetProgress", async {
             let ctx = context(&req)?;
-            super::progress::progress(self.state.sessions.as_ref(), ctx.caller.clinic, req.get_ref()).await
+            super::progress::progress(
+                self.state.sessions.as_ref(),
+                &self.state.metrics,
+                ctx.caller.clinic,
+                req.get_ref(),
+            )
+            .await
         })
         .await
     }
@@ -1126,7 +1132,13 @@ impl SessionService for Sessions {
     ) -> Result<Response<proto::ProgressChart>, Status> {
         rpc("RenderProgressChart", async {
             let ctx = context(&req)?;
-            super::progress::chart(self.state.sessions.as_ref(), ctx.caller.clinic, req.get_ref()).await
+            super::progress::chart(
+                self.state.sessions.as_ref(),
+                &self.state.metrics,
+                ctx.caller.clinic,
+                req.get_ref(),
+            )
+            .await
         })
         .await
     }
