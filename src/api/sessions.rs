@@ -422,6 +422,8 @@ struct Ingest {
     caller: Caller,
     /// The converter is shared with the blocking thread that runs IK / IMU conversions.
     session: Option<(OpenSession, Arc<std::sync::Mutex<SampleConverter>>)>,
+    /// The chunk whose last sample the converter follows (its IK seed), once it has one.
+    converter_follows: Option<u64>,
 }
 
 /// A new chunk, converted and encoded, waiting for its transaction.
@@ -596,6 +598,21 @@ impl Ingest {
                 format!("{} s does not follow the session's last sample at {last} s", c.t_s[0]),
             ));
         }
+        if open.layout.kind == SampleKind::Fingertips
+            && let Some(previous) = c.seq.checked_sub(1)
+            && self.converter_follows != Some(previous)
+        {
+            // A resumed session (or one another stream wrote to since): the IK goes on from the
+            // last stored sample rather than from scratch.
+            let stored = self
+                .state
+                .sessions
+                .get_chunk(self.caller.clinic, patient, session, previous)
+                .await?
+                .ok_or_else(|| StoreError::Corrupt(format!("session {session} lacks chunk {previous}")))?;
+            let data = chunk::decode(&stored).map_err(|e| StoreError::Corrupt(format!("chunk {previous}: {e}")))?;
+            lock(converter).resume_after(&data);
+        }
         let (first_t_s, last_t_s) = (c.t_s[0], c.t_s[c.t_s.len() - 1]);
         let data = match open.layout.kind {
             // Cheap conversions stay on this task; IK and IMU decomposition go to a blocking thread.
@@ -612,6 +629,7 @@ impl Ingest {
                     .map_err(|e| sample_error(e, &open.layout, width))?
             }
         };
+        self.converter_follows = Some(c.seq);
         let blob = chunk::encode(&data);
         let new = NewChunk {
             seq: c.seq,
@@ -909,6 +927,7 @@ impl SessionService for Sessions {
                 state: self.state.clone(),
                 caller: ctx.caller,
                 session: None,
+                converter_follows: None,
             };
             // Acks go back through a small channel: a client that stops reading them stops the
             // ingest after a few chunks instead of letting acknowledged work pile up.

@@ -245,6 +245,19 @@ impl SampleConverter {
         })
     }
 
+    /// Continues after `previous`, the last chunk stored before this converter's first: a
+    /// fingertip stream seeds its next IK from that chunk's last sample, as the stream that
+    /// stored it would have done, so a session resumed on a new stream converts exactly as an
+    /// uninterrupted one. Other kinds keep no state between samples.
+    pub fn resume_after(&mut self, previous: &ChunkData) {
+        if let Conversion::Fingertips { anatomical, seed, .. } = &mut self.conversion
+            && let Some(theta) = previous.joint_angles().chunks_exact(JOINT_COUNT).next_back()
+        {
+            let coordinates = anatomical.modality(self.modality).coordinates();
+            *seed = Some(coordinates.iter().map(|j| theta[j.index()]).collect());
+        }
+    }
+
     /// Doubles per sample.
     pub fn width(&self) -> usize {
         self.width
@@ -502,5 +515,35 @@ mod tests {
         assert!(residual < 1e-5, "residual {residual}");
         let far = c.convert(&model, vec![0.0], vec![2.0, 0.0, 0.0]);
         assert!(matches!(far, Err(SampleError::TargetTooFar { sample: 0, .. })));
+    }
+
+    #[test]
+    fn a_resumed_fingertip_converter_goes_on_from_the_previous_chunk() {
+        let model = HandModel::default_median_male();
+        let m = model.modality(Modality::Circular);
+        let tip_at = |step: f64| {
+            let q: Vec<f64> = m.centre().iter().map(|c| c + step).collect();
+            let theta = m.joint_angles(&q).unwrap();
+            let p = model.forward(&theta).tip(Finger::Index).translation.vector;
+            vec![p.x, p.y, p.z]
+        };
+        let l = SampleLayout {
+            kind: SampleKind::Fingertips,
+            fingertips: vec![Finger::Index],
+            sensors: Vec::new(),
+        };
+        let first = [tip_at(0.0), tip_at(0.01)].concat();
+        let second = [tip_at(0.02), tip_at(0.03)].concat();
+        let mut one = SampleConverter::new(&model, Modality::Circular, &l).unwrap();
+        let stored = one.convert(&model, vec![0.0, 0.01], first).unwrap();
+        let expected = one.convert(&model, vec![0.02, 0.03], second.clone()).unwrap();
+        let mut fresh = SampleConverter::new(&model, Modality::Circular, &l).unwrap();
+        let unseeded = fresh.convert(&model, vec![0.02, 0.03], second.clone()).unwrap();
+        // Without the previous chunk the IK starts elsewhere and stops at other (tolerable) angles.
+        assert_ne!(unseeded.joints, expected.joints);
+        let mut resumed = SampleConverter::new(&model, Modality::Circular, &l).unwrap();
+        resumed.resume_after(&stored);
+        let got = resumed.convert(&model, vec![0.02, 0.03], second).unwrap();
+        assert_eq!(got, expected);
     }
 }

@@ -491,6 +491,63 @@ async fn fingertip_samples_are_solved_by_ik_with_their_residual() {
 }
 
 #[tokio::test]
+async fn a_fingertip_session_resumed_on_a_new_stream_is_solved_as_in_one_stream() {
+    let app = TestApp::spawn().await;
+    let (p, v) = patient_with_model(&app, "S-0001").await;
+    let (joints, centre) = coordinates(&app, &v.name, MODALITY_CIRCULAR).await;
+    // A slow flexion of the index finger, 4 chunks of 5 samples.
+    let mut t = Vec::new();
+    let mut values = Vec::new();
+    for i in 0..20 {
+        let q: Vec<f64> = centre.iter().map(|c| c - 0.1 + 0.01 * i as f64).collect();
+        let fk = fk_q(&app, &v.name, &joints, &q).await;
+        t.push(0.02 * i as f64);
+        values.extend(tip(&fk, FINGER_INDEX));
+    }
+    let chunks = |session: &str| -> Vec<proto::SessionChunk> {
+        (0..4)
+            .map(|k| {
+                session_chunk(
+                    session,
+                    k as u64,
+                    t[5 * k..5 * (k + 1)].to_vec(),
+                    values[15 * k..15 * (k + 1)].to_vec(),
+                )
+            })
+            .collect()
+    };
+    let start = || {
+        let mut req = start_request(&p.name, KIND_FINGERTIPS);
+        req.fingertips = vec![FINGER_INDEX];
+        req
+    };
+    let whole = app.start_session(start()).await;
+    let (acks, end) = app.record(chunks(&whole.name)).await;
+    assert!(end.is_none() && acks.len() == 4, "{acks:?} {end:?}");
+    // The same samples, the stream cut after chunk 1 and the rest sent on a new one.
+    let resumed = app.start_session(start()).await;
+    let mut parts = chunks(&resumed.name);
+    let rest = parts.split_off(2);
+    for part in [parts, rest] {
+        let (acks, end) = app.record(part).await;
+        assert!(end.is_none() && acks.len() == 2, "{acks:?} {end:?}");
+    }
+    let angles = |chunks: Vec<proto::SessionSamples>| -> Vec<u64> {
+        chunks.iter().flat_map(|c| bits(&c.joint_angles)).collect()
+    };
+    let one = angles(app.samples(&whole.name, 0).await.unwrap());
+    let two = angles(app.samples(&resumed.name, 0).await.unwrap());
+    assert_eq!(one.len(), 20 * JOINTS);
+    // The IK of chunk 2 starts from the last stored sample in both: the same angles, bit for bit.
+    let first_difference = one.iter().zip(&two).position(|(a, b)| a != b);
+    assert_eq!(
+        first_difference.map(|i| i / JOINTS),
+        None,
+        "first sample whose angles differ"
+    );
+}
+
+#[tokio::test]
 async fn a_resent_chunk_is_acknowledged_again_and_not_stored_twice() {
     let app = TestApp::spawn().await;
     let (p, _) = patient_with_model(&app, "S-0001").await;
