@@ -14,11 +14,11 @@ use crate::sessions::SessionMetrics;
 use crate::store::Micros;
 
 /// A closed session: its patient, id and close time.
-pub type ClosedSessionKey = (PatientId, Uuid, Micros);
+pub type MetricsKey = (PatientId, Uuid, Micros);
 
 /// `M` is the parsed metrics (generic only so that the tests need no real session).
 pub struct MetricsCache<M = SessionMetrics> {
-    entries: Mutex<HashMap<ClosedSessionKey, Arc<M>>>,
+    entries: Mutex<HashMap<MetricsKey, Arc<M>>>,
     capacity: usize,
 }
 
@@ -31,18 +31,18 @@ impl<M> MetricsCache<M> {
         }
     }
 
-    fn lock(&self) -> MutexGuard<'_, HashMap<ClosedSessionKey, Arc<M>>> {
+    fn lock(&self) -> MutexGuard<'_, HashMap<MetricsKey, Arc<M>>> {
         // The map holds no invariant a panic elsewhere could break.
         self.entries.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     /// The metrics of every session asked for, in order, or `None` when one is missing.
-    pub fn get_all(&self, keys: impl IntoIterator<Item = ClosedSessionKey>) -> Option<Vec<Arc<M>>> {
+    pub fn get_all(&self, keys: impl IntoIterator<Item = MetricsKey>) -> Option<Vec<Arc<M>>> {
         let map = self.lock();
         keys.into_iter().map(|k| map.get(&k).cloned()).collect()
     }
 
-    pub fn insert(&self, key: ClosedSessionKey, metrics: Arc<M>) {
+    pub fn insert(&self, key: MetricsKey, metrics: Arc<M>) {
         let mut map = self.lock();
         if map.len() >= self.capacity {
             map.clear();

@@ -906,6 +906,26 @@ mod tests {
         (dir, store)
     }
 
+    /// A new patient of the test clinic.
+    async fn add_patient(store: &SqliteStore, reference: &str) -> Uuid {
+        store
+            .create_patient(&me(), new_patient(reference), None)
+            .await
+            .expect("patient")
+            .record
+            .id
+    }
+
+    /// A new patient with one right-hand model version (`label` tells versions apart).
+    async fn add_patient_with_right_model(store: &SqliteStore, reference: &str, label: &str) -> Uuid {
+        let patient = add_patient(store, reference).await;
+        store
+            .create_model_version(&me(), patient, new_model(Side::Right, label), None)
+            .await
+            .expect("model version");
+        patient
+    }
+
     fn new_patient(reference: &str) -> NewPatient {
         NewPatient {
             clinic_reference: reference.to_owned(),
@@ -1119,12 +1139,7 @@ mod tests {
             .unwrap()
             .record
             .id;
-        let other = store
-            .create_patient(&me(), new_patient("P-2"), None)
-            .await
-            .unwrap()
-            .record
-            .id;
+        let other = add_patient(&store, "P-2").await;
 
         let model_request = Uuid::new_v4();
         let first = store
@@ -1265,12 +1280,7 @@ mod tests {
     #[tokio::test]
     async fn versions_count_across_sides_and_latest_is_per_side() {
         let (_dir, store) = fresh().await;
-        let patient = store
-            .create_patient(&me(), new_patient("P-1"), None)
-            .await
-            .unwrap()
-            .record
-            .id;
+        let patient = add_patient(&store, "P-1").await;
         let v1 = store
             .create_model_version(&me(), patient, new_model(Side::Right, "r1"), None)
             .await
@@ -1349,16 +1359,7 @@ mod tests {
     #[tokio::test]
     async fn no_model_for_side_versus_patient_not_found() {
         let (_dir, store) = fresh().await;
-        let patient = store
-            .create_patient(&me(), new_patient("P-1"), None)
-            .await
-            .unwrap()
-            .record
-            .id;
-        store
-            .create_model_version(&me(), patient, new_model(Side::Right, "r1"), None)
-            .await
-            .unwrap();
+        let patient = add_patient_with_right_model(&store, "P-1", "r1").await;
         let left = store.latest_model_version(me().clinic, patient, Side::Left).await;
         assert!(
             matches!(left, Err(StoreError::NoModelForSide { patient: p, side: Side::Left }) if p == patient),
@@ -1391,12 +1392,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
     async fn concurrent_model_versions_are_consecutive() {
         let (_dir, store) = fresh().await;
-        let patient = store
-            .create_patient(&me(), new_patient("P-1"), None)
-            .await
-            .unwrap()
-            .record
-            .id;
+        let patient = add_patient(&store, "P-1").await;
         let tasks: Vec<_> = (0..8)
             .map(|i| {
                 let store = store.clone();
@@ -1561,16 +1557,7 @@ mod tests {
     #[tokio::test]
     async fn corrupt_rows_are_errors_not_panics() {
         let (_dir, store) = fresh().await;
-        let patient = store
-            .create_patient(&me(), new_patient("P-1"), None)
-            .await
-            .unwrap()
-            .record
-            .id;
-        store
-            .create_model_version(&me(), patient, new_model(Side::Right, "r1"), None)
-            .await
-            .unwrap();
+        let patient = add_patient_with_right_model(&store, "P-1", "r1").await;
         store.secret("short").await.unwrap();
 
         // Bypass the CHECK constraints the way a broken admin tool could.
@@ -1627,16 +1614,7 @@ mod tests {
     async fn append_chunks_commits_a_run_whole_or_not_at_all() {
         use crate::store::{AppendOutcome, NewSession, SessionFilter, SessionRepository};
         let (_dir, store) = fresh().await;
-        let patient = store
-            .create_patient(&me(), new_patient("P-1"), None)
-            .await
-            .unwrap()
-            .record
-            .id;
-        store
-            .create_model_version(&me(), patient, new_model(Side::Right, "a"), None)
-            .await
-            .unwrap();
+        let patient = add_patient_with_right_model(&store, "P-1", "a").await;
         let new = NewSession {
             model_version: 1,
             side: Side::Right,
