@@ -133,7 +133,7 @@ impl SqliteStore {
     }
 
     /// Opens (creating it if missing) the database file at `path`: WAL journal, foreign keys on,
-    /// busy timeout [`BUSY_TIMEOUT`], `synchronous` per `options`; then applies the pending
+    /// busy timeout [`BUSY_TIMEOUT`], `synchronous` per `options`, `secure_delete`; then applies the pending
     /// migrations (already applied ones are skipped, so reopening is harmless).
     pub async fn open_with(path: &Path, options: StoreOptions) -> Result<SqliteStore, StoreError> {
         let synchronous = if options.synchronous_full {
@@ -147,7 +147,10 @@ impl SqliteStore {
             .journal_mode(SqliteJournalMode::Wal)
             .foreign_keys(true)
             .busy_timeout(BUSY_TIMEOUT)
-            .synchronous(synchronous);
+            .synchronous(synchronous)
+            // Deleted rows are zeroed, not left in free pages: a deleted patient's health data
+            // must not be recoverable from the file (costs a write of each freed page).
+            .pragma("secure_delete", "ON");
         // The writer checkpoints only as a backstop (a WAL of WRITER_AUTOCHECKPOINT_PAGES); the
         // checkpointer task copies the WAL into the file off the commit path (see below).
         let writer = SqlitePoolOptions::new()
@@ -990,6 +993,11 @@ mod tests {
             .await
             .unwrap();
         assert_eq!(busy, 5000);
+        let secure_delete: i64 = sqlx::query_scalar("PRAGMA secure_delete")
+            .fetch_one(store.pool())
+            .await
+            .unwrap();
+        assert_eq!(secure_delete, 1);
 
         let dir = TempDir::new().unwrap();
         let full = SqliteStore::open_with(

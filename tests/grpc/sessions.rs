@@ -1032,6 +1032,68 @@ async fn deleting_the_patient_deletes_its_sessions_and_their_chunks() {
     assert_eq!(app.get_session(&kept.name).await.sample_count, 10);
 }
 
+/// The file's bytes and its WAL's (when there is one).
+fn database_bytes(db: &std::path::Path) -> Vec<u8> {
+    let mut bytes = std::fs::read(db).expect("database file");
+    let mut wal = db.as_os_str().to_owned();
+    wal.push("-wal");
+    if let Ok(more) = std::fs::read(wal) {
+        bytes.extend(more);
+    }
+    bytes
+}
+
+fn contains(haystack: &[u8], needle: &[u8]) -> bool {
+    haystack.windows(needle.len()).any(|w| w == needle)
+}
+
+#[tokio::test]
+async fn a_deleted_patients_data_is_overwritten_in_the_database_file_not_only_unlinked() {
+    let mut app = TestApp::spawn().await;
+    let (keep, _) = patient_with_model(&app, "S-KEEP-2b7d").await;
+    let kept = app.start_session(start_request(&keep.name, KIND_JOINT_ANGLES)).await;
+    let kept_chunks = joint_angle_chunks(&kept.name, 0..3, 50);
+    let kept_samples: Vec<u8> = kept_chunks[0].values[..3]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    app.record(kept_chunks).await;
+    let (gone, _) = patient_with_model(&app, "S-GONE-5c1e").await;
+    let s = app.start_session(start_request(&gone.name, KIND_JOINT_ANGLES)).await;
+    // Other angles than the kept patient's (the sample generator is deterministic).
+    let mut chunks = joint_angle_chunks(&s.name, 0..3, 50);
+    for c in &mut chunks {
+        c.values.iter_mut().for_each(|v| *v *= 0.97);
+    }
+    let gone_samples: Vec<u8> = chunks[0].values[..3].iter().flat_map(|v| v.to_le_bytes()).collect();
+    let (acks, end) = app.record(chunks).await;
+    assert!(end.is_none() && acks.len() == 3, "{acks:?} {end:?}");
+    app.patients()
+        .delete_patient(proto::DeletePatientRequest {
+            name: gone.name.clone(),
+            etag: String::new(),
+        })
+        .await
+        .unwrap();
+    app.begin_shutdown();
+    let server = app.server.take().expect("server task");
+    tokio::time::timeout(Duration::from_secs(30), server)
+        .await
+        .expect("server stops")
+        .expect("task joins")
+        .expect("server exits cleanly");
+    let bytes = database_bytes(&app.db_path);
+    // The scan finds what is still there ...
+    assert!(contains(&bytes, b"S-KEEP-2b7d"));
+    assert!(contains(&bytes, &kept_samples));
+    // ... and nothing of the deleted patient: their rows were zeroed, not left in free space.
+    assert!(
+        !contains(&bytes, b"S-GONE-5c1e"),
+        "the clinic reference is still in the file"
+    );
+    assert!(!contains(&bytes, &gone_samples), "the samples are still in the file");
+}
+
 // ---------------------------------------------------------------------------------------------
 // Refused input stores nothing
 
