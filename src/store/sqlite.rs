@@ -191,6 +191,22 @@ impl SqliteStore {
             .transpose()
     }
 
+    /// Copies the WAL into the file and truncates it (a TRUNCATE checkpoint on the writer): with
+    /// `secure_delete`, the pages a delete zeroed then replace the old ones in the file, and no
+    /// older copy stays behind in the WAL. Readers still on an older snapshot make it give up
+    /// after the busy timeout; the background checkpoints then copy the pages later, and the WAL's
+    /// old frames are overwritten as it is reused. The delete stands either way.
+    async fn purge_wal(&self) {
+        let outcome: Result<(i64, i64, i64), sqlx::Error> = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+            .fetch_one(&self.writer)
+            .await;
+        match outcome {
+            Ok((0, _, _)) => {}
+            Ok(_) => tracing::warn!("WAL not truncated after a delete: readers were busy"),
+            Err(e) => tracing::warn!(error = %e, "WAL not truncated after a delete"),
+        }
+    }
+
     /// Closes both pools; the last connection to close checkpoints the WAL into the file.
     pub async fn close(&self) {
         self.pool.close().await;
@@ -650,6 +666,7 @@ impl PatientRepository for SqliteStore {
             .await?;
         insert_audit(&mut *tx, caller, &PatientId(id).name(), None, now_micros()).await?;
         tx.commit().await?;
+        self.purge_wal().await;
         Ok(())
     }
 }

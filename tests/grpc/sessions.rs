@@ -1048,7 +1048,7 @@ fn contains(haystack: &[u8], needle: &[u8]) -> bool {
 }
 
 #[tokio::test]
-async fn a_deleted_patients_data_is_overwritten_in_the_database_file_not_only_unlinked() {
+async fn a_deleted_patients_data_is_overwritten_on_disk_not_only_unlinked() {
     let mut app = TestApp::spawn().await;
     let (keep, _) = patient_with_model(&app, "S-KEEP-2b7d").await;
     let kept = app.start_session(start_request(&keep.name, KIND_JOINT_ANGLES)).await;
@@ -1075,6 +1075,24 @@ async fn a_deleted_patients_data_is_overwritten_in_the_database_file_not_only_un
         })
         .await
         .unwrap();
+    let db = app.db_path.clone();
+    let check = |when: &str| {
+        let bytes = database_bytes(&db);
+        // The scan finds what is still there ...
+        assert!(contains(&bytes, b"S-KEEP-2b7d"), "{when}");
+        assert!(contains(&bytes, &kept_samples), "{when}");
+        // ... and nothing of the deleted patient: their rows were zeroed, not left in free
+        // space, and no older copy of their pages is left in the WAL.
+        assert!(
+            !contains(&bytes, b"S-GONE-5c1e"),
+            "{when}: the clinic reference is still on disk"
+        );
+        assert!(
+            !contains(&bytes, &gone_samples),
+            "{when}: the samples are still on disk"
+        );
+    };
+    check("server running");
     app.begin_shutdown();
     let server = app.server.take().expect("server task");
     tokio::time::timeout(Duration::from_secs(30), server)
@@ -1082,16 +1100,7 @@ async fn a_deleted_patients_data_is_overwritten_in_the_database_file_not_only_un
         .expect("server stops")
         .expect("task joins")
         .expect("server exits cleanly");
-    let bytes = database_bytes(&app.db_path);
-    // The scan finds what is still there ...
-    assert!(contains(&bytes, b"S-KEEP-2b7d"));
-    assert!(contains(&bytes, &kept_samples));
-    // ... and nothing of the deleted patient: their rows were zeroed, not left in free space.
-    assert!(
-        !contains(&bytes, b"S-GONE-5c1e"),
-        "the clinic reference is still in the file"
-    );
-    assert!(!contains(&bytes, &gone_samples), "the samples are still in the file");
+    check("server stopped");
 }
 
 // ---------------------------------------------------------------------------------------------
