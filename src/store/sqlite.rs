@@ -74,6 +74,9 @@ async fn checkpointer(pool: SqlitePool) {
     }
 }
 
+/// Wait between attempts of the WAL purge after a delete (a background checkpoint takes ~ms).
+const PURGE_RETRY: Duration = Duration::from_millis(20);
+
 const KIND_CREATE_PATIENT: &str = "create_patient";
 const KIND_CREATE_MODEL_VERSION: &str = "create_model_version";
 const KIND_CREATE_RECORDING: &str = "create_recording";
@@ -193,17 +196,26 @@ impl SqliteStore {
 
     /// Copies the WAL into the file and truncates it (a TRUNCATE checkpoint on the writer): with
     /// `secure_delete`, the pages a delete zeroed then replace the old ones in the file, and no
-    /// older copy stays behind in the WAL. Readers still on an older snapshot make it give up
-    /// after the busy timeout; the background checkpoints then copy the pages later, and the WAL's
-    /// old frames are overwritten as it is reused. The delete stands either way.
+    /// older copy stays behind in the WAL. A checkpoint already running (the background one)
+    /// makes it return busy at once, so it is tried a few times; readers still on an older
+    /// snapshot make it give up after the busy timeout. Then the background checkpoints copy the
+    /// pages later, and the WAL's old frames are overwritten as it is reused. The delete stands
+    /// either way.
     async fn purge_wal(&self) {
-        let outcome: Result<(i64, i64, i64), sqlx::Error> = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
-            .fetch_one(&self.writer)
-            .await;
-        match outcome {
-            Ok((0, _, _)) => {}
-            Ok(_) => tracing::warn!("WAL not truncated after a delete: readers were busy"),
-            Err(e) => tracing::warn!(error = %e, "WAL not truncated after a delete"),
+        const ATTEMPTS: u32 = 5;
+        for attempt in 1..=ATTEMPTS {
+            let outcome: Result<(i64, i64, i64), sqlx::Error> = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+                .fetch_one(&self.writer)
+                .await;
+            match outcome {
+                Ok((0, _, _)) => return,
+                Ok(_) if attempt < ATTEMPTS => tokio::time::sleep(PURGE_RETRY).await,
+                Ok(_) => tracing::warn!("WAL not truncated after a delete: checkpoint or readers busy"),
+                Err(e) => {
+                    tracing::warn!(error = %e, "WAL not truncated after a delete");
+                    return;
+                }
+            }
         }
     }
 
