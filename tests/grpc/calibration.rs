@@ -475,13 +475,7 @@ async fn deleted_recordings_are_gone_and_a_deleted_patient_takes_its_recordings(
         (last.method.as_str(), last.resource.as_str()),
         ("DeleteRecording", a.name.as_str())
     );
-    app.patients()
-        .delete_patient(proto::DeletePatientRequest {
-            name: patient.name.clone(),
-            etag: String::new(),
-        })
-        .await
-        .expect("patient deleted");
+    app.delete_patient(&patient.name).await;
     let pool = app.db().await;
     let of = |p: &proto::Patient| p.name.trim_start_matches("patients/").to_owned();
     let left: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM recordings WHERE patient_id = ?")

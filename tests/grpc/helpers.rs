@@ -165,6 +165,17 @@ impl TestApp {
         n
     }
 
+    /// Deletes a patient (no etag) with the first clinic's key; panics if that fails.
+    pub async fn delete_patient(&self, name: &str) {
+        self.patients()
+            .delete_patient(proto::DeletePatientRequest {
+                name: name.to_owned(),
+                etag: String::new(),
+            })
+            .await
+            .expect("patient deleted");
+    }
+
     pub async fn create_patient(&self, reference: &str) -> proto::Patient {
         self.patients()
             .create_patient(proto::CreatePatientRequest {

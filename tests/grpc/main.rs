@@ -205,13 +205,7 @@ async fn delete_is_a_hard_delete_of_everything_of_the_patient() {
         .forward_kinematics(fk_request(&v.name, vec![]))
         .await
         .unwrap();
-    app.patients()
-        .delete_patient(proto::DeletePatientRequest {
-            name: p.name.clone(),
-            etag: String::new(),
-        })
-        .await
-        .unwrap();
+    app.delete_patient(&p.name).await;
     let id = p.name.trim_start_matches("patients/").to_owned();
     let pool = app.db().await;
     let tables: Vec<String> = sqlx::query_scalar(

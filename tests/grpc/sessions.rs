@@ -1015,13 +1015,7 @@ async fn deleting_the_patient_deletes_its_sessions_and_their_chunks() {
     let (acks, _) = app.record(joint_angle_chunks(&s.name, 0..3, 5)).await;
     assert_eq!(acks.len(), 3);
     assert_eq!((app.count("sessions").await, app.count("session_chunks").await), (2, 5));
-    app.patients()
-        .delete_patient(proto::DeletePatientRequest {
-            name: p.name.clone(),
-            etag: String::new(),
-        })
-        .await
-        .unwrap();
+    app.delete_patient(&p.name).await;
     assert_eq!((app.count("sessions").await, app.count("session_chunks").await), (1, 2));
     let e = app
         .sessions()
@@ -1068,13 +1062,7 @@ async fn a_deleted_patients_data_is_overwritten_on_disk_not_only_unlinked() {
     let gone_samples: Vec<u8> = chunks[0].values[..3].iter().flat_map(|v| v.to_le_bytes()).collect();
     let (acks, end) = app.record(chunks).await;
     assert!(end.is_none() && acks.len() == 3, "{acks:?} {end:?}");
-    app.patients()
-        .delete_patient(proto::DeletePatientRequest {
-            name: gone.name.clone(),
-            etag: String::new(),
-        })
-        .await
-        .unwrap();
+    app.delete_patient(&gone.name).await;
     let db = app.db_path.clone();
     let check = |when: &str| {
         let bytes = database_bytes(&db);
