@@ -421,6 +421,44 @@ async fn an_upload_retried_with_its_request_id_returns_the_first_recording() {
 }
 
 #[tokio::test]
+async fn a_deleted_recordings_samples_are_overwritten_on_disk() {
+    let app = TestApp::spawn().await;
+    let patient = app.create_patient("P-1").await;
+    app.create_model(&patient.name, spec(RIGHT, 0.185)).await;
+    let (gone, kept) = (hinge_recording(3), hinge_recording(4));
+    let a = app
+        .upload(orientation_upload(&patient.name, INDEX_PIP, RIGHT, &gone))
+        .await
+        .unwrap();
+    let b = app
+        .upload(orientation_upload(&patient.name, INDEX_DIP, RIGHT, &kept))
+        .await
+        .unwrap();
+    // 64 bytes from the middle of each stored sample blob (different recordings: different bytes).
+    let pool = app.db().await;
+    let mut markers = Vec::new();
+    for name in [&a.name, &b.name] {
+        let id = name.rsplit('/').next().unwrap_or_default().to_owned();
+        let blob: Vec<u8> = sqlx::query_scalar("SELECT samples FROM recordings WHERE id = ?")
+            .bind(id)
+            .fetch_one(&pool)
+            .await
+            .expect("stored samples");
+        markers.push(blob[blob.len() / 2..blob.len() / 2 + 64].to_vec());
+    }
+    pool.close().await;
+    let (gone_bytes, kept_bytes) = (&markers[0], &markers[1]);
+    assert_ne!(gone_bytes, kept_bytes);
+    app.calibration()
+        .delete_recording(proto::DeleteRecordingRequest { name: a.name.clone() })
+        .await
+        .expect("deleted");
+    let bytes = database_bytes(&app.db_path);
+    assert!(contains(&bytes, kept_bytes), "the other recording is on disk");
+    assert!(!contains(&bytes, gone_bytes), "the deleted recording is still on disk");
+}
+
+#[tokio::test]
 async fn deleted_recordings_are_gone_and_a_deleted_patient_takes_its_recordings() {
     let app = TestApp::spawn().await;
     let patient = app.create_patient("P-1").await;

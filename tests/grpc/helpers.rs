@@ -554,6 +554,24 @@ pub fn hinge_recording(seed: u64) -> OrientationRecording {
 }
 
 // ---------------------------------------------------------------------------------------------
+// The database on disk
+
+/// The file's bytes and its WAL's (when there is one).
+pub fn database_bytes(db: &std::path::Path) -> Vec<u8> {
+    let mut bytes = std::fs::read(db).expect("database file");
+    let mut wal = db.as_os_str().to_owned();
+    wal.push("-wal");
+    if let Ok(more) = std::fs::read(wal) {
+        bytes.extend(more);
+    }
+    bytes
+}
+
+pub fn contains(haystack: &[u8], needle: &[u8]) -> bool {
+    haystack.windows(needle.len()).any(|w| w == needle)
+}
+
+// ---------------------------------------------------------------------------------------------
 // Therapy sessions
 
 /// Proto `SampleKind` numbers.

@@ -1026,21 +1026,6 @@ async fn deleting_the_patient_deletes_its_sessions_and_their_chunks() {
     assert_eq!(app.get_session(&kept.name).await.sample_count, 10);
 }
 
-/// The file's bytes and its WAL's (when there is one).
-fn database_bytes(db: &std::path::Path) -> Vec<u8> {
-    let mut bytes = std::fs::read(db).expect("database file");
-    let mut wal = db.as_os_str().to_owned();
-    wal.push("-wal");
-    if let Ok(more) = std::fs::read(wal) {
-        bytes.extend(more);
-    }
-    bytes
-}
-
-fn contains(haystack: &[u8], needle: &[u8]) -> bool {
-    haystack.windows(needle.len()).any(|w| w == needle)
-}
-
 #[tokio::test]
 async fn a_deleted_patients_data_is_overwritten_on_disk_not_only_unlinked() {
     let mut app = TestApp::spawn().await;

@@ -232,6 +232,7 @@ impl RecordingRepository for SqliteStore {
         }
         insert_audit(&mut *tx, caller, &recording_resource(patient, id), None, now_micros()).await?;
         tx.commit().await?;
+        self.purge_wal().await;
         Ok(())
     }
 }
