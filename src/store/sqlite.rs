@@ -136,8 +136,9 @@ impl SqliteStore {
     }
 
     /// Opens (creating it if missing) the database file at `path`: WAL journal, foreign keys on,
-    /// busy timeout [`BUSY_TIMEOUT`], `synchronous` per `options`, `secure_delete`; then applies the pending
-    /// migrations (already applied ones are skipped, so reopening is harmless).
+    /// busy timeout [`BUSY_TIMEOUT`], `synchronous` per `options`, `secure_delete` on; then
+    /// applies the pending migrations (already applied ones are skipped, so reopening is
+    /// harmless).
     pub async fn open_with(path: &Path, options: StoreOptions) -> Result<SqliteStore, StoreError> {
         let synchronous = if options.synchronous_full {
             SqliteSynchronous::Full
