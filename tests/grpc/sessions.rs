@@ -754,6 +754,96 @@ async fn a_dropped_connection_resumes_at_next_seq_in_a_new_stream() {
     assert_eq!(app.count("session_chunks").await, 8);
 }
 
+/// The events at WARN or above seen on the thread it is the default subscriber of: a
+/// `#[tokio::test]` runs the server's tasks on its one thread.
+#[derive(Clone, Default)]
+struct Warnings(std::sync::Arc<std::sync::Mutex<Vec<String>>>);
+
+impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for Warnings {
+    fn on_event(&self, event: &tracing::Event<'_>, _: tracing_subscriber::layer::Context<'_, S>) {
+        if *event.metadata().level() <= tracing::Level::WARN {
+            let mut fields = String::new();
+            event.record(&mut |field: &tracing::field::Field, value: &dyn std::fmt::Debug| {
+                fields.push_str(&format!("{}={value:?} ", field.name()));
+            });
+            if let Ok(mut seen) = self.0.lock() {
+                seen.push(format!(
+                    "{} {}: {fields}",
+                    event.metadata().level(),
+                    event.metadata().target()
+                ));
+            }
+        }
+    }
+}
+
+#[tokio::test]
+async fn a_shutdown_during_an_ingest_keeps_every_acknowledged_chunk_and_a_consistent_session() {
+    use tracing_subscriber::layer::SubscriberExt;
+    let warnings = Warnings::default();
+    let _log = tracing::subscriber::set_default(tracing_subscriber::registry().with(warnings.clone()));
+    let mut app = TestApp::spawn().await;
+    let (p, _) = patient_with_model(&app, "S-0001").await;
+    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
+    let chunks = joint_angle_chunks(&s.name, 0..40, 200);
+    let (tx, rx) = tokio::sync::mpsc::channel(64);
+    let mut acks = app
+        .sessions()
+        .record_samples(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    for c in &chunks[..10] {
+        tx.send(c.clone()).await.unwrap();
+    }
+    let mut acked = Vec::new();
+    for _ in 0..3 {
+        acked.push(acks.message().await.unwrap().unwrap().seq);
+    }
+    app.begin_shutdown();
+    // The call in flight goes on: more chunks, then the client goes away without reading on
+    // (its worker may still be committing when the connection drops).
+    for c in &chunks[10..] {
+        tx.send(c.clone()).await.unwrap();
+    }
+    drop((tx, acks));
+    let server = app.server.take().expect("server task");
+    tokio::time::timeout(Duration::from_secs(30), server)
+        .await
+        .expect("server stops")
+        .expect("task joins")
+        .expect("server exits cleanly");
+
+    let pool = app.db().await;
+    let integrity: String = sqlx::query_scalar("PRAGMA integrity_check")
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    assert_eq!(integrity, "ok");
+    let seqs: Vec<i64> = sqlx::query_scalar("SELECT seq FROM session_chunks ORDER BY seq")
+        .fetch_all(&pool)
+        .await
+        .unwrap();
+    let (next_seq, sample_count): (i64, i64) = sqlx::query_as("SELECT next_seq, sample_count FROM sessions")
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    // Stored chunks are 0..next_seq without a gap, the count matches them, and every
+    // acknowledged chunk is among them.
+    assert_eq!(seqs, (0..next_seq).collect::<Vec<_>>());
+    assert_eq!(sample_count, 200 * next_seq);
+    assert_eq!(acked, (0..acked.len() as u64).collect::<Vec<_>>(), "acks in order");
+    assert!(
+        acked.len() as i64 <= next_seq,
+        "acked {} chunks, stored {next_seq}",
+        acked.len()
+    );
+    // And nothing went wrong on the way: no store failure, no grace period running out.
+    let seen = warnings.0.lock().map(|w| w.clone()).unwrap_or_default();
+    assert!(seen.is_empty(), "the server warned: {seen:#?}");
+}
+
 /// A new RecordSamples stream on the app's connection, retried while the clinic's one stream
 /// slot is still taken (up to 10 s): its sender and its acks.
 async fn open_record_stream(
