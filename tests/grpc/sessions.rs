@@ -786,6 +786,8 @@ async fn a_shutdown_during_an_ingest_keeps_every_acknowledged_chunk_and_a_consis
     let (p, _) = patient_with_model(&app, "S-0001").await;
     let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
     let chunks = joint_angle_chunks(&s.name, 0..40, 200);
+    // Room for every chunk: the sends below never wait for the server (which stops reading once
+    // its unread acks pile up).
     let (tx, rx) = tokio::sync::mpsc::channel(64);
     let mut acks = app
         .sessions()
