@@ -449,6 +449,10 @@ async fn a_deleted_recordings_samples_are_overwritten_on_disk() {
     pool.close().await;
     let (gone_bytes, kept_bytes) = (&markers[0], &markers[1]);
     assert_ne!(gone_bytes, kept_bytes);
+    assert!(
+        contains(&database_bytes(&app.db_path), gone_bytes),
+        "the scan finds stored samples"
+    );
     app.calibration()
         .delete_recording(proto::DeleteRecordingRequest { name: a.name.clone() })
         .await
