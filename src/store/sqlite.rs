@@ -600,6 +600,10 @@ impl PatientRepository for SqliteStore {
             .revision
             .checked_add(1)
             .ok_or_else(|| StoreError::Corrupt(format!("patients.revision of {id} overflows")))?;
+        let reference_changed = patch
+            .clinic_reference
+            .as_ref()
+            .is_some_and(|r| *r != current.clinic_reference);
         let updated = PatientRecord {
             clinic_reference: patch.clinic_reference.unwrap_or(current.clinic_reference),
             dominant_side: patch.dominant_side.unwrap_or(current.dominant_side),
@@ -627,6 +631,10 @@ impl PatientRepository for SqliteStore {
         }
         insert_audit(&mut *tx, caller, &PatientId(id).name(), None, updated.updated_at).await?;
         tx.commit().await?;
+        if reference_changed {
+            // A corrected reference (one typed wrongly) leaves no older copy in the WAL either.
+            self.purge_wal().await;
+        }
         Ok(updated)
     }
 

@@ -182,6 +182,30 @@ async fn update_needs_the_current_etag_and_a_valid_mask() {
 }
 
 #[tokio::test]
+async fn a_changed_clinic_reference_leaves_no_copy_of_the_old_one_on_disk() {
+    let app = TestApp::spawn().await;
+    let p = app.create_patient("S-WRONG-91ab").await;
+    assert!(contains(&database_bytes(&app.db_path), b"S-WRONG-91ab"));
+    app.patients()
+        .update_patient(proto::UpdatePatientRequest {
+            patient: Some(proto::Patient {
+                name: p.name.clone(),
+                clinic_reference: "S-FIXED-91ab".to_owned(),
+                etag: p.etag.clone(),
+                ..Default::default()
+            }),
+            update_mask: Some(prost_types::FieldMask {
+                paths: vec!["clinic_reference".to_owned()],
+            }),
+        })
+        .await
+        .expect("updated");
+    let bytes = database_bytes(&app.db_path);
+    assert!(contains(&bytes, b"S-FIXED-91ab"));
+    assert!(!contains(&bytes, b"S-WRONG-91ab"), "the old reference is still on disk");
+}
+
+#[tokio::test]
 async fn delete_is_a_hard_delete_of_everything_of_the_patient() {
     let app = TestApp::spawn().await;
     let keep = app.create_patient("KEEP").await;
