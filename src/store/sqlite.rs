@@ -16,6 +16,7 @@
 
 use std::path::Path;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use async_trait::async_trait;
@@ -58,15 +59,25 @@ const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(200);
 
 /// Copies the WAL into the database file with PASSIVE checkpoints on a reader connection (they
 /// never block the writer or readers, and a committed frame is durable in the WAL whether or not
-/// it was copied yet), so that the writer's own checkpoints have little left to do. Ends when
-/// the pool is closed.
-async fn checkpointer(pool: SqlitePool) {
+/// it was copied yet), so that the writer's own checkpoints have little left to do. When a purge
+/// is wanted (a replaced clinic reference), the tick runs a TRUNCATE checkpoint instead, which
+/// also empties the WAL, and tries again on the next tick if it could not. Ends when the pool is
+/// closed.
+async fn checkpointer(pool: SqlitePool, purge_wanted: Arc<AtomicBool>) {
     let mut tick = tokio::time::interval(CHECKPOINT_INTERVAL);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     while !pool.is_closed() {
         tick.tick().await;
         if pool.is_closed() {
             return;
+        }
+        if purge_wanted.swap(false, Ordering::AcqRel) {
+            let outcome: Result<(i64, i64, i64), sqlx::Error> =
+                sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)").fetch_one(&pool).await;
+            if !matches!(outcome, Ok((0, _, _))) {
+                purge_wanted.store(true, Ordering::Release);
+            }
+            continue;
         }
         if let Err(e) = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)").execute(&pool).await {
             tracing::debug!(error = %e, "background WAL checkpoint failed");
@@ -113,6 +124,8 @@ impl Default for StoreOptions {
 pub struct SqliteStore {
     pool: SqlitePool,
     writer: SqlitePool,
+    /// Asks the checkpointer for a TRUNCATE checkpoint at its next tick.
+    purge_wanted: Arc<AtomicBool>,
     /// Stops the checkpointer when the last handle goes.
     _checkpointer: Arc<TaskGuard>,
 }
@@ -170,10 +183,15 @@ impl SqliteStore {
             .max_connections(options.max_connections.max(1))
             .connect_with(connect)
             .await?;
-        let checkpointer = Arc::new(TaskGuard(tokio::spawn(checkpointer(pool.clone()))));
+        let purge_wanted = Arc::new(AtomicBool::new(false));
+        let checkpointer = Arc::new(TaskGuard(tokio::spawn(checkpointer(
+            pool.clone(),
+            purge_wanted.clone(),
+        ))));
         Ok(SqliteStore {
             pool,
             writer,
+            purge_wanted,
             _checkpointer: checkpointer,
         })
     }
@@ -632,8 +650,9 @@ impl PatientRepository for SqliteStore {
         insert_audit(&mut *tx, caller, &PatientId(id).name(), None, updated.updated_at).await?;
         tx.commit().await?;
         if reference_changed {
-            // A corrected reference (one typed wrongly) leaves no older copy in the WAL either.
-            self.purge_wal().await;
+            // A corrected reference (one typed wrongly) leaves no older copy in the WAL either;
+            // within a tick or two rather than at once, so that frequent updates share one purge.
+            self.purge_wanted.store(true, Ordering::Release);
         }
         Ok(updated)
     }

@@ -200,9 +200,20 @@ async fn a_changed_clinic_reference_leaves_no_copy_of_the_old_one_on_disk() {
         })
         .await
         .expect("updated");
-    let bytes = database_bytes(&app.db_path);
-    assert!(contains(&bytes, b"S-FIXED-91ab"));
-    assert!(!contains(&bytes, b"S-WRONG-91ab"), "the old reference is still on disk");
+    // The purge runs with the next background checkpoint (every 200 ms).
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    loop {
+        let bytes = database_bytes(&app.db_path);
+        assert!(contains(&bytes, b"S-FIXED-91ab"));
+        if !contains(&bytes, b"S-WRONG-91ab") {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the old reference is still on disk after 10 s"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
 }
 
 #[tokio::test]
