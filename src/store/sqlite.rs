@@ -72,9 +72,7 @@ async fn checkpointer(pool: SqlitePool, purge_wanted: Arc<AtomicBool>) {
             return;
         }
         if purge_wanted.swap(false, Ordering::AcqRel) {
-            let outcome: Result<(i64, i64, i64), sqlx::Error> =
-                sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)").fetch_one(&pool).await;
-            if !matches!(outcome, Ok((0, _, _))) {
+            if !matches!(truncate_wal(&pool).await, Ok(true)) {
                 purge_wanted.store(true, Ordering::Release);
             }
             continue;
@@ -83,6 +81,15 @@ async fn checkpointer(pool: SqlitePool, purge_wanted: Arc<AtomicBool>) {
             tracing::debug!(error = %e, "background WAL checkpoint failed");
         }
     }
+}
+
+/// A TRUNCATE checkpoint: the WAL copied into the file and emptied. `false` when it could not
+/// finish (another checkpoint running, or readers on an older snapshot past the busy timeout).
+async fn truncate_wal(pool: &SqlitePool) -> Result<bool, sqlx::Error> {
+    let (busy, _, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+        .fetch_one(pool)
+        .await?;
+    Ok(busy == 0)
 }
 
 /// Wait between attempts of the WAL purge after a delete (a background checkpoint takes ~ms).
@@ -223,13 +230,10 @@ impl SqliteStore {
     async fn purge_wal(&self) {
         const ATTEMPTS: u32 = 5;
         for attempt in 1..=ATTEMPTS {
-            let outcome: Result<(i64, i64, i64), sqlx::Error> = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
-                .fetch_one(&self.writer)
-                .await;
-            match outcome {
-                Ok((0, _, _)) => return,
-                Ok(_) if attempt < ATTEMPTS => tokio::time::sleep(PURGE_RETRY).await,
-                Ok(_) => tracing::warn!("WAL not truncated after a delete: checkpoint or readers busy"),
+            match truncate_wal(&self.writer).await {
+                Ok(true) => return,
+                Ok(false) if attempt < ATTEMPTS => tokio::time::sleep(PURGE_RETRY).await,
+                Ok(false) => tracing::warn!("WAL not truncated after a delete: checkpoint or readers busy"),
                 Err(e) => {
                     tracing::warn!(error = %e, "WAL not truncated after a delete");
                     return;

@@ -618,13 +618,7 @@ async fn a_stream_resending_what_another_stream_stored_goes_on_after_it() {
     let chunks = joint_angle_chunks(&s.name, 0..5, 10);
     let (acks, end) = app.record(chunks[..1].to_vec()).await;
     assert!(end.is_none() && acks.len() == 1, "{end:?}");
-    let (tx, rx) = tokio::sync::mpsc::channel(8);
-    let mut b = app
-        .sessions()
-        .record_samples(ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    let (tx, mut b) = try_record_stream(&app, 8).await.unwrap();
     tx.send(chunks[0].clone()).await.unwrap();
     let ack = b.message().await.unwrap().expect("an ack");
     assert_eq!((ack.seq, ack.replayed), (0, true));
@@ -788,13 +782,7 @@ async fn a_shutdown_during_an_ingest_keeps_every_acknowledged_chunk_and_a_consis
     let chunks = joint_angle_chunks(&s.name, 0..40, 200);
     // Room for every chunk: the sends below never wait for the server (which stops reading once
     // its unread acks pile up).
-    let (tx, rx) = tokio::sync::mpsc::channel(64);
-    let mut acks = app
-        .sessions()
-        .record_samples(ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    let (tx, mut acks) = try_record_stream(&app, 64).await.unwrap();
     for c in &chunks[..10] {
         tx.send(c.clone()).await.unwrap();
     }
@@ -846,19 +834,25 @@ async fn a_shutdown_during_an_ingest_keeps_every_acknowledged_chunk_and_a_consis
     assert!(seen.is_empty(), "the server warned: {seen:#?}");
 }
 
+type ChunkSender = tokio::sync::mpsc::Sender<proto::SessionChunk>;
+
+/// A RecordSamples stream whose chunks are sent through a channel of `capacity`, and its acks.
+async fn try_record_stream(
+    app: &TestApp,
+    capacity: usize,
+) -> Result<(ChunkSender, tonic::Streaming<proto::ChunkAck>), tonic::Status> {
+    let (tx, rx) = tokio::sync::mpsc::channel(capacity);
+    let acks = app.sessions().record_samples(ReceiverStream::new(rx)).await?;
+    Ok((tx, acks.into_inner()))
+}
+
 /// A new RecordSamples stream on the app's connection, retried while the clinic's one stream
 /// slot is still taken (up to 10 s): its sender and its acks.
-async fn open_record_stream(
-    app: &TestApp,
-) -> (
-    tokio::sync::mpsc::Sender<proto::SessionChunk>,
-    tonic::Streaming<proto::ChunkAck>,
-) {
+async fn open_record_stream(app: &TestApp) -> (ChunkSender, tonic::Streaming<proto::ChunkAck>) {
     let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
     loop {
-        let (tx, rx) = tokio::sync::mpsc::channel(16);
-        match app.sessions().record_samples(ReceiverStream::new(rx)).await {
-            Ok(r) => return (tx, r.into_inner()),
+        match try_record_stream(app, 16).await {
+            Ok(opened) => return opened,
             Err(e) => {
                 assert_reason(&e, Code::ResourceExhausted, "TOO_MANY_STREAMS");
                 assert!(
@@ -936,13 +930,7 @@ async fn close_is_idempotent_and_a_closed_session_takes_no_new_chunk() {
     // A stream open while the session closes takes no new chunk after the close.
     let other = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
     let chunks = joint_angle_chunks(&other.name, 0..2, 10);
-    let (tx, rx) = tokio::sync::mpsc::channel(8);
-    let mut open_stream = app
-        .sessions()
-        .record_samples(ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    let (tx, mut open_stream) = try_record_stream(&app, 8).await.unwrap();
     tx.send(chunks[0].clone()).await.unwrap();
     assert_eq!(open_stream.message().await.unwrap().expect("an ack").seq, 0);
     let closed_other = close(&other.name).await.unwrap();
