@@ -393,6 +393,31 @@ async fn patient_exists<'e>(executor: impl SqliteExecutor<'e>, clinic: ClinicId,
     Ok(found.is_some())
 }
 
+/// The write transaction of a create under a patient, and what an earlier create with the same
+/// `request_id` made (to replay). The patient must exist for the clinic; an earlier result must
+/// be of the kind `pick` reads (it gives the result's patient and id) and under the same patient,
+/// or the request id is a reuse.
+async fn begin_create_under_patient<T>(
+    store: &SqliteStore,
+    clinic: ClinicId,
+    patient: Uuid,
+    request_id: Option<Uuid>,
+    pick: impl FnOnce(IdempotentResult) -> Option<(Uuid, T)>,
+) -> Result<(sqlx::Transaction<'static, sqlx::Sqlite>, Option<T>), StoreError> {
+    let mut tx = store.writer.begin_with(BEGIN_IMMEDIATE).await?;
+    if !patient_exists(&mut *tx, clinic, patient).await? {
+        return Err(StoreError::PatientNotFound(patient));
+    }
+    let Some(request_id) = request_id else {
+        return Ok((tx, None));
+    };
+    match fetch_idempotency_key(&mut *tx, clinic, request_id).await?.map(pick) {
+        None => Ok((tx, None)),
+        Some(Some((first_patient, first))) if first_patient == patient => Ok((tx, Some(first))),
+        Some(_) => Err(StoreError::RequestIdReused(request_id)),
+    }
+}
+
 /// A query of model versions, read through their patient (`p`) so that the clinic filter
 /// applies. A macro so that the text stays one static string (no formatting per call).
 macro_rules! select_model_versions {
@@ -725,28 +750,17 @@ impl ModelRepository for SqliteStore {
         request_id: Option<Uuid>,
     ) -> Result<Created<ModelVersionRecord>, StoreError> {
         let clinic = caller.clinic;
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        if !patient_exists(&mut *tx, clinic, patient).await? {
-            return Err(StoreError::PatientNotFound(patient));
-        }
-        if let Some(request_id) = request_id
-            && let Some(first) = fetch_idempotency_key(&mut *tx, clinic, request_id).await?
-        {
-            let IdempotentResult::ModelVersion {
-                patient: first_patient,
-                version,
-            } = first
-            else {
-                return Err(StoreError::RequestIdReused(request_id));
-            };
-            if first_patient != patient {
-                return Err(StoreError::RequestIdReused(request_id));
-            }
+        let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
+            IdempotentResult::ModelVersion { patient, version } => Some((patient, version)),
+            _ => None,
+        })
+        .await?;
+        if let Some(version) = replay {
             let record = fetch_model_version(&mut *tx, clinic, patient, version)
                 .await?
                 .ok_or_else(|| {
                     StoreError::Corrupt(format!(
-                        "idempotency key {request_id} points at missing model version {version} of patient {patient}"
+                        "an idempotency key names missing model version {version} of patient {patient}"
                     ))
                 })?;
             tx.commit().await?;

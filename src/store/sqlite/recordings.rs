@@ -6,7 +6,7 @@ use sqlx::sqlite::SqliteRow;
 use uuid::Uuid;
 
 use super::{
-    BEGIN_IMMEDIATE, IdempotentResult, SqliteStore, fetch_idempotency_key, insert_audit, insert_idempotency_key,
+    BEGIN_IMMEDIATE, IdempotentResult, SqliteStore, begin_create_under_patient, insert_audit, insert_idempotency_key,
     now_micros, parse_side, parse_uuid, patient_exists, side_text, uuid_text,
 };
 use crate::domain::{Caller, ClinicId, PatientId};
@@ -85,26 +85,17 @@ impl RecordingRepository for SqliteStore {
         request_id: Option<Uuid>,
     ) -> Result<Created<RecordingRecord>, StoreError> {
         let clinic = caller.clinic;
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        if !patient_exists(&mut *tx, clinic, patient).await? {
-            return Err(StoreError::PatientNotFound(patient));
-        }
-        if let Some(request_id) = request_id
-            && let Some(first) = fetch_idempotency_key(&mut *tx, clinic, request_id).await?
-        {
-            let IdempotentResult::Recording {
-                patient: first_patient,
-                recording,
-            } = first
-            else {
-                return Err(StoreError::RequestIdReused(request_id));
-            };
-            if first_patient != patient {
-                return Err(StoreError::RequestIdReused(request_id));
-            }
+        let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
+            IdempotentResult::Recording { patient, recording } => Some((patient, recording)),
+            _ => None,
+        })
+        .await?;
+        if let Some(recording) = replay {
             let (record, _) = fetch_recording(&mut *tx, clinic, patient, recording)
                 .await?
-                .ok_or_else(|| StoreError::Corrupt(format!("request id {request_id} names missing recording")))?;
+                .ok_or_else(|| {
+                    StoreError::Corrupt(format!("an idempotency key names missing recording {recording}"))
+                })?;
             tx.commit().await?;
             return Ok(Created { record, replayed: true });
         }

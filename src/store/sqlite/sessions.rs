@@ -6,7 +6,7 @@ use sqlx::sqlite::SqliteRow;
 use uuid::Uuid;
 
 use super::{
-    BEGIN_IMMEDIATE, IdempotentResult, SqliteStore, fetch_idempotency_key, insert_audit, insert_idempotency_key,
+    BEGIN_IMMEDIATE, IdempotentResult, SqliteStore, begin_create_under_patient, insert_audit, insert_idempotency_key,
     now_micros, parse_side, parse_uuid, patient_exists, side_text, uuid_text, version_from_db,
 };
 use crate::domain::{Caller, ClinicId, PatientId};
@@ -203,26 +203,15 @@ impl SessionRepository for SqliteStore {
         request_id: Option<Uuid>,
     ) -> Result<Created<SessionRecord>, StoreError> {
         let clinic = caller.clinic;
-        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        if !patient_exists(&mut *tx, clinic, patient).await? {
-            return Err(StoreError::PatientNotFound(patient));
-        }
-        if let Some(request_id) = request_id
-            && let Some(first) = fetch_idempotency_key(&mut *tx, clinic, request_id).await?
-        {
-            let IdempotentResult::Session {
-                patient: first_patient,
-                session,
-            } = first
-            else {
-                return Err(StoreError::RequestIdReused(request_id));
-            };
-            if first_patient != patient {
-                return Err(StoreError::RequestIdReused(request_id));
-            }
+        let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
+            IdempotentResult::Session { patient, session } => Some((patient, session)),
+            _ => None,
+        })
+        .await?;
+        if let Some(session) = replay {
             let record = fetch_session(&mut *tx, clinic, patient, session)
                 .await?
-                .ok_or_else(|| StoreError::Corrupt(format!("request id {request_id} names missing session")))?;
+                .ok_or_else(|| StoreError::Corrupt(format!("an idempotency key names missing session {session}")))?;
             tx.commit().await?;
             return Ok(Created { record, replayed: true });
         }
