@@ -64,6 +64,7 @@ pub const METHODS: &[Method] = methods![
     "SessionService" / "StreamSessionSamples": Read,
     "SessionService" / "GetProgress": Read,
     "SessionService" / "RenderProgressChart": Read,
+    "SessionService" / "DeleteSession": Write,
 ];
 
 /// The method of a request path, if it is one of ours.

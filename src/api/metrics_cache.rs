@@ -1,8 +1,8 @@
 //! Parsed metrics of closed sessions. A closed session's metrics never change, so each stored
 //! JSON is parsed once rather than on every progress query. The store still lists the sessions
 //! (and applies the clinic and patient scope) on every query, so the cache is only ever asked for
-//! sessions the caller may see. Deleting a patient drops their entries here too: nothing of a
-//! deleted patient stays in memory.
+//! sessions the caller may see. Deleting a patient or a session drops its entries here too:
+//! nothing of a deleted patient or session stays in memory.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -52,6 +52,10 @@ impl<M> MetricsCache<M> {
 
     pub fn forget_patient(&self, patient: PatientId) {
         self.lock().retain(|(p, _, _), _| *p != patient);
+    }
+
+    pub fn forget_session(&self, patient: PatientId, session: Uuid) {
+        self.lock().retain(|(p, s, _), _| (*p, *s) != (patient, session));
     }
 
     pub fn len(&self) -> usize {
@@ -104,6 +108,19 @@ mod tests {
         assert_eq!(cache.len(), 1);
         assert!(cache.get_all([(p, s1, 1)]).is_none());
         assert!(cache.get_all([(other, s3, 1)]).is_some());
+    }
+
+    #[test]
+    fn deleting_a_session_drops_only_that_session() {
+        let cache = MetricsCache::<u32>::new(10);
+        let p = PatientId(Uuid::new_v4());
+        let (s1, s2) = (Uuid::new_v4(), Uuid::new_v4());
+        cache.insert((p, s1, 1), metrics());
+        cache.insert((p, s2, 1), metrics());
+        cache.forget_session(p, s1);
+        assert_eq!(cache.len(), 1);
+        assert!(cache.get_all([(p, s1, 1)]).is_none());
+        assert!(cache.get_all([(p, s2, 1)]).is_some());
     }
 
     #[test]

@@ -1161,6 +1161,21 @@ impl SessionService for Sessions {
         })
         .await
     }
+
+    async fn delete_session(&self, req: Request<proto::DeleteSessionRequest>) -> Result<Response<()>, Status> {
+        rpc("DeleteSession", async {
+            let ctx = context(&req)?;
+            let name = SessionName::parse("name", &req.get_ref().name)?;
+            record_patient(&name.patient);
+            self.state
+                .sessions
+                .delete_session(&ctx.caller, name.patient.0, name.session)
+                .await?;
+            self.state.metrics.forget_session(name.patient, name.session);
+            Ok(())
+        })
+        .await
+    }
 }
 
 fn samples_to_proto(seq: u64, d: ChunkData) -> proto::SessionSamples {

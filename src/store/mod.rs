@@ -485,4 +485,7 @@ pub trait SessionRepository: Send + Sync {
         expected_next_seq: u64,
         metrics_json: String,
     ) -> Result<SessionRecord, StoreError>;
+    /// Deletes a session (open or closed) with its chunks and metrics, and audits it; the freed
+    /// pages are overwritten before it returns (as for a recording).
+    async fn delete_session(&self, caller: &Caller, patient: Uuid, session: Uuid) -> Result<(), StoreError>;
 }

@@ -425,6 +425,13 @@ async fn invoke(c: &Client, method: &str, names: &Names, by: ModelBy) -> Result<
             })
             .await
             .map(drop),
+        "DeleteSession" => c
+            .sessions()
+            .delete_session(proto::DeleteSessionRequest {
+                name: names.session.clone(),
+            })
+            .await
+            .map(drop),
         "GetSession" => c
             .sessions()
             .get_session(proto::GetSessionRequest {
@@ -576,6 +583,7 @@ async fn walk_as_another_clinic(other: &Client, owned: &Names) {
         "StreamSessionSamples",
         "GetProgress",
         "RenderProgressChart",
+        "DeleteSession",
     ] {
         assert!(walked.contains(expected), "{expected} was not walked");
     }
@@ -838,6 +846,7 @@ async fn a_read_only_key_may_call_every_read_and_no_write() {
         "StartSession",
         "RecordSamples",
         "CloseSession",
+        "DeleteSession",
     ]);
     assert_eq!(writes, expected_writes);
     assert_eq!(reads.len() + writes.len(), METHODS.len());
@@ -856,6 +865,7 @@ async fn a_read_only_key_may_call_every_read_and_no_write() {
         "StartSession",
         "RecordSamples",
         "CloseSession",
+        "DeleteSession",
         "DeletePatient",
     ] {
         invoke(&rw, method, &names, ModelBy::Version)
@@ -871,14 +881,14 @@ async fn a_read_only_key_may_call_every_read_and_no_write() {
         (
             before[0],
             before[1] + 2 - 3,
-            before[3] + 10,
+            before[3] + 11,
             before[4] - 1,
             before[5] - 1,
             before[6]
         ),
         "one patient created, the other deleted with its 3 versions (one calibrated), its \
-         recordings (one uploaded, one deleted before) and its 2 sessions (one started, one \
-         chunk recorded, closed)"
+         recordings (one uploaded, one deleted before) and its 2 sessions (one started; the \
+         other, with one chunk recorded and closed, deleted before)"
     );
 }
 

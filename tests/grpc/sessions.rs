@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use handmodel::domain::Role;
 use handmodel::proto::{self, pose_input::Angles};
+use handmodel::store::TenancyRepository;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
 use tonic_types::StatusExt;
@@ -1154,6 +1155,184 @@ async fn a_deleted_patients_data_is_overwritten_on_disk_not_only_unlinked() {
         .expect("task joins")
         .expect("server exits cleanly");
     check("server stopped");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Deleting one session
+
+async fn close_session(app: &TestApp, name: &str) -> Result<proto::Session, tonic::Status> {
+    app.sessions()
+        .close_session(proto::CloseSessionRequest { name: name.to_owned() })
+        .await
+        .map(tonic::Response::into_inner)
+}
+
+async fn delete_session(app: &TestApp, name: &str) -> Result<(), tonic::Status> {
+    app.sessions()
+        .delete_session(proto::DeleteSessionRequest { name: name.to_owned() })
+        .await
+        .map(drop)
+}
+
+async fn progress(app: &TestApp, parent: &str) -> proto::Progress {
+    app.sessions()
+        .get_progress(proto::GetProgressRequest {
+            parent: parent.to_owned(),
+            side: RIGHT,
+            ..Default::default()
+        })
+        .await
+        .expect("progress")
+        .into_inner()
+}
+
+/// A closed JOINT_ANGLES session of `parent` with two chunks of `per_chunk` samples.
+async fn closed_session(app: &TestApp, parent: &str, per_chunk: usize) -> proto::Session {
+    let s = app.start_session(start_request(parent, KIND_JOINT_ANGLES)).await;
+    let (acks, end) = app.record(joint_angle_chunks(&s.name, 0..2, per_chunk)).await;
+    assert!(end.is_none() && acks.len() == 2, "{acks:?} {end:?}");
+    close_session(app, &s.name).await.expect("closed")
+}
+
+#[tokio::test]
+async fn a_deleted_session_is_gone_with_its_chunks_and_progress_no_longer_counts_it() {
+    let app = TestApp::spawn().await;
+    let (p, _) = patient_with_model(&app, "S-0001").await;
+    let (other, _) = patient_with_model(&app, "S-0002").await;
+    let gone = closed_session(&app, &p.name, 30).await;
+    let kept = closed_session(&app, &p.name, 20).await;
+    let other_kept = closed_session(&app, &other.name, 10).await;
+    // Progress counts both (and has their metrics cached from now on).
+    let before_progress = progress(&app, &p.name).await;
+    assert_eq!(before_progress.session_count, 2);
+    let named = |pr: &proto::Progress, session: &str| {
+        pr.series
+            .iter()
+            .flat_map(|s| &s.points)
+            .any(|point| point.session == session)
+    };
+    assert!(named(&before_progress, &gone.name));
+
+    let [patients, versions, keys, audit, recordings, sessions, chunks] = app.counts().await;
+    delete_session(&app, &gone.name).await.expect("deleted");
+    assert_eq!(
+        app.counts().await,
+        [
+            patients,
+            versions,
+            keys,
+            audit + 1,
+            recordings,
+            sessions - 1,
+            chunks - 2
+        ],
+        "the session and its two chunks go, the delete is audited"
+    );
+    let store = app.store().await;
+    let clinic = app.clinic_of(&app.key).await;
+    let last = store.list_audit(Some(clinic), 0, 1000).await.unwrap().pop().unwrap();
+    store.close().await;
+    assert_eq!(
+        (last.method.as_str(), last.resource.as_str()),
+        ("DeleteSession", gone.name.as_str())
+    );
+
+    // Every way to reach it answers NOT_FOUND, and a second delete changes nothing.
+    let after = app.counts().await;
+    let e = app
+        .sessions()
+        .get_session(proto::GetSessionRequest {
+            name: gone.name.clone(),
+        })
+        .await
+        .unwrap_err();
+    assert_reason(&e, Code::NotFound, "SESSION_NOT_FOUND");
+    assert_reason(
+        &app.samples(&gone.name, 0).await.unwrap_err(),
+        Code::NotFound,
+        "SESSION_NOT_FOUND",
+    );
+    assert_reason(
+        &close_session(&app, &gone.name).await.unwrap_err(),
+        Code::NotFound,
+        "SESSION_NOT_FOUND",
+    );
+    assert_reason(
+        &delete_session(&app, &gone.name).await.unwrap_err(),
+        Code::NotFound,
+        "SESSION_NOT_FOUND",
+    );
+    let (acks, end) = app.record(joint_angle_chunks(&gone.name, 2..3, 5)).await;
+    assert!(acks.is_empty());
+    assert_reason(&end.expect("refused"), Code::NotFound, "SESSION_NOT_FOUND");
+    assert_eq!(app.counts().await, after, "refused calls store and audit nothing");
+
+    // The patient's other session and the other patient's stay; progress forgets it.
+    let listed = app
+        .sessions()
+        .list_sessions(proto::ListSessionsRequest {
+            parent: p.name.clone(),
+            page_size: 10,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(listed.sessions, vec![kept.clone()]);
+    assert_eq!(app.get_session(&other_kept.name).await, other_kept);
+    let after_progress = progress(&app, &p.name).await;
+    assert_eq!(after_progress.session_count, 1);
+    assert!(!named(&after_progress, &gone.name));
+    assert!(named(&after_progress, &kept.name));
+}
+
+#[tokio::test]
+async fn deleting_a_session_while_a_stream_records_it_ends_that_stream_with_not_found() {
+    let app = TestApp::spawn().await;
+    let (p, _) = patient_with_model(&app, "S-0001").await;
+    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
+    let chunks = joint_angle_chunks(&s.name, 0..2, 10);
+    let (tx, mut acks) = try_record_stream(&app, 8).await.unwrap();
+    tx.send(chunks[0].clone()).await.unwrap();
+    assert_eq!(acks.message().await.unwrap().expect("an ack").seq, 0);
+    delete_session(&app, &s.name).await.expect("deleted while open");
+    tx.send(chunks[1].clone()).await.unwrap();
+    let e = acks.message().await.expect_err("a chunk after the delete");
+    assert_reason(&e, Code::NotFound, "SESSION_NOT_FOUND");
+    assert_eq!((app.count("sessions").await, app.count("session_chunks").await), (0, 0));
+}
+
+#[tokio::test]
+async fn a_deleted_sessions_samples_are_overwritten_on_disk() {
+    let app = TestApp::spawn().await;
+    let (p, _) = patient_with_model(&app, "S-0001").await;
+    let session_samples = |chunks: &[proto::SessionChunk]| -> Vec<u8> {
+        chunks[1].values[..3].iter().flat_map(|v| v.to_le_bytes()).collect()
+    };
+    let kept = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
+    let kept_chunks = joint_angle_chunks(&kept.name, 0..2, 50);
+    let kept_bytes = session_samples(&kept_chunks);
+    app.record(kept_chunks).await;
+    let gone = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
+    // Other angles than the kept session's (the sample generator is deterministic).
+    let mut chunks = joint_angle_chunks(&gone.name, 0..2, 50);
+    for c in &mut chunks {
+        c.values.iter_mut().for_each(|v| *v *= 0.97);
+    }
+    let gone_bytes = session_samples(&chunks);
+    let (acks, end) = app.record(chunks).await;
+    assert!(end.is_none() && acks.len() == 2, "{acks:?} {end:?}");
+    assert!(
+        contains(&database_bytes(&app.db_path), &gone_bytes),
+        "the scan finds stored samples"
+    );
+    delete_session(&app, &gone.name).await.expect("deleted");
+    let bytes = database_bytes(&app.db_path);
+    assert!(contains(&bytes, &kept_bytes), "the other session is on disk");
+    assert!(
+        !contains(&bytes, &gone_bytes),
+        "the deleted session's samples are still on disk"
+    );
 }
 
 // ---------------------------------------------------------------------------------------------

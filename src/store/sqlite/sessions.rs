@@ -509,4 +509,31 @@ impl SessionRepository for SqliteStore {
         current.metrics_json = Some(metrics_json);
         Ok(current)
     }
+
+    async fn delete_session(&self, caller: &Caller, patient: Uuid, session: Uuid) -> Result<(), StoreError> {
+        let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
+        if fetch_session(&mut *tx, caller.clinic, patient, session)
+            .await?
+            .is_none()
+        {
+            return Err(missing_session(&mut *tx, caller.clinic, patient, session).await);
+        }
+        // The chunks and the session's idempotency key go with it (ON DELETE CASCADE).
+        sqlx::query("DELETE FROM sessions WHERE id = ? AND patient_id = ?")
+            .bind(uuid_text(session))
+            .bind(uuid_text(patient))
+            .execute(&mut *tx)
+            .await?;
+        insert_audit(
+            &mut *tx,
+            caller,
+            &session_resource(patient, session),
+            None,
+            now_micros(),
+        )
+        .await?;
+        tx.commit().await?;
+        self.purge_wal().await;
+        Ok(())
+    }
 }
