@@ -1,10 +1,11 @@
 //! Loaded models of stored versions. Versions are immutable, so an entry never goes stale; it
-//! only goes when its patient is deleted. Readers take a shared lock for a map lookup and then
-//! work on the `Arc` without any lock.
+//! only goes when its patient is deleted (and a load that raced the deletion is not cached:
+//! `bounded_cache`). Readers take a shared lock for a map lookup and then work on the `Arc`
+//! without any lock.
 
-use std::collections::HashMap;
-use std::sync::{Arc, RwLock};
+use std::sync::Arc;
 
+use super::bounded_cache::{BoundedCache, ReadAt};
 use crate::domain::{ClinicId, ModelSpec, PatientId};
 use crate::kinematics::HandModel;
 
@@ -20,40 +21,37 @@ pub struct LoadedModel {
 }
 
 pub struct ModelCache {
-    entries: RwLock<HashMap<(PatientId, u32), Arc<LoadedModel>>>,
-    capacity: usize,
+    entries: BoundedCache<(PatientId, u32), Arc<LoadedModel>>,
 }
 
 impl ModelCache {
     pub fn new(capacity: usize) -> ModelCache {
         ModelCache {
-            entries: RwLock::new(HashMap::new()),
-            capacity: capacity.max(1),
+            entries: BoundedCache::new(capacity),
         }
     }
 
     pub fn get(&self, patient: PatientId, version: u32) -> Option<Arc<LoadedModel>> {
-        self.entries.read().ok()?.get(&(patient, version)).cloned()
+        self.entries.get(&(patient, version))
     }
 
-    pub fn insert(&self, loaded: Arc<LoadedModel>) {
-        if let Ok(mut map) = self.entries.write() {
-            // A full cache starts over: simple, bounded, and refilled from the store on demand.
-            if map.len() >= self.capacity {
-                map.clear();
-            }
-            map.insert((loaded.patient, loaded.version), loaded);
-        }
+    /// Taken before the store read whose model goes to [`insert`](Self::insert).
+    pub fn generation(&self) -> ReadAt {
+        self.entries.generation()
+    }
+
+    /// Caches a model read at `read_at`, unless a patient was deleted since (it may be this
+    /// model's: a deleted patient's model must not go on answering kinematics).
+    pub fn insert(&self, read_at: ReadAt, loaded: Arc<LoadedModel>) {
+        self.entries.insert(read_at, (loaded.patient, loaded.version), loaded);
     }
 
     pub fn forget_patient(&self, patient: PatientId) {
-        if let Ok(mut map) = self.entries.write() {
-            map.retain(|(p, _), _| *p != patient);
-        }
+        self.entries.forget(|(p, _)| *p == patient);
     }
 
     pub fn len(&self) -> usize {
-        self.entries.read().map(|m| m.len()).unwrap_or(0)
+        self.entries.len()
     }
 
     pub fn is_empty(&self) -> bool {

@@ -2,6 +2,7 @@
 //! stay in this layer.
 
 pub mod auth;
+pub mod bounded_cache;
 pub mod cache;
 pub mod calibration;
 pub mod convert;

@@ -83,12 +83,13 @@ pub async fn load_version(state: &AppState, clinic: ClinicId, name: ModelVersion
     {
         return Ok(m);
     }
+    let read_at = state.cache.generation();
     let record = state
         .models
         .get_model_version(clinic, name.patient.0, name.version)
         .await?;
     let loaded = load_record(clinic, &record)?;
-    state.cache.insert(loaded.clone());
+    state.cache.insert(read_at, loaded.clone());
     Ok(loaded)
 }
 
@@ -119,6 +120,7 @@ pub async fn resolve_model(
             let patient = PatientId::parse_name("model.latest.patient", &latest.patient)?;
             record_patient(&patient);
             let side = side("model.latest.side", latest.side)?;
+            let read_at = state.cache.generation();
             let record = state.models.latest_model_version(clinic, patient.0, side).await?;
             let name = ModelVersionName {
                 patient,
@@ -129,7 +131,7 @@ pub async fn resolve_model(
                 Some(m) => m,
                 None => {
                     let m = load_record(clinic, &record)?;
-                    state.cache.insert(m.clone());
+                    state.cache.insert(read_at, m.clone());
                     m
                 }
             };

@@ -148,6 +148,7 @@ async fn session_metrics(
     if let Some(found) = cache_keys.and_then(|ks| cache.get_all(ks)) {
         return Ok(keys.iter().zip(found).map(|(k, m)| (k.id, k.start_time, m)).collect());
     }
+    let read_at = cache.generation();
     let records = sessions
         .closed_sessions(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
         .await?;
@@ -157,7 +158,7 @@ async fn session_metrics(
             stored_metrics(r)?.ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", r.id)))?,
         );
         if let Some(at) = r.closed_at {
-            cache.insert((q.patient, r.id, at), m.clone());
+            cache.insert(read_at, (q.patient, r.id, at), m.clone());
         }
         out.push((r.id, r.start_time, m));
     }
