@@ -509,14 +509,7 @@ async fn deleted_recordings_are_gone_and_a_deleted_patient_takes_its_recordings(
     );
 
     // The patient's deletion removes its recordings, not another patient's.
-    let store = app.store().await;
-    let clinic = app.clinic_of(&app.key).await;
-    let last = store.list_audit(Some(clinic), 0, 100).await.unwrap().pop().unwrap();
-    store.close().await;
-    assert_eq!(
-        (last.method.as_str(), last.resource.as_str()),
-        ("DeleteRecording", a.name.as_str())
-    );
+    assert_eq!(app.last_audit().await, ("DeleteRecording".to_owned(), a.name.clone()));
     app.delete_patient(&patient.name).await;
     let pool = app.db().await;
     let of = |p: &proto::Patient| p.name.trim_start_matches("patients/").to_owned();

@@ -352,6 +352,16 @@ impl TestApp {
             .expect("connects")
     }
 
+    /// The method and resource of the first clinic's latest audit row.
+    pub async fn last_audit(&self) -> (String, String) {
+        let clinic = self.clinic_of(&self.key).await;
+        let store = self.store().await;
+        let rows = store.list_audit(Some(clinic), 0, 10_000).await.expect("audit trail");
+        store.close().await;
+        let last = rows.last().expect("an audit row");
+        (last.method.clone(), last.resource.clone())
+    }
+
     /// The clinic a key belongs to.
     pub async fn clinic_of(&self, key: &str) -> ClinicId {
         let store = self.store().await;

@@ -8,7 +8,6 @@ use std::time::Duration;
 
 use handmodel::domain::Role;
 use handmodel::proto::{self, pose_input::Angles};
-use handmodel::store::TenancyRepository;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
 use tonic_types::StatusExt;
@@ -1228,14 +1227,7 @@ async fn a_deleted_session_is_gone_with_its_chunks_and_progress_no_longer_counts
         ],
         "the session and its two chunks go, the delete is audited"
     );
-    let store = app.store().await;
-    let clinic = app.clinic_of(&app.key).await;
-    let last = store.list_audit(Some(clinic), 0, 1000).await.unwrap().pop().unwrap();
-    store.close().await;
-    assert_eq!(
-        (last.method.as_str(), last.resource.as_str()),
-        ("DeleteSession", gone.name.as_str())
-    );
+    assert_eq!(app.last_audit().await, ("DeleteSession".to_owned(), gone.name.clone()));
 
     // Every way to reach it answers NOT_FOUND, and a second delete changes nothing.
     let after = app.counts().await;
