@@ -37,8 +37,10 @@ pub fn finger_to_proto(f: Finger) -> i32 {
 pub fn modality(field: &str, v: i32) -> ApiResult<Modality> {
     match v {
         0 => Ok(Modality::Circular),
-        v => usize::try_from(v - 1)
+        // checked: `v - 1` overflows for i32::MIN (a panic in debug builds).
+        v => usize::try_from(v)
             .ok()
+            .and_then(|v| v.checked_sub(1))
             .and_then(|i| Modality::ALL.get(i).copied())
             .ok_or_else(|| ApiError::field(field, "MODALITY_INVALID", format!("{v} is not a modality (0-5)"))),
     }
@@ -327,5 +329,20 @@ pub fn timestamp(micros: i64) -> prost_types::Timestamp {
 impl From<FieldError> for tonic::Status {
     fn from(e: FieldError) -> tonic::Status {
         ApiError::Field(e).into()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn enum_numbers_outside_their_range_are_field_errors_not_panics() {
+        for v in [-1, 6, i32::MIN, i32::MAX] {
+            assert!(modality("modality", v).is_err(), "{v}");
+            assert!(finger("finger", v).is_err(), "{v}");
+        }
+        assert_eq!(modality("modality", 0).ok(), Some(Modality::Circular));
+        assert_eq!(modality("modality", 1).ok(), Some(Modality::ALL[0]));
     }
 }

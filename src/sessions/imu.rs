@@ -115,7 +115,11 @@ impl Segment {
 
     /// The segment of a proto enum number; `None` for 0 (unspecified) and unknown numbers.
     pub fn from_number(n: i32) -> Option<Segment> {
-        usize::try_from(n - 1).ok().and_then(|i| Segment::ALL.get(i).copied())
+        // checked: `n - 1` overflows for i32::MIN (a panic in debug builds).
+        usize::try_from(n)
+            .ok()
+            .and_then(|n| n.checked_sub(1))
+            .and_then(|i| Segment::ALL.get(i).copied())
     }
 
     pub const fn name(self) -> &'static str {
@@ -596,6 +600,9 @@ mod tests {
         }
         assert_eq!(Segment::from_number(0), None);
         assert_eq!(Segment::from_number(21), None);
+        for n in [-1, i32::MIN, i32::MAX] {
+            assert_eq!(Segment::from_number(n), None, "{n}");
+        }
         use JointId::*;
         assert_eq!(Segment::Hand.joints(), &[] as &[JointId]);
         assert_eq!(Segment::IndexMetacarpal.joints(), &[IndexCMC]);

@@ -460,7 +460,9 @@ impl SessionRepository for SqliteStore {
         .bind(uuid_text(session))
         .bind(uuid_text(patient))
         .bind(uuid_text(clinic.0))
-        .bind(to_db(from_seq)?)
+        // A start past i64 (the stored seqs' range) is past every chunk, as i64::MAX is: no seq
+        // gets there (appending refuses one that does not fit). Not a store error.
+        .bind(i64::try_from(from_seq).unwrap_or(i64::MAX))
         .bind(i64::from(limit))
         .fetch_all(&self.pool)
         .await?;
