@@ -8,7 +8,13 @@
 //! - a rejected write stores nothing (row counts of `patients`, `model_versions`,
 //!   `idempotency_keys`, `recordings`, `sessions` and `session_chunks` unchanged), and read-only
 //!   RPCs never store anything;
+//! - a RecordSamples stream may store chunks and then refuse one (a partial success): there every
+//!   acknowledged chunk is stored as sent, no unacknowledged chunk is stored, and the acks come
+//!   one per chunk, in order, counting the session's samples;
 //! - the server task is still running afterwards.
+//!
+//! The properties of the recording reads, DeleteRecording and SessionService count the cases each
+//! RPC accepted and rejected, and fail unless both happened (`Tally`).
 
 #[path = "grpc/helpers.rs"]
 #[allow(dead_code)]
@@ -236,13 +242,16 @@ fn angle() -> BoxedStrategy<f64> {
     any_f64(-3.5..3.5)
 }
 
-/// An enum value: in range, 0, just out of range, negative, anything.
+/// An enum value: in range, 0, just out of range, negative, the extremes of i32, anything.
 fn enum_i32(max: i32) -> BoxedStrategy<i32> {
     prop_oneof![
         30 => 1..=max,
         2 => Just(0),
         1 => Just(max + 1),
         1 => -3..0,
+        // The extremes: a `v - 1` on i32::MIN overflowed in two enum conversions.
+        1 => Just(i32::MIN),
+        1 => Just(i32::MAX),
         1 => any::<i32>(),
     ]
     .boxed()
@@ -1242,4 +1251,1552 @@ fn identify_and_apply_calibration_validate() {
             })
         },
     );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Accepted / rejected tallies, and more strategies (for the recording reads and SessionService)
+
+/// How often each RPC of a property was accepted, rejected, and (streams that stored some chunks
+/// before a refusal) partly accepted. A property asserts at its end that every RPC it calls was
+/// both accepted and rejected, so it cannot silently test one branch only.
+#[derive(Default)]
+struct Tally(std::sync::Mutex<std::collections::BTreeMap<&'static str, [u32; 3]>>);
+
+impl Tally {
+    fn bump(&self, rpc: &'static str, slot: usize) {
+        let mut t = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        t.entry(rpc).or_default()[slot] += 1;
+    }
+
+    fn note(&self, rpc: &'static str, ok: bool) {
+        self.bump(rpc, if ok { 0 } else { 1 });
+    }
+
+    fn note_partial(&self, rpc: &'static str) {
+        self.bump(rpc, 2);
+    }
+
+    /// Prints the tally (shown with `--nocapture`) and asserts both branches ran for each RPC.
+    fn check(&self, property: &str, rpcs: &[&'static str]) {
+        let t = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        for (rpc, [accepted, rejected, partial]) in t.iter() {
+            eprintln!("{property}: {rpc}: accepted {accepted}, rejected {rejected} (of which partial {partial})");
+        }
+        for rpc in rpcs {
+            let [accepted, rejected, _] = t.get(rpc).copied().unwrap_or_default();
+            assert!(
+                accepted > 0 && rejected > 0,
+                "{property}: {rpc} was accepted {accepted} and rejected {rejected} times: both branches must run"
+            );
+        }
+    }
+}
+
+/// Awaits a unary call like [`unary`], returning the answer when it succeeded.
+async fn answer<T>(
+    context: &str,
+    call: impl Future<Output = Result<tonic::Response<T>, tonic::Status>>,
+) -> Result<Option<T>, TestCaseError> {
+    match tokio::time::timeout(CALL_TIMEOUT, call).await {
+        Err(_) => Err(TestCaseError::fail(format!(
+            "{context}: no answer within {CALL_TIMEOUT:?}"
+        ))),
+        Ok(Ok(r)) => Ok(Some(r.into_inner())),
+        Ok(Err(status)) => {
+            check_status(context, &status)?;
+            Ok(None)
+        }
+    }
+}
+
+/// `name` ("patients/{p}/{collection}/{id}") with its ids spelled otherwise: upper case, without
+/// hyphens, braced, as a URN, with a trailing slash or a leading space.
+fn respell(name: &str, how: u8) -> String {
+    let Some((prefix, id)) = name.rsplit_once('/') else {
+        return name.to_owned();
+    };
+    match how % 7 {
+        0 => format!("{prefix}/{}", id.to_uppercase()),
+        1 => format!("{prefix}/{}", id.replace('-', "")),
+        2 => format!("{prefix}/{{{id}}}"),
+        3 => format!("{prefix}/urn:uuid:{id}"),
+        4 => format!("{name}/"),
+        5 => format!(" {name}"),
+        _ => {
+            // The patient's id in upper case.
+            let mut parts: Vec<String> = name.split('/').map(str::to_owned).collect();
+            if parts.len() > 1 {
+                parts[1] = parts[1].to_uppercase();
+            }
+            parts.join("/")
+        }
+    }
+}
+
+/// Names of resources under patients ("patients/{p}/{collection}/{id}"): the existing ones
+/// (mostly), their ids spelled otherwise or under another patient, unknown ids, other
+/// collections, malformed names and garbage.
+fn child_name(existing: Vec<String>, patients: Vec<String>, collection: &'static str) -> BoxedStrategy<String> {
+    let ids: Vec<String> = existing
+        .iter()
+        .map(|n| n.rsplit('/').next().unwrap_or_default().to_owned())
+        .collect();
+    prop_oneof![
+        12 => proptest::sample::select(existing.clone()),
+        2 => (proptest::sample::select(existing.clone()), any::<u8>()).prop_map(|(n, how)| respell(&n, how)),
+        2 => (proptest::sample::select(patients.clone()), proptest::sample::select(ids.clone()))
+            .prop_map(move |(p, id)| format!("{p}/{collection}/{id}")),
+        1 => (proptest::sample::select(patients.clone()), UUID).prop_map(move |(p, id)| format!("{p}/{collection}/{id}")),
+        1 => (UUID, proptest::sample::select(ids.clone())).prop_map(move |(p, id)| format!("patients/{p}/{collection}/{id}")),
+        1 => (proptest::sample::select(patients.clone()), proptest::sample::select(ids))
+            .prop_map(|(p, id)| format!("{p}/models/{id}")),
+        1 => (proptest::sample::select(patients), "\\PC{0,40}").prop_map(move |(p, id)| format!("{p}/{collection}/{id}")),
+        1 => proptest::sample::select(existing).prop_map(|n| n.rsplit_once('/').map(|(p, _)| p.to_owned()).unwrap_or(n)),
+        2 => text(),
+    ]
+    .boxed()
+}
+
+/// 2026-03-02T09:00:00Z: the session fixtures start their sessions on the hours after it.
+const T0_S: i64 = 1_772_442_000;
+/// The times of the session fixtures' filtered page tokens.
+const FILTER_TIMES: [i64; 3] = [T0_S, T0_S + 3600, T0_S + 4 * 3600];
+
+fn at(seconds: i64) -> Option<prost_types::Timestamp> {
+    Some(prost_types::Timestamp { seconds, nanos: 0 })
+}
+
+/// An optional google.protobuf.Timestamp: absent, around the fixtures' sessions, the times of
+/// their page tokens, the ends of the range (years 1900 to 3000), and any seconds and nanos.
+fn timestamp() -> BoxedStrategy<Option<prost_types::Timestamp>> {
+    let ts = |seconds, nanos| Some(prost_types::Timestamp { seconds, nanos });
+    prop_oneof![
+        6 => Just(None),
+        4 => (T0_S - 7200..T0_S + 6 * 3600, prop_oneof![3 => Just(0), 1 => 0..1_000_000_000])
+            .prop_map(move |(s, n)| ts(s, n)),
+        2 => proptest::sample::select(FILTER_TIMES.to_vec()).prop_map(move |s| ts(s, 0)),
+        1 => prop_oneof![
+            Just(-2_208_988_800i64),
+            Just(-2_208_988_801),
+            Just(32_503_679_999),
+            Just(32_503_680_000),
+            Just(i64::MIN),
+            Just(i64::MAX),
+            Just(0),
+        ]
+        .prop_map(move |s| ts(s, 0)),
+        1 => (T0_S..T0_S + 3600, prop_oneof![
+            Just(-1),
+            Just(1_000_000_000),
+            Just(999_999_999),
+            Just(i32::MIN),
+            Just(i32::MAX),
+        ])
+        .prop_map(move |(s, n)| ts(s, n)),
+        1 => (any::<i64>(), any::<i32>()).prop_map(move |(s, n)| ts(s, n)),
+    ]
+    .boxed()
+}
+
+/// Page tokens of a list: mostly empty or genuine (of various scopes), else forged.
+fn list_token(genuine: Vec<String>) -> BoxedStrategy<String> {
+    prop_oneof![2 => Just(String::new()), 3 => page_token(genuine)].boxed()
+}
+
+fn exercise() -> BoxedStrategy<String> {
+    prop_oneof![
+        6 => Just("fist-open".to_owned()),
+        3 => Just(String::new()),
+        2 => "[ -~]{0,20}",
+        1 => Just("é".repeat(100)),
+        1 => Just("é".repeat(100) + "x"),
+        1 => "[a-z]{195,210}",
+        1 => text(),
+    ]
+    .boxed()
+}
+
+// ---------------------------------------------------------------------------------------------
+// CalibrationService: the recording reads and DeleteRecording
+
+/// A tiny genuine recording of the right index PIP of `parent` (three still samples).
+async fn fresh_recording(app: &TestApp, parent: &str) -> String {
+    let still = proto::Quaternion {
+        w: 1.0,
+        x: 0.0,
+        y: 0.0,
+        z: 0.0,
+    };
+    let chunk = proto::SampleChunk {
+        sequence: 0,
+        orientations: (0..3)
+            .map(|i| proto::OrientationSample {
+                t_s: 0.01 * f64::from(i),
+                proximal: Some(still),
+                distal: Some(still),
+            })
+            .collect(),
+        raw: Vec::new(),
+    };
+    app.upload(helpers::upload_messages(
+        recording_header(parent, INDEX_PIP, RIGHT),
+        vec![chunk],
+    ))
+    .await
+    .expect("genuine upload")
+    .name
+}
+
+#[derive(Debug, Clone)]
+enum RecordingRead {
+    Get(String),
+    List(String, i32, String),
+}
+
+#[test]
+fn recording_reads_validate() {
+    let rt = runtime();
+    let s = rt.block_on(stored(|_| {}));
+    let (recordings, tokens) = rt.block_on(async {
+        let mut recordings = Vec::new();
+        for p in [0, 0, 0, 1] {
+            recordings.push(fresh_recording(&s.fx.app, &s.patients[p]).await);
+        }
+        let mut tokens = Vec::new();
+        for page_size in [1, 2] {
+            let page =
+                s.fx.app
+                    .calibration()
+                    .list_recordings(proto::ListRecordingsRequest {
+                        parent: s.patients[0].clone(),
+                        page_size,
+                        page_token: String::new(),
+                    })
+                    .await
+                    .expect("genuine list")
+                    .into_inner();
+            assert!(!page.next_page_token.is_empty());
+            tokens.push(page.next_page_token);
+        }
+        (recordings, tokens)
+    });
+    let strategy = prop_oneof![
+        child_name(recordings, s.patients.clone(), "recordings").prop_map(RecordingRead::Get),
+        (patient_name(s.patients.clone()), page_size(), list_token(tokens))
+            .prop_map(|(parent, size, token)| RecordingRead::List(parent, size, token)),
+    ];
+    let tally = Tally::default();
+    run(128, strategy, |read| {
+        rt.block_on(async {
+            let before = s.fx.counts().await;
+            let mut c = s.fx.app.calibration();
+            let context = format!("{read:?}");
+            match read {
+                RecordingRead::Get(name) => {
+                    let ok = unary(&context, c.get_recording(proto::GetRecordingRequest { name })).await?;
+                    tally.note("GetRecording", ok);
+                }
+                RecordingRead::List(parent, page_size, page_token) => {
+                    let ok = unary(
+                        &context,
+                        c.list_recordings(proto::ListRecordingsRequest {
+                            parent,
+                            page_size,
+                            page_token,
+                        }),
+                    )
+                    .await?;
+                    tally.note("ListRecordings", ok);
+                }
+            }
+            s.fx.check_read(&context, before).await
+        })
+    });
+    tally.check("recording_reads_validate", &["GetRecording", "ListRecordings"]);
+}
+
+/// Which recording a DeleteRecording names.
+#[derive(Debug, Clone)]
+enum DeleteTarget {
+    /// A recording uploaded for this case (of patient 0 or 1), named as `how` says: 0 exactly,
+    /// 1 respelled, 2 under another patient, 3 under its patient with an unknown id.
+    Fresh { patient: usize, how: u8, respelling: u8 },
+    /// Any name (the fixture's recordings may have been deleted by an earlier case).
+    Name(String),
+}
+
+#[test]
+fn delete_recording_validates_and_deletes_exactly_one_on_success() {
+    let rt = runtime();
+    let s = rt.block_on(stored(|_| {}));
+    let existing = rt.block_on(async {
+        let mut names = Vec::new();
+        for p in [0, 1, 2] {
+            names.push(fresh_recording(&s.fx.app, &s.patients[p]).await);
+        }
+        names
+    });
+    let how = prop_oneof![6 => Just(0u8), 1 => Just(1), 1 => Just(2), 1 => Just(3)];
+    let strategy = prop_oneof![
+        2 => (0usize..2, how, any::<u8>())
+            .prop_map(|(patient, how, respelling)| DeleteTarget::Fresh { patient, how, respelling }),
+        1 => child_name(existing, s.patients.clone(), "recordings").prop_map(DeleteTarget::Name),
+    ];
+    let tally = Tally::default();
+    run(64, strategy, |target| {
+        rt.block_on(async {
+            let name = match &target {
+                DeleteTarget::Fresh {
+                    patient,
+                    how,
+                    respelling,
+                } => {
+                    let name = fresh_recording(&s.fx.app, &s.patients[*patient]).await;
+                    let id = name.rsplit('/').next().unwrap_or_default();
+                    match how {
+                        0 => name,
+                        1 => respell(&name, *respelling),
+                        2 => format!("{}/recordings/{id}", s.patients[(patient + 1) % 3]),
+                        _ => format!("{}/recordings/{}", s.patients[*patient], uuid::Uuid::new_v4()),
+                    }
+                }
+                DeleteTarget::Name(name) => name.clone(),
+            };
+            let context = format!("DeleteRecording {name:?} ({target:?})");
+            let before = s.fx.counts().await;
+            let ok = unary(
+                &context,
+                s.fx.app
+                    .calibration()
+                    .delete_recording(proto::DeleteRecordingRequest { name: name.clone() }),
+            )
+            .await?;
+            tally.note("DeleteRecording", ok);
+            s.fx.check_write(&context, before, ok).await?;
+            if ok {
+                let after = s.fx.counts().await;
+                let expected = Counts {
+                    recordings: before.recordings - 1,
+                    ..before
+                };
+                prop_assert_eq!(after, expected, "{}: a delete removes exactly one recording", context);
+                let gone = unary(
+                    &context,
+                    s.fx.app
+                        .calibration()
+                        .get_recording(proto::GetRecordingRequest { name }),
+                )
+                .await?;
+                prop_assert!(!gone, "{}: the deleted recording can still be read", context);
+            }
+            Ok(())
+        })
+    });
+    tally.check(
+        "delete_recording_validates_and_deletes_exactly_one_on_success",
+        &["DeleteRecording"],
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// SessionService fixtures
+
+struct SessionsStored {
+    s: Stored,
+    /// The first patient's sessions: open with two chunks (hour 0), closed right-hand ones (hours
+    /// 1 and 2), a closed left-hand one (hour 3), an empty open coordinates session (hour 4).
+    sessions: Vec<String>,
+    /// The chunks stored in `sessions[1]` (closed), as sent.
+    closed_chunks: Vec<proto::SessionChunk>,
+    /// An open session of the second patient (which has a right-hand model too).
+    other: String,
+    /// Genuine ListSessions tokens of the first patient: no range, from hour 1, before hour 4.
+    tokens: Vec<String>,
+}
+
+fn session_start(patient: &str, hour: i64, side: i32, kind: i32) -> proto::StartSessionRequest {
+    proto::StartSessionRequest {
+        side,
+        start_time: at(T0_S + 3600 * hour),
+        ..start_request(patient, kind)
+    }
+}
+
+async fn close(app: &TestApp, name: &str) -> proto::Session {
+    app.sessions()
+        .close_session(proto::CloseSessionRequest { name: name.to_owned() })
+        .await
+        .expect("session closed")
+        .into_inner()
+}
+
+async fn with_sessions(configure: impl FnOnce(&mut handmodel::config::ServeConfig)) -> SessionsStored {
+    let mut s = stored(configure).await;
+    let app = &s.fx.app;
+    let p0 = s.patients[0].clone();
+    let other_version = app.create_model(&s.patients[1], spec(RIGHT, 0.2)).await.name;
+    s.versions.push(other_version);
+    let app = &s.fx.app;
+    let mut sessions = Vec::new();
+    let mut closed_chunks = Vec::new();
+    for (hour, side, kind, chunks, closed) in [
+        (0, RIGHT, KIND_JOINT_ANGLES, 2, false),
+        (1, RIGHT, KIND_JOINT_ANGLES, 3, true),
+        (2, RIGHT, KIND_JOINT_ANGLES, 3, true),
+        (3, LEFT, KIND_JOINT_ANGLES, 2, true),
+        (4, RIGHT, KIND_COORDINATES, 0, false),
+    ] {
+        let session = app.start_session(session_start(&p0, hour, side, kind)).await.name;
+        let sent = joint_angle_chunks(&session, 0..chunks, 5);
+        let (acks, end) = app.record(sent.clone()).await;
+        assert!(end.is_none() && acks.len() == sent.len(), "{end:?}");
+        if closed {
+            close(app, &session).await;
+        }
+        if hour == 1 {
+            closed_chunks = sent;
+        }
+        sessions.push(session);
+    }
+    let other = app
+        .start_session(session_start(&s.patients[1], 0, RIGHT, KIND_JOINT_ANGLES))
+        .await
+        .name;
+    let mut tokens = Vec::new();
+    for (page_size, after, before) in [
+        (1, None, None),
+        (1, at(FILTER_TIMES[1]), None),
+        (1, None, at(FILTER_TIMES[2])),
+    ] {
+        let page = app
+            .sessions()
+            .list_sessions(proto::ListSessionsRequest {
+                parent: p0.clone(),
+                page_size,
+                page_token: String::new(),
+                start_after: after,
+                start_before: before,
+            })
+            .await
+            .expect("genuine list")
+            .into_inner();
+        assert!(!page.next_page_token.is_empty());
+        tokens.push(page.next_page_token);
+    }
+    SessionsStored {
+        s,
+        sessions,
+        closed_chunks,
+        other,
+        tokens,
+    }
+}
+
+impl SessionsStored {
+    /// Every genuine session name (the first patient's and the other one).
+    fn all_sessions(&self) -> Vec<String> {
+        let mut all = self.sessions.clone();
+        all.push(self.other.clone());
+        all
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// SessionService reads
+
+#[derive(Debug, Clone)]
+enum SessionRead {
+    Get(String),
+    List(
+        String,
+        i32,
+        String,
+        Option<prost_types::Timestamp>,
+        Option<prost_types::Timestamp>,
+    ),
+}
+
+#[test]
+fn get_and_list_sessions_validate() {
+    let rt = runtime();
+    let ss = rt.block_on(with_sessions(|_| {}));
+    let s = &ss.s;
+    // Plain lists: the first patient's, each genuine token with the range it belongs to.
+    let scoped = vec![
+        (String::new(), None, None),
+        (ss.tokens[0].clone(), None, None),
+        (ss.tokens[1].clone(), at(FILTER_TIMES[1]), None),
+        (ss.tokens[2].clone(), None, at(FILTER_TIMES[2])),
+    ];
+    let plain = (proptest::sample::select(scoped), 0..4i32).prop_map({
+        let parent = s.patients[0].clone();
+        move |((token, after, before), size)| SessionRead::List(parent.clone(), size, token, after, before)
+    });
+    let arbitrary = (
+        patient_name(s.patients.clone()),
+        page_size(),
+        list_token(ss.tokens.clone()),
+        timestamp(),
+        timestamp(),
+    )
+        .prop_map(|(parent, size, token, after, before)| SessionRead::List(parent, size, token, after, before));
+    let strategy = prop_oneof![
+        3 => child_name(ss.all_sessions(), s.patients.clone(), "sessions").prop_map(SessionRead::Get),
+        1 => plain,
+        2 => arbitrary,
+    ];
+    let tally = Tally::default();
+    run(128, strategy, |read| {
+        rt.block_on(async {
+            let before = s.fx.counts().await;
+            let mut c = s.fx.app.sessions();
+            let context = format!("{read:?}");
+            match read {
+                SessionRead::Get(name) => {
+                    let ok = unary(&context, c.get_session(proto::GetSessionRequest { name })).await?;
+                    tally.note("GetSession", ok);
+                }
+                SessionRead::List(parent, page_size, page_token, start_after, start_before) => {
+                    let ok = unary(
+                        &context,
+                        c.list_sessions(proto::ListSessionsRequest {
+                            parent,
+                            page_size,
+                            page_token,
+                            start_after,
+                            start_before,
+                        }),
+                    )
+                    .await?;
+                    tally.note("ListSessions", ok);
+                }
+            }
+            s.fx.check_read(&context, before).await
+        })
+    });
+    tally.check("get_and_list_sessions_validate", &["GetSession", "ListSessions"]);
+}
+
+#[test]
+fn stream_session_samples_validates() {
+    let rt = runtime();
+    let ss = rt.block_on(with_sessions(|_| {}));
+    let s = &ss.s;
+    let from_seq = prop_oneof![
+        8 => 0u64..5,
+        1 => 5u64..1000,
+        1 => Just(i64::MAX as u64),
+        1 => Just(1u64 << 63),
+        1 => Just(u64::MAX),
+        1 => any::<u64>(),
+    ];
+    let strategy = (child_name(ss.all_sessions(), s.patients.clone(), "sessions"), from_seq);
+    let tally = Tally::default();
+    run(96, strategy, |(name, from_seq)| {
+        rt.block_on(async {
+            let before = s.fx.counts().await;
+            let context = format!("StreamSessionSamples {name:?} from {from_seq}");
+            let ok = streaming(
+                &context,
+                s.fx.app
+                    .sessions()
+                    .stream_session_samples(proto::StreamSessionSamplesRequest { name, from_seq }),
+            )
+            .await?;
+            tally.note("StreamSessionSamples", ok);
+            s.fx.check_read(&context, before).await
+        })
+    });
+    tally.check("stream_session_samples_validates", &["StreamSessionSamples"]);
+}
+
+/// Metric selectors: mostly with what their kind needs (a joint, a finger or neither), else any
+/// kind, joint and finger.
+fn metric_selector() -> BoxedStrategy<proto::MetricSelector> {
+    let fitting = (1..=12i32, 1..=24i32, 1..=5i32).prop_map(|(kind, joint, finger)| match kind {
+        1..=4 | 12 => (kind, joint, 0),
+        5..=7 => (kind, 0, finger),
+        _ => (kind, 0, 0),
+    });
+    let any_selector = (
+        enum_i32(12),
+        prop_oneof![2 => Just(0), 3 => enum_i32(24)],
+        prop_oneof![3 => Just(0), 2 => enum_i32(5)],
+    );
+    prop_oneof![3 => fitting, 1 => any_selector]
+        .prop_map(|(kind, joint, finger)| proto::MetricSelector { kind, joint, finger })
+        .boxed()
+}
+
+/// The modality of plain requests: mostly unspecified or valid, sometimes the extremes of i32
+/// (so that an overflow on them is found in every run, not only now and then).
+fn plain_modality() -> BoxedStrategy<i32> {
+    prop_oneof![6 => Just(0), 3 => 1..=5i32, 2 => Just(i32::MIN), 1 => Just(i32::MAX)].boxed()
+}
+
+/// GetProgress queries: plain ones of a patient with sessions (mostly accepted), and arbitrary
+/// ones.
+fn progress_query(patients: Vec<String>) -> BoxedStrategy<proto::GetProgressRequest> {
+    let plain = (
+        prop_oneof![Just(RIGHT), Just(LEFT)],
+        plain_modality(),
+        prop_oneof![Just(String::new()), Just("fist-open".to_owned())],
+        vec(metric_selector(), 0..4),
+    )
+        .prop_map({
+            let parent = patients[0].clone();
+            move |(side, modality, exercise, metrics)| proto::GetProgressRequest {
+                parent: parent.clone(),
+                side,
+                modality,
+                exercise,
+                metrics,
+                ..Default::default()
+            }
+        });
+    let metrics = prop_oneof![
+        4 => sparse(metric_selector(), 0..6),
+        1 => vec(metric_selector(), 60..70),
+    ];
+    let arbitrary = (
+        patient_name(patients),
+        enum_i32(2),
+        timestamp(),
+        timestamp(),
+        prop_oneof![2 => Just(0), 3 => enum_i32(5)],
+        exercise(),
+        metrics,
+        prop_oneof![3 => Just(0), 1 => enum_i32(5)],
+        prop_oneof![3 => Just(0), 1 => enum_i32(24)],
+    )
+        .prop_map(
+            |(parent, side, start_after, start_before, modality, exercise, metrics, finger, joint)| {
+                proto::GetProgressRequest {
+                    parent,
+                    side,
+                    start_after,
+                    start_before,
+                    modality,
+                    exercise,
+                    metrics,
+                    finger,
+                    joint,
+                }
+            },
+        );
+    prop_oneof![1 => plain, 2 => arbitrary].boxed()
+}
+
+#[test]
+fn get_progress_validates() {
+    let rt = runtime();
+    let ss = rt.block_on(with_sessions(|_| {}));
+    let s = &ss.s;
+    let tally = Tally::default();
+    run(128, progress_query(s.patients.clone()), |query| {
+        rt.block_on(async {
+            let before = s.fx.counts().await;
+            let context = format!("GetProgress {query:?}");
+            let ok = unary(&context, s.fx.app.sessions().get_progress(query)).await?;
+            tally.note("GetProgress", ok);
+            s.fx.check_read(&context, before).await
+        })
+    });
+    tally.check("get_progress_validates", &["GetProgress"]);
+}
+
+#[test]
+fn render_progress_chart_validates() {
+    let rt = runtime();
+    let ss = rt.block_on(with_sessions(|_| {}));
+    let s = &ss.s;
+    let size = || {
+        prop_oneof![
+            6 => Just(0u32),
+            10 => 200u32..=1200,
+            1 => Just(200u32),
+            1 => Just(4000u32),
+            1 => 1u32..200,
+            1 => prop_oneof![Just(199u32), Just(4001)],
+            1 => 4001u32..100_000,
+            1 => any::<u32>(),
+        ]
+    };
+    let strategy = (
+        proptest::option::weighted(0.95, progress_query(s.patients.clone())),
+        size(),
+        size(),
+    );
+    let tally = Tally::default();
+    run(96, strategy, |(query, width, height)| {
+        rt.block_on(async {
+            let before = s.fx.counts().await;
+            let context = format!("RenderProgressChart {width} x {height} {query:?}");
+            let ok = unary(
+                &context,
+                s.fx.app
+                    .sessions()
+                    .render_progress_chart(proto::RenderProgressChartRequest { query, width, height }),
+            )
+            .await?;
+            tally.note("RenderProgressChart", ok);
+            s.fx.check_read(&context, before).await
+        })
+    });
+    tally.check("render_progress_chart_validates", &["RenderProgressChart"]);
+}
+
+// ---------------------------------------------------------------------------------------------
+// SessionService writes
+
+const KIND_IMU: i32 = 4;
+
+/// StartSession requests: plain ones (mostly accepted) and arbitrary ones, whose fingertips and
+/// sensors mostly fit their kind.
+fn start_session_request(patients: Vec<String>, versions: Vec<String>) -> BoxedStrategy<proto::StartSessionRequest> {
+    let tips = prop_oneof![
+        3 => proptest::sample::subsequence(vec![1, 2, 3, 4, 5], 1..=3),
+        1 => vec(enum_i32(5), 0..4),
+    ];
+    let sensor = (
+        enum_i32(20),
+        prop_oneof![2 => Just(None), 1 => quaternion().prop_map(Some)],
+    )
+        .prop_map(|(segment, mounting)| proto::ImuSensor { segment, mounting });
+    let sensors = prop_oneof![
+        3 => (proptest::sample::subsequence((1..=20).collect::<Vec<i32>>(), 2..=3), any::<bool>()).prop_map(
+            |(segments, mounted)| segments
+                .into_iter()
+                .map(|segment| proto::ImuSensor {
+                    segment,
+                    mounting: mounted.then_some(proto::Quaternion { w: 1.0, x: 0.0, y: 0.0, z: 0.0 }),
+                })
+                .collect::<Vec<_>>()
+        ),
+        1 => vec(sensor, 0..4),
+    ];
+    // IMU sensors of plain requests: two or three segments, sometimes an extreme one.
+    let segment = prop_oneof![8 => 1..=20i32, 1 => Just(i32::MIN), 1 => Just(i32::MAX), 1 => any::<i32>()];
+    let plain_sensors = vec(
+        segment.prop_map(|segment| proto::ImuSensor {
+            segment,
+            mounting: None,
+        }),
+        2..=3,
+    );
+    let plain = (
+        proptest::sample::select(patients[..2].to_vec()),
+        prop_oneof![
+            2 => Just((KIND_JOINT_ANGLES, Vec::new())),
+            1 => Just((KIND_COORDINATES, Vec::new())),
+            1 => plain_sensors.prop_map(|sensors| (KIND_IMU, sensors)),
+        ],
+        plain_modality(),
+        prop_oneof![3 => Just(String::new()), 1 => request_id()],
+    )
+        .prop_map(
+            |(parent, (sample_kind, imu_sensors), modality, request_id)| proto::StartSessionRequest {
+                request_id,
+                modality,
+                imu_sensors,
+                ..start_request(&parent, sample_kind)
+            },
+        );
+    let arbitrary = (
+        patient_name(patients.clone()),
+        request_id(),
+        prop_oneof![4 => Just(String::new()), 3 => version_name(versions, patients)],
+        enum_i32(2),
+        enum_i32(5),
+        exercise(),
+        timestamp(),
+        enum_i32(4),
+        tips,
+        sensors,
+        prop_oneof![3 => Just(true), 1 => Just(false)],
+    )
+        .prop_map(
+            |(
+                parent,
+                request_id,
+                model_version,
+                side,
+                modality,
+                exercise,
+                start_time,
+                sample_kind,
+                tips,
+                sensors,
+                fitting,
+            )| {
+                let (fingertips, imu_sensors) = if fitting {
+                    (
+                        if sample_kind == KIND_FINGERTIPS {
+                            tips
+                        } else {
+                            Vec::new()
+                        },
+                        if sample_kind == KIND_IMU { sensors } else { Vec::new() },
+                    )
+                } else {
+                    (tips, sensors)
+                };
+                proto::StartSessionRequest {
+                    parent,
+                    request_id,
+                    model_version,
+                    side,
+                    modality,
+                    exercise,
+                    start_time,
+                    sample_kind,
+                    fingertips,
+                    imu_sensors,
+                }
+            },
+        );
+    prop_oneof![1 => plain, 2 => arbitrary].boxed()
+}
+
+#[test]
+fn start_session_validates_and_stores_nothing_on_rejection() {
+    let rt = runtime();
+    let ss = rt.block_on(with_sessions(|_| {}));
+    let s = &ss.s;
+    let tally = Tally::default();
+    run(
+        96,
+        start_session_request(s.patients.clone(), s.versions.clone()),
+        |request| {
+            rt.block_on(async {
+                let before = s.fx.counts().await;
+                let context = format!("StartSession {request:?}");
+                let ok = unary(&context, s.fx.app.sessions().start_session(request)).await?;
+                tally.note("StartSession", ok);
+                s.fx.check_write(&context, before, ok).await?;
+                if ok {
+                    // At most one session (none for a retry) and its request id, nothing else.
+                    let after = s.fx.counts().await;
+                    let unchanged = Counts {
+                        sessions: before.sessions,
+                        idempotency_keys: before.idempotency_keys,
+                        ..after
+                    };
+                    prop_assert_eq!(unchanged, before, "{}: a start stored more than a session", context);
+                    prop_assert!(
+                        (0..=1).contains(&(after.sessions - before.sessions))
+                            && (0..=1).contains(&(after.idempotency_keys - before.idempotency_keys)),
+                        "{}: {:?} -> {:?}",
+                        context,
+                        before,
+                        after
+                    );
+                }
+                Ok(())
+            })
+        },
+    );
+    tally.check(
+        "start_session_validates_and_stores_nothing_on_rejection",
+        &["StartSession"],
+    );
+}
+
+/// Which session a CloseSession names.
+#[derive(Debug, Clone)]
+enum CloseTarget {
+    /// A right-hand session of the first patient started for this case, with these chunks
+    /// recorded (per sample: the time after the previous one and the size of the pose), named as
+    /// `how` says: 0 exactly, 1 respelled, 2 under another patient.
+    Fresh {
+        kind: i32,
+        chunks: Vec<Vec<(f64, f64)>>,
+        how: u8,
+        respelling: u8,
+    },
+    /// Any name (genuine ones among them, open or closed).
+    Name(String),
+}
+
+/// Valid samples with arbitrary content: (time since the previous sample, pose size).
+fn close_chunks() -> BoxedStrategy<Vec<Vec<(f64, f64)>>> {
+    let gap = prop_oneof![
+        1 => 1e-9f64..1e-6,
+        6 => 1e-3f64..0.05,
+        1 => 1.0f64..50.0,
+    ];
+    let pose = prop_oneof![
+        6 => -std::f64::consts::PI..=std::f64::consts::PI,
+        1 => Just(std::f64::consts::PI),
+        1 => Just(-std::f64::consts::PI),
+        1 => Just(0.0),
+        1 => Just(5e-324),
+    ];
+    vec(vec((gap, pose), 1..=8), 0..3).boxed()
+}
+
+/// The chunks of [`close_chunks`] as SessionChunks of `session` (samples `width` wide).
+fn pose_chunks(session: &str, width: usize, chunks: &[Vec<(f64, f64)>]) -> Vec<proto::SessionChunk> {
+    let mut t = 0.0;
+    chunks
+        .iter()
+        .enumerate()
+        .map(|(seq, samples)| {
+            let mut t_s = Vec::new();
+            let mut values = Vec::new();
+            for (gap, size) in samples {
+                t += gap;
+                t_s.push(t);
+                values.extend((0..width).map(|j| size * (0.9 * j as f64).cos()));
+            }
+            session_chunk(session, seq as u64, t_s, values)
+        })
+        .collect()
+}
+
+#[test]
+fn close_session_validates_and_changes_nothing_on_rejection() {
+    let rt = runtime();
+    let ss = rt.block_on(with_sessions(|_| {}));
+    let s = &ss.s;
+    let fresh = (
+        prop_oneof![3 => Just(KIND_JOINT_ANGLES), 1 => Just(KIND_COORDINATES)],
+        close_chunks(),
+        prop_oneof![6 => Just(0u8), 1 => Just(1), 1 => Just(2)],
+        any::<u8>(),
+    )
+        .prop_map(|(kind, chunks, how, respelling)| CloseTarget::Fresh {
+            kind,
+            chunks,
+            how,
+            respelling,
+        });
+    let strategy = prop_oneof![
+        2 => fresh,
+        1 => child_name(ss.all_sessions(), s.patients.clone(), "sessions").prop_map(CloseTarget::Name),
+    ];
+    let tally = Tally::default();
+    run(64, strategy, |target| {
+        rt.block_on(async {
+            let app = &s.fx.app;
+            let (name, fresh) = match &target {
+                CloseTarget::Fresh {
+                    kind,
+                    chunks,
+                    how,
+                    respelling,
+                } => {
+                    let session = app.start_session(start_request(&s.patients[0], *kind)).await;
+                    let sent = pose_chunks(&session.name, session.sample_width as usize, chunks);
+                    let (acks, end) = app.record(sent.clone()).await;
+                    prop_assert!(
+                        end.is_none() && acks.len() == sent.len(),
+                        "valid chunks refused: {:?} {:?}",
+                        end,
+                        sent
+                    );
+                    let id = session.name.rsplit('/').next().unwrap_or_default();
+                    let name = match how {
+                        0 => session.name.clone(),
+                        1 => respell(&session.name, *respelling),
+                        _ => format!("{}/sessions/{id}", s.patients[1]),
+                    };
+                    (name, Some(session.name))
+                }
+                CloseTarget::Name(name) => (name.clone(), None),
+            };
+            let context = format!("CloseSession {name:?} ({target:?})");
+            let fresh_before = match &fresh {
+                Some(f) => Some(app.get_session(f).await),
+                None => None,
+            };
+            let before = s.fx.counts().await;
+            let closed = answer(
+                &context,
+                app.sessions()
+                    .close_session(proto::CloseSessionRequest { name: name.clone() }),
+            )
+            .await?;
+            let ok = closed.is_some();
+            tally.note("CloseSession", ok);
+            s.fx.check_write(&context, before, ok).await?;
+            if let (Some(f), Some(was)) = (&fresh, &fresh_before) {
+                let now = app.get_session(f).await;
+                if ok {
+                    prop_assert_eq!(now.state, STATE_CLOSED, "{}", context);
+                } else {
+                    prop_assert_eq!(&now, was, "{}: a refused close changed the session", context);
+                }
+            }
+            if let Some(closed) = closed {
+                prop_assert_eq!(closed.state, STATE_CLOSED, "{}", context);
+                // What the close stored reads back, alone and in the patient's progress.
+                let read = unary(
+                    &format!("GetSession after {context}"),
+                    app.sessions().get_session(proto::GetSessionRequest {
+                        name: closed.name.clone(),
+                    }),
+                )
+                .await?;
+                prop_assert!(read, "{}: the closed session does not read back", context);
+                let parent = closed.name.rsplit_once("/sessions/").map(|(p, _)| p.to_owned());
+                let progress = unary(
+                    &format!("GetProgress after {context}"),
+                    app.sessions().get_progress(proto::GetProgressRequest {
+                        parent: parent.unwrap_or_default(),
+                        side: closed.side,
+                        ..Default::default()
+                    }),
+                )
+                .await?;
+                prop_assert!(progress, "{}: the patient's progress does not read", context);
+            }
+            Ok(())
+        })
+    });
+    tally.check(
+        "close_session_validates_and_changes_nothing_on_rejection",
+        &["CloseSession"],
+    );
+}
+
+/// The session a DeleteSession case names.
+#[derive(Debug, Clone)]
+enum DeleteSessionTarget {
+    /// A session of the first patient started for this case with `chunks` chunks (closed or
+    /// not), named as `how` says: 0 exactly, 1 respelled, 2 under another patient, 3 under its
+    /// patient with an unknown id.
+    Fresh {
+        chunks: u64,
+        closed: bool,
+        how: u8,
+        respelling: u8,
+    },
+    /// Any name (the fixture's sessions may have been deleted by an earlier case).
+    Name(String),
+}
+
+#[test]
+fn delete_session_validates_and_deletes_exactly_one_on_success() {
+    let rt = runtime();
+    let ss = rt.block_on(with_sessions(|_| {}));
+    let s = &ss.s;
+    let how = prop_oneof![6 => Just(0u8), 1 => Just(1), 1 => Just(2), 1 => Just(3)];
+    let strategy = prop_oneof![
+        2 => (0u64..3, any::<bool>(), how, any::<u8>()).prop_map(|(chunks, closed, how, respelling)| {
+            DeleteSessionTarget::Fresh {
+                chunks,
+                closed,
+                how,
+                respelling,
+            }
+        }),
+        1 => child_name(ss.all_sessions(), s.patients.clone(), "sessions").prop_map(DeleteSessionTarget::Name),
+    ];
+    let tally = Tally::default();
+    run(64, strategy, |target| {
+        rt.block_on(async {
+            let app = &s.fx.app;
+            let name = match &target {
+                DeleteSessionTarget::Fresh {
+                    chunks,
+                    closed,
+                    how,
+                    respelling,
+                } => {
+                    let session = app
+                        .start_session(start_request(&s.patients[0], KIND_JOINT_ANGLES))
+                        .await;
+                    let (acks, end) = app.record(joint_angle_chunks(&session.name, 0..*chunks, 5)).await;
+                    prop_assert!(end.is_none() && acks.len() as u64 == *chunks, "{:?}", end);
+                    if *closed {
+                        close(app, &session.name).await;
+                    }
+                    let id = session.name.rsplit('/').next().unwrap_or_default();
+                    match how {
+                        0 => session.name.clone(),
+                        1 => respell(&session.name, *respelling),
+                        2 => format!("{}/sessions/{id}", s.patients[1]),
+                        _ => format!("{}/sessions/{}", s.patients[0], uuid::Uuid::new_v4()),
+                    }
+                }
+                DeleteSessionTarget::Name(name) => name.clone(),
+            };
+            let context = format!("DeleteSession {name:?} ({target:?})");
+            let before = s.fx.counts().await;
+            let chunks_of_it = match &target {
+                DeleteSessionTarget::Fresh { chunks, .. } => Some(*chunks as i64),
+                DeleteSessionTarget::Name(_) => None,
+            };
+            let ok = unary(
+                &context,
+                app.sessions()
+                    .delete_session(proto::DeleteSessionRequest { name: name.clone() }),
+            )
+            .await?;
+            tally.note("DeleteSession", ok);
+            s.fx.check_write(&context, before, ok).await?;
+            if ok {
+                let after = s.fx.counts().await;
+                prop_assert_eq!(after.sessions, before.sessions - 1, "{}: one session fewer", context);
+                if let Some(chunks) = chunks_of_it {
+                    prop_assert_eq!(
+                        after.session_chunks,
+                        before.session_chunks - chunks,
+                        "{}: its chunks go with it",
+                        context
+                    );
+                }
+                let expected = Counts {
+                    sessions: after.sessions,
+                    session_chunks: after.session_chunks,
+                    ..before
+                };
+                prop_assert_eq!(after, expected, "{}: nothing else changes", context);
+                let gone = unary(&context, app.sessions().get_session(proto::GetSessionRequest { name })).await?;
+                prop_assert!(!gone, "{}: the deleted session can still be read", context);
+            }
+            Ok(())
+        })
+    });
+    tally.check(
+        "delete_session_validates_and_deletes_exactly_one_on_success",
+        &["DeleteSession"],
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// RecordSamples
+
+/// The session a RecordSamples stream writes.
+#[derive(Debug, Clone)]
+enum RecordTarget {
+    /// A session of the first patient started for this case, `recorded` valid chunks stored
+    /// before the stream.
+    Fresh { kind: i32, recorded: u64 },
+    /// The fixture's closed session (two chunks stored).
+    Closed,
+    /// A name that is no session.
+    Bogus(String),
+}
+
+#[derive(Debug, Clone)]
+enum SeqPlan {
+    /// The next seq (assuming every earlier chunk was stored).
+    Next,
+    /// An exact copy of an earlier chunk (stored before the stream or sent on it).
+    Resend(prop::sample::Index),
+    /// An earlier chunk with one bit changed.
+    Altered(prop::sample::Index),
+    /// The next seq plus this.
+    Ahead(u64),
+    Any(u64),
+}
+
+#[derive(Debug, Clone)]
+enum Defect {
+    None,
+    Value(prop::sample::Index, f64),
+    Time(prop::sample::Index, f64),
+    TimeRepeated(prop::sample::Index),
+    ValueMissing,
+    ValueExtra,
+}
+
+#[derive(Debug, Clone)]
+enum ChunkSession {
+    Same,
+    Respelled(u8),
+    /// Another genuine open session (not on the first chunk).
+    Other,
+    /// A name that is no session (not on the first chunk).
+    Bogus(String),
+}
+
+#[derive(Debug, Clone)]
+struct ChunkPlan {
+    seq: SeqPlan,
+    samples: usize,
+    /// Time of the first sample after the previous chunk's last one, and between samples.
+    gap_s: f64,
+    step_s: f64,
+    phase: f64,
+    defect: Defect,
+    session: ChunkSession,
+}
+
+/// Plans of valid chunks (next seq or a resend).
+fn clean_chunk() -> BoxedStrategy<ChunkPlan> {
+    (
+        prop_oneof![9 => Just(SeqPlan::Next), 1 => any::<prop::sample::Index>().prop_map(SeqPlan::Resend)],
+        1usize..=8,
+        1e-4f64..0.5,
+        1e-3f64..0.05,
+        -3.0f64..3.0,
+    )
+        .prop_map(|(seq, samples, gap_s, step_s, phase)| ChunkPlan {
+            seq,
+            samples,
+            gap_s,
+            step_s,
+            phase,
+            defect: Defect::None,
+            session: ChunkSession::Same,
+        })
+        .boxed()
+}
+
+/// Plans of any chunk: gaps, resends with other content, empty and over-limit chunks, bad
+/// widths, non-finite values, angles beyond pi, times that do not increase, other sessions.
+fn any_chunk(bogus: BoxedStrategy<String>) -> BoxedStrategy<ChunkPlan> {
+    let index = || any::<prop::sample::Index>();
+    let seq = prop_oneof![
+        8 => Just(SeqPlan::Next),
+        1 => index().prop_map(SeqPlan::Resend),
+        1 => index().prop_map(SeqPlan::Altered),
+        1 => (1u64..3).prop_map(SeqPlan::Ahead),
+        1 => prop_oneof![any::<u64>(), Just(u64::MAX), Just(1u64 << 63)].prop_map(SeqPlan::Any),
+    ];
+    let samples = prop_oneof![8 => 1usize..=8, 1 => Just(0usize), 1 => 9usize..=12];
+    let gap = prop_oneof![8 => 1e-4f64..0.5, 1 => Just(0.0), 1 => -1.0f64..0.0];
+    let step = prop_oneof![8 => 1e-3f64..0.05, 1 => Just(0.0), 1 => 1e-12f64..1e-9];
+    let defect = prop_oneof![
+        10 => Just(Defect::None),
+        2 => (index(), any_f64(-3.5..3.5)).prop_map(|(i, v)| Defect::Value(i, v)),
+        1 => (index(), any_f64(-1.0..10.0)).prop_map(|(i, v)| Defect::Time(i, v)),
+        1 => index().prop_map(Defect::TimeRepeated),
+        1 => Just(Defect::ValueMissing),
+        1 => Just(Defect::ValueExtra),
+    ];
+    let session = prop_oneof![
+        14 => Just(ChunkSession::Same),
+        1 => any::<u8>().prop_map(ChunkSession::Respelled),
+        1 => Just(ChunkSession::Other),
+        1 => bogus.prop_map(ChunkSession::Bogus),
+    ];
+    (seq, samples, gap, step, -3.0f64..3.0, defect, session)
+        .prop_map(|(seq, samples, gap_s, step_s, phase, defect, session)| ChunkPlan {
+            seq,
+            samples,
+            gap_s,
+            step_s,
+            phase,
+            defect,
+            session,
+        })
+        .boxed()
+}
+
+/// Builds the chunks of a stream from their plans, assuming every earlier chunk was stored.
+struct ChunkBuilder {
+    name: String,
+    other: String,
+    width: usize,
+    next_seq: u64,
+    last_t: f64,
+    /// The chunks stored before the stream and those built so far.
+    earlier: Vec<proto::SessionChunk>,
+}
+
+impl ChunkBuilder {
+    fn build(&mut self, first: bool, plan: &ChunkPlan) -> proto::SessionChunk {
+        let earlier = |i: &prop::sample::Index| {
+            (!self.earlier.is_empty()).then(|| self.earlier[i.index(self.earlier.len())].clone())
+        };
+        let copied = match &plan.seq {
+            SeqPlan::Resend(i) => earlier(i),
+            SeqPlan::Altered(i) => earlier(i).map(|mut c| {
+                match c.values.first_mut() {
+                    Some(v) => *v = f64::from_bits(v.to_bits() ^ 1),
+                    None => c.t_s.push(1e9),
+                }
+                c
+            }),
+            _ => None,
+        };
+        if let Some(c) = copied {
+            self.earlier.push(c.clone());
+            return c;
+        }
+        let seq = match plan.seq {
+            SeqPlan::Ahead(k) => self.next_seq + k,
+            SeqPlan::Any(v) => v,
+            _ => self.next_seq,
+        };
+        let n = plan.samples;
+        let t0 = self.last_t + plan.gap_s;
+        let mut t_s: Vec<f64> = (0..n).map(|i| t0 + plan.step_s * i as f64).collect();
+        let w = self.width;
+        let mut values: Vec<f64> = (0..n * w)
+            .map(|k| 0.4 * (plan.phase + 0.37 * (k / w) as f64 + 0.71 * (k % w) as f64).sin())
+            .collect();
+        match &plan.defect {
+            Defect::None => {}
+            Defect::Value(i, v) => {
+                if !values.is_empty() {
+                    let at = i.index(values.len());
+                    values[at] = *v;
+                }
+            }
+            Defect::Time(i, v) => {
+                if !t_s.is_empty() {
+                    let at = i.index(t_s.len());
+                    t_s[at] = *v;
+                }
+            }
+            Defect::TimeRepeated(i) => {
+                if n >= 2 {
+                    let at = 1 + i.index(n - 1);
+                    t_s[at] = t_s[at - 1];
+                }
+            }
+            Defect::ValueMissing => {
+                values.pop();
+            }
+            Defect::ValueExtra => values.push(0.1),
+        }
+        let session = match (&plan.session, first) {
+            (ChunkSession::Respelled(how), _) => respell(&self.name, *how),
+            (ChunkSession::Other, false) => self.other.clone(),
+            (ChunkSession::Bogus(name), false) => name.clone(),
+            _ => self.name.clone(),
+        };
+        if matches!(plan.seq, SeqPlan::Next | SeqPlan::Resend(_) | SeqPlan::Altered(_)) {
+            self.next_seq += 1;
+            if let Some(last) = t_s.last() {
+                self.last_t = *last;
+            }
+        }
+        let c = session_chunk(&session, seq, t_s, values);
+        self.earlier.push(c.clone());
+        c
+    }
+}
+
+/// The stored chunks of a session by seq: (t_s bits, values bits).
+async fn stored_chunks(app: &TestApp, name: &str) -> Result<Vec<(u64, Vec<u64>, Vec<u64>)>, TestCaseError> {
+    let chunks = app
+        .samples(name, 0)
+        .await
+        .map_err(|e| TestCaseError::fail(format!("the samples of {name} do not read: {e:?}")))?;
+    Ok(chunks.iter().map(|c| (c.seq, bits(&c.t_s), bits(&c.values))).collect())
+}
+
+#[test]
+fn record_samples_stores_exactly_the_acknowledged_chunks() {
+    let rt = runtime();
+    let ss = rt.block_on(with_sessions(|c| c.max_samples_per_chunk = 8));
+    let s = &ss.s;
+    let p0 = s.patients[0].clone();
+    // Open sessions of the first patient receive the mid-stream switches.
+    let switch_to = ss.sessions[0].clone();
+    let closed = ss.sessions[1].clone();
+    let closed_id = closed.rsplit('/').next().unwrap_or_default().to_owned();
+    let bogus = prop_oneof![
+        2 => UUID.prop_map({
+            let p0 = p0.clone();
+            move |u| format!("{p0}/sessions/{u}")
+        }),
+        1 => proptest::sample::select(s.patients[1..].to_vec()).prop_map(move |p| format!("{p}/sessions/{closed_id}")),
+        1 => Just("sessions/1".to_owned()),
+        1 => Just(format!("{p0}/session/x")),
+        1 => text(),
+    ]
+    .boxed();
+    let target = prop_oneof![
+        6 => (prop_oneof![3 => Just(KIND_JOINT_ANGLES), 1 => Just(KIND_COORDINATES)], 0u64..=2)
+            .prop_map(|(kind, recorded)| RecordTarget::Fresh { kind, recorded }),
+        1 => Just(RecordTarget::Closed),
+        1 => bogus.clone().prop_map(RecordTarget::Bogus),
+    ];
+    let plans = prop_oneof![
+        1 => vec(clean_chunk(), 0..4),
+        2 => (vec(clean_chunk(), 0..3), vec(any_chunk(bogus), 1..3)).prop_map(|(mut a, b)| {
+            a.extend(b);
+            a
+        }),
+    ];
+    let tally = Tally::default();
+    run(96, (target, plans), |(target, plans)| {
+        rt.block_on(async {
+            let app = &s.fx.app;
+            // The session and what it holds before the stream.
+            let (name, genuine) = match &target {
+                RecordTarget::Fresh { kind, .. } => (app.start_session(start_request(&p0, *kind)).await.name, true),
+                RecordTarget::Closed => (closed.clone(), true),
+                RecordTarget::Bogus(name) => (name.clone(), false),
+            };
+            let session = if genuine {
+                Some(app.get_session(&name).await)
+            } else {
+                None
+            };
+            let mut builder = ChunkBuilder {
+                name: name.clone(),
+                other: switch_to.clone(),
+                width: session.as_ref().map_or(JOINTS, |s| s.sample_width as usize),
+                next_seq: 0,
+                last_t: 0.0,
+                earlier: Vec::new(),
+            };
+            match &target {
+                RecordTarget::Fresh { recorded, .. } => {
+                    let plan = ChunkPlan {
+                        seq: SeqPlan::Next,
+                        samples: 4,
+                        gap_s: 0.01,
+                        step_s: 0.01,
+                        phase: 0.5,
+                        defect: Defect::None,
+                        session: ChunkSession::Same,
+                    };
+                    let first: Vec<_> = (0..*recorded).map(|k| builder.build(k == 0, &plan)).collect();
+                    let (acks, end) = app.record(first.clone()).await;
+                    prop_assert!(end.is_none() && acks.len() == first.len(), "{:?}", end);
+                }
+                RecordTarget::Closed => {
+                    builder.earlier = ss.closed_chunks.clone();
+                    builder.next_seq = ss.closed_chunks.len() as u64;
+                    builder.last_t = ss
+                        .closed_chunks
+                        .last()
+                        .and_then(|c| c.t_s.last().copied())
+                        .unwrap_or(0.0);
+                }
+                RecordTarget::Bogus(_) => {}
+            }
+            let session = if genuine {
+                Some(app.get_session(&name).await)
+            } else {
+                None
+            };
+            let chunks: Vec<_> = plans
+                .iter()
+                .enumerate()
+                .map(|(i, plan)| builder.build(i == 0, plan))
+                .collect();
+            let context = format!("RecordSamples to {name:?} ({target:?}): {chunks:?}");
+            let before = s.fx.counts().await;
+            let stored_before = if genuine {
+                stored_chunks(app, &name).await?
+            } else {
+                Vec::new()
+            };
+            let other_before = app.get_session(&switch_to).await;
+
+            let (acks, end) = tokio::time::timeout(CALL_TIMEOUT, app.record(chunks.clone()))
+                .await
+                .map_err(|_| TestCaseError::fail(format!("{context}: no end within {CALL_TIMEOUT:?}")))?;
+            if let Some(status) = &end {
+                check_status(&context, status)?;
+            }
+            s.fx.alive()?;
+            let new: Vec<&proto::ChunkAck> = acks.iter().filter(|a| !a.replayed).collect();
+            tally.note("RecordSamples", end.is_none());
+            if end.is_some() && !new.is_empty() {
+                tally.note_partial("RecordSamples");
+            }
+
+            // One ack per chunk, in order, up to the refused one (which has none).
+            prop_assert!(
+                acks.len() <= chunks.len(),
+                "{}: more acks than chunks: {:?}",
+                context,
+                acks
+            );
+            if end.is_none() {
+                prop_assert_eq!(acks.len(), chunks.len(), "{}: a chunk without an ack", context);
+            } else {
+                prop_assert!(
+                    acks.len() < chunks.len(),
+                    "{}: refused after acknowledging every chunk",
+                    context
+                );
+            }
+            for (ack, chunk) in acks.iter().zip(&chunks) {
+                prop_assert_eq!(ack.seq, chunk.seq, "{}: acks out of order: {:?}", context, acks);
+            }
+
+            // Nothing but the acknowledged new chunks was stored.
+            let after = s.fx.counts().await;
+            let expected = Counts {
+                session_chunks: before.session_chunks + new.len() as i64,
+                ..before
+            };
+            prop_assert_eq!(
+                after,
+                expected,
+                "{}: stored other than the acknowledged chunks",
+                context
+            );
+            prop_assert_eq!(
+                &app.get_session(&switch_to).await,
+                &other_before,
+                "{}: the other session changed",
+                context
+            );
+            let Some(session) = session else {
+                prop_assert!(acks.is_empty(), "{}: acks for no session: {:?}", context, acks);
+                return Ok(());
+            };
+            if matches!(target, RecordTarget::Closed) {
+                prop_assert!(new.is_empty(), "{}: a closed session took new chunks", context);
+            }
+            let now = app.get_session(&name).await;
+            let stored_after = stored_chunks(app, &name).await?;
+            prop_assert_eq!(
+                now.next_seq,
+                session.next_seq + new.len() as u64,
+                "{}: next_seq vs acks {:?}",
+                context,
+                acks
+            );
+            prop_assert_eq!(
+                stored_after.len() as u64,
+                now.next_seq,
+                "{}: stored chunks vs next_seq",
+                context
+            );
+            prop_assert_eq!(
+                &stored_after[..stored_before.len()],
+                &stored_before[..],
+                "{}: the chunks stored before changed",
+                context
+            );
+            for (i, (seq, _, _)) in stored_after.iter().enumerate() {
+                prop_assert_eq!(*seq, i as u64, "{}: stored seqs have a gap", context);
+            }
+            // Every acknowledged chunk is stored as sent, and the acks count the samples.
+            let mut count = session.sample_count;
+            for (ack, chunk) in acks.iter().zip(&chunks) {
+                if !ack.replayed {
+                    count += chunk.t_s.len() as u64;
+                }
+                let stored = stored_after.iter().find(|(seq, _, _)| *seq == ack.seq);
+                prop_assert!(
+                    stored.is_some(),
+                    "{}: acknowledged chunk {} not stored",
+                    context,
+                    ack.seq
+                );
+                let (_, t_s, values) = stored.unwrap();
+                prop_assert!(
+                    *t_s == bits(&chunk.t_s) && *values == bits(&chunk.values),
+                    "{}: acknowledged chunk {} stored otherwise than sent",
+                    context,
+                    ack.seq
+                );
+                prop_assert_eq!(ack.session_sample_count, count, "{}: ack {:?}", context, ack);
+            }
+            prop_assert_eq!(now.sample_count, count, "{}: the session's sample count", context);
+            Ok(())
+        })
+    });
+    tally.check(
+        "record_samples_stores_exactly_the_acknowledged_chunks",
+        &["RecordSamples"],
+    );
+    let t = tally.0.lock().unwrap_or_else(|p| p.into_inner());
+    let partial = t.get("RecordSamples").map_or(0, |c| c[2]);
+    assert!(partial > 0, "no stream stored some chunks and then refused one");
 }
