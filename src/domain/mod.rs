@@ -149,8 +149,19 @@ impl SessionName {
     }
 }
 
+/// The id of a resource name, spelled as the service writes it (lowercase, hyphenated), so that a
+/// resource has exactly one name: `Uuid::try_parse` alone also takes upper case, braces,
+/// `urn:uuid:` and no hyphens.
 fn parse_uuid(field: &str, s: &str) -> Result<Uuid, FieldError> {
-    Uuid::try_parse(s).map_err(|_| FieldError::new(field, "INVALID_ID", format!("{s:?} is not a UUID")))
+    let id = Uuid::try_parse(s).map_err(|_| FieldError::new(field, "INVALID_ID", format!("{s:?} is not a UUID")))?;
+    if id.hyphenated().encode_lower(&mut Uuid::encode_buffer()) != s {
+        return Err(FieldError::new(
+            field,
+            "INVALID_ID",
+            format!("{s:?} is not written as this service writes ids (lowercase, hyphenated: {id})"),
+        ));
+    }
+    Ok(id)
 }
 
 /// A client's idempotency key: a UUID when given.
@@ -226,6 +237,28 @@ mod tests {
             assert!(ModelVersionName::parse("name", bad).is_err(), "{bad}");
         }
         assert!(PatientId::parse_name("name", "patients/not-a-uuid").is_err());
+    }
+
+    #[test]
+    fn a_resource_has_one_name_other_spellings_of_its_id_are_refused() {
+        let (id, session) = (Uuid::new_v4(), Uuid::new_v4());
+        assert!(SessionName::parse("name", &format!("patients/{id}/sessions/{session}")).is_ok());
+        let spellings = |u: Uuid| {
+            [
+                u.hyphenated().to_string().to_uppercase(),
+                u.simple().to_string(),
+                u.braced().to_string(),
+                u.urn().to_string(),
+            ]
+        };
+        for other in spellings(id) {
+            let e = PatientId::parse_name("name", &format!("patients/{other}")).unwrap_err();
+            assert_eq!((e.field.as_str(), e.code), ("name", "INVALID_ID"), "{other}");
+        }
+        for other in spellings(session) {
+            let e = SessionName::parse("name", &format!("patients/{id}/sessions/{other}")).unwrap_err();
+            assert_eq!((e.field.as_str(), e.code), ("name", "INVALID_ID"), "{other}");
+        }
     }
 
     #[test]
