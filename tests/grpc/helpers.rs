@@ -77,6 +77,17 @@ impl TestApp {
         }
     }
 
+    /// After [`begin_shutdown`](Self::begin_shutdown): waits up to 30 s for the server task and
+    /// checks that it exited cleanly.
+    pub async fn wait_for_clean_exit(&mut self) {
+        let server = self.server.take().expect("server task");
+        tokio::time::timeout(std::time::Duration::from_secs(30), server)
+            .await
+            .expect("server stops")
+            .expect("task joins")
+            .expect("server exits cleanly");
+    }
+
     pub fn patients(&self) -> PatientServiceClient<AuthChannel> {
         self.as_key(&self.key).patients()
     }

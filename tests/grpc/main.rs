@@ -986,10 +986,5 @@ async fn graceful_shutdown_finishes_in_flight_calls() {
         answers += chunk.results.len();
     }
     assert_eq!(answers, n, "the in-flight stream completes after shutdown began");
-    let server = app.server.take().unwrap();
-    tokio::time::timeout(std::time::Duration::from_secs(30), server)
-        .await
-        .expect("server stops")
-        .expect("task joins")
-        .expect("server exits cleanly");
+    app.wait_for_clean_exit().await;
 }

@@ -797,12 +797,7 @@ async fn a_shutdown_during_an_ingest_keeps_every_acknowledged_chunk_and_a_consis
         tx.send(c.clone()).await.unwrap();
     }
     drop((tx, acks));
-    let server = app.server.take().expect("server task");
-    tokio::time::timeout(Duration::from_secs(30), server)
-        .await
-        .expect("server stops")
-        .expect("task joins")
-        .expect("server exits cleanly");
+    app.wait_for_clean_exit().await;
 
     let pool = app.db().await;
     let integrity: String = sqlx::query_scalar("PRAGMA integrity_check")
@@ -1147,12 +1142,7 @@ async fn a_deleted_patients_data_is_overwritten_on_disk_not_only_unlinked() {
     };
     check("server running");
     app.begin_shutdown();
-    let server = app.server.take().expect("server task");
-    tokio::time::timeout(Duration::from_secs(30), server)
-        .await
-        .expect("server stops")
-        .expect("task joins")
-        .expect("server exits cleanly");
+    app.wait_for_clean_exit().await;
     check("server stopped");
 }
 
