@@ -48,10 +48,7 @@ load_pid=""
 cleanup() {
     local rc=$?
     stop_run "$load_pid" "$server_pid"
-    if [ "$rc" -ne 0 ] && [ -f "$tmp/server.log" ]; then
-        log "last lines of the server log:"
-        tail -n 20 "$tmp/server.log" >&2 || true
-    fi
+    show_server_log_on_failure "$rc" "$tmp"
     rm -rf "$tmp"
     exit "$rc"
 }

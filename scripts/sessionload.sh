@@ -55,10 +55,7 @@ cleanup() {
     if [ "${SESSIONLOAD_KEEP:-0}" = 1 ]; then
         log "kept $tmp (database, key, server log)"
     else
-        if [ "$rc" -ne 0 ] && [ -f "$tmp/server.log" ]; then
-            log "last lines of the server log:"
-            tail -n 20 "$tmp/server.log" >&2 || true
-        fi
+        show_server_log_on_failure "$rc" "$tmp"
         rm -rf "$tmp"
     fi
     exit "$rc"

@@ -59,10 +59,7 @@ cleanup() {
     stop_run "$soak_pid" "$server_pid"
     if [ "${SOAK_KEEP:-0}" = 1 ] || [ "$rc" -ne 0 ]; then
         log "kept $tmp (database, keys, server log)"
-        if [ "$rc" -ne 0 ] && [ -f "$tmp/server.log" ]; then
-            log "last lines of the server log:"
-            tail -n 20 "$tmp/server.log" >&2 || true
-        fi
+        show_server_log_on_failure "$rc" "$tmp"
     else
         rm -rf "$tmp"
     fi

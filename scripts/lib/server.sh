@@ -65,3 +65,12 @@ fail_on_logged_errors() {
         die "the server logged errors"
     fi
 }
+
+# show_server_log_on_failure RC DIR: for an exit trap; after a failure (RC not 0), the last
+# lines of DIR/server.log, if there is one.
+show_server_log_on_failure() {
+    if [ "$1" -ne 0 ] && [ -f "$2/server.log" ]; then
+        log "last lines of the server log:"
+        tail -n 20 "$2/server.log" >&2 || true
+    fi
+}
