@@ -319,3 +319,57 @@ fn absurd_targets_and_weights_are_refused() {
     assert!(s.position_residual.is_finite() && s.orientation_residual.is_finite());
     model.modality(Modality::IndexExercise).check(s.q()).unwrap();
 }
+
+/// A contracture (index MCP safe in [10, 40] deg) rules out the middle exercise, which holds the
+/// index MCP at 0: IK and the workspace refuse it, naming the joint and the safe limit, while the
+/// modalities in which the joint moves still solve inside the safe range.
+#[test]
+fn a_modality_holding_a_joint_outside_its_safe_range_is_refused() {
+    use handmodel::kinematics::{
+        JointId, LimitKind, WorkspaceError, WorkspaceOptions, WorkspacePoint, sample_workspace,
+    };
+    let (lo, hi) = (10f64.to_radians(), 40f64.to_radians());
+    let model = HandModel::builder()
+        .safe_limits(JointId::IndexMCP_FE, Some((lo, hi)))
+        .build()
+        .expect("the model builds: its other modalities stay usable");
+    let target = model.tip_position(Finger::Middle, &JointAngles::ZERO);
+    let targets = [IkTarget::position(Finger::Middle, target)];
+    match model.inverse(Modality::MiddleExercise, &targets, None, &tight()) {
+        Err(IkError::FrozenOutsideSafe(v)) => {
+            assert_eq!((v.joint, v.value), (JointId::IndexMCP_FE, 0.0));
+            assert_eq!((v.limit.value, v.limit.source.kind), (lo, LimitKind::Safe));
+        }
+        other => panic!("expected FrozenOutsideSafe, got {other:?}"),
+    }
+    let options = WorkspaceOptions {
+        step: 10f64.to_radians(),
+        voxel_edge: 1e-3,
+        max_samples: 1_000_000,
+    };
+    let ws = sample_workspace(
+        &model,
+        Modality::MiddleExercise,
+        Finger::Middle,
+        WorkspacePoint::Tip,
+        &options,
+    );
+    assert!(
+        matches!(&ws, Err(WorkspaceError::FrozenOutsideSafe(v)) if v.joint == JointId::IndexMCP_FE),
+        "{:?}",
+        ws.map(|w| w.sample_count())
+    );
+    // In the circular modality the index MCP moves, and every answer stays in its safe range.
+    let index_target = model.tip_position(Finger::Index, &JointAngles::ZERO);
+    let s = model
+        .inverse(
+            Modality::Circular,
+            &[IkTarget::position(Finger::Index, index_target)],
+            None,
+            &tight(),
+        )
+        .expect("the circular modality is usable");
+    let mcp = s.theta.get(JointId::IndexMCP_FE);
+    assert!((lo..=hi).contains(&mcp), "index MCP {mcp} outside [{lo}, {hi}]");
+    assert!(sample_workspace(&model, Modality::Circular, Finger::Index, WorkspacePoint::Tip, &options).is_ok());
+}

@@ -652,12 +652,27 @@ fn a_frozen_joint_must_sit_inside_its_limits() {
     let set = CouplingSet::custom(vec![c(IndexPIP, IndexMCP_FE, 0.0, deg(30.0))]);
     let m = build_ok(HandModel::builder().couplings(Modality::Circular, set));
     assert_range(&m, Modality::Circular, IndexPIP, (30.0, 30.0));
-    // Safe limits do not apply to a frozen joint: the middle exercise holds the index MCP at 0
-    // even when the clinician's safe range is [10, 40] deg (a contracture), and the model builds;
-    // in the modalities where the joint moves, the safe range binds.
+    // A safe range that excludes a frozen joint's value (a contracture: the index MCP cannot
+    // reach the 0 deg at which the middle exercise holds it) does not stop the model from
+    // building, since its other modalities stay usable, but marks that modality as having no
+    // pose inside the effective ROM, naming the joint, its value and the binding safe limit.
     let m = build_ok(HandModel::builder().safe_limits(IndexMCP_FE, Some((deg(10.0), deg(40.0)))));
     assert_range(&m, Modality::MiddleExercise, IndexMCP_FE, (0.0, 0.0));
+    let v = m
+        .modality(Modality::MiddleExercise)
+        .frozen_outside_safe()
+        .expect("the middle exercise holds the index MCP outside its safe range");
+    assert_eq!((v.joint, v.value, v.side), (IndexMCP_FE, 0.0, BoundSide::Lower));
+    assert_eq!(v.limit.value, deg(10.0));
+    assert_eq!(v.limit.source.kind, LimitKind::Safe);
+    // In the modalities where the joint moves, the safe range binds its coordinate instead.
     assert_range(&m, Modality::Circular, IndexMCP_FE, (10.0, 40.0));
+    for modality in [Modality::Circular, Modality::Prismatic, Modality::IndexExercise] {
+        assert_eq!(m.modality(modality).frozen_outside_safe(), None, "{modality:?}");
+    }
+    // A safe range that contains the frozen value leaves the modality usable.
+    let m = build_ok(HandModel::builder().safe_limits(IndexMCP_FE, Some((deg(-10.0), deg(40.0)))));
+    assert_eq!(m.modality(Modality::MiddleExercise).frozen_outside_safe(), None);
 }
 
 #[test]

@@ -9,7 +9,7 @@ use tonic_types::{ErrorDetails, StatusExt};
 
 use crate::calibration::identify::CalibrationError;
 use crate::domain::FieldError;
-use crate::kinematics::{BoundSide, RomViolation};
+use crate::kinematics::{BoundSide, Modality, RomViolation};
 use crate::store::StoreError;
 
 /// `ErrorInfo.domain` of every error this service produces.
@@ -23,6 +23,16 @@ pub enum ApiError {
     /// A joint value outside the range of motion.
     #[error("{field}: {violation}")]
     OutOfRom { field: String, violation: RomViolation },
+    /// The modality holds a joint frozen outside the patient's safe limits (DESIGN.md section 3):
+    /// no pose of it is inside the effective ROM, so nothing is computed in it.
+    #[error(
+        "modality: {modality} holds {} frozen outside the patient's safe range, so no pose of it is inside the effective range of motion: {violation}",
+        violation.joint
+    )]
+    FrozenOutsideSafe {
+        modality: Modality,
+        violation: RomViolation,
+    },
     /// A limit of the server (batch size, sample count, ...).
     #[error("{field}: {reason}")]
     Limit { field: String, reason: String },
@@ -86,6 +96,19 @@ fn status(code: Code, reason: &str, message: String, metadata: HashMap<String, S
     Status::with_error_details(code, message, details)
 }
 
+/// ErrorInfo metadata of a value outside the range of motion: the joint, its value and the
+/// binding limit (value, layer and the joint it belongs to).
+fn rom_metadata(field: &str, violation: &RomViolation) -> HashMap<String, String> {
+    HashMap::from([
+        ("field".to_owned(), field.to_owned()),
+        ("joint".to_owned(), violation.joint.name().to_owned()),
+        ("value_rad".to_owned(), violation.value.to_string()),
+        ("limit_rad".to_owned(), violation.limit.value.to_string()),
+        ("limit_kind".to_owned(), violation.limit.source.kind.name().to_owned()),
+        ("limit_joint".to_owned(), violation.limit.source.joint.name().to_owned()),
+    ])
+}
+
 impl From<ApiError> for Status {
     fn from(e: ApiError) -> Status {
         let message = e.to_string();
@@ -96,14 +119,7 @@ impl From<ApiError> for Status {
                 status(Code::InvalidArgument, f.code, message, meta, Some(&f.field))
             }
             ApiError::OutOfRom { field, violation } => {
-                let meta = HashMap::from([
-                    ("field".to_owned(), field.clone()),
-                    ("joint".to_owned(), violation.joint.name().to_owned()),
-                    ("value_rad".to_owned(), violation.value.to_string()),
-                    ("limit_rad".to_owned(), violation.limit.value.to_string()),
-                    ("limit_kind".to_owned(), violation.limit.source.kind.name().to_owned()),
-                    ("limit_joint".to_owned(), violation.limit.source.joint.name().to_owned()),
-                ]);
+                let meta = rom_metadata(&field, &violation);
                 match violation.side {
                     // NaN or infinity is malformed input, not a position outside the ROM.
                     BoundSide::NotFinite => {
@@ -113,6 +129,16 @@ impl From<ApiError> for Status {
                         status(Code::OutOfRange, "JOINT_OUT_OF_ROM", message, meta, Some(&field))
                     }
                 }
+            }
+            ApiError::FrozenOutsideSafe { violation, .. } => {
+                let meta = rom_metadata("modality", &violation);
+                status(
+                    Code::FailedPrecondition,
+                    "FROZEN_OUTSIDE_SAFE_ROM",
+                    message,
+                    meta,
+                    Some("modality"),
+                )
             }
             ApiError::Limit { field, .. } => {
                 let meta = HashMap::from([("field".to_owned(), field.clone())]);

@@ -111,6 +111,9 @@ fn fk_input(
         .ok_or_else(|| ApiError::field(field, "FIELD_REQUIRED", "q or joints is required"))?;
     match angles {
         Angles::Q(c) => {
+            // Joint angles given in full are checked joint by joint; coordinates imply the
+            // modality's frozen joints, which may lie outside the safe range whatever q is.
+            within_safe_rom(m)?;
             // Field paths are formatted only on the error paths: this runs for every FK call.
             let field_of = || format!("{field}.q.values");
             let mut q = coordinates(m, field_of, &c.values)?;
@@ -391,6 +394,18 @@ fn ik_answer(
     }
 }
 
+/// Refuses a modality that holds a joint frozen outside the patient's safe limits: every pose of
+/// it is outside the effective ROM, so there is nothing to compute or command in it.
+fn within_safe_rom(m: &ModalityModel) -> ApiResult<()> {
+    match m.frozen_outside_safe() {
+        None => Ok(()),
+        Some(violation) => Err(ApiError::FrozenOutsideSafe {
+            modality: m.modality(),
+            violation: *violation,
+        }),
+    }
+}
+
 fn solve(model: &HandModel, modality: Modality, input: &IkInput, options: &IkOptions) -> ApiResult<IkSolution> {
     // The inputs are validated above, so the core can only refuse what we let through by mistake.
     model
@@ -498,6 +513,7 @@ impl KinematicsService for Kinematics {
             let (loaded, version) = resolve_model(&self.state, ctx.caller.clinic, r.model.as_ref()).await?;
             let model = &loaded.model;
             let m = model.modality(modality);
+            within_safe_rom(m)?;
             let input = ik_input(m, "problem", r.problem.as_ref())?;
             let options = ik_options(r.options.as_ref())?;
             let s = solve(model, modality, &input, &options)?;
@@ -563,6 +579,7 @@ impl KinematicsService for Kinematics {
             let (loaded, version) = resolve_model(&self.state, ctx.caller.clinic, r.model.as_ref()).await?;
             let model = &loaded.model;
             let m = model.modality(modality);
+            within_safe_rom(m)?;
             let problems: Vec<IkInput> = r
                 .problems
                 .iter()
@@ -608,6 +625,7 @@ impl KinematicsService for Kinematics {
                 j => WorkspacePoint::Joint(joint("joint", j)?),
             };
             let (loaded, _) = resolve_model(&self.state, ctx.caller.clinic, r.model.as_ref()).await?;
+            within_safe_rom(loaded.model.modality(modality))?;
             // Taken before sampling: the sampling is the expensive part.
             let ticket = StreamTicket::new(&self.state, &ctx)?;
             let options = WorkspaceOptions {
@@ -636,6 +654,9 @@ impl KinematicsService for Kinematics {
                             field: "step_rad".to_owned(),
                             reason: format!("{e} (limit {max_samples})"),
                         },
+                        WorkspaceError::FrozenOutsideSafe(violation) => {
+                            ApiError::FrozenOutsideSafe { modality, violation }
+                        }
                     })?;
             let summary = proto::WorkspaceSummary {
                 sample_count: ws.sample_count() as u64,

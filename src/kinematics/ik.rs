@@ -14,6 +14,7 @@ use super::coupling::Modality;
 use super::fk::MAX_COORDINATES;
 use super::joint::{Finger, JointAngles};
 use super::model::{CoordinateError, HandModel, ModalityModel};
+use super::rom::RomViolation;
 use super::so3::log_rotation;
 
 const N: usize = MAX_COORDINATES;
@@ -129,6 +130,9 @@ pub enum IkError {
     BadSeed(#[from] CoordinateError),
     #[error("options: {field} = {value} must be finite, positive (and an orientation weight at most 1000 m/rad)")]
     BadOption { field: &'static str, value: f64 },
+    /// The modality holds a joint frozen outside the patient's safe limits: every answer would.
+    #[error("modality: no pose is inside the safe range: {0}")]
+    FrozenOutsideSafe(RomViolation),
 }
 
 /// One target prepared for the solver: which free variables move its chain, and how.
@@ -207,6 +211,9 @@ impl HandModel {
 }
 
 fn validate(m: &ModalityModel, targets: &[IkTarget], seed: Option<&[f64]>, o: &IkOptions) -> Result<(), IkError> {
+    if let Some(v) = m.frozen_outside_safe() {
+        return Err(IkError::FrozenOutsideSafe(*v));
+    }
     if targets.is_empty() {
         return Err(IkError::NoTargets);
     }

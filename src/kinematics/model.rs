@@ -8,7 +8,9 @@ use super::coupling::{CouplingError, CouplingSet, Modality, ResolvedCoupling};
 use super::defaults;
 use super::dh::{chain_from_dh, table5_links};
 use super::joint::{Finger, JOINT_COUNT, JointAngles, JointId};
-use super::rom::{CoordinateBounds, JointLimits, RomError, RomViolation, check_coordinates, effective_bounds};
+use super::rom::{
+    CoordinateBounds, JointLimits, RomError, RomViolation, check_coordinates, effective_bounds, frozen_outside_safe,
+};
 
 /// Which hand. The seed model is a right hand; a left hand is its mirror image through the hand
 /// frame's sagittal plane (normal = the radio-ulnar z axis of the Wrist frame).
@@ -83,6 +85,7 @@ pub struct ModalityModel {
     set: CouplingSet,
     resolved: ResolvedCoupling,
     bounds: Vec<CoordinateBounds>,
+    frozen_outside_safe: Option<RomViolation>,
 }
 
 /// `q` of the wrong length, or not finite.
@@ -117,6 +120,13 @@ impl ModalityModel {
 
     pub fn bounds(&self) -> &[CoordinateBounds] {
         &self.bounds
+    }
+
+    /// A joint this modality holds frozen outside the patient's safe limits (a contracture that
+    /// keeps the joint from reaching the value the exercise holds it at). When there is one, no
+    /// pose of the modality is inside the effective ROM, so IK and the workspace refuse it.
+    pub fn frozen_outside_safe(&self) -> Option<&RomViolation> {
+        self.frozen_outside_safe.as_ref()
     }
 
     /// Every joint's range implied by the coordinate bounds (a frozen joint: its value).
@@ -454,11 +464,13 @@ impl HandModelBuilder {
                 .map_err(|source| ModelError::Coupling { modality, source })?;
             let bounds =
                 effective_bounds(&resolved, &set, &limits).map_err(|source| ModelError::Rom { modality, source })?;
+            let frozen_outside_safe = frozen_outside_safe(&resolved, &limits);
             modalities.push(ModalityModel {
                 modality,
                 set,
                 resolved,
                 bounds,
+                frozen_outside_safe,
             });
         }
         let modalities: [ModalityModel; 5] = modalities.try_into().expect("one entry per modality was pushed");

@@ -290,6 +290,21 @@ pub fn effective_bounds(
         .collect()
 }
 
+/// The first joint that `resolved` freezes at a value outside the patient's safe limits (the
+/// anatomical envelope is checked by [`effective_bounds`]). Such a modality still builds, since
+/// the model's other modalities stay usable, but no pose of it lies inside the effective ROM
+/// (DESIGN.md section 3: a frozen joint requires lo <= b_j <= hi of the model itself), so nothing
+/// may be commanded in it.
+pub fn frozen_outside_safe(resolved: &ResolvedCoupling, limits: &JointLimits) -> Option<RomViolation> {
+    JointId::ALL.into_iter().find_map(|j| match resolved.dependency(j) {
+        Dependency::Frozen { value } => {
+            let (lo, hi) = limits.joint_range(j);
+            check_one(j, value, &lo, &hi).err()
+        }
+        Dependency::Independent { .. } | Dependency::Coupled { .. } => None,
+    })
+}
+
 /// Checks `q` against the effective bounds.
 pub fn check_coordinates(bounds: &[CoordinateBounds], q: &[f64]) -> Result<(), RomViolation> {
     for (b, &v) in bounds.iter().zip(q) {

@@ -14,6 +14,7 @@ use super::coupling::Modality;
 use super::fk::HandPose;
 use super::joint::{Finger, JointId};
 use super::model::HandModel;
+use super::rom::RomViolation;
 
 /// Which point of the finger to trace.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -65,6 +66,10 @@ pub enum WorkspaceError {
     },
     #[error("voxel_edge = {edge} m is too small for a workspace extending {extent} m from the hand origin")]
     VoxelGridTooFine { edge: f64, extent: f64 },
+    /// The modality holds a joint frozen outside the patient's safe limits: no sample would be
+    /// inside the effective ROM.
+    #[error("modality: no pose is inside the safe range: {0}")]
+    FrozenOutsideSafe(RomViolation),
 }
 
 /// One sampled coordinate of the grid.
@@ -193,6 +198,9 @@ pub fn sample_workspace(
     }
 
     let m = model.modality(modality);
+    if let Some(v) = m.frozen_outside_safe() {
+        return Err(WorkspaceError::FrozenOutsideSafe(*v));
+    }
     let mask = m.coordinates_of_finger(finger);
     let mut total: u128 = 1;
     let mut axes = Vec::new();

@@ -844,6 +844,88 @@ async fn oversized_messages_are_resource_exhausted() {
     );
 }
 
+/// A contracture (index MCP safe in [10, 40] deg) against the middle exercise, which holds the
+/// index MCP at 0: nothing is computed in that modality (FAILED_PRECONDITION naming the joint and
+/// the safe limit), while the circular modality, where the joint moves, still answers.
+#[tokio::test]
+async fn a_modality_holding_a_joint_outside_its_safe_range_is_refused() {
+    const MIDDLE_EXERCISE: i32 = 4;
+    const MIDDLE_MCP_FE: i32 = 7;
+    const FINGER_MIDDLE: i32 = 2;
+    let app = TestApp::spawn().await;
+    let p = app.create_patient("P-contracture").await;
+    let mut with_safe = spec(RIGHT, 0.185);
+    with_safe.safe_limits = vec![proto::JointLimit {
+        joint: INDEX_MCP_FE,
+        lower_rad: 10f64.to_radians(),
+        upper_rad: 40f64.to_radians(),
+    }];
+    let version = app.create_model(&p.name, with_safe).await.name;
+    let refused = |e: &tonic::Status| {
+        assert_error(e, Code::FailedPrecondition, "IndexMCP_FE", "FROZEN_OUTSIDE_SAFE_ROM");
+        let details = tonic_types::StatusExt::get_error_details(e);
+        let meta = &details.error_info().expect("ErrorInfo").metadata;
+        assert_eq!(meta.get("field").map(String::as_str), Some("modality"), "{meta:?}");
+        assert_eq!(meta.get("joint").map(String::as_str), Some("IndexMCP_FE"), "{meta:?}");
+        assert_eq!(meta.get("limit_kind").map(String::as_str), Some("safe"), "{meta:?}");
+        assert_eq!(meta.get("value_rad").map(String::as_str), Some("0"), "{meta:?}");
+    };
+    for clamp in [false, true] {
+        let mut req = fk_request(&version, vec![jv(MIDDLE_MCP_FE, 0.5)]);
+        req.modality = MIDDLE_EXERCISE;
+        req.clamp = clamp;
+        refused(&app.kinematics().forward_kinematics(req).await.unwrap_err());
+    }
+    let mut ik = ik_request(&version, 0.0, 0.1, 0.0);
+    ik.modality = MIDDLE_EXERCISE;
+    if let Some(problem) = ik.problem.as_mut() {
+        problem.targets[0].finger = FINGER_MIDDLE;
+    }
+    refused(&app.kinematics().inverse_kinematics(ik.clone()).await.unwrap_err());
+    let batch = proto::BatchInverseKinematicsRequest {
+        model: ik.model.clone(),
+        modality: MIDDLE_EXERCISE,
+        problems: vec![ik.problem.clone().unwrap_or_default()],
+        options: None,
+    };
+    refused(&app.kinematics().batch_inverse_kinematics(batch).await.unwrap_err());
+    let ws = proto::WorkspaceRequest {
+        model: version_ref(&version),
+        modality: MIDDLE_EXERCISE,
+        finger: FINGER_MIDDLE,
+        joint: 0,
+        step_rad: 0.1,
+        voxel_edge_m: 0.0,
+    };
+    refused(&app.kinematics().workspace(ws).await.unwrap_err());
+    // Full joint angles are checked joint by joint, whatever the modality.
+    let mut req = fk_request(&version, vec![]);
+    req.modality = MIDDLE_EXERCISE;
+    req.input = Some(proto::PoseInput {
+        angles: Some(Angles::Joints(proto::JointAngles {
+            values: vec![jv(INDEX_MCP_FE, 0.3)],
+        })),
+    });
+    app.kinematics().forward_kinematics(req).await.unwrap();
+    // The circular modality moves the index MCP: its answers stay inside the safe range.
+    app.kinematics()
+        .forward_kinematics(fk_request(&version, vec![jv(INDEX_MCP_FE, 0.3)]))
+        .await
+        .unwrap();
+    let r = app
+        .kinematics()
+        .inverse_kinematics(ik_request(&version, 0.0, 0.1, 0.0))
+        .await
+        .unwrap()
+        .into_inner();
+    let mcp =
+        r.q.iter()
+            .find(|v| v.joint == INDEX_MCP_FE)
+            .expect("index MCP in q")
+            .value_rad;
+    assert!((10f64.to_radians()..=40f64.to_radians()).contains(&mcp), "{mcp}");
+}
+
 #[tokio::test]
 async fn workspace_streams_the_papers_index_grid() {
     let (app, version) = app_with_model().await;
