@@ -148,7 +148,8 @@ fn sample_error(e: SampleError, layout: &SampleLayout, width: usize) -> ApiError
         SampleError::NotFinite { sample, column, .. } => {
             (format!("values[{}]", sample * width + column), "VALUE_NOT_FINITE")
         }
-        SampleError::AngleOutOfDomain { sample, column, .. } => {
+        SampleError::AngleOutOfDomain { sample, column, .. }
+        | SampleError::DerivedAngleOutOfDomain { sample, column, .. } => {
             (format!("values[{}]", sample * width + column), "ANGLE_OUT_OF_DOMAIN")
         }
         SampleError::TargetTooFar { sample, finger, .. } => {

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::chunk::ChunkData;
 use super::imu::{ImuError, ImuLayout, Segment};
-use crate::kinematics::{Finger, HandModel, IkOptions, IkTarget, JOINT_COUNT, JointId, Modality};
+use crate::kinematics::{Coupling, Finger, HandModel, IkOptions, IkTarget, JOINT_COUNT, JointId, Modality};
 
 /// What one sample holds (proto `SampleKind`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -87,6 +87,17 @@ pub enum SampleError {
     NotFinite { sample: usize, column: usize, value: f64 },
     #[error("sample {sample} value {column}: {value} rad is outside [-pi, pi]")]
     AngleOutOfDomain { sample: usize, column: usize, value: f64 },
+    /// A joint angle derived through the modality's couplings (e.g. thumb IP = 5/4 thumb MCP)
+    /// beyond pi: `column` is the sent value it follows (the first of the sample for IMU rows).
+    #[error(
+        "sample {sample} value {column}: {joint} = {value} rad, derived through the modality's couplings, is outside [-pi, pi]"
+    )]
+    DerivedAngleOutOfDomain {
+        sample: usize,
+        column: usize,
+        joint: JointId,
+        value: f64,
+    },
     #[error("sample {sample}: the {finger} fingertip is {distance} m from the hand origin, more than 1 m")]
     TargetTooFar {
         sample: usize,
@@ -133,8 +144,9 @@ enum Conversion {
     Coordinates,
     JointAngles,
     Fingertips {
-        /// The model with its safe limits removed: fingertip IK solves inside the anatomical
-        /// envelope, so a patient beyond a safe limit is seen (flagged), not hidden.
+        /// The model with its safe limits and the modality's coordinate bounds removed: fingertip
+        /// IK solves inside the anatomical envelope, so a patient beyond a safe limit is seen
+        /// (flagged), not hidden.
         anatomical: Box<HandModel>,
         fingers: Vec<Finger>,
         seed: Option<Vec<f64>>,
@@ -183,10 +195,17 @@ impl SampleConverter {
                         return Err(LayoutError::DuplicateFingertip(i, *f));
                     }
                 }
+                // DESIGN 6: fingertip IK solves inside the anatomical envelope, so neither the
+                // patient's safe limits nor the modality's own coordinate bounds (paper Tables
+                // 1-3, e.g. index MCP abduction +/-15 deg against +/-30 anatomical) clip a
+                // measurement; the couplings stay.
+                let mut set = m.couplings().clone();
                 let mut builder = model.to_builder();
                 for j in JointId::ALL {
                     builder = builder.safe_limits(j, None);
+                    set = set.with_coordinate_bounds(j, None);
                 }
+                builder = builder.couplings(modality, set);
                 let anatomical = builder.build().map_err(|e| LayoutError::Model(e.to_string()))?;
                 let measured = mask(
                     layout
@@ -218,14 +237,7 @@ impl SampleConverter {
                     .collect();
                 let imu = ImuLayout::new(model, &sensors)?;
                 let sensed = imu.measured_mask();
-                // A joint coupled as `child = K parent + B` to a measured parent follows it.
-                let derived: Vec<_> = m
-                    .couplings()
-                    .couplings()
-                    .iter()
-                    .filter(|c| sensed & (1 << c.child.index()) == 0 && sensed & (1 << c.parent.index()) != 0)
-                    .map(|c| (c.child, c.parent, c.k, c.b))
-                    .collect();
+                let derived = derivation_order(m.couplings().couplings(), sensed);
                 let measured = sensed | mask(derived.iter().map(|d| d.0));
                 (
                     measured,
@@ -307,8 +319,17 @@ impl SampleConverter {
                         });
                     }
                     if let Some(j) = joints.as_mut() {
-                        j.extend_from_slice(&resolved.joint_angles(row).0);
-                        theta.copy_from_slice(&j[j.len() - JOINT_COUNT..]);
+                        theta = resolved.joint_angles(row).0;
+                        if let Some((joint, value)) = beyond_pi(&theta) {
+                            let column = resolved.map(joint).coordinate.unwrap_or(0);
+                            return Err(SampleError::DerivedAngleOutOfDomain {
+                                sample,
+                                column,
+                                joint,
+                                value,
+                            });
+                        }
+                        j.extend_from_slice(&theta);
                     } else {
                         theta.copy_from_slice(row);
                     }
@@ -374,6 +395,14 @@ impl SampleConverter {
                     for (child, parent, k, b) in derived.iter() {
                         theta[child.index()] = k * theta[parent.index()] + b;
                     }
+                    if let Some((joint, value)) = beyond_pi(&theta) {
+                        return Err(SampleError::DerivedAngleOutOfDomain {
+                            sample,
+                            column: 0,
+                            joint,
+                            value,
+                        });
+                    }
                     if let Some(j) = joints.as_mut() {
                         j.extend_from_slice(&theta);
                     }
@@ -396,6 +425,35 @@ impl SampleConverter {
             residuals,
         })
     }
+}
+
+/// The couplings `child = K parent + B` that give unsensed joints from sensed ones, in an order
+/// in which every parent is known before its child: a chain (index MCP -> middle MCP -> middle
+/// PIP -> middle DIP in the index exercise) is followed to its end, not one level deep.
+fn derivation_order(couplings: &[Coupling], sensed: u32) -> Vec<(JointId, JointId, f64, f64)> {
+    let mut known = sensed;
+    let mut order = Vec::new();
+    loop {
+        let before = order.len();
+        for c in couplings {
+            let (child, parent) = (1 << c.child.index(), 1 << c.parent.index());
+            if known & child == 0 && known & parent != 0 {
+                known |= child;
+                order.push((c.child, c.parent, c.k, c.b));
+            }
+        }
+        if order.len() == before {
+            return order;
+        }
+    }
+}
+
+/// The first joint angle outside [-pi, pi].
+fn beyond_pi(theta: &[f64; JOINT_COUNT]) -> Option<(JointId, f64)> {
+    JointId::ALL
+        .into_iter()
+        .map(|j| (j, theta[j.index()]))
+        .find(|(_, v)| v.abs() > PI)
 }
 
 fn mask(joints: impl IntoIterator<Item = JointId>) -> u32 {
@@ -545,5 +603,111 @@ mod tests {
         resumed.resume_after(&stored);
         let got = resumed.convert(&model, vec![0.02, 0.03], second).unwrap();
         assert_eq!(got, expected);
+    }
+
+    #[test]
+    fn a_derived_angle_beyond_pi_refuses_the_chunk_naming_the_coordinate_it_follows() {
+        let model = HandModel::default_median_male();
+        let m = model.modality(Modality::Circular);
+        let mut c = SampleConverter::new(&model, Modality::Circular, &layout(SampleKind::Coordinates)).unwrap();
+        // Thumb IP = 5/4 thumb MCP: a thumb MCP of 3.0 rad (within [-pi, pi]) gives 3.75 rad.
+        let column = m
+            .resolved()
+            .map(JointId::ThumbIP)
+            .coordinate
+            .expect("thumb IP follows a coordinate");
+        let mut q = m.centre();
+        q[column] = 3.0;
+        match c.convert(&model, vec![0.0], q) {
+            Err(SampleError::DerivedAngleOutOfDomain {
+                sample: 0,
+                column: got,
+                joint: JointId::ThumbIP,
+                value,
+            }) => {
+                assert_eq!(got, column);
+                assert!(value > PI, "{value}");
+            }
+            other => panic!("expected DerivedAngleOutOfDomain, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn imu_derivation_follows_a_coupling_chain_to_its_end() {
+        // Index exercise: middle MCP follows the index MCP, and the middle PIP and DIP follow
+        // the middle MCP; with only the index MCP sensed all three are derived, parents first.
+        let set = crate::kinematics::CouplingSet::preset(Modality::IndexExercise);
+        let sensed = mask([JointId::IndexMCP_FE]);
+        let order = derivation_order(set.couplings(), sensed);
+        let derived: Vec<JointId> = order.iter().map(|d| d.0).collect();
+        for j in [JointId::MiddleMCP_FE, JointId::MiddlePIP, JointId::MiddleDIP] {
+            assert!(derived.contains(&j), "{j} not derived: {derived:?}");
+        }
+        let mut known = sensed;
+        for (child, parent, ..) in &order {
+            assert!(
+                known & (1 << parent.index()) != 0,
+                "{child} derived before its parent {parent}"
+            );
+            known |= 1 << child.index();
+        }
+        // Every coupling whose parent is known is used; no sensed joint is overwritten.
+        for c in set.couplings() {
+            if known & (1 << c.parent.index()) != 0 {
+                assert!(known & (1 << c.child.index()) != 0, "{} not derived", c.child);
+            }
+            assert!(!(derived.contains(&c.child) && sensed & (1 << c.child.index()) != 0));
+        }
+        let values: Vec<(JointId, f64)> = {
+            let mut theta = [0.0; JOINT_COUNT];
+            theta[JointId::IndexMCP_FE.index()] = 1.0;
+            for (child, parent, k, b) in &order {
+                theta[child.index()] = k * theta[parent.index()] + b;
+            }
+            [JointId::MiddleMCP_FE, JointId::MiddlePIP]
+                .iter()
+                .map(|j| (*j, theta[j.index()]))
+                .collect()
+        };
+        let resolved = set.resolve().unwrap();
+        for (j, v) in values {
+            let m = resolved.map(j);
+            let k = resolved.map(JointId::IndexMCP_FE);
+            assert_eq!(m.coordinate, k.coordinate);
+            assert!((v - (m.a / k.a + m.b)).abs() < 1e-12, "{j}: {v} vs A q + b");
+        }
+    }
+
+    #[test]
+    fn fingertip_ik_solves_beyond_the_modality_bounds_inside_the_anatomical_envelope() {
+        // Index MCP abduction of 20 deg: outside the circular modality's +/-15 deg (Table 1),
+        // inside the anatomical +/-30 deg. The stored angle is the measured one, not 15 deg.
+        let model = HandModel::default_median_male();
+        let m = model.modality(Modality::Circular);
+        let aa = m
+            .coordinates()
+            .iter()
+            .position(|j| *j == JointId::IndexMCP_AA)
+            .expect("index MCP abduction is a circular coordinate");
+        assert!(m.bounds()[aa].upper.value < 20f64.to_radians());
+        let mut q = m.centre();
+        q[aa] = 20f64.to_radians();
+        let theta = m.resolved().joint_angles(&q);
+        let tip = model.forward(&theta).tip(Finger::Index).translation.vector;
+        let l = SampleLayout {
+            kind: SampleKind::Fingertips,
+            fingertips: vec![Finger::Index],
+            sensors: Vec::new(),
+        };
+        let mut c = SampleConverter::new(&model, Modality::Circular, &l).unwrap();
+        let chunk = c.convert(&model, vec![0.0], vec![tip.x, tip.y, tip.z]).unwrap();
+        let residual = chunk.residuals.as_ref().unwrap()[0];
+        assert!(residual < 1e-5, "residual {residual}");
+        let got = chunk.joint_angles()[JointId::IndexMCP_AA.index()];
+        assert!(
+            (got - 20f64.to_radians()).abs() < 1e-3,
+            "index MCP AA {} deg",
+            got.to_degrees()
+        );
     }
 }
