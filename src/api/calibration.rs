@@ -18,7 +18,9 @@ use crate::calibration::identify::{
 };
 use crate::calibration::scaling::{build_model, coefficients_source};
 use crate::domain::recording::{self, RecordingSamples, StoredHeader};
-use crate::domain::{AxisOverride, ClinicId, ModelVersionName, PatientId, Provenance, RecordingName, RequestId};
+use crate::domain::{
+    AxisOverride, ClinicId, HAND_LENGTH_DEFINITION, ModelVersionName, PatientId, Provenance, RecordingName, RequestId,
+};
 use crate::kinematics::segment_frame::override_from_segment_axis;
 use crate::kinematics::{JointId, Side};
 use crate::proto;
@@ -694,6 +696,7 @@ impl CalibrationService for Calibration {
                     estimate.axis.z
                 ),
                 created_at: now_micros(),
+                hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
             };
             let new = new_version(&spec, &provenance)?;
             let created = self

@@ -12,7 +12,7 @@ use super::error::{ApiError, ApiResult};
 use super::patients::{page_size, split_page};
 use super::{AppState, record_patient, rpc};
 use crate::calibration::scaling::{build_model, coefficients_source};
-use crate::domain::{ClinicId, ModelSpec, ModelVersionName, PatientId, Provenance, RequestId};
+use crate::domain::{ClinicId, HAND_LENGTH_DEFINITION, ModelSpec, ModelVersionName, PatientId, Provenance, RequestId};
 use crate::proto;
 use crate::proto::model_service_server::ModelService;
 use crate::store::{ModelVersionRecord, NewModelVersion, StoreError};
@@ -58,6 +58,7 @@ pub(super) fn version_to_proto(r: &ModelVersionRecord) -> ApiResult<proto::Model
             changed_by: p.changed_by,
             reason: p.reason,
             create_time: Some(timestamp(p.created_at)),
+            hand_length_definition: p.hand_length_definition,
         }),
     })
 }
@@ -210,6 +211,7 @@ impl ModelService for Models {
                 changed_by,
                 reason,
                 created_at: now_micros(),
+                hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
             };
             let new = new_version(&spec, &provenance)?;
             let created = self

@@ -9,7 +9,10 @@ use std::fmt;
 
 use uuid::Uuid;
 
-pub use spec::{AxisOverride, CouplingOverride, ModelSpec, Provenance, ScalingMethod, SegmentLength, SegmentOverride};
+pub use spec::{
+    AxisOverride, CouplingOverride, HAND_LENGTH_DEFINITION, ModelSpec, Provenance, ScalingMethod, SegmentLength,
+    SegmentOverride,
+};
 pub use tenancy::{ApiKeyId, ApiKeyToken, Caller, ClinicId, Role, SecretDigest};
 
 /// A request field that failed validation: which field, and why.

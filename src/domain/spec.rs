@@ -88,6 +88,15 @@ pub struct SegmentLength {
     pub source: String,
 }
 
+/// What the hand length of every version measures (DESIGN.md section 4): the scaling
+/// coefficients are defined on it, so it is stored with the measurement.
+pub const HAND_LENGTH_DEFINITION: &str =
+    "distal wrist crease to the tip of the extended middle finger (Buchholz, Armstrong & Goldstein 1992)";
+
+fn hand_length_definition() -> String {
+    HAND_LENGTH_DEFINITION.to_owned()
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Provenance {
     pub scaling_method: ScalingMethod,
@@ -97,4 +106,22 @@ pub struct Provenance {
     pub reason: String,
     /// Microseconds since the Unix epoch.
     pub created_at: i64,
+    /// How the spec's hand length was measured. Versions stored before the field existed were
+    /// measured the same way (the service has only ever accepted this definition).
+    #[serde(default = "hand_length_definition")]
+    pub hand_length_definition: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn provenance_stored_before_the_definition_field_reads_with_the_definition_used() {
+        let old = r#"{"scaling_method":"buchholz1992","coefficients":"c","segments":[],"changed_by":"a","reason":"r","created_at":1}"#;
+        let p: Provenance = serde_json::from_str(old).unwrap();
+        assert_eq!(p.hand_length_definition, HAND_LENGTH_DEFINITION);
+        let again: Provenance = serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
+        assert_eq!(again, p);
+    }
 }

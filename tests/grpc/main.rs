@@ -320,6 +320,22 @@ async fn versions_are_numbered_per_patient_with_provenance() {
         .unwrap();
     assert!((index_l1.length_m - 0.374 * 0.185).abs() < 1e-12);
     assert_eq!(prov.changed_by, "test");
+    // The definition of the hand length is stored with the measurement and read back.
+    assert!(
+        prov.hand_length_definition
+            .starts_with("distal wrist crease to the tip of the extended middle finger"),
+        "{prov:?}"
+    );
+    let stored = app
+        .models()
+        .get_model_version(proto::GetModelVersionRequest { name: v1.name.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        stored.provenance.as_ref().map(|p| p.hand_length_definition.as_str()),
+        Some(prov.hand_length_definition.as_str())
+    );
     let latest = |side| {
         let mut c = app.models();
         let parent = p.name.clone();
