@@ -2,6 +2,7 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::time::Duration;
 
 use clap::{Args, ValueEnum};
 
@@ -66,6 +67,25 @@ pub struct ServeConfig {
     /// Streaming calls one clinic may have open at once.
     #[arg(long, env = "HANDMODEL_MAX_STREAMS_PER_CLINIC", default_value_t = 8)]
     pub max_streams_per_clinic: usize,
+    /// Seconds a client stream (session ingest, recording upload) may go without a message before
+    /// the call ends with DEADLINE_EXCEEDED and frees its stream slot (0: no limit).
+    #[arg(long, env = "HANDMODEL_STREAM_IDLE_TIMEOUT_S", default_value_t = 60)]
+    pub stream_idle_timeout_s: u64,
+    /// Seconds between HTTP/2 keepalive pings on each connection (0: no pings).
+    #[arg(long, env = "HANDMODEL_HTTP2_KEEPALIVE_INTERVAL_S", default_value_t = 30)]
+    pub http2_keepalive_interval_s: u64,
+    /// Seconds a keepalive ping may go unanswered before the connection and its calls are closed.
+    #[arg(
+        long,
+        env = "HANDMODEL_HTTP2_KEEPALIVE_TIMEOUT_S",
+        default_value_t = 20,
+        value_parser = clap::value_parser!(u64).range(1..)
+    )]
+    pub http2_keepalive_timeout_s: u64,
+    /// Seconds an accepted TCP connection may be silent before the OS starts keepalive probes
+    /// (0: no TCP keepalive).
+    #[arg(long, env = "HANDMODEL_TCP_KEEPALIVE_S", default_value_t = 60)]
+    pub tcp_keepalive_s: u64,
     /// `synchronous = FULL`: every acknowledged write is fsynced, so it survives a power loss or an
     /// OS crash too (the default, NORMAL, survives a crash of the server process).
     #[arg(long, env = "HANDMODEL_SYNCHRONOUS_FULL")]
@@ -79,6 +99,11 @@ pub struct ServeConfig {
     /// PEM CA certificate(s): require client certificates signed by it (mutual TLS).
     #[arg(long, env = "HANDMODEL_TLS_CLIENT_CA", requires = "tls_cert")]
     pub tls_client_ca: Option<PathBuf>,
+}
+
+/// A setting in seconds where 0 means "no limit".
+pub fn optional_seconds(seconds: u64) -> Option<Duration> {
+    (seconds > 0).then(|| Duration::from_secs(seconds))
 }
 
 impl ServeConfig {
@@ -103,6 +128,10 @@ impl ServeConfig {
             rate_limit_burst: 2_000,
             request_timeout_s: 300,
             max_streams_per_clinic: 8,
+            stream_idle_timeout_s: 60,
+            http2_keepalive_interval_s: 30,
+            http2_keepalive_timeout_s: 20,
+            tcp_keepalive_s: 60,
             synchronous_full: false,
             tls_cert: None,
             tls_key: None,
@@ -117,5 +146,52 @@ impl ServeConfig {
             path.push(".key");
             PathBuf::from(path)
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        serve: ServeConfig,
+    }
+
+    fn parse(args: &[&str]) -> Result<ServeConfig, clap::Error> {
+        use clap::Parser;
+        Cli::try_parse_from(std::iter::once("handmodel").chain(args.iter().copied())).map(|c| c.serve)
+    }
+
+    #[test]
+    fn stream_and_keepalive_limits_have_safe_defaults_and_a_ping_timeout_is_never_zero() {
+        let c = parse(&[]).expect("defaults parse");
+        assert_eq!(
+            (
+                c.stream_idle_timeout_s,
+                c.http2_keepalive_interval_s,
+                c.http2_keepalive_timeout_s,
+                c.tcp_keepalive_s
+            ),
+            (60, 30, 20, 60)
+        );
+        let c = parse(&["--stream-idle-timeout-s", "0", "--http2-keepalive-interval-s", "0"]).expect("0 is off");
+        assert_eq!((c.stream_idle_timeout_s, c.http2_keepalive_interval_s), (0, 0));
+        // A zero ping timeout would drop every connection at its first ping.
+        assert!(parse(&["--http2-keepalive-timeout-s", "0"]).is_err());
+        assert_eq!(
+            parse(&["--http2-keepalive-timeout-s", "5"])
+                .map(|c| c.http2_keepalive_timeout_s)
+                .ok(),
+            Some(5)
+        );
+    }
+
+    #[test]
+    fn zero_seconds_is_no_limit() {
+        assert_eq!(optional_seconds(0), None);
+        assert_eq!(optional_seconds(1), Some(Duration::from_secs(1)));
+        assert_eq!(optional_seconds(60), Some(Duration::from_secs(60)));
     }
 }

@@ -5,16 +5,19 @@
 //! - Non-vectored writes: on a socket that reports vectored writes, h2 writes every DATA frame of
 //!   256 bytes or more in its own `writev`; reporting none makes it coalesce frames up to 1 KiB
 //!   into its buffer first, one system call for several answers (measured +20 % FK calls/s).
+//! - TCP keepalive (optional): probes a connection that has gone quiet, so one whose peer
+//!   vanished is closed by the OS even where HTTP/2 pings are off or have not started (a stalled
+//!   TLS handshake). `serve_with_incoming` ignores tonic's own TCP keepalive setting too.
 
 use std::io::IoSlice;
 use std::pin::Pin;
 use std::task::{Context, Poll};
+use std::time::Duration;
 
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio_stream::Stream;
-use tokio_stream::wrappers::TcpListenerStream;
-use tonic::transport::server::{Connected, TcpConnectInfo};
+use tonic::transport::server::{Connected, TcpConnectInfo, TcpIncoming};
 
 /// An accepted connection that makes h2 buffer small frames (see the module comment).
 pub struct Connection(TcpStream);
@@ -58,13 +61,49 @@ impl Connected for Connection {
     }
 }
 
-/// The listener's connections with `TCP_NODELAY` set, wrapped in [`Connection`].
-pub fn incoming(listener: TcpListener) -> impl Stream<Item = std::io::Result<Connection>> {
-    tokio_stream::StreamExt::map(TcpListenerStream::new(listener), |accepted| {
-        accepted.map(|stream| {
-            // Best effort: a socket that refuses the option still serves, only slower.
-            let _ = stream.set_nodelay(true);
-            Connection(stream)
-        })
-    })
+/// Seconds between TCP keepalive probes once they start, and how many go unanswered before the
+/// OS drops the connection: a dead peer is noticed about 30 s after the probes begin.
+const KEEPALIVE_PROBE_INTERVAL: Duration = Duration::from_secs(10);
+const KEEPALIVE_PROBES: u32 = 3;
+
+/// The listener's connections with `TCP_NODELAY` set and, with `keepalive`, TCP keepalive probes
+/// after that much silence, wrapped in [`Connection`]. A socket that refuses an option still
+/// serves (tonic logs a warning).
+pub fn incoming(listener: TcpListener, keepalive: Option<Duration>) -> impl Stream<Item = std::io::Result<Connection>> {
+    let accepted = TcpIncoming::from(listener)
+        .with_nodelay(Some(true))
+        .with_keepalive(keepalive)
+        // Without a keepalive time these would switch keepalive on with the OS's default time.
+        .with_keepalive_interval(keepalive.map(|_| KEEPALIVE_PROBE_INTERVAL))
+        .with_keepalive_retries(keepalive.map(|_| KEEPALIVE_PROBES));
+    tokio_stream::StreamExt::map(accepted, |accepted| accepted.map(Connection))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Whether the accepted socket of a fresh connection has SO_KEEPALIVE and TCP_NODELAY set.
+    async fn accepted_options(keepalive: Option<Duration>) -> (bool, bool) {
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("binds");
+        let addr = listener.local_addr().expect("address");
+        let mut connections = Box::pin(incoming(listener, keepalive));
+        let _client = TcpStream::connect(addr).await.expect("connects");
+        let accepted = tokio_stream::StreamExt::next(&mut connections)
+            .await
+            .expect("a connection")
+            .expect("accepted");
+        let nodelay = accepted.0.nodelay().expect("nodelay readable");
+        let std = accepted.0.into_std().expect("a std socket");
+        let keepalive = tokio::net::TcpSocket::from_std_stream(std)
+            .keepalive()
+            .expect("keepalive readable");
+        (keepalive, nodelay)
+    }
+
+    #[tokio::test]
+    async fn accepted_sockets_get_nodelay_and_the_configured_keepalive() {
+        assert_eq!(accepted_options(Some(Duration::from_secs(60))).await, (true, true));
+        assert_eq!(accepted_options(None).await, (false, true));
+    }
 }

@@ -21,7 +21,7 @@ use crate::api::patients::Patients;
 use crate::api::sessions::Sessions;
 use crate::api::streams::StreamSlots;
 use crate::api::{AppState, Limits};
-use crate::config::ServeConfig;
+use crate::config::{ServeConfig, optional_seconds};
 use crate::domain::{ApiKeyToken, Role};
 use crate::proto;
 use crate::proto::calibration_service_server::CalibrationServiceServer;
@@ -145,7 +145,7 @@ impl Application {
                 key_cache_ttl: Duration::from_millis(config.key_cache_ttl_ms),
                 rate_per_key: NonZeroU32::new(config.rate_limit_per_key),
                 rate_burst: NonZeroU32::new(config.rate_limit_burst).unwrap_or(NonZeroU32::MIN),
-                request_timeout: (config.request_timeout_s > 0).then(|| Duration::from_secs(config.request_timeout_s)),
+                request_timeout: optional_seconds(config.request_timeout_s),
             },
         ));
         let state = Arc::new(AppState {
@@ -161,6 +161,7 @@ impl Application {
                 max_workspace_samples: config.max_workspace_samples,
                 max_samples_per_chunk: config.max_samples_per_chunk,
                 max_recording_samples: config.max_recording_samples,
+                stream_idle_timeout: optional_seconds(config.stream_idle_timeout_s),
                 ..Limits::default()
             },
             streams: StreamSlots::new(config.max_streams_per_clinic),
@@ -225,7 +226,12 @@ impl Application {
             .max_encoding_message_size(max);
         let grace = Duration::from_secs(self.config.shutdown_grace_s);
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let mut builder = Server::builder();
+        // Keepalive pings find connections whose peer vanished without a FIN or RST (a glove whose
+        // Wi-Fi died): an unanswered ping closes the connection, which ends its calls and frees
+        // their stream slots.
+        let mut builder = Server::builder()
+            .http2_keepalive_interval(optional_seconds(self.config.http2_keepalive_interval_s))
+            .http2_keepalive_timeout(Some(Duration::from_secs(self.config.http2_keepalive_timeout_s)));
         if let Some(tls) = self.tls {
             builder = builder.tls_config(tls)?;
         }
@@ -240,11 +246,14 @@ impl Application {
             .add_service(kinematics)
             .add_service(calibration)
             .add_service(sessions)
-            .serve_with_incoming_shutdown(crate::net::incoming(self.listener), async move {
-                shutdown.await;
-                tracing::info!("shutting down: finishing in-flight calls");
-                let _ = stop_tx.send(());
-            });
+            .serve_with_incoming_shutdown(
+                crate::net::incoming(self.listener, optional_seconds(self.config.tcp_keepalive_s)),
+                async move {
+                    shutdown.await;
+                    tracing::info!("shutting down: finishing in-flight calls");
+                    let _ = stop_tx.send(());
+                },
+            );
         // In-flight calls, then the workers of streaming calls whose client has gone (an ingest
         // may still be committing chunks it received): only then is the store closed.
         let drained = async {

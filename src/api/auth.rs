@@ -49,7 +49,8 @@ pub struct AuthSettings {
     pub rate_per_key: Option<NonZeroU32>,
     /// Requests a key may make at once above the sustained rate.
     pub rate_burst: NonZeroU32,
-    /// Longest time any unary call may take (`None`: only the client's deadline).
+    /// Longest time any call may take (`None`: only the client's deadline). The layer enforces it
+    /// on handlers; the workers of streaming calls read it from [`RequestContext::deadline`].
     pub request_timeout: Option<Duration>,
 }
 

@@ -3,7 +3,6 @@
 use std::sync::Arc;
 
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
-use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::context;
@@ -11,6 +10,7 @@ use super::convert::{joint, joint_to_proto, side, side_to_proto, timestamp, vect
 use super::error::{ApiError, ApiResult};
 use super::models::{bounded_text, decode_record, new_version, now_micros, version_to_proto};
 use super::patients::{page_size, split_page};
+use super::streams::StreamClock;
 use super::{AppState, record_patient, rpc};
 use crate::calibration::identify::{
     AxisEstimate, IdentifyOptions, OrientationRecording, Quality, RawRecording, RawSamples, identify_axis,
@@ -434,10 +434,16 @@ impl CalibrationService for Calibration {
             let ctx = context(&req)?;
             let _slot = self.state.streams.acquire(ctx.caller.clinic)?;
             let limits = self.state.limits;
+            // The auth layer's deadline covers this handler (it reads the whole stream); the idle
+            // limit ends an upload whose client went silent well before it.
+            let clock = StreamClock {
+                deadline: ctx.deadline,
+                idle: limits.stream_idle_timeout,
+            };
             let mut stream = req.into_inner();
-            let first = stream
-                .next()
-                .await
+            let first = clock
+                .next(&mut stream)
+                .await?
                 .ok_or_else(|| ApiError::field("header", "FIELD_REQUIRED", "the stream ended before its header"))?
                 .map_err(ApiError::Stream)?;
             let Some(proto::upload_recording_request::Part::Header(h)) = first.part else {
@@ -451,7 +457,7 @@ impl CalibrationService for Calibration {
             record_patient(&h.patient);
             let mut collecting = Collecting::new(&h);
             let mut sequence = 0u32;
-            while let Some(message) = stream.next().await {
+            while let Some(message) = clock.next(&mut stream).await? {
                 let message = message.map_err(ApiError::Stream)?;
                 let at = format!("chunks[{sequence}]");
                 let chunk = match message.part {

@@ -64,6 +64,13 @@ pub enum ApiError {
         code: &'static str,
         reason: String,
     },
+    /// A client stream sent nothing for the server's idle limit (a client that vanished without
+    /// closing its connection, such as a glove whose Wi-Fi died).
+    #[error(
+        "the request stream sent no message for {} s; the call is closed (what was acknowledged is kept)",
+        idle_timeout.as_secs_f64()
+    )]
+    StreamIdle { idle_timeout: std::time::Duration },
     /// A client stream failed to deliver a message (transport error, oversized message).
     #[error("request stream: {}", .0.message())]
     Stream(Status),
@@ -134,6 +141,13 @@ impl From<ApiError> for Status {
                 status(Code::ResourceExhausted, "TOO_MANY_STREAMS", message, meta, None)
             }
             ApiError::DeadlineExceeded => status(Code::DeadlineExceeded, "DEADLINE_EXCEEDED", message, none(), None),
+            // DEADLINE_EXCEEDED rather than CANCELLED: CANCELLED tells a client that it cancelled
+            // the call, which it did not; time ran out, only a different clock than the call's
+            // deadline, and the reason tells the two apart. Clients retry both by resuming.
+            ApiError::StreamIdle { idle_timeout } => {
+                let meta = HashMap::from([("idle_timeout_ms".to_owned(), idle_timeout.as_millis().to_string())]);
+                status(Code::DeadlineExceeded, "STREAM_IDLE_TIMEOUT", message, meta, None)
+            }
             ApiError::RecordingUnfit(e) => {
                 let reason = match &e {
                     CalibrationError::TooLittleMotion { .. } => "TOO_LITTLE_MOTION",

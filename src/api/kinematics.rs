@@ -5,7 +5,6 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use tokio_stream::Stream;
-use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 
 use super::auth::{RequestContext, context};
@@ -15,7 +14,7 @@ use super::convert::{
 };
 use super::error::{ApiError, ApiResult};
 use super::models::resolve_model;
-use super::streams::StreamSlot;
+use super::streams::{Outbound, StreamSlot, answers};
 use super::{AppState, rpc};
 use crate::kinematics::ik::MAX_ORIENTATION_WEIGHT;
 use crate::kinematics::workspace::{WorkspaceError, WorkspaceOptions, WorkspacePoint, sample_workspace};
@@ -411,29 +410,33 @@ fn check_batch(state: &AppState, field: &str, n: usize) -> ApiResult<()> {
     Ok(())
 }
 
-/// What a streaming answer holds while it runs: the clinic's stream slot and the deadline.
+/// What a streaming answer holds while it runs: its method (for the log), the clinic's stream slot
+/// and the deadline.
 struct StreamTicket {
-    _slot: StreamSlot,
+    method: &'static str,
+    slot: StreamSlot,
     deadline: Option<Instant>,
 }
 
 impl StreamTicket {
-    fn new(state: &AppState, ctx: &RequestContext) -> ApiResult<StreamTicket> {
+    fn new(state: &AppState, ctx: &RequestContext, method: &'static str) -> ApiResult<StreamTicket> {
         Ok(StreamTicket {
-            _slot: state.streams.acquire(ctx.caller.clinic)?,
+            method,
+            slot: state.streams.acquire(ctx.caller.clinic)?,
             deadline: ctx.deadline,
         })
     }
 }
 
-/// Streams `results` in chunks of `chunk`, computed on a blocking thread so the async workers
-/// stay free; the channel bounds how far computation runs ahead of the client. Past the deadline
-/// the stream ends with DEADLINE_EXCEEDED and no more is computed.
+/// Streams `results` in chunks of `chunk`, each computed on the blocking pool so the async
+/// workers stay free; the channel bounds how far computation runs ahead of the client. Past the
+/// deadline the stream ends with DEADLINE_EXCEEDED and no more is computed; a client that stops
+/// reading holds the worker (and its slot) no later than the deadline either.
 fn stream_chunks<T, R, F>(
     ticket: StreamTicket,
     n: usize,
     chunk: usize,
-    mut compute: F,
+    compute: F,
     wrap: fn(u32, Vec<R>) -> T,
 ) -> ResultStream<T>
 where
@@ -441,24 +444,44 @@ where
     R: Send + 'static,
     F: FnMut(usize) -> R + Send + 'static,
 {
-    let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tokio::task::spawn_blocking(move || {
-        let ticket = ticket; // held until the last message is sent
-        let mut offset = 0;
-        while offset < n {
-            if ticket.deadline.is_some_and(|d| Instant::now() >= d) {
-                let _ = tx.blocking_send(Err(Status::from(ApiError::DeadlineExceeded)));
-                return;
-            }
-            let end = (offset + chunk).min(n);
-            let results: Vec<R> = (offset..end).map(&mut compute).collect();
-            if tx.blocking_send(Ok(wrap(offset as u32, results))).is_err() {
-                return; // the client went away
-            }
-            offset = end;
-        }
+    let StreamTicket { method, slot, deadline } = ticket;
+    let (out, answers) = answers(slot, deadline, 4);
+    tokio::spawn(async move {
+        let result = send_chunks(&out, n, chunk, compute, wrap).await;
+        out.finish(method, result);
     });
-    Box::pin(ReceiverStream::new(rx))
+    Box::pin(answers)
+}
+
+/// The loop of [`stream_chunks`]: `Ok` when every chunk is sent or the client went away.
+async fn send_chunks<T, R, F>(
+    out: &Outbound<T>,
+    n: usize,
+    chunk: usize,
+    mut compute: F,
+    wrap: fn(u32, Vec<R>) -> T,
+) -> ApiResult<()>
+where
+    R: Send + 'static,
+    F: FnMut(usize) -> R + Send + 'static,
+{
+    let mut offset = 0;
+    while offset < n {
+        out.check_deadline()?;
+        let end = (offset + chunk).min(n);
+        let (back, results) = tokio::task::spawn_blocking(move || {
+            let results: Vec<R> = (offset..end).map(&mut compute).collect();
+            (compute, results)
+        })
+        .await
+        .map_err(|e| ApiError::CorruptModel(format!("batch task failed: {e}")))?;
+        compute = back;
+        if !out.send(wrap(offset as u32, results)).await? {
+            return Ok(()); // the client went away
+        }
+        offset = end;
+    }
+    Ok(())
 }
 
 #[tonic::async_trait]
@@ -530,7 +553,7 @@ impl KinematicsService for Kinematics {
             let (frames, angles) = (r.include_joint_frames, r.include_joint_angles);
             let n = inputs.len();
             let stream = stream_chunks(
-                StreamTicket::new(&self.state, &ctx)?,
+                StreamTicket::new(&self.state, &ctx, "BatchForwardKinematics")?,
                 n,
                 self.state.limits.stream_chunk,
                 move |i| {
@@ -572,7 +595,7 @@ impl KinematicsService for Kinematics {
             let options = ik_options(r.options.as_ref())?;
             let n = problems.len();
             let stream = stream_chunks(
-                StreamTicket::new(&self.state, &ctx)?,
+                StreamTicket::new(&self.state, &ctx, "BatchInverseKinematics")?,
                 n,
                 self.state.limits.stream_chunk,
                 move |i| {
@@ -609,7 +632,7 @@ impl KinematicsService for Kinematics {
             };
             let (loaded, _) = resolve_model(&self.state, ctx.caller.clinic, r.model.as_ref()).await?;
             // Taken before sampling: the sampling is the expensive part.
-            let ticket = StreamTicket::new(&self.state, &ctx)?;
+            let ticket = StreamTicket::new(&self.state, &ctx, "Workspace")?;
             let options = WorkspaceOptions {
                 step: if r.step_rad == 0.0 {
                     1f64.to_radians()

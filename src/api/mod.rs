@@ -20,7 +20,7 @@ pub mod streams;
 
 use std::future::Future;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tonic::{Response, Status};
 use tracing::Instrument;
@@ -46,6 +46,8 @@ pub struct Limits {
     pub max_samples_per_chunk: usize,
     /// Samples in one calibration recording.
     pub max_recording_samples: usize,
+    /// Longest a client stream may go without a message (`None`: no limit).
+    pub stream_idle_timeout: Option<Duration>,
 }
 
 impl Default for Limits {
@@ -56,6 +58,7 @@ impl Default for Limits {
             stream_chunk: 1_000,
             max_samples_per_chunk: 10_000,
             max_recording_samples: 200_000,
+            stream_idle_timeout: Some(Duration::from_secs(60)),
         }
     }
 }

@@ -4,8 +4,6 @@
 use std::sync::Arc;
 
 use nalgebra::{Quaternion, UnitQuaternion};
-use tokio_stream::StreamExt;
-use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::context;
@@ -17,6 +15,7 @@ use super::error::{ApiError, ApiResult};
 use super::kinematics::ResultStream;
 use super::models::{bounded_text, load_version, now_micros};
 use super::patients::{page_size, split_page};
+use super::streams::{Outbound, StreamClock, answers};
 use super::{AppState, record_patient, rpc};
 use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, RequestId, SessionName};
 use crate::kinematics::{Finger, Modality, Side};
@@ -442,6 +441,45 @@ enum Step {
 }
 
 impl Ingest {
+    /// Reads, commits and acknowledges chunks until the client ends its stream or goes away, a
+    /// chunk fails, or the clock runs out. The clock cuts off only waits (for the next chunk, for
+    /// room to send an ack): a batch that is being committed is committed, so a sent ack is true,
+    /// and the session stays open to be resumed from its `next_seq`.
+    async fn run(
+        &mut self,
+        inbound: &mut Streaming<proto::SessionChunk>,
+        clock: StreamClock,
+        out: &Outbound<proto::ChunkAck>,
+    ) -> ApiResult<()> {
+        loop {
+            let Some(first) = clock.next(inbound).await? else {
+                return Ok(());
+            };
+            // Group commit: the chunks that arrived while the last commit ran go into one
+            // transaction; each ack still follows the commit that holds its chunk.
+            let mut batch = vec![first];
+            let mut ended = false;
+            while batch.len() < MAX_CHUNKS_PER_COMMIT {
+                match arrived(inbound).await {
+                    Some(Some(message)) => batch.push(message),
+                    Some(None) => {
+                        ended = true;
+                        break;
+                    }
+                    None => break,
+                }
+            }
+            for result in self.chunks(batch).await {
+                if !out.send(result?).await? {
+                    return Ok(()); // the client went away
+                }
+            }
+            if ended {
+                return Ok(());
+            }
+        }
+    }
+
     /// The chunks that had arrived together, in order: their acks, up to and including the first
     /// error (after which the stream ends). Consecutive new chunks are written in one
     /// transaction; a chunk that is not the next one of what is pending (a resend, a gap, an
@@ -929,38 +967,18 @@ impl SessionService for Sessions {
                 session: None,
                 converter_follows: None,
             };
+            let clock = StreamClock {
+                deadline: ctx.deadline,
+                idle: self.state.limits.stream_idle_timeout,
+            };
             // Acks go back through a small channel: a client that stops reading them stops the
             // ingest after a few chunks instead of letting acknowledged work pile up.
-            let (tx, rx) = tokio::sync::mpsc::channel(8);
+            let (out, answers) = answers(slot, ctx.deadline, 8);
             tokio::spawn(async move {
-                let _slot = slot;
-                let mut ended = false;
-                while !ended {
-                    let Some(first) = inbound.next().await else {
-                        return;
-                    };
-                    // Group commit: the chunks that arrived while the last commit ran go into one
-                    // transaction; each ack still follows the commit that holds its chunk.
-                    let mut batch = vec![first];
-                    while batch.len() < MAX_CHUNKS_PER_COMMIT {
-                        match arrived(&mut inbound).await {
-                            Some(Some(message)) => batch.push(message),
-                            Some(None) => {
-                                ended = true;
-                                break;
-                            }
-                            None => break,
-                        }
-                    }
-                    for result in ingest.chunks(batch).await {
-                        let failed = result.is_err();
-                        if tx.send(result.map_err(Status::from)).await.is_err() || failed {
-                            return;
-                        }
-                    }
-                }
+                let result = ingest.run(&mut inbound, clock, &out).await;
+                out.finish("RecordSamples", result);
             });
-            let stream: Self::RecordSamplesStream = Box::pin(ReceiverStream::new(rx));
+            let stream: Self::RecordSamplesStream = Box::pin(answers);
             Ok(stream)
         })
         .await
@@ -1094,38 +1112,12 @@ impl SessionService for Sessions {
                 .get_session(clinic, name.patient.0, name.session)
                 .await?;
             let state = self.state.clone();
-            let (tx, rx) = tokio::sync::mpsc::channel(4);
+            let (out, answers) = answers(slot, ctx.deadline, 4);
             tokio::spawn(async move {
-                let _slot = slot;
-                let mut from = r.from_seq;
-                loop {
-                    let page = match state
-                        .sessions
-                        .read_chunks(clinic, name.patient.0, name.session, from, CHUNKS_PER_READ)
-                        .await
-                    {
-                        Ok(page) => page,
-                        Err(e) => {
-                            let _ = tx.send(Err(Status::from(ApiError::from(e)))).await;
-                            return;
-                        }
-                    };
-                    let done = page.len() < CHUNKS_PER_READ as usize;
-                    for (seq, blob) in page {
-                        let message = chunk::decode(&blob).map(|d| samples_to_proto(seq, d)).map_err(|e| {
-                            Status::from(ApiError::from(StoreError::Corrupt(format!("chunk {seq}: {e}"))))
-                        });
-                        if tx.send(message).await.is_err() {
-                            return;
-                        }
-                        from = seq + 1;
-                    }
-                    if done {
-                        return;
-                    }
-                }
+                let result = send_samples(&state, clinic, name, r.from_seq, &out).await;
+                out.finish("StreamSessionSamples", result);
             });
-            let stream: Self::StreamSessionSamplesStream = Box::pin(ReceiverStream::new(rx));
+            let stream: Self::StreamSessionSamplesStream = Box::pin(answers);
             Ok(stream)
         })
         .await
@@ -1175,6 +1167,35 @@ impl SessionService for Sessions {
             Ok(())
         })
         .await
+    }
+}
+
+/// Streams a session's stored chunks from `from` on, a page of reads at a time, until the last
+/// one, the client going away, or the request's deadline.
+async fn send_samples(
+    state: &AppState,
+    clinic: ClinicId,
+    name: SessionName,
+    mut from: u64,
+    out: &Outbound<proto::SessionSamples>,
+) -> ApiResult<()> {
+    loop {
+        out.check_deadline()?;
+        let page = state
+            .sessions
+            .read_chunks(clinic, name.patient.0, name.session, from, CHUNKS_PER_READ)
+            .await?;
+        let done = page.len() < CHUNKS_PER_READ as usize;
+        for (seq, blob) in page {
+            let data = chunk::decode(&blob).map_err(|e| StoreError::Corrupt(format!("chunk {seq}: {e}")))?;
+            if !out.send(samples_to_proto(seq, data)).await? {
+                return Ok(()); // the client went away
+            }
+            from = seq + 1;
+        }
+        if done {
+            return Ok(());
+        }
     }
 }
 

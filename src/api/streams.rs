@@ -2,9 +2,21 @@
 //! message is sent (or the client goes away), so one clinic cannot tie up the server's threads.
 //! A stream's worker task holds its slot, so a shutdown can wait for the workers too: one
 //! whose client has gone may still be committing what it received.
+//!
+//! A worker runs after its handler has returned, out of reach of the auth layer's deadline, so it
+//! keeps time itself ([`StreamClock`], [`Outbound`]): a client that vanishes without closing its
+//! connection (no FIN, no RST) must not hold a slot for ever.
 
 use std::collections::HashMap;
+use std::future::Future;
+use std::pin::Pin;
 use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
+
+use tokio::sync::{mpsc, oneshot};
+use tokio_stream::{Stream, StreamExt};
+use tonic::Status;
 
 use super::error::{ApiError, ApiResult};
 use crate::domain::ClinicId;
@@ -75,6 +87,175 @@ impl Drop for StreamSlot {
     }
 }
 
+/// The time limits of a stream's worker: the request's deadline and, while it waits for the
+/// client's next message, the idle limit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StreamClock {
+    /// When the answer is due (the client's `grpc-timeout` or the server's request timeout).
+    pub deadline: Option<Instant>,
+    /// Longest wait for the client's next message (`None`: no limit).
+    pub idle: Option<Duration>,
+}
+
+/// Where a wait gives up, and why.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Cutoff {
+    Deadline(Instant),
+    Idle { at: Instant, after: Duration },
+}
+
+impl Cutoff {
+    pub fn at(self) -> Instant {
+        match self {
+            Cutoff::Deadline(at) | Cutoff::Idle { at, .. } => at,
+        }
+    }
+
+    pub fn error(self) -> ApiError {
+        match self {
+            Cutoff::Deadline(_) => ApiError::DeadlineExceeded,
+            Cutoff::Idle { after, .. } => ApiError::StreamIdle { idle_timeout: after },
+        }
+    }
+}
+
+impl StreamClock {
+    /// Where a wait for the client's next message that starts at `now` gives up: the idle limit
+    /// from `now` or the deadline, the sooner (the deadline on a tie, since it is the client's
+    /// own).
+    pub fn read_cutoff(&self, now: Instant) -> Option<Cutoff> {
+        // An idle limit too long to add to the clock is no limit.
+        let idle = self
+            .idle
+            .and_then(|after| now.checked_add(after).map(|at| Cutoff::Idle { at, after }));
+        match (self.deadline, idle) {
+            (Some(deadline), Some(idle)) if idle.at() < deadline => Some(idle),
+            (Some(deadline), _) => Some(Cutoff::Deadline(deadline)),
+            (None, idle) => idle,
+        }
+    }
+
+    /// DEADLINE_EXCEEDED once the deadline has passed.
+    pub fn check(&self, now: Instant) -> ApiResult<()> {
+        match self.deadline {
+            Some(deadline) if now >= deadline => Err(ApiError::DeadlineExceeded),
+            _ => Ok(()),
+        }
+    }
+
+    /// The client's next message (`None` at the end of its stream), or the cutoff's error when
+    /// none comes in time. Past the deadline it fails even with a message waiting: a client that
+    /// always has one ready must still stop there.
+    pub async fn next<S: Stream + Unpin>(&self, inbound: &mut S) -> ApiResult<Option<S::Item>> {
+        let now = Instant::now();
+        self.check(now)?;
+        match self.read_cutoff(now) {
+            None => Ok(inbound.next().await),
+            Some(cutoff) => tokio::time::timeout_at(cutoff.at().into(), inbound.next())
+                .await
+                .map_err(|_| cutoff.error()),
+        }
+    }
+}
+
+/// The sending side of a streaming answer, owned by the call's worker with the call's slot.
+pub struct Outbound<T> {
+    // Declared first so that it is dropped first: the slot is free before the client can see the
+    // end of the answer (and open its next stream).
+    slot: StreamSlot,
+    deadline: Option<Instant>,
+    messages: mpsc::Sender<Result<T, Status>>,
+    ending: oneshot::Sender<Status>,
+}
+
+/// The answer stream of a streaming call: the worker's messages, then the error it ended with,
+/// if any.
+pub struct Answers<T> {
+    messages: mpsc::Receiver<Result<T, Status>>,
+    ending: Option<oneshot::Receiver<Status>>,
+}
+
+/// An answer whose worker holds `slot`, buffers up to `capacity` messages (how far the worker
+/// runs ahead of a client that reads slowly) and stops waiting for room at `deadline`.
+pub fn answers<T>(slot: StreamSlot, deadline: Option<Instant>, capacity: usize) -> (Outbound<T>, Answers<T>) {
+    let (tx, rx) = mpsc::channel(capacity);
+    let (end_tx, end_rx) = oneshot::channel();
+    let out = Outbound {
+        slot,
+        deadline,
+        messages: tx,
+        ending: end_tx,
+    };
+    let answers = Answers {
+        messages: rx,
+        ending: Some(end_rx),
+    };
+    (out, answers)
+}
+
+impl<T> Outbound<T> {
+    /// DEADLINE_EXCEEDED once the request's deadline has passed.
+    pub fn check_deadline(&self) -> ApiResult<()> {
+        StreamClock {
+            deadline: self.deadline,
+            idle: None,
+        }
+        .check(Instant::now())
+    }
+
+    /// Queues `message`, waiting for room no later than the deadline (a message for which there
+    /// is room goes out even then): `Ok(false)` when the client has gone.
+    pub async fn send(&self, message: T) -> ApiResult<bool> {
+        let send = self.messages.send(Ok(message));
+        let sent = match self.deadline {
+            None => send.await,
+            Some(deadline) => tokio::time::timeout_at(deadline.into(), send)
+                .await
+                .map_err(|_| ApiError::DeadlineExceeded)?,
+        };
+        Ok(sent.is_ok())
+    }
+
+    /// Ends the answer: the client reads the messages queued, then `result`'s error as the call's
+    /// status (OK for `Ok`). Never waits, so the worker ends and frees its slot at once even when
+    /// nobody reads any more.
+    pub fn finish(self, method: &'static str, result: ApiResult<()>) {
+        let Outbound {
+            slot, messages, ending, ..
+        } = self;
+        drop(slot);
+        if let Err(e) = result {
+            let status = Status::from(e);
+            tracing::info!(method, status = ?status.code(), error = %status.message(), "stream ended");
+            let _ = ending.send(status);
+        }
+        drop(messages);
+    }
+}
+
+impl<T> Stream for Answers<T> {
+    type Item = Result<T, Status>;
+
+    fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+        let this = &mut *self;
+        match this.messages.poll_recv(cx) {
+            Poll::Ready(None) => {}
+            other => return other,
+        }
+        // Every message is out and the worker has finished: its error, if it sent one, is last.
+        let Some(ending) = this.ending.as_mut() else {
+            return Poll::Ready(None);
+        };
+        match Pin::new(ending).poll(cx) {
+            Poll::Pending => Poll::Pending,
+            Poll::Ready(end) => {
+                this.ending = None;
+                Poll::Ready(end.ok().map(Err))
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -114,5 +295,135 @@ mod tests {
         tokio::time::timeout(Duration::from_secs(5), slots.all_closed())
             .await
             .expect("all_closed resolves once the last slot is dropped");
+    }
+
+    #[test]
+    fn a_wait_gives_up_at_the_sooner_of_idle_limit_and_deadline() {
+        let now = Instant::now();
+        let s = Duration::from_secs;
+        let clock = |deadline: Option<Instant>, idle: Option<Duration>| StreamClock { deadline, idle };
+        assert_eq!(clock(None, None).read_cutoff(now), None);
+        assert_eq!(
+            clock(None, Some(s(60))).read_cutoff(now),
+            Some(Cutoff::Idle {
+                at: now + s(60),
+                after: s(60)
+            })
+        );
+        assert_eq!(
+            clock(Some(now + s(5)), None).read_cutoff(now),
+            Some(Cutoff::Deadline(now + s(5)))
+        );
+        // The deadline is sooner, or the same instant: the deadline's error.
+        assert_eq!(
+            clock(Some(now + s(5)), Some(s(60))).read_cutoff(now),
+            Some(Cutoff::Deadline(now + s(5)))
+        );
+        assert_eq!(
+            clock(Some(now + s(60)), Some(s(60))).read_cutoff(now),
+            Some(Cutoff::Deadline(now + s(60)))
+        );
+        assert_eq!(
+            clock(Some(now + s(300)), Some(s(60))).read_cutoff(now),
+            Some(Cutoff::Idle {
+                at: now + s(60),
+                after: s(60)
+            })
+        );
+        // An idle limit beyond what the clock can hold is no limit (and no panic).
+        assert_eq!(clock(None, Some(Duration::MAX)).read_cutoff(now), None);
+        assert_eq!(
+            clock(Some(now + s(1)), Some(Duration::MAX)).read_cutoff(now),
+            Some(Cutoff::Deadline(now + s(1)))
+        );
+    }
+
+    #[test]
+    fn cutoffs_are_their_errors() {
+        let now = Instant::now();
+        assert!(matches!(Cutoff::Deadline(now).error(), ApiError::DeadlineExceeded));
+        let idle = Cutoff::Idle {
+            at: now,
+            after: Duration::from_secs(7),
+        };
+        assert!(
+            matches!(idle.error(), ApiError::StreamIdle { idle_timeout } if idle_timeout == Duration::from_secs(7))
+        );
+        let past = StreamClock {
+            deadline: Some(now),
+            idle: None,
+        };
+        assert!(matches!(past.check(now), Err(ApiError::DeadlineExceeded)));
+        let future = StreamClock {
+            deadline: Some(now + Duration::from_secs(1)),
+            idle: None,
+        };
+        assert!(future.check(now).is_ok());
+    }
+
+    #[tokio::test]
+    async fn a_silent_client_stream_ends_at_the_idle_limit_and_a_late_one_at_the_deadline() {
+        let idle = Duration::from_millis(50);
+        let clock = StreamClock {
+            deadline: None,
+            idle: Some(idle),
+        };
+        let (tx, rx) = mpsc::channel::<u32>(4);
+        let mut inbound = tokio_stream::wrappers::ReceiverStream::new(rx);
+        tx.send(1).await.expect("room");
+        assert_eq!(clock.next(&mut inbound).await.expect("a message"), Some(1));
+        assert!(matches!(
+            clock.next(&mut inbound).await,
+            Err(ApiError::StreamIdle { idle_timeout }) if idle_timeout == idle
+        ));
+        // Past the deadline a waiting message is not taken.
+        tx.send(2).await.expect("room");
+        let late = StreamClock {
+            deadline: Some(Instant::now()),
+            idle: Some(idle),
+        };
+        assert!(matches!(late.next(&mut inbound).await, Err(ApiError::DeadlineExceeded)));
+        drop(tx);
+        assert_eq!(clock.next(&mut inbound).await.expect("the waiting one"), Some(2));
+        assert_eq!(clock.next(&mut inbound).await.expect("the end"), None);
+    }
+
+    /// The worker's error comes after every queued message, and finishing frees the slot at once
+    /// even when nobody reads (a full channel).
+    #[tokio::test]
+    async fn an_answer_ends_with_the_workers_error_after_its_messages() {
+        let slots = StreamSlots::new(1);
+        let clinic = ClinicId(uuid::Uuid::new_v4());
+        let (out, mut reader) = answers::<u32>(slots.acquire(clinic).expect("slot"), None, 1);
+        assert!(out.send(1).await.expect("room"));
+        let far = Some(Instant::now() + Duration::from_millis(50));
+        let (blocked, _unread) = answers::<u32>(StreamSlots::new(1).acquire(clinic).expect("slot"), far, 1);
+        assert!(blocked.send(1).await.expect("room for one"));
+        assert!(
+            matches!(blocked.send(2).await, Err(ApiError::DeadlineExceeded)),
+            "no room until the deadline"
+        );
+        out.finish(
+            "Test",
+            Err(ApiError::StreamIdle {
+                idle_timeout: Duration::from_secs(1),
+            }),
+        );
+        assert_eq!(slots.open(clinic), 0, "the slot is free before the answer is read");
+        assert_eq!(reader.next().await.map(|m| m.ok()), Some(Some(1)));
+        let end = reader.next().await.expect("the error").expect_err("an error");
+        assert_eq!(end.code(), tonic::Code::DeadlineExceeded);
+        let reason = tonic_types::StatusExt::get_error_details(&end)
+            .error_info()
+            .map(|i| i.reason.clone());
+        assert_eq!(reason.as_deref(), Some("STREAM_IDLE_TIMEOUT"));
+        assert!(reader.next().await.is_none());
+
+        let (out, mut reader) = answers::<u32>(slots.acquire(clinic).expect("slot"), None, 1);
+        out.finish("Test", Ok(()));
+        assert!(reader.next().await.is_none(), "OK: the stream just ends");
+        let (out, reader_gone) = answers::<u32>(slots.acquire(clinic).expect("slot"), None, 1);
+        drop(reader_gone);
+        assert!(!out.send(1).await.expect("not a timeout"), "the client has gone");
     }
 }

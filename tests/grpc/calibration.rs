@@ -1573,3 +1573,35 @@ async fn every_joint_of_both_hands_takes_the_identified_axis_of_its_segment_fram
     }
     println!("48 calibrated joints: largest angle to the identified axis {worst:.2e} rad");
 }
+
+#[tokio::test]
+async fn an_upload_whose_client_goes_silent_ends_at_the_idle_limit_and_frees_its_slot() {
+    let app = TestApp::spawn_with(|c| {
+        c.max_streams_per_clinic = 1;
+        c.stream_idle_timeout_s = 1;
+    })
+    .await;
+    let patient = app.create_patient("P-1").await;
+    let before = app.counts().await;
+    let mut messages = hinge_messages(&patient.name);
+    // The header and the first chunk, then nothing while the client holds the stream open.
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    for m in messages.drain(..2) {
+        tx.send(m).await.unwrap();
+    }
+    let mut calibration = app.calibration();
+    let upload = calibration.upload_recording(tokio_stream::wrappers::ReceiverStream::new(rx));
+    let e = tokio::time::timeout(std::time::Duration::from_secs(30), upload)
+        .await
+        .expect("the server ends the silent upload")
+        .expect_err("a silent upload is not stored");
+    assert_reason(&e, Code::DeadlineExceeded, "STREAM_IDLE_TIMEOUT");
+    assert_eq!(app.counts().await, before, "nothing stored");
+    // The slot is free: the whole upload goes through at once.
+    let stored = app
+        .upload(hinge_messages(&patient.name))
+        .await
+        .expect("the clinic's only stream slot was released");
+    assert!(stored.sample_count > 0);
+    drop(tx);
+}

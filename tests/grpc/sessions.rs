@@ -861,6 +861,181 @@ async fn open_record_stream(app: &TestApp) -> (ChunkSender, tonic::Streaming<pro
 }
 
 // ---------------------------------------------------------------------------------------------
+// Clients that go silent: idle limit, deadline, keepalive
+
+/// The status that ends `acks` once it has nothing more to say (a guard of 30 s against a stream
+/// that never ends, far beyond the limits under test).
+async fn end_of(acks: &mut tonic::Streaming<proto::ChunkAck>) -> tonic::Status {
+    let end = tokio::time::timeout(Duration::from_secs(30), acks.message())
+        .await
+        .expect("the server ends the silent stream");
+    match end {
+        Ok(message) => panic!("expected the stream to fail, got {message:?}"),
+        Err(status) => status,
+    }
+}
+
+/// Records one more chunk on a new stream of the same clinic, opened at the first try (the ended
+/// stream's slot is free by the time its end is seen), and returns its ack.
+async fn resume_with(app: &TestApp, chunk: proto::SessionChunk) -> proto::ChunkAck {
+    let (tx, mut acks) = try_record_stream(app, 16)
+        .await
+        .expect("the clinic's only stream slot was released");
+    tx.send(chunk).await.unwrap();
+    drop(tx);
+    let ack = acks.message().await.unwrap().expect("an ack");
+    assert!(acks.message().await.unwrap().is_none(), "the stream ends OK");
+    ack
+}
+
+#[tokio::test]
+async fn a_silent_ingest_stream_ends_at_the_idle_limit_frees_its_slot_and_keeps_its_acked_chunks() {
+    let app = TestApp::spawn_with(|c| {
+        c.max_streams_per_clinic = 1;
+        c.stream_idle_timeout_s = 1;
+    })
+    .await;
+    let (p, _) = patient_with_model(&app, "S-0001").await;
+    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
+    let chunks = joint_angle_chunks(&s.name, 0..2, 25);
+
+    let (tx, mut acks) = try_record_stream(&app, 16).await.unwrap();
+    tx.send(chunks[0].clone()).await.unwrap();
+    let ack = acks.message().await.unwrap().expect("the first ack");
+    assert_eq!((ack.seq, ack.session_sample_count), (0, 25));
+    // The client keeps its stream open and sends nothing more (its sender `tx` stays alive).
+    let end = end_of(&mut acks).await;
+    assert_reason(&end, Code::DeadlineExceeded, "STREAM_IDLE_TIMEOUT");
+    assert_eq!(metadata(&end, "idle_timeout_ms").as_deref(), Some("1000"));
+
+    // The session stays open with the acknowledged chunk, and a new stream goes on after it.
+    let session = app.get_session(&s.name).await;
+    assert_eq!(
+        (session.state, session.next_seq, session.sample_count),
+        (STATE_OPEN, 1, 25)
+    );
+    let ack = resume_with(&app, chunks[1].clone()).await;
+    assert_eq!((ack.seq, ack.replayed, ack.session_sample_count), (1, false, 50));
+    let (seqs, t, values) = stored(&app, &s.name).await;
+    assert_eq!(seqs, vec![0, 1]);
+    let (sent_t, sent_values) = joined(&chunks);
+    assert_eq!((bits(&t), bits(&values)), (bits(&sent_t), bits(&sent_values)));
+    drop(tx);
+}
+
+#[tokio::test]
+async fn a_client_deadline_that_passes_while_a_stream_is_idle_ends_it_and_frees_its_slot() {
+    // The idle limit (60 s by default) is far off: the client's 1 s deadline ends the stream.
+    let app = TestApp::spawn_with(|c| c.max_streams_per_clinic = 1).await;
+    let (p, _) = patient_with_model(&app, "S-0001").await;
+    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
+    let chunks = joint_angle_chunks(&s.name, 0..2, 25);
+
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    let mut req = tonic::Request::new(ReceiverStream::new(rx));
+    req.metadata_mut().insert("grpc-timeout", "1S".parse().unwrap());
+    let mut acks = app.sessions().record_samples(req).await.unwrap().into_inner();
+    tx.send(chunks[0].clone()).await.unwrap();
+    assert_eq!(acks.message().await.unwrap().expect("the first ack").seq, 0);
+    let end = end_of(&mut acks).await;
+    assert_reason(&end, Code::DeadlineExceeded, "DEADLINE_EXCEEDED");
+
+    let ack = resume_with(&app, chunks[1].clone()).await;
+    assert_eq!((ack.seq, ack.session_sample_count), (1, 50));
+    assert_eq!(stored(&app, &s.name).await.0, vec![0, 1]);
+    drop(tx);
+}
+
+/// A TCP relay to the server that can go silent without closing anything, as a client whose
+/// network vanished does (no FIN, no RST): the frozen relay neither reads nor writes again.
+async fn silent_relay(server: std::net::SocketAddr) -> (std::net::SocketAddr, tokio::sync::watch::Sender<bool>) {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (freeze, frozen) = tokio::sync::watch::channel(false);
+    tokio::spawn(async move {
+        while let Ok((client, _)) = listener.accept().await {
+            let Ok(upstream) = tokio::net::TcpStream::connect(server).await else {
+                return;
+            };
+            let (client_read, client_write) = client.into_split();
+            let (upstream_read, upstream_write) = upstream.into_split();
+            tokio::spawn(pump(client_read, upstream_write, frozen.clone()));
+            tokio::spawn(pump(upstream_read, client_write, frozen.clone()));
+        }
+    });
+    (addr, freeze)
+}
+
+/// Copies `from` to `to` until either closes; once frozen, holds both open and idle for good.
+async fn pump(
+    mut from: tokio::net::tcp::OwnedReadHalf,
+    mut to: tokio::net::tcp::OwnedWriteHalf,
+    mut frozen: tokio::sync::watch::Receiver<bool>,
+) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut buf = vec![0u8; 16 * 1024];
+    loop {
+        let read = tokio::select! {
+            _ = frozen.wait_for(|f| *f) => None,
+            read = from.read(&mut buf) => Some(read),
+        };
+        match read {
+            None => std::future::pending::<()>().await,
+            Some(read) => match read {
+                Ok(0) | Err(_) => return,
+                Ok(n) => {
+                    if to.write_all(&buf[..n]).await.is_err() {
+                        return;
+                    }
+                }
+            },
+        }
+    }
+}
+
+#[tokio::test]
+async fn a_client_that_vanishes_is_dropped_by_keepalive_and_its_slot_freed() {
+    // No idle limit: only the HTTP/2 keepalive pings can find out that the client is gone.
+    let app = TestApp::spawn_with(|c| {
+        c.max_streams_per_clinic = 1;
+        c.stream_idle_timeout_s = 0;
+        c.http2_keepalive_interval_s = 1;
+        c.http2_keepalive_timeout_s = 1;
+    })
+    .await;
+    let (p, _) = patient_with_model(&app, "S-0001").await;
+    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
+    let chunks = joint_angle_chunks(&s.name, 0..2, 25);
+
+    let (relay, freeze) = silent_relay(app.addr).await;
+    let channel = tonic::transport::Channel::from_shared(format!("http://{relay}"))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let auth = handmodel::client::BearerAuth::new(&app.key).unwrap();
+    let mut client = proto::session_service_client::SessionServiceClient::with_interceptor(channel, auth);
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    let mut acks = client
+        .record_samples(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    tx.send(chunks[0].clone()).await.unwrap();
+    assert_eq!(acks.message().await.unwrap().expect("the first ack").seq, 0);
+    freeze.send(true).unwrap();
+
+    // The server's unanswered ping closes the connection; the clinic's next stream opens.
+    let (tx2, mut acks2) = open_record_stream(&app).await;
+    tx2.send(chunks[1].clone()).await.unwrap();
+    drop(tx2);
+    let ack = acks2.message().await.unwrap().expect("an ack");
+    assert_eq!((ack.seq, ack.session_sample_count), (1, 50));
+    assert_eq!(stored(&app, &s.name).await.0, vec![0, 1]);
+    drop((tx, acks, client));
+}
+
+// ---------------------------------------------------------------------------------------------
 // Closing, reading, listing
 
 #[tokio::test]
