@@ -30,6 +30,10 @@ pub struct RequestContext {
     pub caller: Caller,
     /// When the answer is due (the client's `grpc-timeout` or the server's limit, the sooner).
     pub deadline: Option<Instant>,
+    /// The client's own `grpc-timeout` alone. A session's sample stream lasts as long as the
+    /// session records (the idle limit and keepalive end a vanished client's), so the server's
+    /// limit, meant for one call's work, does not cut it; a deadline the client set still does.
+    pub client_deadline: Option<Instant>,
 }
 
 /// The request's context (always present behind [`AuthLayer`]; its absence is refused).
@@ -50,7 +54,8 @@ pub struct AuthSettings {
     /// Requests a key may make at once above the sustained rate.
     pub rate_burst: NonZeroU32,
     /// Longest time any call may take (`None`: only the client's deadline). The layer enforces it
-    /// on handlers; the workers of streaming calls read it from [`RequestContext::deadline`].
+    /// on handlers; the workers of streaming calls read it from [`RequestContext::deadline`],
+    /// except a session's sample ingest (see [`RequestContext::client_deadline`]).
     pub request_timeout: Option<Duration>,
 }
 
@@ -257,7 +262,9 @@ where
         let auth = self.auth.clone();
         // The clock starts on arrival: the key lookup (a database read on a cache miss) counts
         // against the deadline like the rest of the call.
-        let deadline = deadline(req.headers(), auth.settings.request_timeout, Instant::now());
+        let now = Instant::now();
+        let deadline = deadline(req.headers(), auth.settings.request_timeout, now);
+        let client_deadline = self::deadline(req.headers(), None, now);
         Box::pin(async move {
             let call = async {
                 let caller = match auth.authenticate(method, req.headers()).await {
@@ -267,7 +274,11 @@ where
                         return Ok(Status::from(e).into_http());
                     }
                 };
-                req.extensions_mut().insert(RequestContext { caller, deadline });
+                req.extensions_mut().insert(RequestContext {
+                    caller,
+                    deadline,
+                    client_deadline,
+                });
                 inner.call(req).await
             };
             match deadline {

@@ -969,12 +969,12 @@ impl SessionService for Sessions {
                 converter_follows: None,
             };
             let clock = StreamClock {
-                deadline: ctx.deadline,
+                deadline: ctx.client_deadline,
                 idle: self.state.limits.stream_idle_timeout,
             };
             // Acks go back through a small channel: a client that stops reading them stops the
             // ingest after a few chunks instead of letting acknowledged work pile up.
-            let (out, answers) = answers(slot, ctx.deadline, 8);
+            let (out, answers) = answers(slot, ctx.client_deadline, 8);
             tokio::spawn(async move {
                 let result = ingest.run(&mut inbound, clock, &out).await;
                 out.finish("RecordSamples", result);

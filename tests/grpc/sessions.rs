@@ -946,6 +946,34 @@ async fn a_client_deadline_that_passes_while_a_stream_is_idle_ends_it_and_frees_
     drop(tx);
 }
 
+/// A session streams for as long as it records: the server's request timeout bounds one call's
+/// work, not an ingest stream that keeps delivering chunks (the idle limit and keepalive end a
+/// vanished client's stream instead).
+#[tokio::test]
+async fn an_ingest_stream_outlives_the_servers_request_timeout_while_chunks_keep_coming() {
+    let app = TestApp::spawn_with(|c| {
+        c.request_timeout_s = 1;
+        c.stream_idle_timeout_s = 2;
+    })
+    .await;
+    let (p, _) = patient_with_model(&app, "S-0001").await;
+    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
+    let chunks = joint_angle_chunks(&s.name, 0..4, 25);
+    let (tx, mut acks) = try_record_stream(&app, 16).await.unwrap();
+    for (i, chunk) in chunks.iter().enumerate() {
+        if i > 0 {
+            // 0.8 s apart: each gap is under the idle limit, all of them over the request timeout.
+            tokio::time::sleep(std::time::Duration::from_millis(800)).await;
+        }
+        tx.send(chunk.clone()).await.unwrap();
+        let ack = acks.message().await.unwrap().expect("an ack");
+        assert_eq!((ack.seq, ack.session_sample_count), (i as u64, 25 * (i as u64 + 1)));
+    }
+    drop(tx);
+    assert!(acks.message().await.unwrap().is_none(), "the stream ends OK");
+    assert_eq!(stored(&app, &s.name).await.0, vec![0, 1, 2, 3]);
+}
+
 /// A TCP relay to the server that can go silent without closing anything, as a client whose
 /// network vanished does (no FIN, no RST): the frozen relay neither reads nor writes again.
 async fn silent_relay(server: std::net::SocketAddr) -> (std::net::SocketAddr, tokio::sync::watch::Sender<bool>) {
