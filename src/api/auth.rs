@@ -188,7 +188,9 @@ pub fn parse_grpc_timeout(value: &str) -> Option<Duration> {
     })
 }
 
-fn deadline(headers: &http::HeaderMap, server: Option<Duration>, now: Instant) -> Option<Instant> {
+/// The request's deadline (the sooner of the client's `grpc-timeout` and the server's limit)
+/// and the client's own, from one parse of the header (this runs for every call).
+fn deadlines(headers: &http::HeaderMap, server: Option<Duration>, now: Instant) -> (Option<Instant>, Option<Instant>) {
     let client = headers
         .get("grpc-timeout")
         .and_then(|v| v.to_str().ok())
@@ -196,8 +198,14 @@ fn deadline(headers: &http::HeaderMap, server: Option<Duration>, now: Instant) -
     let timeout = match (client, server) {
         (Some(c), Some(s)) => Some(c.min(s)),
         (c, s) => c.or(s),
-    }?;
-    Some(now + timeout.saturating_sub(DEADLINE_MARGIN))
+    };
+    let at = |t: Duration| now + t.saturating_sub(DEADLINE_MARGIN);
+    (timeout.map(at), client.map(at))
+}
+
+#[cfg(test)]
+fn deadline(headers: &http::HeaderMap, server: Option<Duration>, now: Instant) -> Option<Instant> {
+    deadlines(headers, server, now).0
 }
 
 /// An unknown method of our package still needs a valid read-write key (the router then answers
@@ -262,9 +270,7 @@ where
         let auth = self.auth.clone();
         // The clock starts on arrival: the key lookup (a database read on a cache miss) counts
         // against the deadline like the rest of the call.
-        let now = Instant::now();
-        let deadline = deadline(req.headers(), auth.settings.request_timeout, now);
-        let client_deadline = self::deadline(req.headers(), None, now);
+        let (deadline, client_deadline) = deadlines(req.headers(), auth.settings.request_timeout, Instant::now());
         Box::pin(async move {
             let call = async {
                 let caller = match auth.authenticate(method, req.headers()).await {
@@ -416,12 +422,22 @@ mod tests {
             deadline(&headers, server, now),
             Some(now + Duration::from_secs(10) - DEADLINE_MARGIN)
         );
+        assert_eq!(deadlines(&headers, server, now).1, None, "no client deadline");
         headers.insert("grpc-timeout", http::HeaderValue::from_static("50m"));
         assert_eq!(deadline(&headers, server, now), Some(now + Duration::from_millis(48)));
+        assert_eq!(
+            deadlines(&headers, server, now).1,
+            Some(now + Duration::from_millis(48))
+        );
         headers.insert("grpc-timeout", http::HeaderValue::from_static("1H"));
         assert_eq!(
             deadline(&headers, server, now),
             Some(now + Duration::from_secs(10) - DEADLINE_MARGIN)
+        );
+        // The client's own deadline stays the client's, however far off.
+        assert_eq!(
+            deadlines(&headers, server, now).1,
+            Some(now + Duration::from_secs(3600) - DEADLINE_MARGIN)
         );
     }
 }
