@@ -91,7 +91,8 @@ impl Drop for StreamSlot {
 /// client's next message, the idle limit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StreamClock {
-    /// When the answer is due (the client's `grpc-timeout` or the server's request timeout).
+    /// When the answer is due: the request's deadline, or for a session's sample ingest the
+    /// client's own `grpc-timeout` alone (see `RequestContext::client_deadline`).
     pub deadline: Option<Instant>,
     /// Longest wait for the client's next message (`None`: no limit).
     pub idle: Option<Duration>,
