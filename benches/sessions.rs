@@ -37,7 +37,6 @@ fn metrics(c: &mut Criterion) {
         model: &model,
         modality: Modality::Circular,
         measured: (1u32 << JOINT_COUNT) - 1,
-        other_hand_tam_deg: [None; 5],
     };
     let samples = SessionSamples {
         t: &t,

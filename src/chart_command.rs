@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::str::FromStr;
 
 use crate::api::metrics_cache::MetricsCache;
+use crate::api::tam_normal::MetricsReader;
 use crate::client::{BearerAuth, Clients};
 use crate::domain::PatientId;
 use crate::kinematics::{Finger, JointId, Modality};
@@ -213,7 +214,12 @@ async fn from_database(
             .await
             .map_err(|e| ChartCommandError::Failure(e.to_string()))?
             .ok_or_else(|| input(format!("no patient {} in this database", patient.0)))?;
-        let chart = crate::api::progress::chart(&store, &MetricsCache::default(), clinic, &r)
+        let reader = MetricsReader {
+            patients: &store,
+            sessions: &store,
+            cache: &MetricsCache::default(),
+        };
+        let chart = crate::api::progress::chart(reader, clinic, &r)
             .await
             .map_err(|e| input(e.to_string()))?;
         Ok(chart.svg)

@@ -260,6 +260,10 @@ fn enum_i32(max: i32) -> BoxedStrategy<i32> {
 fn side() -> BoxedStrategy<i32> {
     enum_i32(2)
 }
+/// AffectedHands: 0 (unspecified) is valid too.
+fn affected_hands() -> BoxedStrategy<i32> {
+    enum_i32(3)
+}
 fn finger() -> BoxedStrategy<i32> {
     enum_i32(5)
 }
@@ -611,19 +615,22 @@ fn create_patient_validates_and_stores_nothing_on_rejection() {
     let s = rt.block_on(stored(|_| {}));
     let strategy = (
         request_id(),
-        proptest::option::weighted(0.9, (clinic_reference(), side(), text(), text())),
+        proptest::option::weighted(0.9, (clinic_reference(), side(), affected_hands(), text(), text())),
     );
     run(128, strategy, |(request_id, patient)| {
         rt.block_on(async {
             let before = s.fx.counts().await;
-            let patient = patient.map(|(clinic_reference, dominant_side, name, etag)| proto::Patient {
-                name,
-                clinic_reference,
-                dominant_side,
-                create_time: None,
-                update_time: None,
-                etag,
-            });
+            let patient = patient.map(
+                |(clinic_reference, dominant_side, affected_hands, name, etag)| proto::Patient {
+                    name,
+                    clinic_reference,
+                    dominant_side,
+                    create_time: None,
+                    update_time: None,
+                    etag,
+                    affected_hands,
+                },
+            );
             let ok = unary(
                 "CreatePatient",
                 s.fx.app
@@ -670,6 +677,7 @@ fn mask_path() -> BoxedStrategy<String> {
     prop_oneof![
         3 => Just("clinic_reference".to_owned()),
         3 => Just("dominant_side".to_owned()),
+        3 => Just("affected_hands".to_owned()),
         1 => Just("name".to_owned()),
         1 => Just("etag".to_owned()),
         1 => Just("create_time".to_owned()),
@@ -693,7 +701,13 @@ fn update_patient_validates_and_changes_nothing_on_rejection() {
     ];
     let patient = proptest::option::weighted(
         0.9,
-        (patient_name(vec![target.clone()]), clinic_reference(), side(), etag),
+        (
+            patient_name(vec![target.clone()]),
+            clinic_reference(),
+            side(),
+            affected_hands(),
+            etag,
+        ),
     );
     let mask = proptest::option::weighted(0.9, vec(mask_path(), 0..5));
     run(128, (patient, mask), |(patient, mask)| {
@@ -708,18 +722,21 @@ fn update_patient_validates_and_changes_nothing_on_rejection() {
             };
             let current = get().await;
             let before = s.fx.counts().await;
-            let patient = patient.map(|(name, clinic_reference, dominant_side, etag)| proto::Patient {
-                name,
-                clinic_reference,
-                dominant_side,
-                create_time: None,
-                update_time: None,
-                etag: match etag {
-                    Some(None) => current.etag.clone(),
-                    Some(Some(e)) => e,
-                    None => String::new(),
+            let patient = patient.map(
+                |(name, clinic_reference, dominant_side, affected_hands, etag)| proto::Patient {
+                    name,
+                    clinic_reference,
+                    dominant_side,
+                    create_time: None,
+                    update_time: None,
+                    etag: match etag {
+                        Some(None) => current.etag.clone(),
+                        Some(Some(e)) => e,
+                        None => String::new(),
+                    },
+                    affected_hands,
                 },
-            });
+            );
             let update_mask = mask.map(|paths| prost_types::FieldMask { paths });
             let ok = unary(
                 "UpdatePatient",

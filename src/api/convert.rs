@@ -4,7 +4,9 @@
 use nalgebra::{Quaternion, Rotation3, UnitQuaternion, Vector3};
 
 use super::error::{ApiError, ApiResult};
-use crate::domain::{AxisOverride, CouplingOverride, FieldError, ModelSpec, ScalingMethod, SegmentOverride};
+use crate::domain::{
+    AffectedHands, AxisOverride, CouplingOverride, FieldError, ModelSpec, ScalingMethod, SegmentOverride,
+};
 use crate::kinematics::{Finger, Frame, JointId, Modality, Side};
 use crate::proto;
 
@@ -75,6 +77,30 @@ pub fn side_to_proto(s: Option<Side>) -> i32 {
         Some(Side::Right) => 1,
         Some(Side::Left) => 2,
     }
+}
+
+/// UNSPECIFIED (0) is "not recorded".
+pub fn optional_affected_hands(field: &str, v: i32) -> ApiResult<Option<AffectedHands>> {
+    match proto::AffectedHands::try_from(v) {
+        Ok(proto::AffectedHands::Unspecified) => Ok(None),
+        Ok(proto::AffectedHands::Right) => Ok(Some(AffectedHands::Right)),
+        Ok(proto::AffectedHands::Left) => Ok(Some(AffectedHands::Left)),
+        Ok(proto::AffectedHands::Both) => Ok(Some(AffectedHands::Both)),
+        Err(_) => Err(ApiError::field(
+            field,
+            "AFFECTED_HANDS_INVALID",
+            format!("{v} is not an AffectedHands value (0 unspecified, 1 right, 2 left, 3 both)"),
+        )),
+    }
+}
+
+pub fn affected_hands_to_proto(a: Option<AffectedHands>) -> i32 {
+    (match a {
+        None => proto::AffectedHands::Unspecified,
+        Some(AffectedHands::Right) => proto::AffectedHands::Right,
+        Some(AffectedHands::Left) => proto::AffectedHands::Left,
+        Some(AffectedHands::Both) => proto::AffectedHands::Both,
+    }) as i32
 }
 
 pub fn finite(field: &str, v: f64) -> ApiResult<f64> {
@@ -344,5 +370,23 @@ mod tests {
         }
         assert_eq!(modality("modality", 0).ok(), Some(Modality::Circular));
         assert_eq!(modality("modality", 1).ok(), Some(Modality::ALL[0]));
+    }
+
+    #[test]
+    fn affected_hands_round_trip_and_unknown_numbers_name_the_field() {
+        for v in 0..=3 {
+            let parsed = optional_affected_hands("patient.affected_hands", v).expect("a known value");
+            assert_eq!(affected_hands_to_proto(parsed), v);
+        }
+        assert_eq!(optional_affected_hands("f", 0).ok(), Some(None));
+        for v in [-1, 4, i32::MIN, i32::MAX] {
+            let Err(ApiError::Field(e)) = optional_affected_hands("patient.affected_hands", v) else {
+                panic!("{v} accepted");
+            };
+            assert_eq!(
+                (e.field.as_str(), e.code),
+                ("patient.affected_hands", "AFFECTED_HANDS_INVALID")
+            );
+        }
     }
 }

@@ -17,6 +17,7 @@ pub mod patients;
 pub mod progress;
 pub mod sessions;
 pub mod streams;
+pub mod tam_normal;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -72,6 +73,17 @@ pub struct AppState {
     pub tokens: PageTokens,
     pub limits: Limits,
     pub streams: Arc<StreamSlots>,
+}
+
+impl AppState {
+    /// What session metrics are read and graded from.
+    pub fn metrics_reader(&self) -> tam_normal::MetricsReader<'_> {
+        tam_normal::MetricsReader {
+            patients: self.patients.as_ref(),
+            sessions: self.sessions.as_ref(),
+            cache: &self.metrics,
+        }
+    }
 }
 
 /// Runs one RPC inside a span with its method and (once known) the opaque patient id, and

@@ -6,7 +6,7 @@ use prost_types::FieldMask;
 use tonic::{Request, Response, Status};
 
 use super::auth::context;
-use super::convert::{optional_side, side_to_proto, timestamp};
+use super::convert::{affected_hands_to_proto, optional_affected_hands, optional_side, side_to_proto, timestamp};
 use super::error::{ApiError, ApiResult};
 use super::{AppState, record_patient, rpc};
 use crate::domain::{ClinicReference, PatientId, RequestId};
@@ -23,6 +23,7 @@ pub fn patient_to_proto(r: &PatientRecord) -> proto::Patient {
         name: PatientId(r.id).name(),
         clinic_reference: r.clinic_reference.clone(),
         dominant_side: side_to_proto(r.dominant_side),
+        affected_hands: affected_hands_to_proto(r.affected_hands),
         create_time: Some(timestamp(r.created_at)),
         update_time: Some(timestamp(r.updated_at)),
         etag: r.revision.to_string(),
@@ -79,6 +80,7 @@ impl PatientService for Patients {
             let patient = patient.ok_or_else(|| ApiError::field("patient", "FIELD_REQUIRED", "is required"))?;
             let clinic_reference = ClinicReference::parse("patient.clinic_reference", &patient.clinic_reference)?;
             let dominant_side = optional_side("patient.dominant_side", patient.dominant_side)?;
+            let affected_hands = optional_affected_hands("patient.affected_hands", patient.affected_hands)?;
             let created = self
                 .state
                 .patients
@@ -87,6 +89,7 @@ impl PatientService for Patients {
                     NewPatient {
                         clinic_reference: clinic_reference.as_str().to_owned(),
                         dominant_side,
+                        affected_hands,
                     },
                     request_id.map(|r| r.0),
                 )
@@ -176,11 +179,19 @@ impl PatientService for Patients {
                     "dominant_side" => {
                         patch.dominant_side = Some(optional_side("patient.dominant_side", patient.dominant_side)?);
                     }
+                    "affected_hands" => {
+                        patch.affected_hands = Some(optional_affected_hands(
+                            "patient.affected_hands",
+                            patient.affected_hands,
+                        )?);
+                    }
                     other => {
                         return Err(ApiError::field(
                             format!("update_mask.paths[{i}]"),
                             "FIELD_MASK_INVALID",
-                            format!("{other:?} is not an updatable field (clinic_reference, dominant_side)"),
+                            format!(
+                                "{other:?} is not an updatable field (clinic_reference, dominant_side, affected_hands)"
+                            ),
                         ));
                     }
                 }

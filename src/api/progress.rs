@@ -7,15 +7,16 @@ use uuid::Uuid;
 
 use super::convert::{finger, finger_to_proto, joint, joint_to_proto, modality, side, timestamp};
 use super::error::{ApiError, ApiResult};
-use super::metrics_cache::MetricsCache;
 use super::models::bounded_text;
 use super::sessions::{stored_metrics, time_filter};
+use super::tam_normal::{MetricsReader, TamNormals};
 use crate::domain::{ClinicId, PatientId, SessionName};
+use crate::kinematics::Side;
 use crate::progress::chart::{DEFAULT_HEIGHT, DEFAULT_WIDTH};
 use crate::progress::{ChartError, MetricKind, MetricSelector, MetricSeries, SessionPoint, build_series, render_svg};
 use crate::proto;
 use crate::sessions::SessionMetrics;
-use crate::store::{Micros, SessionRepository, StoreError};
+use crate::store::{Micros, StoreError};
 
 /// Selectors one query may name.
 const MAX_SELECTORS: usize = 64;
@@ -90,6 +91,7 @@ fn selector(field: &str, s: &proto::MetricSelector) -> ApiResult<MetricSelector>
 /// The validated query of a progress request.
 struct Query {
     patient: PatientId,
+    side: Side,
     filter: crate::store::SessionFilter,
     selectors: Vec<MetricSelector>,
     finger: Option<crate::kinematics::Finger>,
@@ -125,6 +127,7 @@ fn query(prefix: &str, r: &proto::GetProgressRequest) -> ApiResult<Query> {
         .collect::<ApiResult<Vec<_>>>()?;
     Ok(Query {
         patient,
+        side,
         filter,
         selectors,
         finger: optional_finger(&f("finger"), r.finger)?,
@@ -132,53 +135,80 @@ fn query(prefix: &str, r: &proto::GetProgressRequest) -> ApiResult<Query> {
     })
 }
 
+/// One closed session of a query with its stored metrics.
+struct Found {
+    id: Uuid,
+    start_time: Micros,
+    modality: String,
+    exercise: String,
+    metrics: Arc<SessionMetrics>,
+}
+
 /// The sessions of a query with their metrics, in start order: from the cache when it has every
 /// one of them, else read and parsed (and cached).
-async fn session_metrics(
-    sessions: &dyn SessionRepository,
-    cache: &MetricsCache,
-    clinic: ClinicId,
-    q: &Query,
-) -> ApiResult<Vec<(Uuid, Micros, Arc<SessionMetrics>)>> {
-    let keys = sessions
+async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiResult<Vec<Found>> {
+    let keys = reader
+        .sessions
         .closed_session_keys(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
         .await?;
     // A closed session always has a close time; one without is read from the store.
     let cache_keys: Option<Vec<_>> = keys.iter().map(|k| Some((q.patient, k.id, k.closed_at?))).collect();
-    if let Some(found) = cache_keys.and_then(|ks| cache.get_all(ks)) {
-        return Ok(keys.iter().zip(found).map(|(k, m)| (k.id, k.start_time, m)).collect());
+    if let Some(found) = cache_keys.and_then(|ks| reader.cache.get_all(ks)) {
+        return Ok(keys
+            .into_iter()
+            .zip(found)
+            .map(|(k, metrics)| Found {
+                id: k.id,
+                start_time: k.start_time,
+                modality: k.modality,
+                exercise: k.exercise,
+                metrics,
+            })
+            .collect());
     }
-    let read_at = cache.generation();
-    let records = sessions
+    let read_at = reader.cache.generation();
+    let records = reader
+        .sessions
         .closed_sessions(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
         .await?;
     let mut out = Vec::with_capacity(records.len());
-    for r in &records {
-        let m = Arc::new(
-            stored_metrics(r)?.ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", r.id)))?,
+    for r in records {
+        let metrics = Arc::new(
+            stored_metrics(&r)?
+                .ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", r.id)))?,
         );
         if let Some(at) = r.closed_at {
-            cache.insert(read_at, (q.patient, r.id, at), m.clone());
+            reader.cache.insert(read_at, (q.patient, r.id, at), metrics.clone());
         }
-        out.push((r.id, r.start_time, m));
+        out.push(Found {
+            id: r.id,
+            start_time: r.start_time,
+            modality: r.modality,
+            exercise: r.exercise,
+            metrics,
+        });
     }
     Ok(out)
 }
 
-/// The series of a query and the number of sessions behind them.
-async fn series(
-    sessions: &dyn SessionRepository,
-    cache: &MetricsCache,
-    clinic: ClinicId,
-    q: &Query,
-) -> ApiResult<(Vec<MetricSeries>, u32)> {
-    let found = session_metrics(sessions, cache, clinic, q).await?;
+/// The series of a query and the number of sessions behind them. TAM % and grades are those of
+/// the normal chosen now (src/api/tam_normal.rs), not necessarily those stored.
+async fn series(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiResult<(Vec<MetricSeries>, u32)> {
+    let (normals, mut found) = tokio::try_join!(
+        TamNormals::load(reader, clinic, q.patient, |s| s == q.side),
+        session_metrics(reader, clinic, q)
+    )?;
+    for f in &mut found {
+        if let Some(m) = normals.regraded(q.side, &f.modality, &f.exercise, &f.metrics) {
+            f.metrics = Arc::new(m);
+        }
+    }
     let names: Vec<String> = found
         .iter()
-        .map(|(id, _, _)| {
+        .map(|f| {
             SessionName {
                 patient: q.patient,
-                session: *id,
+                session: f.id,
             }
             .name()
         })
@@ -186,10 +216,10 @@ async fn series(
     let points: Vec<SessionPoint> = names
         .iter()
         .zip(&found)
-        .map(|(name, (_, start, m))| SessionPoint {
+        .map(|(name, f)| SessionPoint {
             session: name,
-            start_time_s: *start as f64 / 1e6,
-            metrics: m.as_ref(),
+            start_time_s: f.start_time as f64 / 1e6,
+            metrics: f.metrics.as_ref(),
         })
         .collect();
     Ok((
@@ -233,16 +263,15 @@ fn series_to_proto(s: MetricSeries) -> proto::MetricSeries {
     }
 }
 
-/// GetProgress against any session store (the server's, or a database file's for the CLI).
+/// GetProgress against any store (the server's, or a database file's for the CLI).
 pub async fn progress(
-    sessions: &dyn SessionRepository,
-    cache: &MetricsCache,
+    reader: MetricsReader<'_>,
     clinic: ClinicId,
     r: &proto::GetProgressRequest,
 ) -> ApiResult<proto::Progress> {
     let q = query("", r)?;
     super::record_patient(&q.patient);
-    let (series, session_count) = series(sessions, cache, clinic, &q).await?;
+    let (series, session_count) = series(reader, clinic, &q).await?;
     Ok(proto::Progress {
         series: series.into_iter().map(series_to_proto).collect(),
         session_count,
@@ -265,10 +294,9 @@ fn size(field: &str, v: u32, default: u32) -> ApiResult<u32> {
     Ok(v)
 }
 
-/// RenderProgressChart against any session store.
+/// RenderProgressChart against any store.
 pub async fn chart(
-    sessions: &dyn SessionRepository,
-    cache: &MetricsCache,
+    reader: MetricsReader<'_>,
     clinic: ClinicId,
     r: &proto::RenderProgressChartRequest,
 ) -> ApiResult<proto::ProgressChart> {
@@ -280,7 +308,7 @@ pub async fn chart(
         .ok_or_else(|| ApiError::field("query", "FIELD_REQUIRED", "the progress query is required"))?;
     let q = query("query.", request)?;
     super::record_patient(&q.patient);
-    let (series, _) = series(sessions, cache, clinic, &q).await?;
+    let (series, _) = series(reader, clinic, &q).await?;
     let side = if request.side == proto::Side::Left as i32 {
         "left"
     } else {

@@ -17,9 +17,10 @@ use super::error::{ApiError, ApiResult};
 use super::kinematics::ResultStream;
 use super::models::{bounded_text, load_version, now_micros};
 use super::patients::{page_size, split_page};
+use super::tam_normal::TamNormals;
 use super::{AppState, record_patient, rpc};
 use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, RequestId, SessionName};
-use crate::kinematics::{Finger, Modality, Side};
+use crate::kinematics::{Finger, Modality};
 use crate::proto;
 use crate::proto::session_service_server::SessionService;
 use crate::sessions::SessionMetrics;
@@ -276,10 +277,11 @@ fn metrics_to_proto(m: &SessionMetrics) -> proto::SessionMetrics {
     }
 }
 
-fn session_to_proto(r: &SessionRecord) -> ApiResult<proto::Session> {
+/// The session with its metrics graded against `normals`.
+fn session_to_proto(r: &SessionRecord, normals: &TamNormals) -> ApiResult<proto::Session> {
     let layout = stored_layout(r)?;
     let modality = stored_modality(r)?;
-    let metrics = stored_metrics(r)?;
+    let metrics = stored_metrics(r)?.map(|m| normals.regraded(r.side, &r.modality, &r.exercise, &m).unwrap_or(m));
     Ok(proto::Session {
         name: session_name(r).name(),
         model_version: ModelVersionName {
@@ -744,46 +746,26 @@ async fn read_all(state: &AppState, clinic: ClinicId, open: &OpenSession) -> Api
     }
 }
 
-/// The TAM of each finger of the other hand in its latest closed session of the same modality and
-/// exercise: the patient's own normal.
-async fn other_hand_tam(state: &AppState, clinic: ClinicId, open: &OpenSession) -> ApiResult<[Option<f64>; 5]> {
-    let filter = SessionFilter {
-        side: Some(match open.record.side {
-            Side::Right => Side::Left,
-            Side::Left => Side::Right,
-        }),
-        modality: Some(open.record.modality.clone()),
-        exercise: Some(open.record.exercise.clone()),
-        ..SessionFilter::default()
-    };
-    let others = state
-        .sessions
-        .closed_sessions(clinic, open.name.patient.0, &filter, u32::MAX)
-        .await?;
-    let mut tam = [None; 5];
-    if let Some(latest) = others.last()
-        && let Some(m) = stored_metrics(latest)?
-    {
-        for f in &m.fingers {
-            tam[f.finger.index()] = Some(f.tam_deg).filter(|v| *v > 0.0);
-        }
-    }
-    Ok(tam)
+/// One session as the API answers it: a closed session's TAM graded against the normal that
+/// applies now (src/api/tam_normal.rs).
+async fn graded_session(state: &AppState, clinic: ClinicId, r: &SessionRecord) -> ApiResult<proto::Session> {
+    let patient = PatientId(r.patient_id);
+    let normals = TamNormals::load(state.metrics_reader(), clinic, patient, |s| r.closed && s == r.side).await?;
+    session_to_proto(r, &normals)
 }
 
-/// Computes a session's metrics from its stored chunks.
+/// Computes a session's metrics from its stored chunks, TAM graded against 260 / 140 deg (the
+/// other hand's TAM, when it is the normal, is applied when the metrics are read).
 fn session_metrics(
     model: &crate::kinematics::HandModel,
     modality: Modality,
     measured: u32,
-    other_hand_tam_deg: [Option<f64>; 5],
     joined: &JoinedSamples,
 ) -> ApiResult<SessionMetrics> {
     let ctx = MetricsContext {
         model,
         modality,
         measured,
-        other_hand_tam_deg,
     };
     let samples = SessionSamples {
         t: &joined.t,
@@ -908,7 +890,8 @@ impl SessionService for Sessions {
                 .sessions
                 .start_session(&ctx.caller, patient.0, new, request_id.map(|r| r.0))
                 .await?;
-            session_to_proto(&created.record)
+            // A replayed start may return a session closed since.
+            graded_session(&self.state, ctx.caller.clinic, &created.record).await
         })
         .await
     }
@@ -977,20 +960,18 @@ impl SessionService for Sessions {
             for _ in 0..3 {
                 let open = open_session(&self.state, ctx.caller.clinic, "name", &r.name).await?;
                 if open.record.closed {
-                    return session_to_proto(&open.record);
+                    return graded_session(&self.state, ctx.caller.clinic, &open.record).await;
                 }
                 let measured = SampleConverter::new(&open.loaded.model, open.modality, &open.layout)
                     .map_err(layout_error)?
                     .measured();
-                let other = other_hand_tam(&self.state, ctx.caller.clinic, &open).await?;
                 let chunks = read_all(&self.state, ctx.caller.clinic, &open).await?;
                 let loaded = open.loaded.clone();
                 let modality = open.modality;
-                let metrics = tokio::task::spawn_blocking(move || {
-                    session_metrics(&loaded.model, modality, measured, other, &chunks)
-                })
-                .await
-                .map_err(|e| StoreError::Corrupt(format!("metrics task: {e}")))??;
+                let metrics =
+                    tokio::task::spawn_blocking(move || session_metrics(&loaded.model, modality, measured, &chunks))
+                        .await
+                        .map_err(|e| StoreError::Corrupt(format!("metrics task: {e}")))??;
                 let json = serde_json::to_string(&metrics).map_err(|e| StoreError::Corrupt(e.to_string()))?;
                 match self
                     .state
@@ -1004,7 +985,7 @@ impl SessionService for Sessions {
                     )
                     .await
                 {
-                    Ok(record) => return session_to_proto(&record),
+                    Ok(record) => return graded_session(&self.state, ctx.caller.clinic, &record).await,
                     Err(StoreError::SessionChanged(_)) => continue,
                     Err(e) => return Err(e.into()),
                 }
@@ -1024,7 +1005,7 @@ impl SessionService for Sessions {
                 .sessions
                 .get_session(ctx.caller.clinic, name.patient.0, name.session)
                 .await?;
-            session_to_proto(&record)
+            graded_session(&self.state, ctx.caller.clinic, &record).await
         })
         .await
     }
@@ -1067,8 +1048,13 @@ impl SessionService for Sessions {
                     .tokens
                     .encode(&scope, &format!("{},{}", last.start_time, last.id))
             });
+            let graded = |side| rows.iter().any(|r| r.closed && r.side == side);
+            let normals = TamNormals::load(self.state.metrics_reader(), ctx.caller.clinic, patient, graded).await?;
             Ok(proto::ListSessionsResponse {
-                sessions: rows.iter().map(session_to_proto).collect::<ApiResult<_>>()?,
+                sessions: rows
+                    .iter()
+                    .map(|r| session_to_proto(r, &normals))
+                    .collect::<ApiResult<_>>()?,
                 next_page_token,
             })
         })
@@ -1134,13 +1120,7 @@ impl SessionService for Sessions {
     async fn get_progress(&self, req: Request<proto::GetProgressRequest>) -> Result<Response<proto::Progress>, Status> {
         rpc("GetProgress", async {
             let ctx = context(&req)?;
-            super::progress::progress(
-                self.state.sessions.as_ref(),
-                &self.state.metrics,
-                ctx.caller.clinic,
-                req.get_ref(),
-            )
-            .await
+            super::progress::progress(self.state.metrics_reader(), ctx.caller.clinic, req.get_ref()).await
         })
         .await
     }
@@ -1151,13 +1131,7 @@ impl SessionService for Sessions {
     ) -> Result<Response<proto::ProgressChart>, Status> {
         rpc("RenderProgressChart", async {
             let ctx = context(&req)?;
-            super::progress::chart(
-                self.state.sessions.as_ref(),
-                &self.state.metrics,
-                ctx.caller.clinic,
-                req.get_ref(),
-            )
-            .await
+            super::progress::chart(self.state.metrics_reader(), ctx.caller.clinic, req.get_ref()).await
         })
         .await
     }

@@ -9,6 +9,8 @@ use std::fmt;
 
 use uuid::Uuid;
 
+use crate::kinematics::Side;
+
 pub use spec::{AxisOverride, CouplingOverride, ModelSpec, Provenance, ScalingMethod, SegmentLength, SegmentOverride};
 pub use tenancy::{ApiKeyId, ApiKeyToken, Caller, ClinicId, Role, SecretDigest};
 
@@ -180,6 +182,28 @@ impl RequestId {
     }
 }
 
+/// Which of a patient's hands the condition being treated affects (`None` where it is used:
+/// not recorded).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum AffectedHands {
+    Right,
+    Left,
+    Both,
+}
+
+impl AffectedHands {
+    /// The hand whose TAM is the normal of a session of `graded`: the other hand, only when
+    /// `graded` is the one affected hand. With both hands affected neither is a normal, and the
+    /// unaffected hand is graded against the population normal (260 deg) like any healthy hand.
+    pub fn tam_reference_for(affected: Option<AffectedHands>, graded: Side) -> Option<Side> {
+        match (affected?, graded) {
+            (AffectedHands::Right, Side::Right) => Some(Side::Left),
+            (AffectedHands::Left, Side::Left) => Some(Side::Right),
+            _ => None,
+        }
+    }
+}
+
 /// The clinic's pseudonymous reference: 1-64 characters of `[A-Za-z0-9._:-]`. The restricted
 /// alphabet keeps names, dates of birth with slashes and free text out.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -259,6 +283,21 @@ mod tests {
             let e = SessionName::parse("name", &format!("patients/{id}/sessions/{other}")).unwrap_err();
             assert_eq!((e.field.as_str(), e.code), ("name", "INVALID_ID"), "{other}");
         }
+    }
+
+    #[test]
+    fn only_the_one_affected_hand_is_graded_against_the_other() {
+        use AffectedHands::{Both, Left, Right};
+        let reference = AffectedHands::tam_reference_for;
+        assert_eq!(reference(Some(Right), Side::Right), Some(Side::Left));
+        assert_eq!(reference(Some(Left), Side::Left), Some(Side::Right));
+        // The unaffected hand, both hands affected, or not recorded: the population normal.
+        for graded in [Side::Right, Side::Left] {
+            assert_eq!(reference(Some(Both), graded), None);
+            assert_eq!(reference(None, graded), None);
+        }
+        assert_eq!(reference(Some(Right), Side::Left), None);
+        assert_eq!(reference(Some(Left), Side::Right), None);
     }
 
     #[test]

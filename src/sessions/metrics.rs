@@ -8,10 +8,14 @@
 //! [`SessionMetrics`] out, built on the functions of [`crate::progress`] (`joint_range`, TAM and
 //! Strickland, `resample_uniform`, `sparc`, `ldlj`). Per measured joint: range and peak speed
 //! and its limit flags; per finger whose TAM joints are measured: TAM against 260 deg (thumb:
-//! 140 deg) or the other hand, ASSH grade, Strickland; the movements of the speed of the
+//! 140 deg), ASSH grade, Strickland; the movements of the speed of the
 //! modality's independent coordinates, found by the rule [`segmentation_rule`] states (stored
 //! with the values), with SPARC and LDLJ each; the least squares ratios of coupled joints
 //! against the model's K. One pass per joint group over the rows and no allocation per sample.
+//!
+//! The other hand as the TAM normal is not known here: which hand is affected is a property of
+//! the patient that can change after a session closed. [`graded_tam`] grades a stored finger
+//! against it when the metrics are read (src/api/tam_normal.rs chooses the normal).
 
 use serde::{Deserialize, Serialize};
 
@@ -56,7 +60,8 @@ pub struct JointMetrics {
 pub struct FingerMetrics {
     pub finger: Finger,
     pub tam_deg: f64,
-    /// 260 deg for a long finger, 140 deg for the thumb (MCP 60 + IP 80), or the other hand's TAM.
+    /// 260 deg for a long finger, 140 deg for the thumb (MCP 60 + IP 80), or the other hand's TAM
+    /// ([`graded_tam`]; what is stored at close is always the former).
     pub tam_normal_deg: f64,
     pub normal_from_other_hand: bool,
     pub tam_percent_of_normal: f64,
@@ -154,9 +159,6 @@ pub struct MetricsContext<'a> {
     /// Joints measured (or derived from measured ones): bit `JointId::index()`. Others are left
     /// out of every metric.
     pub measured: u32,
-    /// TAM (deg) of each finger (`Finger::index()`) of the patient's other hand from its latest
-    /// closed session, when known. Used as the normal when finite and positive.
-    pub other_hand_tam_deg: [Option<f64>; 5],
 }
 
 /// The segmentation rule in words, with its numbers (stored with the values).
@@ -233,7 +235,7 @@ pub fn compute_metrics(ctx: &MetricsContext, s: &SessionSamples) -> Result<Sessi
 
     let fingers = Finger::ALL
         .into_iter()
-        .filter_map(|f| finger_metrics(f, &ranges, ctx.other_hand_tam_deg[f.index()]))
+        .filter_map(|f| finger_metrics(f, &ranges))
         .collect();
 
     let smoothness = smoothness(s.t, s.joints, &speed_coordinates)?;
@@ -368,11 +370,8 @@ fn tam_joints(f: Finger) -> &'static [JointId] {
     }
 }
 
-fn finger_metrics(
-    f: Finger,
-    ranges: &[Option<JointRange>; JOINT_COUNT],
-    other_hand_tam_deg: Option<f64>,
-) -> Option<FingerMetrics> {
+/// Graded against the population normal, as stored at close.
+fn finger_metrics(f: Finger, ranges: &[Option<JointRange>; JOINT_COUNT]) -> Option<FingerMetrics> {
     let mut arcs = [JointArc::from_range(0.0, 0.0); 3];
     for (arc, j) in arcs.iter_mut().zip(tam_joints(f)) {
         *arc = ranges[j.index()]?.arc();
@@ -380,32 +379,50 @@ fn finger_metrics(
     // The thumb's third arc stays the null arc (flexion 0, no deficit).
     let [mcp, pip, dip] = arcs;
     let tam_deg = finite_or_zero(progress::tam_deg(mcp, pip, dip));
-    let default_normal = if f == Finger::Thumb {
-        THUMB_TAM_NORMAL_DEG
-    } else {
-        TAM_NORMAL_DEG
-    };
-    let (tam_normal_deg, normal_from_other_hand) = match other_hand_tam_deg {
-        Some(v) if v.is_finite() && v > 0.0 => (v, true),
-        _ => (default_normal, false),
-    };
-    let tam_percent_of_normal = finite_or_zero(100.0 * tam_deg / tam_normal_deg);
     let (strickland_percent, strickland_grade) = if f == Finger::Thumb {
         (None, None)
     } else {
         let s = strickland(pip, dip);
         (Some(finite_or_zero(s.percent)), Some(s.grade))
     };
-    Some(FingerMetrics {
+    let stored = FingerMetrics {
         finger: f,
         tam_deg,
+        tam_normal_deg: population_tam_normal(f),
+        normal_from_other_hand: false,
+        tam_percent_of_normal: 0.0,
+        tam_grade: TamGrade::Poor,
+        strickland_percent,
+        strickland_grade,
+    };
+    Some(graded_tam(&stored, None))
+}
+
+/// 260 deg for a long finger, 140 deg for the thumb.
+fn population_tam_normal(f: Finger) -> f64 {
+    if f == Finger::Thumb {
+        THUMB_TAM_NORMAL_DEG
+    } else {
+        TAM_NORMAL_DEG
+    }
+}
+
+/// The finger with its TAM graded against `other_hand_tam_deg` (the same finger's TAM on the
+/// patient's other hand) when that is finite and positive, else against the population normal:
+/// sets the normal, where it came from, the percentage and the ASSH grade; the rest is kept.
+pub fn graded_tam(f: &FingerMetrics, other_hand_tam_deg: Option<f64>) -> FingerMetrics {
+    let (tam_normal_deg, normal_from_other_hand) = match other_hand_tam_deg {
+        Some(v) if v.is_finite() && v > 0.0 => (v, true),
+        _ => (population_tam_normal(f.finger), false),
+    };
+    let tam_percent_of_normal = finite_or_zero(100.0 * f.tam_deg / tam_normal_deg);
+    FingerMetrics {
         tam_normal_deg,
         normal_from_other_hand,
         tam_percent_of_normal,
         tam_grade: tam_grade(tam_percent_of_normal),
-        strickland_percent,
-        strickland_grade,
-    })
+        ..f.clone()
+    }
 }
 
 /// The speed profile, its segmentation and the smoothness of each movement.
@@ -701,7 +718,6 @@ mod tests {
             model,
             modality,
             measured: mask(measured),
-            other_hand_tam_deg: [None; 5],
         }
     }
 
@@ -785,31 +801,34 @@ mod tests {
     }
 
     #[test]
-    fn tam_percent_uses_the_other_hand_when_known() {
+    fn tam_percent_is_graded_against_the_other_hand_when_given_one() {
         let model = HandModel::default_median_male();
-        let mut c = ctx(&model, Modality::Circular, &INDEX_TAM);
-        c.other_hand_tam_deg[Finger::Index.index()] = Some(250.0);
-        let f = compute(&c, &index_ramp_session()).fingers[0].clone();
+        let c = ctx(&model, Modality::Circular, &INDEX_TAM);
+        let stored = compute(&c, &index_ramp_session()).fingers[0].clone();
+        let f = graded_tam(&stored, Some(250.0));
         assert!(f.normal_from_other_hand);
         assert_eq!(f.tam_normal_deg, 250.0);
         assert!(close(f.tam_percent_of_normal, 92.0, 1e-9));
         assert_eq!(f.tam_grade, TamGrade::Good);
+        // Only the normal and what follows from it change.
+        assert_eq!(
+            (f.tam_deg, f.strickland_percent),
+            (stored.tam_deg, stored.strickland_percent)
+        );
 
-        c.other_hand_tam_deg[Finger::Index.index()] = Some(200.0);
-        let f = compute(&c, &index_ramp_session()).fingers[0].clone();
+        let f = graded_tam(&stored, Some(200.0));
         assert!(close(f.tam_percent_of_normal, 115.0, 1e-9));
         assert_eq!(f.tam_grade, TamGrade::Excellent);
+        // Graded again without the other hand: the stored grading exactly.
+        assert_eq!(graded_tam(&f, None), stored);
 
         // An unusable other-hand value falls back to the standard normal.
-        for bad in [0.0, -10.0, f64::NAN, f64::INFINITY] {
-            c.other_hand_tam_deg[Finger::Index.index()] = Some(bad);
-            let f = compute(&c, &index_ramp_session()).fingers[0].clone();
+        for bad in [None, Some(0.0), Some(-10.0), Some(f64::NAN), Some(f64::INFINITY)] {
+            let f = graded_tam(&stored, bad);
             assert!(!f.normal_from_other_hand);
             assert_eq!(f.tam_normal_deg, TAM_NORMAL_DEG);
+            assert_eq!(f, stored);
         }
-        // The other hand's value of another finger does not apply.
-        c.other_hand_tam_deg = [None, Some(200.0), None, None, None];
-        assert!(!compute(&c, &index_ramp_session()).fingers[0].normal_from_other_hand);
     }
 
     #[test]

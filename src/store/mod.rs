@@ -8,7 +8,7 @@ pub mod sqlite;
 use async_trait::async_trait;
 use uuid::Uuid;
 
-use crate::domain::{ApiKeyId, Caller, ClinicId, Role, SecretDigest};
+use crate::domain::{AffectedHands, ApiKeyId, Caller, ClinicId, Role, SecretDigest};
 use crate::kinematics::Side;
 
 /// Errors of the store. The API layer maps each variant to a gRPC status in one table.
@@ -56,6 +56,8 @@ pub struct PatientRecord {
     pub id: Uuid,
     pub clinic_reference: String,
     pub dominant_side: Option<Side>,
+    /// `None`: not recorded.
+    pub affected_hands: Option<AffectedHands>,
     pub created_at: Micros,
     pub updated_at: Micros,
     /// Incremented on every update; the API's etag.
@@ -66,6 +68,7 @@ pub struct PatientRecord {
 pub struct NewPatient {
     pub clinic_reference: String,
     pub dominant_side: Option<Side>,
+    pub affected_hands: Option<AffectedHands>,
 }
 
 /// Fields to change; `None` leaves a field as it is.
@@ -73,6 +76,7 @@ pub struct NewPatient {
 pub struct PatientPatch {
     pub clinic_reference: Option<String>,
     pub dominant_side: Option<Option<Side>>,
+    pub affected_hands: Option<Option<AffectedHands>>,
 }
 
 /// Keyset cursor of the patient list: creation time, then id.
@@ -370,11 +374,14 @@ pub enum AppendOutcome {
 }
 
 /// A closed session as [`SessionRepository::closed_session_keys`] lists it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ClosedSessionKey {
     pub id: Uuid,
     pub start_time: Micros,
     pub closed_at: Option<Micros>,
+    /// `Modality::name()`.
+    pub modality: String,
+    pub exercise: String,
 }
 
 /// Keyset cursor of a patient's sessions, newest start first.
@@ -426,8 +433,8 @@ pub trait SessionRepository: Send + Sync {
         filter: &SessionFilter,
         limit: u32,
     ) -> Result<Vec<SessionRecord>, StoreError>;
-    /// What [`SessionRepository::closed_sessions`] lists, without the session's texts: for a
-    /// caller that has the (immutable) metrics of closed sessions already.
+    /// What [`SessionRepository::closed_sessions`] lists, without the session's layout and
+    /// metrics: for a caller that has the (immutable) metrics of closed sessions already.
     async fn closed_session_keys(
         &self,
         clinic: ClinicId,

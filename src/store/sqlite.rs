@@ -32,7 +32,7 @@ use super::{
     Created, Micros, ModelRepository, ModelVersionRecord, NewModelVersion, NewPatient, PatientCursor, PatientPatch,
     PatientRecord, PatientRepository, SecretRepository, StoreError,
 };
-use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId};
+use crate::domain::{AffectedHands, Caller, ClinicId, ModelVersionName, PatientId};
 use crate::kinematics::Side;
 
 mod recordings;
@@ -286,6 +286,25 @@ fn parse_side(text: &str, column: &str) -> Result<Side, StoreError> {
     }
 }
 
+fn affected_hands_text(a: AffectedHands) -> &'static str {
+    match a {
+        AffectedHands::Right => "right",
+        AffectedHands::Left => "left",
+        AffectedHands::Both => "both",
+    }
+}
+
+fn parse_affected_hands(text: &str) -> Result<AffectedHands, StoreError> {
+    match text {
+        "right" => Ok(AffectedHands::Right),
+        "left" => Ok(AffectedHands::Left),
+        "both" => Ok(AffectedHands::Both),
+        other => Err(StoreError::Corrupt(format!(
+            "patients.affected_hands: {other:?} is not 'right', 'left' or 'both'"
+        ))),
+    }
+}
+
 fn version_from_db(value: i64, column: &str) -> Result<u32, StoreError> {
     u32::try_from(value).map_err(|_| StoreError::Corrupt(format!("{column}: {value} is not a model version")))
 }
@@ -301,6 +320,7 @@ fn revision_to_db(revision: u64) -> Result<i64, StoreError> {
 fn patient_from_row(row: &SqliteRow) -> Result<PatientRecord, StoreError> {
     let id: String = row.try_get("id")?;
     let dominant_side: Option<String> = row.try_get("dominant_side")?;
+    let affected_hands: Option<String> = row.try_get("affected_hands")?;
     Ok(PatientRecord {
         id: parse_uuid(&id, "patients.id")?,
         clinic_reference: row.try_get("clinic_reference")?,
@@ -308,6 +328,7 @@ fn patient_from_row(row: &SqliteRow) -> Result<PatientRecord, StoreError> {
             .as_deref()
             .map(|side| parse_side(side, "patients.dominant_side"))
             .transpose()?,
+        affected_hands: affected_hands.as_deref().map(parse_affected_hands).transpose()?,
         created_at: row.try_get("created_at")?,
         updated_at: row.try_get("updated_at")?,
         revision: revision_from_db(row.try_get("revision")?)?,
@@ -372,7 +393,7 @@ async fn fetch_patient<'e>(
     id: Uuid,
 ) -> Result<Option<PatientRecord>, StoreError> {
     let row = sqlx::query(
-        "SELECT id, clinic_reference, dominant_side, created_at, updated_at, revision FROM patients \
+        "SELECT id, clinic_reference, dominant_side, affected_hands, created_at, updated_at, revision FROM patients \
          WHERE id = ? AND clinic_id = ?",
     )
     .bind(uuid_text(id))
@@ -554,18 +575,20 @@ impl PatientRepository for SqliteStore {
             id: Uuid::new_v4(),
             clinic_reference: new.clinic_reference,
             dominant_side: new.dominant_side,
+            affected_hands: new.affected_hands,
             created_at: now,
             updated_at: now,
             revision: 0,
         };
         sqlx::query(
-            "INSERT INTO patients (id, clinic_id, clinic_reference, dominant_side, created_at, updated_at, revision) \
-             VALUES (?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO patients (id, clinic_id, clinic_reference, dominant_side, affected_hands, created_at, \
+             updated_at, revision) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(uuid_text(record.id))
         .bind(uuid_text(clinic.0))
         .bind(record.clinic_reference.as_str())
         .bind(record.dominant_side.map(side_text))
+        .bind(record.affected_hands.map(affected_hands_text))
         .bind(record.created_at)
         .bind(record.updated_at)
         .bind(revision_to_db(record.revision)?)
@@ -597,7 +620,7 @@ impl PatientRepository for SqliteStore {
         let rows = match after {
             None => {
                 sqlx::query(
-                    "SELECT id, clinic_reference, dominant_side, created_at, updated_at, revision FROM patients \
+                    "SELECT id, clinic_reference, dominant_side, affected_hands, created_at, updated_at, revision FROM patients \
                      WHERE clinic_id = ? ORDER BY created_at, id LIMIT ?",
                 )
                 .bind(uuid_text(clinic.0))
@@ -610,7 +633,7 @@ impl PatientRepository for SqliteStore {
                 // it lets the planner seek in the (clinic_id, created_at, id) index instead of
                 // scanning the clinic's part of it from the start.
                 sqlx::query(
-                    "SELECT id, clinic_reference, dominant_side, created_at, updated_at, revision FROM patients \
+                    "SELECT id, clinic_reference, dominant_side, affected_hands, created_at, updated_at, revision FROM patients \
                      WHERE clinic_id = ? AND created_at >= ? AND (created_at > ? OR (created_at = ? AND id > ?)) \
                      ORDER BY created_at, id LIMIT ?",
                 )
@@ -654,17 +677,19 @@ impl PatientRepository for SqliteStore {
         let updated = PatientRecord {
             clinic_reference: patch.clinic_reference.unwrap_or(current.clinic_reference),
             dominant_side: patch.dominant_side.unwrap_or(current.dominant_side),
+            affected_hands: patch.affected_hands.unwrap_or(current.affected_hands),
             // Never before the previous update, even if the clock stepped back.
             updated_at: now_micros().max(current.updated_at),
             revision,
             ..current
         };
         let result = sqlx::query(
-            "UPDATE patients SET clinic_reference = ?, dominant_side = ?, updated_at = ?, revision = ? \
-             WHERE id = ? AND clinic_id = ? AND revision = ?",
+            "UPDATE patients SET clinic_reference = ?, dominant_side = ?, affected_hands = ?, updated_at = ?, \
+             revision = ? WHERE id = ? AND clinic_id = ? AND revision = ?",
         )
         .bind(updated.clinic_reference.as_str())
         .bind(updated.dominant_side.map(side_text))
+        .bind(updated.affected_hands.map(affected_hands_text))
         .bind(updated.updated_at)
         .bind(revision_to_db(updated.revision)?)
         .bind(uuid_text(id))
@@ -1008,6 +1033,7 @@ mod tests {
         NewPatient {
             clinic_reference: reference.to_owned(),
             dominant_side: Some(Side::Right),
+            affected_hands: Some(AffectedHands::Left),
         }
     }
 
@@ -1115,6 +1141,7 @@ mod tests {
                     NewPatient {
                         clinic_reference: format!("P-{i}"),
                         dominant_side: side,
+                        affected_hands: [None, Some(AffectedHands::Right), Some(AffectedHands::Both)][i % 3],
                     },
                     None,
                 )
@@ -1276,11 +1303,13 @@ mod tests {
         let patch = PatientPatch {
             clinic_reference: Some("P-1b".to_owned()),
             dominant_side: None,
+            affected_hands: None,
         };
         let updated = store.update_patient(&me(), created.id, 0, patch).await.unwrap();
         assert_eq!(updated.revision, 1);
         assert_eq!(updated.clinic_reference, "P-1b");
         assert_eq!(updated.dominant_side, Some(Side::Right));
+        assert_eq!(updated.affected_hands, Some(AffectedHands::Left));
         assert_eq!(updated.created_at, created.created_at);
         assert!(updated.updated_at >= created.updated_at);
         assert_eq!(store.get_patient(me().clinic, created.id).await.unwrap(), updated);
@@ -1288,6 +1317,7 @@ mod tests {
         let clear = PatientPatch {
             clinic_reference: None,
             dominant_side: Some(None),
+            affected_hands: Some(Some(AffectedHands::Both)),
         };
         let stale = store.update_patient(&me(), created.id, 0, clear.clone()).await;
         assert!(
@@ -1299,7 +1329,15 @@ mod tests {
         let cleared = store.update_patient(&me(), created.id, 1, clear).await.unwrap();
         assert_eq!(cleared.revision, 2);
         assert_eq!(cleared.dominant_side, None);
+        assert_eq!(cleared.affected_hands, Some(AffectedHands::Both));
         assert_eq!(cleared.clinic_reference, "P-1b");
+        assert_eq!(store.get_patient(me().clinic, created.id).await.unwrap(), cleared);
+        let unrecorded = PatientPatch {
+            affected_hands: Some(None),
+            ..PatientPatch::default()
+        };
+        let unrecorded = store.update_patient(&me(), created.id, 2, unrecorded).await.unwrap();
+        assert_eq!((unrecorded.affected_hands, unrecorded.revision), (None, 3));
 
         let missing = Uuid::new_v4();
         let result = store.update_patient(&me(), missing, 0, PatientPatch::default()).await;
@@ -1308,7 +1346,7 @@ mod tests {
         let result = store
             .update_patient(&me(), created.id, u64::MAX, PatientPatch::default())
             .await;
-        assert!(matches!(result, Err(StoreError::EtagMismatch { ref current }) if current == "2"));
+        assert!(matches!(result, Err(StoreError::EtagMismatch { ref current }) if current == "3"));
     }
 
     #[tokio::test]
@@ -1619,6 +1657,8 @@ mod tests {
         let patient = Uuid::parse_str("11111111-1111-4111-8111-111111111111").unwrap();
         let record = store.get_patient(legacy, patient).await.unwrap();
         assert_eq!((record.clinic_reference.as_str(), record.revision), ("P-old", 2));
+        // Patients from before the affected_hands column have it unrecorded.
+        assert_eq!((record.dominant_side, record.affected_hands), (Some(Side::Left), None));
         assert_eq!(store.get_model_version(legacy, patient, 1).await.unwrap().created_at, 6);
         let keys: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM idempotency_keys WHERE clinic_id = ?")
             .bind(uuid_text(legacy.0))
@@ -1653,8 +1693,13 @@ mod tests {
             .execute(&mut *conn)
             .await
             .unwrap();
-        sqlx::query("INSERT INTO patients VALUES ('not-a-uuid', 'x', 'up', 0, 0, 0, ?)")
+        sqlx::query("INSERT INTO patients VALUES ('not-a-uuid', 'x', 'up', 0, 0, 0, ?, NULL)")
             .bind(uuid_text(CLINIC))
+            .execute(&mut *conn)
+            .await
+            .unwrap();
+        sqlx::query("UPDATE patients SET affected_hands = 'elbow' WHERE id = ?")
+            .bind(uuid_text(patient))
             .execute(&mut *conn)
             .await
             .unwrap();
@@ -1679,6 +1724,10 @@ mod tests {
         assert!(matches!(
             store.list_patients(me().clinic, None, 10).await,
             Err(StoreError::Corrupt(_))
+        ));
+        assert!(matches!(
+            store.get_patient(me().clinic, patient).await,
+            Err(StoreError::Corrupt(ref m)) if m.contains("affected_hands")
         ));
         assert!(matches!(store.secret("short").await, Err(StoreError::Corrupt(_))));
     }
@@ -1773,8 +1822,20 @@ mod tests {
         let full = store.closed_sessions(me().clinic, patient, &filter, 10).await.unwrap();
         assert_eq!(keys.len(), 1);
         assert_eq!(
-            (keys[0].id, keys[0].start_time, keys[0].closed_at),
-            (full[0].id, full[0].start_time, full[0].closed_at)
+            (
+                keys[0].id,
+                keys[0].start_time,
+                keys[0].closed_at,
+                &keys[0].modality,
+                &keys[0].exercise
+            ),
+            (
+                full[0].id,
+                full[0].start_time,
+                full[0].closed_at,
+                &full[0].modality,
+                &full[0].exercise
+            )
         );
         assert!(matches!(
             store

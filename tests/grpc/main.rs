@@ -5,6 +5,7 @@ mod auth;
 mod calibration;
 mod helpers;
 mod sessions;
+mod tam_normal;
 
 use handmodel::proto::{self, model_ref::Source, pose_input::Angles};
 use helpers::*;
@@ -179,6 +180,133 @@ async fn update_needs_the_current_etag_and_a_valid_mask() {
         .unwrap()
         .into_inner();
     assert_eq!(now.clinic_reference, "P-1b", "rejected updates change nothing");
+}
+
+#[tokio::test]
+async fn affected_hands_round_trip_and_a_rejected_update_changes_nothing() {
+    use proto::AffectedHands;
+    let app = TestApp::spawn().await;
+    let create = |affected_hands: i32| proto::CreatePatientRequest {
+        request_id: String::new(),
+        patient: Some(proto::Patient {
+            clinic_reference: "P-AH".to_owned(),
+            affected_hands,
+            ..Default::default()
+        }),
+    };
+    let created = app
+        .patients()
+        .create_patient(create(AffectedHands::Left as i32))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(created.affected_hands, AffectedHands::Left as i32);
+    let get = || async {
+        app.patients()
+            .get_patient(proto::GetPatientRequest {
+                name: created.name.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner()
+    };
+    assert_eq!(get().await, created);
+    let listed = app
+        .patients()
+        .list_patients(proto::ListPatientsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(listed.patients, vec![created.clone()]);
+    // Not given: not recorded.
+    assert_eq!(
+        app.create_patient("P-AH2").await.affected_hands,
+        AffectedHands::Unspecified as i32
+    );
+
+    for bad in [4, -1, i32::MAX] {
+        let e = app.patients().create_patient(create(bad)).await.unwrap_err();
+        assert_error(
+            &e,
+            Code::InvalidArgument,
+            "patient.affected_hands",
+            "AFFECTED_HANDS_INVALID",
+        );
+    }
+    assert_eq!(app.count("patients").await, 2, "nothing stored on rejection");
+
+    let update = |etag: &str, affected_hands: i32, paths: &[&str]| proto::UpdatePatientRequest {
+        patient: Some(proto::Patient {
+            name: created.name.clone(),
+            clinic_reference: "P-AH-new".to_owned(),
+            affected_hands,
+            etag: etag.to_owned(),
+            ..Default::default()
+        }),
+        update_mask: Some(prost_types::FieldMask {
+            paths: paths.iter().map(|p| (*p).to_owned()).collect(),
+        }),
+    };
+    let updated = app
+        .patients()
+        .update_patient(update(&created.etag, AffectedHands::Both as i32, &["affected_hands"]))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(updated.affected_hands, AffectedHands::Both as i32);
+    assert_eq!(updated.clinic_reference, "P-AH", "only the masked field changes");
+    assert_ne!(updated.etag, created.etag);
+    assert_eq!(get().await, updated);
+
+    // A stale etag, an unknown value (alone or with a valid field): ABORTED / INVALID_ARGUMENT,
+    // and the patient, its etag included, stays as it was.
+    let e = app
+        .patients()
+        .update_patient(update(&created.etag, AffectedHands::Right as i32, &["affected_hands"]))
+        .await
+        .unwrap_err();
+    assert_error(&e, Code::Aborted, "etag", "ETAG_MISMATCH");
+    for paths in [&["affected_hands"][..], &["clinic_reference", "affected_hands"]] {
+        let e = app
+            .patients()
+            .update_patient(update(&updated.etag, 9, paths))
+            .await
+            .unwrap_err();
+        assert_error(
+            &e,
+            Code::InvalidArgument,
+            "patient.affected_hands",
+            "AFFECTED_HANDS_INVALID",
+        );
+    }
+    assert_eq!(get().await, updated, "rejected updates change nothing");
+
+    // Back to "not recorded"; a mask without the field leaves it.
+    let cleared = app
+        .patients()
+        .update_patient(update(
+            &updated.etag,
+            AffectedHands::Unspecified as i32,
+            &["affected_hands"],
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(cleared.affected_hands, AffectedHands::Unspecified as i32);
+    let renamed = app
+        .patients()
+        .update_patient(update(
+            &cleared.etag,
+            AffectedHands::Right as i32,
+            &["clinic_reference"],
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (renamed.clinic_reference.as_str(), renamed.affected_hands),
+        ("P-AH-new", AffectedHands::Unspecified as i32)
+    );
 }
 
 #[tokio::test]

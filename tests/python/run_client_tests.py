@@ -496,18 +496,21 @@ def check_patient(ctx: Ctx):
     p = ctx.p
     request_id = str(uuid.uuid4())
     req = p.CreatePatientRequest(request_id=request_id,
-                                 patient=p.Patient(clinic_reference="PY-0001", dominant_side=ctx.c.SIDE_RIGHT))
+                                 patient=p.Patient(clinic_reference="PY-0001", dominant_side=ctx.c.SIDE_RIGHT,
+                                                   affected_hands=p.AFFECTED_HANDS_RIGHT))
     first = ctx.patients.CreatePatient(req, timeout=10)
     ctx.patient = first.name  # for the later checks, even if an assertion below fails
     check(re.fullmatch(r"patients/[^/]+", first.name), f"patient name {first.name!r} is not patients/{{patient}}")
     check(first.clinic_reference == "PY-0001", f"clinic_reference: expected PY-0001, got {first.clinic_reference!r}")
     check(first.dominant_side == ctx.c.SIDE_RIGHT, f"dominant_side: got {first.dominant_side}")
+    check(first.affected_hands == p.AFFECTED_HANDS_RIGHT, f"affected_hands: got {first.affected_hands}")
     again = ctx.patients.CreatePatient(req, timeout=10)
     check(again.name == first.name,
           f"retry with request_id {request_id}: expected {first.name}, got {again.name} (not idempotent)")
     check(again.create_time == first.create_time, "retry returned a different create_time")
     got = ctx.patients.GetPatient(p.GetPatientRequest(name=first.name), timeout=10)
     check(got.clinic_reference == "PY-0001", f"GetPatient: clinic_reference {got.clinic_reference!r}")
+    check(got.affected_hands == p.AFFECTED_HANDS_RIGHT, f"GetPatient: affected_hands {got.affected_hands}")
     return f"{first.name}; retry with the same request_id returned the same name"
 
 
@@ -741,7 +744,8 @@ def check_grpcurl(ctx: Ctx):
     for svc in HANDMODEL_SERVICES + ("grpc.health.v1.Health",):
         check(svc in listed, f"grpcurl list: {svc} missing (got {sorted(listed)})")
     body = json.dumps({"request_id": str(uuid.uuid4()),
-                       "patient": {"clinic_reference": "PY-0002", "dominant_side": "SIDE_LEFT"}})
+                       "patient": {"clinic_reference": "PY-0002", "dominant_side": "SIDE_LEFT",
+                                   "affected_hands": "AFFECTED_HANDS_BOTH"}})
     r = _run([grpcurl, "-plaintext", "-d", body, ctx.addr, "handmodel.v1.PatientService/CreatePatient"])
     check(r.returncode != 0 and "Code: Unauthenticated" in r.stdout + r.stderr,
           f"grpcurl CreatePatient without the key: expected Unauthenticated, got exit {r.returncode}: {r.stdout}{r.stderr}")
@@ -750,7 +754,8 @@ def check_grpcurl(ctx: Ctx):
     check(r.returncode == 0, f"grpcurl CreatePatient failed ({r.returncode}): {r.stderr}")
     out = json.loads(r.stdout)
     check(re.fullmatch(r"patients/[^/]+", out.get("name", "")), f"grpcurl CreatePatient: name {out.get('name')!r}")
-    check(out.get("clinicReference") == "PY-0002" and out.get("dominantSide") == "SIDE_LEFT",
+    check(out.get("clinicReference") == "PY-0002" and out.get("dominantSide") == "SIDE_LEFT"
+          and out.get("affectedHands") == "AFFECTED_HANDS_BOTH",
           f"grpcurl CreatePatient answered {out}")
     version = _run([grpcurl, "-version"])
     return (f"{(version.stdout + version.stderr).strip()}: list shows {len(listed)} services; CreatePatient without "

@@ -340,7 +340,8 @@ impl SessionRepository for SqliteStore {
             filter,
             limit,
         };
-        let select = "SELECT s.id AS id, s.start_time AS start_time, s.closed_at AS closed_at \
+        let select = "SELECT s.id AS id, s.start_time AS start_time, s.closed_at AS closed_at, \
+                      s.modality AS modality, s.exercise AS exercise \
                       FROM sessions s JOIN patients p ON p.id = s.patient_id ";
         let rows = query.rows(&self.pool, select).await?;
         rows.iter()
@@ -350,6 +351,8 @@ impl SessionRepository for SqliteStore {
                     id: parse_uuid(&id, "sessions.id")?,
                     start_time: row.try_get("start_time")?,
                     closed_at: row.try_get("closed_at")?,
+                    modality: row.try_get("modality")?,
+                    exercise: row.try_get("exercise")?,
                 })
             })
             .collect()
