@@ -162,6 +162,7 @@ impl Application {
                 max_samples_per_chunk: config.max_samples_per_chunk,
                 max_recording_samples: config.max_recording_samples,
                 stream_idle_timeout: optional_seconds(config.stream_idle_timeout_s),
+                max_message_bytes: config.max_message_bytes,
                 ..Limits::default()
             },
             streams: StreamSlots::new(config.max_streams_per_clinic),

@@ -29,7 +29,7 @@ use tracing::Instrument;
 use crate::domain::PatientId;
 use crate::store::{ModelRepository, PatientRepository, RecordingRepository, SessionRepository};
 use cache::ModelCache;
-use error::ApiResult;
+use error::{ApiError, ApiResult};
 use metrics_cache::MetricsCache;
 use page_token::PageTokens;
 use streams::StreamSlots;
@@ -49,6 +49,9 @@ pub struct Limits {
     pub max_recording_samples: usize,
     /// Longest a client stream may go without a message (`None`: no limit).
     pub stream_idle_timeout: Option<Duration>,
+    /// Largest message either way (`--max-message-bytes`): a unary answer that would be larger is
+    /// refused with LIMIT_EXCEEDED before tonic fails it without an ErrorInfo.
+    pub max_message_bytes: usize,
 }
 
 impl Default for Limits {
@@ -60,8 +63,25 @@ impl Default for Limits {
             max_samples_per_chunk: 10_000,
             max_recording_samples: 200_000,
             stream_idle_timeout: Some(Duration::from_secs(60)),
+            max_message_bytes: 16 << 20,
         }
     }
+}
+
+/// Refuses a unary answer that would exceed `max` bytes on the wire, naming `field` (what the
+/// caller can narrow): tonic would end such a call with a bare OUT_OF_RANGE in the trailers,
+/// which the oversize layer cannot see.
+pub(crate) fn check_answer_size(field: &str, answer: &impl prost::Message, max: usize) -> ApiResult<()> {
+    let len = answer.encoded_len();
+    if len > max {
+        return Err(ApiError::Limit {
+            field: field.to_owned(),
+            reason: format!(
+                "the answer would be {len} bytes, more than the server's limit of {max} (--max-message-bytes); ask for fewer metrics or a shorter time range"
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// What every service shares.

@@ -90,6 +90,8 @@ fn selector(field: &str, s: &proto::MetricSelector) -> ApiResult<MetricSelector>
 
 /// The validated query of a progress request.
 struct Query {
+    /// Where the query sits in the request ("" or "query."), for field names in errors.
+    prefix: &'static str,
     patient: PatientId,
     side: Side,
     filter: crate::store::SessionFilter,
@@ -98,7 +100,7 @@ struct Query {
     joint: Option<crate::kinematics::JointId>,
 }
 
-fn query(prefix: &str, r: &proto::GetProgressRequest) -> ApiResult<Query> {
+fn query(prefix: &'static str, r: &proto::GetProgressRequest) -> ApiResult<Query> {
     let f = |name: &str| format!("{prefix}{name}");
     let patient = PatientId::parse_name(&f("parent"), &r.parent)?;
     let side = side(&f("side"), r.side)?;
@@ -126,6 +128,7 @@ fn query(prefix: &str, r: &proto::GetProgressRequest) -> ApiResult<Query> {
         .map(|(i, s)| selector(&f(&format!("metrics[{i}]")), s))
         .collect::<ApiResult<Vec<_>>>()?;
     Ok(Query {
+        prefix,
         patient,
         side,
         filter,
@@ -147,10 +150,18 @@ struct Found {
 /// The sessions of a query with their metrics, in start order: from the cache when it has every
 /// one of them, else read and parsed (and cached).
 async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiResult<Vec<Found>> {
+    // One more than the limit: a query over more sessions is refused, not cut silently (a cut
+    // would lose the newest sessions or the baseline).
     let keys = reader
         .sessions
-        .closed_session_keys(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
+        .closed_session_keys(clinic, q.patient.0, &q.filter, MAX_SESSIONS + 1)
         .await?;
+    if keys.len() > MAX_SESSIONS as usize {
+        return Err(ApiError::Limit {
+            field: format!("{}start_after", q.prefix),
+            reason: format!("more than {MAX_SESSIONS} closed sessions match; narrow the time range"),
+        });
+    }
     // A closed session always has a close time; one without is read from the store.
     let cache_keys: Option<Vec<_>> = keys.iter().map(|k| Some((q.patient, k.id, k.closed_at?))).collect();
     if let Some(found) = cache_keys.and_then(|ks| reader.cache.get_all(ks)) {

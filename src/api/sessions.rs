@@ -1113,7 +1113,10 @@ impl SessionService for Sessions {
     async fn get_progress(&self, req: Request<proto::GetProgressRequest>) -> Result<Response<proto::Progress>, Status> {
         rpc("GetProgress", async {
             let ctx = context(&req)?;
-            super::progress::progress(self.state.metrics_reader(), ctx.caller.clinic, req.get_ref()).await
+            let answer =
+                super::progress::progress(self.state.metrics_reader(), ctx.caller.clinic, req.get_ref()).await?;
+            super::check_answer_size("metrics", &answer, self.state.limits.max_message_bytes)?;
+            Ok(answer)
         })
         .await
     }
@@ -1124,7 +1127,9 @@ impl SessionService for Sessions {
     ) -> Result<Response<proto::ProgressChart>, Status> {
         rpc("RenderProgressChart", async {
             let ctx = context(&req)?;
-            super::progress::chart(self.state.metrics_reader(), ctx.caller.clinic, req.get_ref()).await
+            let answer = super::progress::chart(self.state.metrics_reader(), ctx.caller.clinic, req.get_ref()).await?;
+            super::check_answer_size("query.metrics", &answer, self.state.limits.max_message_bytes)?;
+            Ok(answer)
         })
         .await
     }

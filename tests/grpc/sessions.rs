@@ -1386,6 +1386,50 @@ async fn closed_session(app: &TestApp, parent: &str, per_chunk: usize) -> proto:
     close_session(app, &s.name).await.expect("closed")
 }
 
+/// A progress answer over the server's message limit is refused with RESOURCE_EXHAUSTED and an
+/// ErrorInfo naming what to narrow, not tonic's bare OUT_OF_RANGE; a narrower query answers.
+#[tokio::test]
+async fn a_progress_answer_over_the_message_limit_is_limit_exceeded_and_a_narrower_one_answers() {
+    const LIMIT: usize = 12 * 1024;
+    let app = TestApp::spawn_with(|c| c.max_message_bytes = LIMIT).await;
+    let (p, _) = patient_with_model(&app, "S-0001").await;
+    for _ in 0..3 {
+        closed_session(&app, &p.name, 10).await;
+    }
+    let all = proto::GetProgressRequest {
+        parent: p.name.clone(),
+        side: RIGHT,
+        ..Default::default()
+    };
+    let e = app.sessions().get_progress(all.clone()).await.unwrap_err();
+    assert_error(&e, Code::ResourceExhausted, "metrics", "LIMIT_EXCEEDED");
+    assert!(e.message().contains(&LIMIT.to_string()), "{}", e.message());
+    let chart = proto::RenderProgressChartRequest {
+        query: Some(all),
+        ..Default::default()
+    };
+    let e = app.sessions().render_progress_chart(chart).await.unwrap_err();
+    assert_error(&e, Code::ResourceExhausted, "query.metrics", "LIMIT_EXCEEDED");
+    let one = proto::GetProgressRequest {
+        parent: p.name.clone(),
+        side: RIGHT,
+        metrics: vec![proto::MetricSelector {
+            kind: proto::MetricKind::Tam as i32,
+            joint: 0,
+            finger: FINGER_INDEX,
+        }],
+        ..Default::default()
+    };
+    let answer = app
+        .sessions()
+        .get_progress(one)
+        .await
+        .expect("one series fits")
+        .into_inner();
+    assert_eq!(answer.session_count, 3);
+    assert_eq!(answer.series.len(), 1);
+}
+
 #[tokio::test]
 async fn a_deleted_session_is_gone_with_its_chunks_and_progress_no_longer_counts_it() {
     let app = TestApp::spawn().await;
