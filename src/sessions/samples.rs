@@ -486,6 +486,13 @@ pub fn limit_flags(limits: &crate::kinematics::JointLimits, theta: &[f64; JOINT_
 mod tests {
     use super::*;
 
+    fn index_fingertip() -> SampleLayout {
+        SampleLayout {
+            fingertips: vec![Finger::Index],
+            ..layout(SampleKind::Fingertips)
+        }
+    }
+
     fn layout(kind: SampleKind) -> SampleLayout {
         SampleLayout {
             kind,
@@ -561,11 +568,7 @@ mod tests {
         q[0] += 0.1;
         let theta = m.joint_angles(&q).unwrap();
         let tip = model.forward(&theta).tip(Finger::Index).translation.vector;
-        let l = SampleLayout {
-            kind: SampleKind::Fingertips,
-            fingertips: vec![Finger::Index],
-            sensors: Vec::new(),
-        };
+        let l = index_fingertip();
         let mut c = SampleConverter::new(&model, Modality::Circular, &l).unwrap();
         assert_eq!(c.width(), 3);
         let chunk = c.convert(&model, vec![0.0], vec![tip.x, tip.y, tip.z]).unwrap();
@@ -585,11 +588,7 @@ mod tests {
             let p = model.forward(&theta).tip(Finger::Index).translation.vector;
             vec![p.x, p.y, p.z]
         };
-        let l = SampleLayout {
-            kind: SampleKind::Fingertips,
-            fingertips: vec![Finger::Index],
-            sensors: Vec::new(),
-        };
+        let l = index_fingertip();
         let first = [tip_at(0.0), tip_at(0.01)].concat();
         let second = [tip_at(0.02), tip_at(0.03)].concat();
         let mut one = SampleConverter::new(&model, Modality::Circular, &l).unwrap();
@@ -694,11 +693,7 @@ mod tests {
         q[aa] = 20f64.to_radians();
         let theta = m.resolved().joint_angles(&q);
         let tip = model.forward(&theta).tip(Finger::Index).translation.vector;
-        let l = SampleLayout {
-            kind: SampleKind::Fingertips,
-            fingertips: vec![Finger::Index],
-            sensors: Vec::new(),
-        };
+        let l = index_fingertip();
         let mut c = SampleConverter::new(&model, Modality::Circular, &l).unwrap();
         let chunk = c.convert(&model, vec![0.0], vec![tip.x, tip.y, tip.z]).unwrap();
         let residual = chunk.residuals.as_ref().unwrap()[0];
