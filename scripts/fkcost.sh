@@ -30,29 +30,11 @@ command -v python3 >/dev/null || die "python3 is needed"
 
 cd "$(dirname "$0")/.."
 analyse="$PWD/scripts/lib/callgrind_per_call.py"
-if [ -n "${FKCOST_BIN_DIR:-}" ]; then
-    bin_dir=$FKCOST_BIN_DIR
-    log "using the binaries in $bin_dir (no build)"
-else
-    log "building: cargo build --release --bin handmodel --bin loadgen"
-    cargo build --release --bin handmodel --bin loadgen
-    bin_dir="${CARGO_TARGET_DIR:-target}/release"
-fi
-[ -x "$bin_dir/handmodel" ] && [ -x "$bin_dir/loadgen" ] || die "handmodel and loadgen not found in $bin_dir"
+release_binaries "${FKCOST_BIN_DIR:-}"
+require_binaries "$bin_dir"
 
 tmp=$(mktemp -d "${TMPDIR:-/tmp}/handmodel-fkcost.XXXXXX")
-server_pid=""
-load_pid=""
-cleanup() {
-    local rc=$?
-    stop_run "$load_pid" "$server_pid"
-    show_server_log_on_failure "$rc" "$tmp"
-    rm -rf "$tmp"
-    exit "$rc"
-}
-trap cleanup EXIT
-trap 'exit 130' INT
-trap 'exit 143' TERM
+trap_run_cleanup
 
 callgrind=(valgrind --tool=callgrind --instr-atstart=no)
 

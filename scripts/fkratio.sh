@@ -28,33 +28,15 @@ seconds=${FKRATIO_SECONDS:-4}
 read -r -a extra_args <<<"${FKRATIO_ARGS:-}"
 
 cd "$(dirname "$0")/.."
-if [ -n "${FKRATIO_BIN_DIR:-}" ]; then
-    bin_dir=$FKRATIO_BIN_DIR
-    log "using the binaries in $bin_dir (no build)"
-else
-    log "building: cargo build --release --bin handmodel --bin loadgen"
-    cargo build --release --bin handmodel --bin loadgen
-    bin_dir="${CARGO_TARGET_DIR:-target}/release"
-fi
+release_binaries "${FKRATIO_BIN_DIR:-}"
 builds=("$bin_dir")
 [ -n "${FKRATIO_BASE_DIR:-}" ] && builds=("$FKRATIO_BASE_DIR" "$bin_dir")
 for dir in "${builds[@]}"; do
-    [ -x "$dir/handmodel" ] && [ -x "$dir/loadgen" ] || die "handmodel and loadgen not found in $dir"
+    require_binaries "$dir"
 done
 
 tmp=$(mktemp -d "${TMPDIR:-/tmp}/handmodel-fkratio.XXXXXX")
-server_pid=""
-load_pid=""
-cleanup() {
-    local rc=$?
-    stop_run "$load_pid" "$server_pid"
-    show_server_log_on_failure "$rc" "$tmp"
-    rm -rf "$tmp"
-    exit "$rc"
-}
-trap cleanup EXIT
-trap 'exit 130' INT
-trap 'exit 143' TERM
+trap_run_cleanup
 
 # one_run DIR OUT: one fresh server and one loadgen run of DIR's binaries; appends the ratio to
 # OUT. Run in this shell (not in a $(...) subshell) so that the exit trap sees the pids.

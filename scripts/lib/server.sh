@@ -1,5 +1,6 @@
 # Shared by the scripts that run a load tool against a fresh `handmodel serve` (soak.sh,
-# sessionload.sh): logging, waiting for the server to come up, stopping it. Sourced, not run;
+# sessionload.sh, fkratio.sh, fkcost.sh): logging, building the binaries, waiting for the server
+# to come up, stopping it, the exit trap. Sourced, not run;
 # the sourcing script sets SCRIPT_NAME (the prefix of its log lines) first.
 
 log() { printf '%s: %s\n' "${SCRIPT_NAME:-script}" "$*" >&2; }
@@ -73,4 +74,41 @@ show_server_log_on_failure() {
         log "last lines of the server log:"
         tail -n 20 "$2/server.log" >&2 || true
     fi
+}
+
+# release_binaries DIR: sets `bin_dir` to DIR when it is not empty (prebuilt binaries, no build),
+# else builds `handmodel` and `loadgen` in release and uses target/release. Run from the
+# repository root.
+release_binaries() {
+    if [ -n "$1" ]; then
+        bin_dir=$1
+        log "using the binaries in $bin_dir (no build)"
+    else
+        log "building: cargo build --release --bin handmodel --bin loadgen"
+        cargo build --release --bin handmodel --bin loadgen
+        bin_dir="${CARGO_TARGET_DIR:-target}/release"
+    fi
+}
+
+# require_binaries DIR: dies unless DIR holds `handmodel` and `loadgen`.
+require_binaries() {
+    [ -x "$1/handmodel" ] && [ -x "$1/loadgen" ] || die "handmodel and loadgen not found in $1"
+}
+
+# trap_run_cleanup: the exit trap of a script whose run lives in `$tmp` with the pids in
+# `load_pid` and `server_pid`: stops both, shows the server log after a failure, removes `$tmp`.
+trap_run_cleanup() {
+    server_pid=""
+    load_pid=""
+    trap run_cleanup EXIT
+    trap 'exit 130' INT
+    trap 'exit 143' TERM
+}
+
+run_cleanup() {
+    local rc=$?
+    stop_run "$load_pid" "$server_pid"
+    show_server_log_on_failure "$rc" "$tmp"
+    rm -rf "$tmp"
+    exit "$rc"
 }
