@@ -71,8 +71,11 @@ pub struct ServeConfig {
     /// the call ends with DEADLINE_EXCEEDED and frees its stream slot (0: no limit).
     #[arg(long, env = "HANDMODEL_STREAM_IDLE_TIMEOUT_S", default_value_t = 60)]
     pub stream_idle_timeout_s: u64,
-    /// Seconds between HTTP/2 keepalive pings on each connection (0: no pings).
-    #[arg(long, env = "HANDMODEL_HTTP2_KEEPALIVE_INTERVAL_S", default_value_t = 30)]
+    /// Seconds between HTTP/2 keepalive pings on each connection (0: no pings). Off by default:
+    /// with pings every 30 s the unary FK throughput ratio of scripts/fkratio.sh was about 0.05
+    /// lower (README, streams), and the idle limit, the deadlines and TCP keepalive already end a
+    /// vanished client's calls.
+    #[arg(long, env = "HANDMODEL_HTTP2_KEEPALIVE_INTERVAL_S", default_value_t = 0)]
     pub http2_keepalive_interval_s: u64,
     /// Seconds a keepalive ping may go unanswered before the connection and its calls are closed.
     #[arg(
@@ -129,7 +132,7 @@ impl ServeConfig {
             request_timeout_s: 300,
             max_streams_per_clinic: 8,
             stream_idle_timeout_s: 60,
-            http2_keepalive_interval_s: 30,
+            http2_keepalive_interval_s: 0,
             http2_keepalive_timeout_s: 20,
             tcp_keepalive_s: 60,
             synchronous_full: false,
@@ -174,7 +177,7 @@ mod tests {
                 c.http2_keepalive_timeout_s,
                 c.tcp_keepalive_s
             ),
-            (60, 30, 20, 60)
+            (60, 0, 20, 60)
         );
         let c = parse(&["--stream-idle-timeout-s", "0", "--http2-keepalive-interval-s", "0"]).expect("0 is off");
         assert_eq!((c.stream_idle_timeout_s, c.http2_keepalive_interval_s), (0, 0));
