@@ -263,9 +263,7 @@ async fn a_retried_start_with_the_same_request_id_returns_the_same_session() {
 #[tokio::test]
 async fn chunks_sent_ahead_are_acknowledged_in_order_and_streamed_back_bit_for_bit() {
     let app = TestApp::spawn().await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let mut chunks = joint_angle_chunks(&s.name, 0..6, 50);
+    let (_, s, mut chunks) = joint_angle_session(&app, 0..6, 50).await;
     // Values whose bits a lossy path would change: -0.0, a subnormal, the largest double below
     // the index MCP's upper limit, an odd fraction.
     let mcp = (INDEX_MCP_FE - 1) as usize;
@@ -550,9 +548,7 @@ async fn a_fingertip_session_resumed_on_a_new_stream_is_solved_as_in_one_stream(
 #[tokio::test]
 async fn a_resent_chunk_is_acknowledged_again_and_not_stored_twice() {
     let app = TestApp::spawn().await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..4, 20);
+    let (_, s, chunks) = joint_angle_session(&app, 0..4, 20).await;
     let (acks, end) = app.record(chunks[..3].to_vec()).await;
     assert!(end.is_none() && acks.len() == 3, "{end:?}");
     let audit = app.count("audit_log").await;
@@ -613,9 +609,7 @@ async fn a_resent_chunk_is_acknowledged_again_and_not_stored_twice() {
 async fn a_stream_resending_what_another_stream_stored_goes_on_after_it() {
     // The client's old connection may still be storing chunks when it resumes on a new one.
     let app = TestApp::spawn().await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..5, 10);
+    let (_, s, chunks) = joint_angle_session(&app, 0..5, 10).await;
     let (acks, end) = app.record(chunks[..1].to_vec()).await;
     assert!(end.is_none() && acks.len() == 1, "{end:?}");
     let (tx, mut b) = try_record_stream(&app, 8).await.unwrap();
@@ -647,9 +641,7 @@ async fn a_stream_resending_what_another_stream_stored_goes_on_after_it() {
 #[tokio::test]
 async fn a_seq_gap_is_failed_precondition_naming_the_next_seq() {
     let app = TestApp::spawn().await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..6, 10);
+    let (_, s, chunks) = joint_angle_session(&app, 0..6, 10).await;
     let before = app.counts().await;
     let (acks, end) = app.record(vec![chunks[1].clone()]).await;
     assert!(acks.is_empty());
@@ -681,9 +673,7 @@ async fn a_seq_gap_is_failed_precondition_naming_the_next_seq() {
 async fn a_dropped_connection_resumes_at_next_seq_in_a_new_stream() {
     // One stream per clinic: a new stream opens only once the server has let go of the old one.
     let app = TestApp::spawn_with(|c| c.max_streams_per_clinic = 1).await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..8, 25);
+    let (_, s, chunks) = joint_angle_session(&app, 0..8, 25).await;
 
     let channel = app.connect().await;
     let auth = handmodel::client::BearerAuth::new(&app.key).unwrap();
@@ -777,9 +767,7 @@ async fn a_shutdown_during_an_ingest_keeps_every_acknowledged_chunk_and_a_consis
     let warnings = Warnings::default();
     let _log = tracing::subscriber::set_default(tracing_subscriber::registry().with(warnings.clone()));
     let mut app = TestApp::spawn().await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..40, 200);
+    let (_, _, chunks) = joint_angle_session(&app, 0..40, 200).await;
     // Room for every chunk: the sends below never wait for the server (which stops reading once
     // its unread acks pile up).
     let (tx, mut acks) = try_record_stream(&app, 64).await.unwrap();
@@ -875,6 +863,19 @@ async fn end_of(acks: &mut tonic::Streaming<proto::ChunkAck>) -> tonic::Status {
     }
 }
 
+/// A patient "S-0001" with a model, a JOINT_ANGLES session of it, and that session's chunks
+/// `seqs` of `per_chunk` samples each (not sent).
+async fn joint_angle_session(
+    app: &TestApp,
+    seqs: std::ops::Range<u64>,
+    per_chunk: usize,
+) -> (proto::Patient, proto::Session, Vec<proto::SessionChunk>) {
+    let (p, _) = patient_with_model(app, "S-0001").await;
+    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
+    let chunks = joint_angle_chunks(&s.name, seqs, per_chunk);
+    (p, s, chunks)
+}
+
 /// Records one more chunk on a new stream of the same clinic, opened at the first try (the ended
 /// stream's slot is free by the time its end is seen), and returns its ack.
 async fn resume_with(app: &TestApp, chunk: proto::SessionChunk) -> proto::ChunkAck {
@@ -895,9 +896,7 @@ async fn a_silent_ingest_stream_ends_at_the_idle_limit_frees_its_slot_and_keeps_
         c.stream_idle_timeout_s = 1;
     })
     .await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..2, 25);
+    let (_, s, chunks) = joint_angle_session(&app, 0..2, 25).await;
 
     let (tx, mut acks) = try_record_stream(&app, 16).await.unwrap();
     tx.send(chunks[0].clone()).await.unwrap();
@@ -927,9 +926,7 @@ async fn a_silent_ingest_stream_ends_at_the_idle_limit_frees_its_slot_and_keeps_
 async fn a_client_deadline_that_passes_while_a_stream_is_idle_ends_it_and_frees_its_slot() {
     // The idle limit (60 s by default) is far off: the client's 1 s deadline ends the stream.
     let app = TestApp::spawn_with(|c| c.max_streams_per_clinic = 1).await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..2, 25);
+    let (_, s, chunks) = joint_angle_session(&app, 0..2, 25).await;
 
     let (tx, rx) = tokio::sync::mpsc::channel(16);
     let mut req = tonic::Request::new(ReceiverStream::new(rx));
@@ -956,9 +953,7 @@ async fn an_ingest_stream_outlives_the_servers_request_timeout_while_chunks_keep
         c.stream_idle_timeout_s = 2;
     })
     .await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..4, 25);
+    let (_, s, chunks) = joint_angle_session(&app, 0..4, 25).await;
     let (tx, mut acks) = try_record_stream(&app, 16).await.unwrap();
     for (i, chunk) in chunks.iter().enumerate() {
         if i > 0 {
@@ -1031,9 +1026,7 @@ async fn a_client_that_vanishes_is_dropped_by_keepalive_and_its_slot_freed() {
         c.http2_keepalive_timeout_s = 1;
     })
     .await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..2, 25);
+    let (_, s, chunks) = joint_angle_session(&app, 0..2, 25).await;
 
     let (relay, freeze) = silent_relay(app.addr).await;
     let channel = tonic::transport::Channel::from_shared(format!("http://{relay}"))
@@ -1069,9 +1062,7 @@ async fn a_client_that_vanishes_is_dropped_by_keepalive_and_its_slot_freed() {
 #[tokio::test]
 async fn close_is_idempotent_and_a_closed_session_takes_no_new_chunk() {
     let app = TestApp::spawn().await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..3, 30);
+    let (p, s, chunks) = joint_angle_session(&app, 0..3, 30).await;
     let (acks, end) = app.record(chunks[..2].to_vec()).await;
     assert!(end.is_none() && acks.len() == 2, "{end:?}");
     let close = |name: &str| {
@@ -1518,9 +1509,7 @@ async fn a_deleted_session_is_gone_with_its_chunks_and_progress_no_longer_counts
 #[tokio::test]
 async fn deleting_a_session_while_a_stream_records_it_ends_that_stream_with_not_found() {
     let app = TestApp::spawn().await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..2, 10);
+    let (_, s, chunks) = joint_angle_session(&app, 0..2, 10).await;
     let (tx, mut acks) = try_record_stream(&app, 8).await.unwrap();
     tx.send(chunks[0].clone()).await.unwrap();
     assert_eq!(acks.message().await.unwrap().expect("an ack").seq, 0);
@@ -2050,9 +2039,7 @@ async fn bad_start_requests_are_refused_naming_the_field_and_store_nothing() {
 #[tokio::test]
 async fn a_read_only_key_reads_sessions_but_cannot_start_record_or_close() {
     let app = TestApp::spawn().await;
-    let (p, _) = patient_with_model(&app, "S-0001").await;
-    let s = app.start_session(start_request(&p.name, KIND_JOINT_ANGLES)).await;
-    let chunks = joint_angle_chunks(&s.name, 0..2, 10);
+    let (p, s, chunks) = joint_angle_session(&app, 0..2, 10).await;
     app.record(chunks[..1].to_vec()).await;
     let store = app.store().await;
     let clinic = app.clinic_of(&app.key).await;
