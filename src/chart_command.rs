@@ -218,6 +218,7 @@ async fn from_database(
             patients: &store,
             sessions: &store,
             cache: &MetricsCache::default(),
+            max_sessions: crate::api::DEFAULT_MAX_PROGRESS_SESSIONS,
         };
         let chart = crate::api::progress::chart(reader, clinic, &r)
             .await

@@ -41,6 +41,15 @@ pub struct ServeConfig {
     /// Most samples in one calibration recording.
     #[arg(long, env = "HANDMODEL_MAX_RECORDING_SAMPLES", default_value_t = 200_000)]
     pub max_recording_samples: usize,
+    /// Most closed sessions one progress query or chart may cover; a query over more is refused
+    /// (RESOURCE_EXHAUSTED), never cut silently.
+    #[arg(
+        long,
+        env = "HANDMODEL_MAX_PROGRESS_SESSIONS",
+        default_value_t = 10_000,
+        value_parser = clap::value_parser!(u32).range(1..)
+    )]
+    pub max_progress_sessions: u32,
     /// Loaded models kept in memory.
     #[arg(long, env = "HANDMODEL_MODEL_CACHE", default_value_t = 10_000)]
     pub model_cache: usize,
@@ -122,6 +131,7 @@ impl ServeConfig {
             max_workspace_samples: 2_000_000,
             max_samples_per_chunk: 10_000,
             max_recording_samples: 200_000,
+            max_progress_sessions: 10_000,
             model_cache: 10_000,
             shutdown_grace_s: 10,
             key_file: None,
@@ -189,6 +199,19 @@ mod tests {
                 .ok(),
             Some(5)
         );
+    }
+
+    #[test]
+    fn a_progress_query_covers_ten_thousand_sessions_by_default_and_never_none() {
+        assert_eq!(parse(&[]).map(|c| c.max_progress_sessions).ok(), Some(10_000));
+        assert_eq!(
+            parse(&["--max-progress-sessions", "50"])
+                .map(|c| c.max_progress_sessions)
+                .ok(),
+            Some(50)
+        );
+        // A limit of 0 would refuse every progress query.
+        assert!(parse(&["--max-progress-sessions", "0"]).is_err());
     }
 
     #[test]

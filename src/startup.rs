@@ -163,6 +163,7 @@ impl Application {
                 max_recording_samples: config.max_recording_samples,
                 stream_idle_timeout: optional_seconds(config.stream_idle_timeout_s),
                 max_message_bytes: config.max_message_bytes,
+                max_progress_sessions: config.max_progress_sessions,
                 ..Limits::default()
             },
             streams: StreamSlots::new(config.max_streams_per_clinic),

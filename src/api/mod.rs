@@ -52,7 +52,13 @@ pub struct Limits {
     /// Largest message either way (`--max-message-bytes`): a unary answer that would be larger is
     /// refused with LIMIT_EXCEEDED before tonic fails it without an ErrorInfo.
     pub max_message_bytes: usize,
+    /// Closed sessions one progress query may cover.
+    pub max_progress_sessions: u32,
 }
+
+/// Closed sessions a progress query may cover unless configured otherwise (years of daily
+/// sessions).
+pub const DEFAULT_MAX_PROGRESS_SESSIONS: u32 = 10_000;
 
 impl Default for Limits {
     fn default() -> Self {
@@ -64,6 +70,7 @@ impl Default for Limits {
             max_recording_samples: 200_000,
             stream_idle_timeout: Some(Duration::from_secs(60)),
             max_message_bytes: 16 << 20,
+            max_progress_sessions: DEFAULT_MAX_PROGRESS_SESSIONS,
         }
     }
 }
@@ -105,6 +112,7 @@ impl AppState {
             patients: self.patients.as_ref(),
             sessions: self.sessions.as_ref(),
             cache: &self.metrics,
+            max_sessions: self.limits.max_progress_sessions,
         }
     }
 }

@@ -20,8 +20,6 @@ use crate::store::{Micros, StoreError};
 
 /// Selectors one query may name.
 const MAX_SELECTORS: usize = 64;
-/// Sessions one progress query covers at most (years of daily sessions).
-const MAX_SESSIONS: u32 = 10_000;
 
 fn metric_kind(field: &str, v: i32) -> ApiResult<MetricKind> {
     use proto::MetricKind as P;
@@ -152,14 +150,15 @@ struct Found {
 async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiResult<Vec<Found>> {
     // One more than the limit: a query over more sessions is refused, not cut silently (a cut
     // would lose the newest sessions or the baseline).
+    let max = reader.max_sessions;
     let keys = reader
         .sessions
-        .closed_session_keys(clinic, q.patient.0, &q.filter, MAX_SESSIONS + 1)
+        .closed_session_keys(clinic, q.patient.0, &q.filter, max.saturating_add(1))
         .await?;
-    if keys.len() > MAX_SESSIONS as usize {
+    if keys.len() > max as usize {
         return Err(ApiError::Limit {
             field: format!("{}start_after", q.prefix),
-            reason: format!("more than {MAX_SESSIONS} closed sessions match; narrow the time range"),
+            reason: format!("more than {max} closed sessions match; narrow the time range"),
         });
     }
     // A closed session always has a close time; one without is read from the store.
@@ -180,7 +179,7 @@ async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query)
     let read_at = reader.cache.generation();
     let records = reader
         .sessions
-        .closed_sessions(clinic, q.patient.0, &q.filter, MAX_SESSIONS)
+        .closed_sessions(clinic, q.patient.0, &q.filter, max)
         .await?;
     let mut out = Vec::with_capacity(records.len());
     for r in records {

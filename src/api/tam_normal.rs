@@ -33,6 +33,8 @@ pub struct MetricsReader<'a> {
     pub patients: &'a dyn PatientRepository,
     pub sessions: &'a dyn SessionRepository,
     pub cache: &'a MetricsCache,
+    /// Closed sessions one query may cover; a query over more is refused.
+    pub max_sessions: u32,
 }
 
 /// TAM (deg) per finger (`Finger::index()`) of one closed session.

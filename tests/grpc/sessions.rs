@@ -1421,6 +1421,65 @@ async fn a_progress_answer_over_the_message_limit_is_limit_exceeded_and_a_narrow
     assert_eq!(answer.series.len(), 1);
 }
 
+/// A progress query over more closed sessions than `--max-progress-sessions` is refused naming the
+/// time range to narrow (not cut to the first ones silently); at the limit, or narrowed, it answers.
+#[tokio::test]
+async fn a_progress_query_over_the_session_limit_is_refused_and_a_narrower_range_answers() {
+    let app = TestApp::spawn_with(|c| c.max_progress_sessions = 2).await;
+    let (p, _) = patient_with_model(&app, "S-0001").await;
+    let query = |after: Option<i64>| proto::GetProgressRequest {
+        parent: p.name.clone(),
+        side: RIGHT,
+        start_after: after.and_then(at),
+        ..Default::default()
+    };
+    for hour in 0..3 {
+        let mut req = start_request(&p.name, KIND_JOINT_ANGLES);
+        req.start_time = at(T0_S + 3600 * hour);
+        let s = app.start_session(req).await;
+        let (acks, end) = app.record(joint_angle_chunks(&s.name, 0..1, 10)).await;
+        assert!(end.is_none() && acks.len() == 1, "{acks:?} {end:?}");
+        close_session(&app, &s.name).await.expect("closed");
+        if hour == 1 {
+            // Exactly at the limit: every session is in the answer.
+            let answer = app.sessions().get_progress(query(None)).await.expect("2 sessions");
+            assert_eq!(answer.into_inner().session_count, 2);
+        }
+    }
+    let e = app.sessions().get_progress(query(None)).await.unwrap_err();
+    assert_error(&e, Code::ResourceExhausted, "start_after", "LIMIT_EXCEEDED");
+    assert!(e.message().contains("more than 2 closed sessions"), "{}", e.message());
+    let chart = proto::RenderProgressChartRequest {
+        query: Some(query(None)),
+        ..Default::default()
+    };
+    let e = app.sessions().render_progress_chart(chart).await.unwrap_err();
+    assert_error(&e, Code::ResourceExhausted, "query.start_after", "LIMIT_EXCEEDED");
+    // From hour 1 on: the two newest sessions.
+    let narrower = app
+        .sessions()
+        .get_progress(query(Some(T0_S + 1800)))
+        .await
+        .expect("a narrower range answers")
+        .into_inner();
+    assert_eq!(narrower.session_count, 2);
+    let tam = narrower
+        .series
+        .iter()
+        .find(|s| {
+            s.metric
+                .as_ref()
+                .is_some_and(|m| m.kind == proto::MetricKind::Tam as i32)
+        })
+        .expect("a TAM series");
+    let starts: Vec<i64> = tam
+        .points
+        .iter()
+        .map(|pt| pt.start_time.as_ref().map_or(0, |t| t.seconds))
+        .collect();
+    assert_eq!(starts, [T0_S + 3600, T0_S + 7200]);
+}
+
 #[tokio::test]
 async fn a_deleted_session_is_gone_with_its_chunks_and_progress_no_longer_counts_it() {
     let app = TestApp::spawn().await;
