@@ -11,6 +11,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "proto/handmodel/v1/kinematics.proto",
         "proto/handmodel/v1/calibration.proto",
         "proto/handmodel/v1/session.proto",
+        "proto/handmodel/v1/clinic.proto",
     ];
     println!("cargo:rerun-if-changed=proto");
     println!("cargo:rerun-if-changed=migrations");

@@ -13,6 +13,7 @@ use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
 use crate::api::auth::{AuthLayer, AuthSettings, Authenticator};
 use crate::api::cache::ModelCache;
 use crate::api::calibration::Calibration;
+use crate::api::clinic::Clinics;
 use crate::api::kinematics::Kinematics;
 use crate::api::metrics_cache::MetricsCache;
 use crate::api::models::Models;
@@ -25,6 +26,7 @@ use crate::config::{ServeConfig, optional_seconds};
 use crate::domain::{ApiKeyToken, Role};
 use crate::proto;
 use crate::proto::calibration_service_server::CalibrationServiceServer;
+use crate::proto::clinic_service_server::ClinicServiceServer;
 use crate::proto::kinematics_service_server::KinematicsServiceServer;
 use crate::proto::model_service_server::ModelServiceServer;
 use crate::proto::patient_service_server::PatientServiceServer;
@@ -205,6 +207,7 @@ impl Application {
             .set_serving::<CalibrationServiceServer<Calibration>>()
             .await;
         health_reporter.set_serving::<SessionServiceServer<Sessions>>().await;
+        health_reporter.set_serving::<ClinicServiceServer<Clinics>>().await;
         let reflection_v1 = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -223,6 +226,9 @@ impl Application {
         let sessions = SessionServiceServer::new(Sessions { state: state.clone() })
             .max_decoding_message_size(max)
             .max_encoding_message_size(max);
+        let clinics = ClinicServiceServer::new(Clinics {
+            limits: server_limits(&self.config),
+        });
         let kinematics = KinematicsServiceServer::new(Kinematics { state })
             .max_decoding_message_size(max)
             .max_encoding_message_size(max);
@@ -248,6 +254,7 @@ impl Application {
             .add_service(kinematics)
             .add_service(calibration)
             .add_service(sessions)
+            .add_service(clinics)
             .serve_with_incoming_shutdown(
                 crate::net::incoming(self.listener, optional_seconds(self.config.tcp_keepalive_s)),
                 async move {
@@ -296,5 +303,26 @@ pub async fn shutdown_signal() {
     tokio::select! {
         _ = ctrl_c => {},
         _ = term => {},
+    }
+}
+
+/// The limits `ClinicService.GetCaller` reports, as configured (a count too large for the wire's
+/// u32 is reported as u32::MAX).
+fn server_limits(config: &ServeConfig) -> crate::proto::ServerLimits {
+    let count = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
+    let seconds = |s: u64| u32::try_from(s).unwrap_or(u32::MAX);
+    let rate = config.rate_limit_per_key;
+    crate::proto::ServerLimits {
+        rate_limit_per_s: rate,
+        // The burst applies only with a rate limit.
+        rate_limit_burst: if rate == 0 { 0 } else { config.rate_limit_burst.max(1) },
+        max_streams_per_clinic: count(config.max_streams_per_clinic),
+        max_message_bytes: config.max_message_bytes as u64,
+        max_batch: count(config.max_batch),
+        max_samples_per_chunk: count(config.max_samples_per_chunk),
+        max_recording_samples: count(config.max_recording_samples),
+        max_progress_sessions: config.max_progress_sessions,
+        request_timeout_s: seconds(config.request_timeout_s),
+        stream_idle_timeout_s: seconds(config.stream_idle_timeout_s),
     }
 }

@@ -65,6 +65,7 @@ pub const METHODS: &[Method] = methods![
     "SessionService" / "GetProgress": Read,
     "SessionService" / "RenderProgressChart": Read,
     "SessionService" / "DeleteSession": Write,
+    "ClinicService" / "GetCaller": Read,
 ];
 
 /// The method of a request path, if it is one of ours.

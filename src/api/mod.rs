@@ -5,6 +5,7 @@ pub mod auth;
 pub mod bounded_cache;
 pub mod cache;
 pub mod calibration;
+pub mod clinic;
 pub mod convert;
 pub mod error;
 pub mod kinematics;

@@ -425,6 +425,7 @@ async fn invoke(c: &Client, method: &str, names: &Names, by: ModelBy) -> Result<
             })
             .await
             .map(drop),
+        "GetCaller" => c.clinics().get_caller(proto::GetCallerRequest {}).await.map(drop),
         "DeleteSession" => c
             .sessions()
             .delete_session(proto::DeleteSessionRequest {
@@ -525,8 +526,9 @@ fn replace_bytes(bytes: &[u8], from: &str, to: &str) -> Vec<u8> {
 async fn walk_as_another_clinic(other: &Client, owned: &Names) {
     let mut walked = BTreeSet::new();
     for method in METHODS {
-        // These two name no patient (ListPatients is checked on its own).
-        if matches!(method.name, "CreatePatient" | "ListPatients") {
+        // These name no patient (ListPatients is checked on its own, GetCaller answers only what
+        // the caller's own key is).
+        if matches!(method.name, "CreatePatient" | "ListPatients" | "GetCaller") {
             continue;
         }
         for &by in ways(method) {
@@ -791,6 +793,83 @@ async fn bad_or_revoked_credentials_are_unauthenticated_and_store_nothing() {
         .unwrap()
         .into_inner();
     assert_eq!(listed.patients.len(), 1);
+}
+
+/// GetCaller tells a key's own clinic, id and role and the server's configured limits; it needs a
+/// valid key like every handmodel call, and stores nothing.
+#[tokio::test]
+async fn get_caller_answers_the_keys_clinic_id_role_and_the_servers_limits() {
+    let app = TestApp::spawn_with(|c| {
+        c.rate_limit_per_key = 50;
+        c.rate_limit_burst = 70;
+        c.max_batch = 1234;
+        c.max_streams_per_clinic = 3;
+        c.max_progress_sessions = 99;
+        c.request_timeout_s = 42;
+    })
+    .await;
+    let store = app.store().await;
+    let clinic = app.clinic_of(&app.key).await;
+    let read_only = app.new_key(&store, clinic, Role::ReadOnly).await;
+    store.close().await;
+    let (other_clinic, other_key) = app.new_clinic("Clinic South", Role::ReadWrite).await;
+    let before = app.counts().await;
+    let ask = |key: &str| {
+        let mut c = app.client_as(key).clinics();
+        async move {
+            c.get_caller(proto::GetCallerRequest {})
+                .await
+                .map(tonic::Response::into_inner)
+        }
+    };
+
+    let me = ask(&app.key).await.expect("read-write key");
+    assert_eq!(me.clinic_id, clinic.to_string());
+    assert_eq!(me.key_id, key_id(&app.key).to_string());
+    assert_eq!(me.role, proto::KeyRole::ReadWrite as i32);
+    let limits = me.limits.expect("limits");
+    assert_eq!(
+        (limits.rate_limit_per_s, limits.rate_limit_burst, limits.max_batch),
+        (50, 70, 1234)
+    );
+    assert_eq!(
+        (
+            limits.max_streams_per_clinic,
+            limits.max_progress_sessions,
+            limits.request_timeout_s
+        ),
+        (3, 99, 42)
+    );
+    assert_eq!(limits.max_message_bytes, 16 << 20);
+    assert_eq!(
+        (
+            limits.max_samples_per_chunk,
+            limits.max_recording_samples,
+            limits.stream_idle_timeout_s
+        ),
+        (10_000, 200_000, 60)
+    );
+
+    let ro = ask(&read_only).await.expect("read-only keys may ask");
+    assert_eq!(
+        (ro.clinic_id.as_str(), ro.role),
+        (me.clinic_id.as_str(), proto::KeyRole::ReadOnly as i32)
+    );
+    assert_eq!(ro.key_id, key_id(&read_only).to_string());
+    let other = ask(&other_key).await.expect("another clinic's key");
+    assert_eq!(other.clinic_id, other_clinic.to_string());
+    assert_ne!(other.clinic_id, me.clinic_id);
+
+    for auth in [Authorization::none(), Authorization::bearer(&format!("{}x", app.key))] {
+        let e = app
+            .client(auth)
+            .clinics()
+            .get_caller(proto::GetCallerRequest {})
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::Unauthenticated, "{e:?}");
+    }
+    assert_eq!(app.counts().await, before, "GetCaller stores nothing");
 }
 
 #[tokio::test]

@@ -8,6 +8,7 @@ use handmodel::client::{AuthChannel, BearerAuth};
 use handmodel::config::ServeConfig;
 use handmodel::domain::{ApiKeyId, ApiKeyToken, ClinicId, Role};
 use handmodel::proto::calibration_service_client::CalibrationServiceClient;
+use handmodel::proto::clinic_service_client::ClinicServiceClient;
 use handmodel::proto::kinematics_service_client::KinematicsServiceClient;
 use handmodel::proto::model_service_client::ModelServiceClient;
 use handmodel::proto::patient_service_client::PatientServiceClient;
@@ -281,6 +282,10 @@ impl<I: Interceptor + Clone> Clients<I> {
         KinematicsServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20)
+    }
+
+    pub fn clinics(&self) -> ClinicServiceClient<InterceptedService<Channel, I>> {
+        ClinicServiceClient::with_interceptor(self.channel.clone(), self.auth.clone())
     }
 
     pub fn sessions(&self) -> SessionServiceClient<InterceptedService<Channel, I>> {
