@@ -9,8 +9,11 @@
 #   bash scripts/fkratio.sh
 #   FKRATIO_RUNS=9 FKRATIO_BASE_DIR=/tmp/base-release bash scripts/fkratio.sh
 #
-# Environment (defaults): FKRATIO_RUNS (5), FKRATIO_SECONDS (4, per phase), FKRATIO_ARGS (extra
-# loadgen arguments, e.g. "--channels 4"), FKRATIO_BIN_DIR (a directory holding `handmodel` and
+# Environment (defaults): FKRATIO_RUNS (5), FKRATIO_SECONDS (4, per phase), FKRATIO_PHASES
+# (health,fk,health,fk,health,fk,health; with `caller` phases, e.g.
+# health,caller,fk,health,caller,fk,health,caller,fk,health,caller, FK / ClinicService.GetCaller,
+# an authenticated trivial call, is summarised too), FKRATIO_ARGS (extra loadgen arguments, e.g.
+# "--channels 4"), FKRATIO_BIN_DIR (a directory holding `handmodel` and
 # `loadgen` to run instead of building this tree's), FKRATIO_BASE_DIR (the binaries of a baseline
 # build: each round then runs the baseline and this build back to back, alternating which goes
 # first, and both are summarised: how two builds are compared in one sitting).
@@ -24,6 +27,8 @@ source "$(dirname "$0")/lib/server.sh"
 
 runs=${FKRATIO_RUNS:-5}
 seconds=${FKRATIO_SECONDS:-4}
+phases=${FKRATIO_PHASES:-health,fk,health,fk,health,fk,health}
+phase_count=$(($(tr -cd , <<<"$phases" | wc -c) + 1))
 # Word-split on purpose: a list of arguments.
 read -r -a extra_args <<<"${FKRATIO_ARGS:-}"
 
@@ -52,7 +57,7 @@ one_run() {
     wait_for_server "$dir/handmodel" "$server_pid" "$tmp/server.log"
     [ -s "$db.key" ] || die "the server's first start wrote no key file $db.key"
     "$dir/loadgen" --addr "$addr" --key-file "$db.key" --seconds "$seconds" --skip-batch \
-        --phases health,fk,health,fk,health,fk,health "${extra_args[@]}" >"$tmp/load.out" &
+        --phases "$phases" "${extra_args[@]}" >"$tmp/load.out" &
     load_pid=$!
     wait "$load_pid" || load_rc=$?
     load_pid=""
@@ -67,17 +72,24 @@ one_run() {
     ratio=$(tail -n 1 "$tmp/load.out" | grep -o '"fk_ratio":[0-9.]*' | cut -d: -f2 || true)
     [ -n "$ratio" ] || die "no fk_ratio in the loadgen report"
     echo "$ratio" >>"$out"
+    caller_ratio=$(tail -n 1 "$tmp/load.out" | grep -o '"fk_caller_ratio":[0-9.]*' | cut -d: -f2 || true)
+    [ -z "$caller_ratio" ] || echo "$caller_ratio" >>"$out.caller"
 }
 
-# summary NAME FILE: median, minimum and maximum of the ratios in FILE (one per line).
+# summary NAME FILE: median, minimum and maximum of the ratios in FILE (one per line), and of
+# the FK/GetCaller ratios in FILE.caller when the phases had them.
 summary() {
-    sort -g "$2" | awk -v name="$1" '{ r[NR] = $1 } END {
-        m = (NR % 2) ? r[(NR + 1) / 2] : (r[NR / 2] + r[NR / 2 + 1]) / 2
-        printf "%s: FK/Health ratio median %.3f (%.3f-%.3f, %d runs; targets 0.9, 0.85 with authentication)\n",
-            name, m, r[1], r[NR], NR }'
+    local what
+    for what in "FK/Health:$2" "FK/GetCaller:$2.caller"; do
+        [ -s "${what#*:}" ] || continue
+        sort -g "${what#*:}" | awk -v name="$1" -v what="${what%%:*}" '{ r[NR] = $1 } END {
+            m = (NR % 2) ? r[(NR + 1) / 2] : (r[NR / 2] + r[NR / 2 + 1]) / 2
+            printf "%s: %s ratio median %.3f (%.3f-%.3f, %d runs; targets 0.9, 0.85 with authentication)\n",
+                name, what, m, r[1], r[NR], NR }'
+    done
 }
 
-log "$runs runs of $((seconds * 7)) s; load average $(cut -d' ' -f1-3 /proc/loadavg)"
+log "$runs runs of $((seconds * phase_count)) s ($phases); load average $(cut -d' ' -f1-3 /proc/loadavg)"
 for ((run = 1; run <= runs; run++)); do
     order=("${builds[@]}")
     # With a baseline, alternate which build goes first: the host's load drifts within a sitting.
@@ -88,7 +100,7 @@ for ((run = 1; run <= runs; run++)); do
         label=this
         [ "$dir" = "${FKRATIO_BASE_DIR:-}" ] && label=base
         one_run "$dir" "$tmp/$label.ratios"
-        log "run $run ($label, $dir): ratio $ratio"
+        log "run $run ($label, $dir): ratio $ratio${caller_ratio:+, FK/GetCaller $caller_ratio}"
     done
 done
 [ -n "${FKRATIO_BASE_DIR:-}" ] && summary "baseline $FKRATIO_BASE_DIR" "$tmp/base.ratios"

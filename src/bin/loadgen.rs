@@ -14,8 +14,10 @@
 //! Measurement 1, unary throughput: `--concurrency` calls kept in flight over `--channels`
 //! HTTP/2 connections, a warm-up and then `--seconds` per phase, in the order
 //! Health/Check (baseline), ForwardKinematics (q input from the paper grid, a stored version so
-//! the model cache is used), Health/Check again, and optionally GetPatient. It reports
-//! completed calls/s, latency p50/p99 and errors, and FK / mean(baseline).
+//! the model cache is used), Health/Check again, and optionally GetPatient (`--phases` sets
+//! another order, and `caller` adds ClinicService/GetCaller, a trivial RPC that passes the auth
+//! layer as FK does). It reports completed calls/s, latency p50/p99 and errors, FK /
+//! mean(Health) and, with `caller` phases, FK / mean(GetCaller).
 //!
 //! Measurement 2: one BatchInverseKinematics call with the 64,000 index targets of the paper
 //! grid on an inline uniform 174 mm model (which is the default model the targets come from):
@@ -35,6 +37,7 @@ use handmodel::config::{LogFormat, ServeConfig};
 use handmodel::kinematics::grid::{PAPER_GRID_LEN, paper_grid_q};
 use handmodel::kinematics::{Finger, HandModel, JointId, Modality};
 use handmodel::proto;
+use handmodel::proto::clinic_service_client::ClinicServiceClient;
 use handmodel::proto::kinematics_service_client::KinematicsServiceClient;
 use handmodel::proto::model_service_client::ModelServiceClient;
 use handmodel::proto::patient_service_client::PatientServiceClient;
@@ -78,8 +81,8 @@ struct Args {
     /// Also measure PatientService/GetPatient (a store read) at the end.
     #[arg(long)]
     get_patient: bool,
-    /// The unary phases in order (health, fk, get_patient); FK / mean(health) is reported when
-    /// both are present.
+    /// The unary phases in order (health, fk, get_patient, caller); FK / mean(health) and FK /
+    /// mean(caller) are reported when both are present.
     #[arg(long, value_enum, value_delimiter = ',', default_value = "health,fk,health")]
     phases: Vec<Kind>,
     /// Ask for all 24 joint frames in the FK answers.
@@ -254,6 +257,17 @@ async fn run(args: Args) -> Result<bool, BoxError> {
         } else {
             println!("unary: errors {errors}");
         }
+        // The same FK phases against an authenticated trivial call (both pay for the key check).
+        if let (Some((base, each)), Some((fk, _))) = (mean(Kind::Caller), mean(Kind::Fk)) {
+            let ratio = fk / base;
+            let each: Vec<String> = each.iter().map(|r| format!("{r:.0}")).collect();
+            println!(
+                "unary: FK {fk:.0}/s vs GetCaller {base:.0}/s (mean of {}): ratio {ratio:.3}",
+                each.join(", ")
+            );
+            report.insert("caller_rps".into(), json!(base));
+            report.insert("fk_caller_ratio".into(), json!(ratio));
+        }
         report.insert(
             "phases".into(),
             json!(results.iter().map(Stats::json).collect::<Vec<_>>()),
@@ -395,6 +409,8 @@ enum Kind {
     Health,
     Fk,
     GetPatient,
+    /// ClinicService/GetCaller: a trivial RPC that, unlike Health, passes the auth layer.
+    Caller,
 }
 
 impl Kind {
@@ -403,6 +419,7 @@ impl Kind {
             Kind::Health => "Health/Check",
             Kind::Fk => "ForwardKinematics",
             Kind::GetPatient => "GetPatient",
+            Kind::Caller => "GetCaller",
         }
     }
 }
@@ -520,6 +537,7 @@ async fn worker(
     let mut health = HealthClient::new(channel.clone());
     let mut kinematics = KinematicsServiceClient::new(authed(&channel, &ctx.auth));
     let mut patients = PatientServiceClient::new(authed(&channel, &ctx.auth));
+    let mut clinics = ClinicServiceClient::new(authed(&channel, &ctx.auth));
     let mut stats = WorkerStats::default();
     let mut next = id;
     loop {
@@ -550,6 +568,11 @@ async fn worker(
             {
                 Ok(r) if r.get_ref().clinic_reference == ctx.clinic_reference => Ok(()),
                 Ok(_) => Err("wrong patient".to_owned()),
+                Err(s) => Err(format!("{:?}: {}", s.code(), s.message())),
+            },
+            Kind::Caller => match clinics.get_caller(proto::GetCallerRequest {}).await {
+                Ok(r) if r.get_ref().role != proto::KeyRole::Unspecified as i32 => Ok(()),
+                Ok(_) => Err("no role".to_owned()),
                 Err(s) => Err(format!("{:?}: {}", s.code(), s.message())),
             },
         };

@@ -54,6 +54,9 @@ HANDMODEL_SERVICES = (
     "handmodel.v1.PatientService",
     "handmodel.v1.ModelService",
     "handmodel.v1.KinematicsService",
+    "handmodel.v1.CalibrationService",
+    "handmodel.v1.SessionService",
+    "handmodel.v1.ClinicService",
 )
 
 # The 24 joints: seed-model name -> JointId enum value name (common.proto).
@@ -488,7 +491,7 @@ def check_reflection(ctx: Ctx):
             if fd.package == "handmodel.v1" and s.name == "ModelService":
                 found = "ExportUrdf" in {m.name for m in s.method}
     check(found, "reflection v1: the file containing handmodel.v1.ModelService has no ExportUrdf method")
-    return (f"v1alpha lists {len(alpha)} services, v1 lists {len(v1)}; both include the three handmodel "
+    return (f"v1alpha lists {len(alpha)} services, v1 lists {len(v1)}; both include the {len(HANDMODEL_SERVICES)} handmodel "
             f"services (v1alpha: {sorted(alpha)})")
 
 
