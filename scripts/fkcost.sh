@@ -11,7 +11,8 @@
 #
 #   bash scripts/fkcost.sh
 #
-# Environment (defaults): FKCOST_WINDOW (20, seconds instrumented per run), FKCOST_BIN_DIR (a
+# Environment (defaults): FKCOST_WINDOW (20, seconds instrumented per run), FKCOST_RPCS ("health
+# fk"; "health caller fk" adds ClinicService.GetCaller, the authenticated trivial call), FKCOST_BIN_DIR (a
 # directory holding `handmodel` and `loadgen` to profile instead of building this tree's).
 # Needs valgrind (callgrind_control) and python3. About 3 minutes after the build.
 #
@@ -24,6 +25,8 @@ SCRIPT_NAME=fkcost.sh
 source "$(dirname "$0")/lib/server.sh"
 
 window=${FKCOST_WINDOW:-20}
+# The loadgen phases to profile, each on its own (fk is required).
+rpcs=${FKCOST_RPCS:-health fk}
 command -v valgrind >/dev/null && command -v callgrind_control >/dev/null ||
     die "valgrind (with callgrind_control) is needed: apt-get install valgrind"
 command -v python3 >/dev/null || die "python3 is needed"
@@ -82,38 +85,50 @@ profile() {
         parts=(--part 'auth_layer=^<handmodel::api::auth::Auth<S> as tower_service::Service'
             --minus 'auth_layer=^<tonic::service::router::Routes'
             --part 'sha256=^sha2::'
-            --part 'fk_handler=^<handmodel::api::kinematics::Kinematics as [^>]*KinematicsService>::forward_kinematics')
+            --part 'fk_handler=^<handmodel::api::kinematics::Kinematics as [^>]*KinematicsService>::forward_kinematics'
+            --part 'caller_handler=^<handmodel::api::clinic::Clinics as [^>]*ClinicService>::get_caller')
     fi
     python3 "$analyse" "$out.1" "${parts[@]}" >"$tmp/$side-$rpc.json"
     log "$side under callgrind, $rpc load: $(cat "$tmp/$side-$rpc.json")"
 }
 
-log "load average $(cut -d' ' -f1-3 /proc/loadavg); $window s instrumented per run"
+log "load average $(cut -d' ' -f1-3 /proc/loadavg); $window s instrumented per run; RPCs: $rpcs"
 for side in server client; do
-    for rpc in health fk; do
+    for rpc in $rpcs; do
         profile "$side" "$rpc"
     done
 done
 
-python3 - "$tmp" <<'EOF'
+# shellcheck disable=SC2086 # the RPC list, word-split on purpose
+python3 - "$tmp" $rpcs <<'EOF'
 import json, sys
+tmp, rpcs = sys.argv[1], sys.argv[2:]
+label = {"health": "Health", "caller": "GetCaller", "fk": "FK"}
 d = {}
 for side in ("server", "client"):
-    for rpc in ("health", "fk"):
-        d[side, rpc] = json.load(open(f"{sys.argv[1]}/{side}-{rpc}.json"))
+    for rpc in rpcs:
+        d[side, rpc] = json.load(open(f"{tmp}/{side}-{rpc}.json"))
 per = {k: v["ir_per_rpc"] for k, v in d.items()}
+for rpc in rpcs:
+    per["both", rpc] = per["server", rpc] + per["client", rpc]
+bases = [r for r in rpcs if r != "fk"]
+print("instructions per call (callgrind Ir; RPCs counted in the window)")
+head = "".join(f"{label[r]:>11}" for r in rpcs) + "".join(f"{label[b] + '/FK':>14}" for b in bases)
+print(f"{'':8}{head}")
+for side in ("server", "client", "both"):
+    row = "".join(f"{per[side, r]:11.0f}" for r in rpcs)
+    row += "".join(f"{per[side, b] / per[side, 'fk']:14.3f}" for b in bases)
+    print(f"{side:8}{row}")
 parts = d["server", "fk"]["parts"]
 ours = parts["auth_layer"] + parts["fk_handler"]
-print("instructions per call (callgrind Ir; RPCs counted in the window)")
-print(f"{'':8}{'Health':>10}{'FK':>10}{'Health/FK':>11}")
-for side in ("server", "client"):
-    h, f = per[side, "health"], per[side, "fk"]
-    print(f"{side:8}{h:10.0f}{f:10.0f}{h / f:11.3f}")
-h = per["server", "health"] + per["client", "health"]
-f = per["server", "fk"] + per["client", "fk"]
-print(f"{'both':8}{h:10.0f}{f:10.0f}{h / f:11.3f}")
 print(f"server FK call: auth layer {parts['auth_layer']:.0f} (of which SHA-256 {parts['sha256']:.0f}, "
       f"portable code under valgrind), FK handler {parts['fk_handler']:.0f}")
-print(f"with none of handmodel's own code on the server: server {per['server', 'health'] / (per['server', 'fk'] - ours):.3f}, "
-      f"both {h / (f - ours):.3f}")
+if "caller" in rpcs:
+    c = d["server", "caller"]["parts"]
+    print(f"server GetCaller call: auth layer {c['auth_layer']:.0f} (of which SHA-256 {c['sha256']:.0f}), "
+          f"GetCaller handler {c['caller_handler']:.0f}")
+if "health" in rpcs:
+    h = per["both", "health"]
+    print(f"with none of handmodel's own code on the server: server "
+          f"{per['server', 'health'] / (per['server', 'fk'] - ours):.3f}, both {h / (per['both', 'fk'] - ours):.3f}")
 EOF
