@@ -151,16 +151,20 @@ async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query)
     // One more than the limit: a query over more sessions is refused, not cut silently (a cut
     // would lose the newest sessions or the baseline).
     let max = reader.max_sessions;
+    let within_limit = |found: usize| {
+        if found > max as usize {
+            return Err(ApiError::Limit {
+                field: format!("{}start_after", q.prefix),
+                reason: format!("more than {max} closed sessions match; narrow the time range"),
+            });
+        }
+        Ok(())
+    };
     let keys = reader
         .sessions
         .closed_session_keys(clinic, q.patient.0, &q.filter, max.saturating_add(1))
         .await?;
-    if keys.len() > max as usize {
-        return Err(ApiError::Limit {
-            field: format!("{}start_after", q.prefix),
-            reason: format!("more than {max} closed sessions match; narrow the time range"),
-        });
-    }
+    within_limit(keys.len())?;
     // A closed session always has a close time; one without is read from the store.
     let cache_keys: Option<Vec<_>> = keys.iter().map(|k| Some((q.patient, k.id, k.closed_at?))).collect();
     if let Some(found) = cache_keys.and_then(|ks| reader.cache.get_all(ks)) {
@@ -179,8 +183,10 @@ async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query)
     let read_at = reader.cache.generation();
     let records = reader
         .sessions
-        .closed_sessions(clinic, q.patient.0, &q.filter, max)
+        .closed_sessions(clinic, q.patient.0, &q.filter, max.saturating_add(1))
         .await?;
+    // Checked again: a session may have closed since the keys were read.
+    within_limit(records.len())?;
     let mut out = Vec::with_capacity(records.len());
     for r in records {
         let metrics = Arc::new(

@@ -172,7 +172,7 @@ def generate_stubs(out_dir: Path):
     import importlib
 
     mods = {}
-    for name in ("common", "patient", "model", "kinematics"):
+    for name in ("common", "patient", "model", "kinematics", "clinic"):
         mods[name] = importlib.import_module(f"handmodel.v1.{name}_pb2")
         mods[name + "_grpc"] = importlib.import_module(f"handmodel.v1.{name}_pb2_grpc")
     return mods
@@ -493,6 +493,25 @@ def check_reflection(ctx: Ctx):
     check(found, "reflection v1: the file containing handmodel.v1.ModelService has no ExportUrdf method")
     return (f"v1alpha lists {len(alpha)} services, v1 lists {len(v1)}; both include the {len(HANDMODEL_SERVICES)} handmodel "
             f"services (v1alpha: {sorted(alpha)})")
+
+
+def check_caller(ctx: Ctx):
+    """GetCaller names the key's own clinic, id and role and the server's limits; it needs the key."""
+    cl = ctx.pb["clinic"]
+    key_id, _ = api_key_parts(ctx.key)
+    me = ctx.pb["clinic_grpc"].ClinicServiceStub(ctx.channel).GetCaller(cl.GetCallerRequest(), timeout=10)
+    check(me.key_id.replace("-", "") == key_id, f"GetCaller key_id {me.key_id!r}, the key's id is {key_id}")
+    check(re.fullmatch(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}", me.clinic_id),
+          f"GetCaller clinic_id {me.clinic_id!r} is not a UUID")
+    check(me.role == cl.KEY_ROLE_READ_WRITE, f"GetCaller role {me.role}: the first key is read-write")
+    check(me.limits.max_message_bytes > 0 and me.limits.max_batch > 0, f"GetCaller limits: {me.limits}")
+    try:
+        ctx.pb["clinic_grpc"].ClinicServiceStub(ctx.plain_channel).GetCaller(cl.GetCallerRequest(), timeout=10)
+        raise CheckFailed("GetCaller without a key: expected UNAUTHENTICATED, got an answer")
+    except grpc.RpcError as e:
+        check(e.code() == grpc.StatusCode.UNAUTHENTICATED, f"GetCaller without a key: got {e.code()}")
+    return (f"clinic {me.clinic_id}, role read-write, max batch {me.limits.max_batch}; "
+            "UNAUTHENTICATED without a key")
 
 
 def check_patient(ctx: Ctx):
@@ -855,6 +874,7 @@ CHECKS = (
     ("health", check_health),
     ("reflection", check_reflection),
     ("unauthenticated", check_unauthenticated),
+    ("caller", check_caller),
     ("patient", check_patient),
     ("model", check_model),
     ("fk_q", check_fk),
