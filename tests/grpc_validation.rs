@@ -20,11 +20,16 @@
 #[allow(dead_code)]
 mod helpers;
 
+use std::f64::consts::PI;
 use std::future::Future;
+use std::sync::Arc;
 use std::time::Duration;
 
+use handmodel::kinematics::{Finger, HandModel, JointAngles, Modality};
 use handmodel::proto::{self, model_ref::Source, pose_input::Angles};
+use handmodel::sessions::imu::Segment;
 use helpers::*;
+use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
 use proptest::collection::vec;
 use proptest::prelude::*;
 use proptest::test_runner::{Config, TestCaseError, TestRunner};
@@ -2389,8 +2394,13 @@ fn delete_session_validates_and_deletes_exactly_one_on_success() {
 #[derive(Debug, Clone)]
 enum RecordTarget {
     /// A session of the first patient started for this case, `recorded` valid chunks stored
-    /// before the stream.
-    Fresh { kind: i32, recorded: u64 },
+    /// before the stream; `fingertips` (FINGERTIPS) and `sensors` (IMU) as StartSession takes them.
+    Fresh {
+        kind: i32,
+        recorded: u64,
+        fingertips: Vec<i32>,
+        sensors: Vec<proto::ImuSensor>,
+    },
     /// The fixture's closed session (two chunks stored).
     Closed,
     /// A name that is no session.
@@ -2414,6 +2424,12 @@ enum SeqPlan {
 enum Defect {
     None,
     Value(prop::sample::Index, f64),
+    /// One group of values ([`Sampler::group`]: an angle, a fingertip, a sensor's quaternion)
+    /// times this factor.
+    Scaled(prop::sample::Index, f64),
+    /// One group turned by `angle` about `axis`: an angle plus `angle`, a fingertip about the
+    /// hand origin, a sensor's orientation in the world.
+    Rotated(prop::sample::Index, [f64; 3], f64),
     Time(prop::sample::Index, f64),
     TimeRepeated(prop::sample::Index),
     ValueMissing,
@@ -2463,8 +2479,46 @@ fn clean_chunk() -> BoxedStrategy<ChunkPlan> {
         .boxed()
 }
 
+/// Defects of the values alone: one value anything (or not finite), one group scaled (about unit
+/// norm, -1, far) or turned (often by about half a turn, which takes a thumb MCP measured by IMUs
+/// and the joints coupled to it beyond pi).
+fn value_defect() -> BoxedStrategy<Defect> {
+    let index = || any::<prop::sample::Index>();
+    prop_oneof![
+        2 => (index(), any_f64(-3.5..3.5)).prop_map(|(i, v)| Defect::Value(i, v)),
+        1 => (index(), prop_oneof![Just(f64::NAN), Just(f64::INFINITY), Just(f64::NEG_INFINITY)])
+            .prop_map(|(i, v)| Defect::Value(i, v)),
+        1 => (
+            index(),
+            prop_oneof![
+                2 => (1.0 - 2e-3)..(1.0 + 2e-3),
+                1 => Just(-1.0),
+                2 => -20.0f64..20.0,
+                1 => any_f64(0.0..2.0),
+            ]
+        )
+            .prop_map(|(i, f)| Defect::Scaled(i, f)),
+        2 => (
+            index(),
+            [-1.0f64..1.0, -1.0..1.0, -1.0..1.0],
+            prop_oneof![-PI..PI, (PI - 0.4)..PI, -PI..(0.4 - PI)]
+        )
+            .prop_map(|(i, axis, angle)| Defect::Rotated(i, axis, angle)),
+    ]
+    .boxed()
+}
+
+/// Plans of valid chunks but for one [`value_defect`]: the per-sample checks of each kind.
+fn value_defective_chunk() -> BoxedStrategy<ChunkPlan> {
+    (clean_chunk(), value_defect())
+        .prop_map(|(plan, defect)| ChunkPlan { defect, ..plan })
+        .boxed()
+}
+
 /// Plans of any chunk: gaps, resends with other content, empty and over-limit chunks, bad
-/// widths, non-finite values, angles beyond pi, times that do not increase, other sessions.
+/// widths, non-finite values, angles beyond pi, fingertips beyond 1 m or out of reach,
+/// quaternions off unit norm (and just within it) or turned, times that do not increase, other
+/// sessions.
 fn any_chunk(bogus: BoxedStrategy<String>) -> BoxedStrategy<ChunkPlan> {
     let index = || any::<prop::sample::Index>();
     let seq = prop_oneof![
@@ -2479,7 +2533,7 @@ fn any_chunk(bogus: BoxedStrategy<String>) -> BoxedStrategy<ChunkPlan> {
     let step = prop_oneof![8 => 1e-3f64..0.05, 1 => Just(0.0), 1 => 1e-12f64..1e-9];
     let defect = prop_oneof![
         10 => Just(Defect::None),
-        2 => (index(), any_f64(-3.5..3.5)).prop_map(|(i, v)| Defect::Value(i, v)),
+        4 => value_defect(),
         1 => (index(), any_f64(-1.0..10.0)).prop_map(|(i, v)| Defect::Time(i, v)),
         1 => index().prop_map(Defect::TimeRepeated),
         1 => Just(Defect::ValueMissing),
@@ -2504,11 +2558,141 @@ fn any_chunk(bogus: BoxedStrategy<String>) -> BoxedStrategy<ChunkPlan> {
         .boxed()
 }
 
+/// How a [`ChunkBuilder`] makes the valid values of a sample: from a pose of the session's model
+/// (the first patient's latest right-hand version) in its modality (CIRCULAR).
+enum Sampler {
+    /// JOINT_ANGLES and COORDINATES sessions (and names of no session): every value an angle of
+    /// at most 0.4 rad.
+    Angles,
+    /// The tips of `fingers` (x, y, z in metres, hand frame) by FK of the pose: reachable targets.
+    Fingertips {
+        model: Arc<HandModel>,
+        fingers: Vec<Finger>,
+    },
+    /// The sensors' sensor -> world orientations (w, x, y, z) of the posed hand, itself turned in
+    /// the world: each segment's rotation times the sensor's mounting.
+    Imu {
+        model: Arc<HandModel>,
+        sensors: Vec<(Segment, UnitQuaternion<f64>)>,
+    },
+}
+
+impl Sampler {
+    fn new(model: &Arc<HandModel>, target: &RecordTarget) -> Sampler {
+        match target {
+            RecordTarget::Fresh {
+                kind: KIND_FINGERTIPS,
+                fingertips,
+                ..
+            } => Sampler::Fingertips {
+                model: model.clone(),
+                fingers: fingertips.iter().map(|f| Finger::ALL[(*f - 1) as usize]).collect(),
+            },
+            RecordTarget::Fresh {
+                kind: KIND_IMU,
+                sensors,
+                ..
+            } => Sampler::Imu {
+                model: model.clone(),
+                sensors: sensors
+                    .iter()
+                    .map(|s| {
+                        let segment = Segment::from_number(s.segment).expect("a segment");
+                        let m = s.mounting.unwrap_or(proto::Quaternion {
+                            w: 1.0,
+                            x: 0.0,
+                            y: 0.0,
+                            z: 0.0,
+                        });
+                        (
+                            segment,
+                            UnitQuaternion::from_quaternion(Quaternion::new(m.w, m.x, m.y, m.z)),
+                        )
+                    })
+                    .collect(),
+            },
+            _ => Sampler::Angles,
+        }
+    }
+
+    /// Values per sample, when the sampler knows (a layout of fingertips or sensors).
+    fn width(&self) -> Option<usize> {
+        match self {
+            Sampler::Angles => None,
+            Sampler::Fingertips { fingers, .. } => Some(3 * fingers.len()),
+            Sampler::Imu { sensors, .. } => Some(4 * sensors.len()),
+        }
+    }
+
+    /// Values that belong together: an angle, a fingertip's position, a sensor's quaternion.
+    fn group(&self) -> usize {
+        match self {
+            Sampler::Angles => 1,
+            Sampler::Fingertips { .. } => 3,
+            Sampler::Imu { .. } => 4,
+        }
+    }
+
+    /// Appends the `width` values of sample `k` of a chunk planned with `phase`.
+    fn sample(&self, width: usize, phase: f64, k: usize, out: &mut Vec<f64>) {
+        match self {
+            Sampler::Angles => out.extend((0..width).map(|j| 0.4 * (phase + 0.37 * k as f64 + 0.71 * j as f64).sin())),
+            Sampler::Fingertips { model, fingers } => {
+                let theta = pose(model, phase, k);
+                for f in fingers {
+                    let p = model.tip_position(*f, &theta);
+                    out.extend([p.x, p.y, p.z]);
+                }
+            }
+            Sampler::Imu { model, sensors } => {
+                let theta = pose(model, phase, k);
+                let hand = UnitQuaternion::from_euler_angles(phase, 0.5 - 0.3 * phase + 0.05 * k as f64, 1.0 - phase);
+                for (segment, mounting) in sensors {
+                    let q = hand * segment_in_hand(model, *segment, &theta) * mounting;
+                    out.extend([q.w, q.i, q.j, q.k]);
+                }
+            }
+        }
+    }
+}
+
+/// Sample `k` of a chunk planned with `phase`: a pose of the CIRCULAR modality, each coordinate
+/// between 20 % and 80 % of its bounds.
+fn pose(model: &HandModel, phase: f64, k: usize) -> JointAngles {
+    let m = model.modality(Modality::Circular);
+    let q: Vec<f64> = m
+        .bounds()
+        .iter()
+        .enumerate()
+        .map(|(c, b)| {
+            let (lo, hi) = (b.lower.value, b.upper.value);
+            lo + (hi - lo) * (0.5 + 0.3 * (phase + 0.37 * k as f64 + 0.71 * c as f64).sin())
+        })
+        .collect();
+    m.joint_angles(&q).expect("a pose inside the modality's bounds")
+}
+
+/// Segment -> hand rotation of the posed model: the product of the exponentials of the chain's
+/// neutral axes proximal of the segment (src/sessions/imu.rs, "Frames").
+fn segment_in_hand(model: &HandModel, segment: Segment, theta: &JointAngles) -> UnitQuaternion<f64> {
+    let Some(finger) = segment.finger() else {
+        return UnitQuaternion::identity();
+    };
+    let chain = model.chain(finger);
+    finger.joints()[..segment.chain_joints_proximal()]
+        .iter()
+        .enumerate()
+        .fold(UnitQuaternion::identity(), |r, (i, j)| {
+            r * UnitQuaternion::from_axis_angle(&Unit::new_normalize(chain.neutral_axis(i).0), theta.get(*j))
+        })
+}
+
 /// Builds the chunks of a stream from their plans, assuming every earlier chunk was stored.
 struct ChunkBuilder {
     name: String,
     other: String,
     width: usize,
+    sampler: Sampler,
     next_seq: u64,
     last_t: f64,
     /// The chunks stored before the stream and those built so far.
@@ -2543,16 +2727,44 @@ impl ChunkBuilder {
         let n = plan.samples;
         let t0 = self.last_t + plan.gap_s;
         let mut t_s: Vec<f64> = (0..n).map(|i| t0 + plan.step_s * i as f64).collect();
-        let w = self.width;
-        let mut values: Vec<f64> = (0..n * w)
-            .map(|k| 0.4 * (plan.phase + 0.37 * (k / w) as f64 + 0.71 * (k % w) as f64).sin())
-            .collect();
+        let mut values: Vec<f64> = Vec::with_capacity(n * self.width);
+        for k in 0..n {
+            self.sampler.sample(self.width, plan.phase, k, &mut values);
+        }
+        let g = self.sampler.group();
+        let groups = values.len() / g;
         match &plan.defect {
             Defect::None => {}
             Defect::Value(i, v) => {
                 if !values.is_empty() {
                     let at = i.index(values.len());
                     values[at] = *v;
+                }
+            }
+            Defect::Scaled(i, f) => {
+                if groups > 0 {
+                    let at = g * i.index(groups);
+                    values[at..at + g].iter_mut().for_each(|v| *v *= f);
+                }
+            }
+            Defect::Rotated(i, axis, angle) => {
+                if groups > 0 {
+                    let at = g * i.index(groups);
+                    let axis = Vector3::from(*axis);
+                    let axis = Unit::try_new(axis, 1e-3).unwrap_or_else(Vector3::z_axis);
+                    let r = UnitQuaternion::from_axis_angle(&axis, *angle);
+                    let group = &mut values[at..at + g];
+                    match g {
+                        3 => {
+                            let p = r * Vector3::new(group[0], group[1], group[2]);
+                            group.copy_from_slice(p.as_slice());
+                        }
+                        4 => {
+                            let q = r.into_inner() * Quaternion::new(group[0], group[1], group[2], group[3]);
+                            group.copy_from_slice(&[q.w, q.i, q.j, q.k]);
+                        }
+                        _ => group.iter_mut().for_each(|v| *v += angle),
+                    }
                 }
             }
             Defect::Time(i, v) => {
@@ -2599,6 +2811,17 @@ async fn stored_chunks(app: &TestApp, name: &str) -> Result<Vec<(u64, Vec<u64>, 
     Ok(chunks.iter().map(|c| (c.seq, bits(&c.t_s), bits(&c.values))).collect())
 }
 
+/// The tally entry of streams to fresh sessions of a kind.
+fn record_kind(kind: i32) -> &'static str {
+    match kind {
+        KIND_JOINT_ANGLES => "RecordSamples to JOINT_ANGLES",
+        KIND_COORDINATES => "RecordSamples to COORDINATES",
+        KIND_FINGERTIPS => "RecordSamples to FINGERTIPS",
+        KIND_IMU => "RecordSamples to IMU",
+        _ => "RecordSamples to another kind",
+    }
+}
+
 #[test]
 fn record_samples_stores_exactly_the_acknowledged_chunks() {
     let rt = runtime();
@@ -2620,26 +2843,107 @@ fn record_samples_stores_exactly_the_acknowledged_chunks() {
         1 => text(),
     ]
     .boxed();
+    // FINGERTIPS sessions: one to three fingers, in any order.
+    let fingertips = proptest::sample::subsequence(vec![1, 2, 3, 4, 5], 1..=3).prop_shuffle();
+    // IMU sessions: two to five sensors in any order, mostly on neighbouring segments (so that
+    // joints are measured, and on the thumb others derived from its MCP through the couplings),
+    // some mounted.
+    let segments = prop_oneof![
+        3 => prop_oneof![
+            1 => Just(vec![1, 2, 3]),
+            1 => Just(vec![1, 6, 7, 8, 9]),
+            1 => Just(vec![3, 4, 5]),
+            1 => Just(vec![1, 14, 15]),
+            2 => Just(vec![18, 19]),
+            2 => Just(vec![1, 18, 19]),
+        ],
+        1 => proptest::sample::subsequence((1..=20).collect::<Vec<i32>>(), 2..=4),
+    ]
+    .prop_shuffle();
+    let mounting = prop_oneof![
+        2 => Just(None),
+        1 => ([-1.0f64..1.0, -1.0..1.0, -1.0..1.0], -PI..PI).prop_map(|(axis, angle)| {
+            let axis = Unit::try_new(Vector3::from(axis), 1e-3).unwrap_or_else(Vector3::x_axis);
+            let q = UnitQuaternion::from_axis_angle(&axis, angle);
+            Some(proto::Quaternion { w: q.w, x: q.i, y: q.j, z: q.k })
+        }),
+    ];
+    let sensors = segments.prop_flat_map(move |segments| {
+        let n = segments.len();
+        (Just(segments), vec(mounting.clone(), n))
+    });
+    let sensors = sensors.prop_map(|(segments, mountings)| {
+        segments
+            .into_iter()
+            .zip(mountings)
+            .map(|(segment, mounting)| proto::ImuSensor { segment, mounting })
+            .collect::<Vec<_>>()
+    });
+    let layout = prop_oneof![
+        3 => Just((KIND_JOINT_ANGLES, Vec::new(), Vec::new())),
+        2 => Just((KIND_COORDINATES, Vec::new(), Vec::new())),
+        2 => fingertips.prop_map(|f| (KIND_FINGERTIPS, f, Vec::new())),
+        2 => sensors.prop_map(|s| (KIND_IMU, Vec::new(), s)),
+    ];
     let target = prop_oneof![
-        6 => (prop_oneof![3 => Just(KIND_JOINT_ANGLES), 1 => Just(KIND_COORDINATES)], 0u64..=2)
-            .prop_map(|(kind, recorded)| RecordTarget::Fresh { kind, recorded }),
+        8 => (layout, 0u64..=2).prop_map(|((kind, fingertips, sensors), recorded)| RecordTarget::Fresh {
+            kind,
+            recorded,
+            fingertips,
+            sensors,
+        }),
         1 => Just(RecordTarget::Closed),
         1 => bogus.clone().prop_map(RecordTarget::Bogus),
     ];
+    // The model of the fresh sessions (start_request: the latest right-hand version), from which
+    // the builder computes valid fingertips and IMU orientations.
+    let version = rt
+        .block_on(
+            s.fx.app
+                .models()
+                .get_latest_model_version(proto::GetLatestModelVersionRequest {
+                    parent: p0.clone(),
+                    side: RIGHT,
+                }),
+        )
+        .expect("the latest right-hand version")
+        .into_inner();
+    let model_spec = handmodel::api::convert::model_spec("spec", version.spec.as_ref()).expect("its spec");
+    let model = Arc::new(
+        handmodel::calibration::scaling::build_model(&model_spec)
+            .expect("its model")
+            .0,
+    );
     let plans = prop_oneof![
         1 => vec(clean_chunk(), 0..4),
         2 => (vec(clean_chunk(), 0..3), vec(any_chunk(bogus), 1..3)).prop_map(|(mut a, b)| {
             a.extend(b);
             a
         }),
+        1 => (vec(clean_chunk(), 0..3), vec(value_defective_chunk(), 1..3)).prop_map(|(mut a, b)| {
+            a.extend(b);
+            a
+        }),
     ];
     let tally = Tally::default();
-    run(96, (target, plans), |(target, plans)| {
+    run(160, (target, plans), |(target, plans)| {
         rt.block_on(async {
             let app = &s.fx.app;
             // The session and what it holds before the stream.
             let (name, genuine) = match &target {
-                RecordTarget::Fresh { kind, .. } => (app.start_session(start_request(&p0, *kind)).await.name, true),
+                RecordTarget::Fresh {
+                    kind,
+                    fingertips,
+                    sensors,
+                    ..
+                } => {
+                    let request = proto::StartSessionRequest {
+                        fingertips: fingertips.clone(),
+                        imu_sensors: sensors.clone(),
+                        ..start_request(&p0, *kind)
+                    };
+                    (app.start_session(request).await.name, true)
+                }
                 RecordTarget::Closed => (closed.clone(), true),
                 RecordTarget::Bogus(name) => (name.clone(), false),
             };
@@ -2648,10 +2952,16 @@ fn record_samples_stores_exactly_the_acknowledged_chunks() {
             } else {
                 None
             };
+            let sampler = Sampler::new(&model, &target);
+            let width = session.as_ref().map_or(JOINTS, |s| s.sample_width as usize);
+            if let Some(expected) = sampler.width() {
+                prop_assert_eq!(width, expected, "the sample width of {:?}", target);
+            }
             let mut builder = ChunkBuilder {
                 name: name.clone(),
                 other: switch_to.clone(),
-                width: session.as_ref().map_or(JOINTS, |s| s.sample_width as usize),
+                width,
+                sampler,
                 next_seq: 0,
                 last_t: 0.0,
                 earlier: Vec::new(),
@@ -2712,6 +3022,12 @@ fn record_samples_stores_exactly_the_acknowledged_chunks() {
             tally.note("RecordSamples", end.is_none());
             if end.is_some() && !new.is_empty() {
                 tally.note_partial("RecordSamples");
+            }
+            if let RecordTarget::Fresh { kind, .. } = &target {
+                tally.note(record_kind(*kind), end.is_none());
+                if end.is_some() && !new.is_empty() {
+                    tally.note_partial(record_kind(*kind));
+                }
             }
 
             // One ack per chunk, in order, up to the refused one (which has none).
@@ -2811,7 +3127,13 @@ fn record_samples_stores_exactly_the_acknowledged_chunks() {
     });
     tally.check(
         "record_samples_stores_exactly_the_acknowledged_chunks",
-        &["RecordSamples"],
+        &[
+            "RecordSamples",
+            record_kind(KIND_JOINT_ANGLES),
+            record_kind(KIND_COORDINATES),
+            record_kind(KIND_FINGERTIPS),
+            record_kind(KIND_IMU),
+        ],
     );
     let t = tally.0.lock().unwrap_or_else(|p| p.into_inner());
     let partial = t.get("RecordSamples").map_or(0, |c| c[2]);
