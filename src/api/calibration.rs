@@ -13,19 +13,20 @@ use super::patients::{page_size, split_page};
 use super::streams::StreamClock;
 use super::{AppState, record_patient, rpc};
 use crate::calibration::identify::{
-    AxisEstimate, IdentifyOptions, OrientationRecording, Quality, RawRecording, RawSamples, identify_axis,
-    identify_axis_raw,
+    AxisEstimate, GyroEstimate, IdentifyOptions, OrientationRecording, Quality, RawRecording, RawSamples,
+    identify_axis, identify_axis_raw,
 };
 use crate::calibration::scaling::{build_model, coefficients_source};
 use crate::domain::recording::{self, RecordingSamples, StoredHeader};
 use crate::domain::{
-    AxisOverride, ClinicId, HAND_LENGTH_DEFINITION, ModelVersionName, PatientId, Provenance, RecordingName, RequestId,
+    AxisOverride, CalibrationQuality, CalibrationRecord, ClinicId, GyroRecord, HAND_LENGTH_DEFINITION,
+    ModelVersionName, PatientId, Provenance, RecordingName, RequestId,
 };
 use crate::kinematics::segment_frame::override_from_segment_axis;
 use crate::kinematics::{JointId, Side};
 use crate::proto;
 use crate::proto::calibration_service_server::CalibrationService;
-use crate::store::{NewRecording, RecordingCursor, RecordingRecord, StoreError};
+use crate::store::{Created, ModelVersionRecord, NewRecording, RecordingCursor, RecordingRecord, StoreError};
 
 pub struct Calibration {
     pub state: Arc<AppState>,
@@ -395,6 +396,109 @@ fn identification_to_proto(
     }
 }
 
+fn axis_array(v: &Unit<Vector3<f64>>) -> [f64; 3] {
+    [v.x, v.y, v.z]
+}
+
+/// What a calibration version keeps of its identification (all but the trajectory).
+fn calibration_record(name: &RecordingName, joint: JointId, e: &AxisEstimate) -> CalibrationRecord {
+    CalibrationRecord {
+        recording: name.name(),
+        joint,
+        axis: axis_array(&e.axis),
+        spread_max_rad: e.spread_max_rad,
+        spread_rms_rad: e.spread_rms_rad,
+        angle_min_rad: e.angle_min_rad,
+        angle_max_rad: e.angle_max_rad,
+        samples_used: e.samples_used as u64,
+        samples_dropped: e.samples_dropped as u64,
+        quality: match e.quality {
+            Quality::Good => CalibrationQuality::Good,
+            Quality::Acceptable => CalibrationQuality::Acceptable,
+            Quality::Poor => CalibrationQuality::Poor,
+        },
+        gyro: e.gyro.as_ref().map(|g| GyroRecord {
+            axis: axis_array(&g.axis),
+            residual_rms_rad_s: g.residual_rms_rad_s,
+            agreement_rad: g.agreement_rad,
+            proximal_via_orientation: g.proximal_via_orientation,
+        }),
+    }
+}
+
+/// The estimate a calibration record holds, without a trajectory.
+fn estimate_of(r: &CalibrationRecord) -> AxisEstimate {
+    // Stored from a unit axis: kept bit for bit, so a replay answers exactly the first answer.
+    let axis = |a: [f64; 3]| Unit::new_unchecked(Vector3::from(a));
+    AxisEstimate {
+        axis: axis(r.axis),
+        spread_max_rad: r.spread_max_rad,
+        spread_rms_rad: r.spread_rms_rad,
+        angle_min_rad: r.angle_min_rad,
+        angle_max_rad: r.angle_max_rad,
+        samples_used: r.samples_used as usize,
+        samples_dropped: r.samples_dropped as usize,
+        trajectory: Vec::new(),
+        quality: match r.quality {
+            CalibrationQuality::Good => Quality::Good,
+            CalibrationQuality::Acceptable => Quality::Acceptable,
+            CalibrationQuality::Poor => Quality::Poor,
+        },
+        gyro: r.gyro.as_ref().map(|g| GyroEstimate {
+            axis: axis(g.axis),
+            residual_rms_rad_s: g.residual_rms_rad_s,
+            agreement_rad: g.agreement_rad,
+            proximal_via_orientation: g.proximal_via_orientation,
+        }),
+    }
+}
+
+/// The answer of the ApplyCalibration that `request_id` made from `recording`, if it made one:
+/// its version and the identification kept with it (no trajectory: the samples may be gone). A
+/// request_id that made something else is REQUEST_ID_REUSED.
+async fn replayed_calibration(
+    state: &AppState,
+    clinic: ClinicId,
+    recording: &RecordingName,
+    request_id: uuid::Uuid,
+) -> ApiResult<Option<proto::ApplyCalibrationResponse>> {
+    let Some(first) = state
+        .models
+        .model_version_of_request(clinic, recording.patient.0, request_id)
+        .await?
+    else {
+        return Ok(None);
+    };
+    let (_, provenance) = decode_record(&first)?;
+    match provenance.calibration {
+        Some(c) if c.recording == recording.name() => Ok(Some(proto::ApplyCalibrationResponse {
+            version: Some(version_to_proto(&first)?),
+            identification: Some(identification_to_proto(recording, c.joint, &estimate_of(&c), false)),
+        })),
+        Some(_) => Err(StoreError::RequestIdReused(request_id).into()),
+        // A CreateModelVersion's version, or a calibration stored before versions kept their
+        // identification: nothing to answer from.
+        None => Ok(None),
+    }
+}
+
+/// A replayed create must be this call's: a version that keeps a calibration of another
+/// recording was made by another call with the same request_id.
+fn check_replay_is_of(
+    recording: &RecordingName,
+    request_id: uuid::Uuid,
+    created: &Created<ModelVersionRecord>,
+) -> ApiResult<()> {
+    if !created.replayed {
+        return Ok(());
+    }
+    let (_, provenance) = decode_record(&created.record)?;
+    match provenance.calibration {
+        Some(c) if c.recording != recording.name() => Err(StoreError::RequestIdReused(request_id).into()),
+        _ => Ok(()),
+    }
+}
+
 /// A stored recording of the clinic's patient, decoded: its record, joint and samples.
 async fn load_recording(
     state: &AppState,
@@ -642,7 +746,17 @@ impl CalibrationService for Calibration {
                 }
                 Some(base)
             };
-            let (record, joint, samples) = load_recording(&self.state, clinic, &name).await?;
+            let (record, joint, samples) = match (load_recording(&self.state, clinic, &name).await, request_id) {
+                (Ok(found), _) => found,
+                // A retry whose recording was deleted after the first call made its version:
+                // answer what that call made (from the version's provenance).
+                (Err(missing @ ApiError::Store(StoreError::RecordingNotFound { .. })), Some(id)) => {
+                    return replayed_calibration(&self.state, clinic, &name, id.0)
+                        .await?
+                        .ok_or(missing);
+                }
+                (Err(e), _) => return Err(e),
+            };
             let base = match base_name {
                 Some(b) => {
                     self.state
@@ -703,6 +817,7 @@ impl CalibrationService for Calibration {
                 ),
                 created_at: now_micros(),
                 hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
+                calibration: Some(calibration_record(&name, joint, &estimate)),
             };
             let new = new_version(&spec, &provenance)?;
             let created = self
@@ -710,6 +825,9 @@ impl CalibrationService for Calibration {
                 .models
                 .create_model_version(&ctx.caller, name.patient.0, new, request_id.map(|r| r.0))
                 .await?;
+            if let Some(id) = request_id {
+                check_replay_is_of(&name, id.0, &created)?;
+            }
             Ok(proto::ApplyCalibrationResponse {
                 version: Some(version_to_proto(&created.record)?),
                 identification: Some(identification_to_proto(&name, joint, &estimate, trajectory)),

@@ -212,6 +212,7 @@ impl ModelService for Models {
                 reason,
                 created_at: now_micros(),
                 hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
+                calibration: None,
             };
             let new = new_version(&spec, &provenance)?;
             let created = self

@@ -110,6 +110,47 @@ pub struct Provenance {
     /// measured the same way (the service has only ever accepted this definition).
     #[serde(default = "hand_length_definition")]
     pub hand_length_definition: String,
+    /// The identification behind a version made by ApplyCalibration (none for other versions,
+    /// and for calibration versions stored before the field existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationRecord>,
+}
+
+/// What ApplyCalibration identified, kept with the version it made so that a retry of the call
+/// (same request_id) answers the same identification even after the recording was deleted.
+/// Everything of the answer but the per-sample trajectory.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationRecord {
+    /// `patients/{patient}/recordings/{recording}`.
+    pub recording: String,
+    pub joint: JointId,
+    /// Unit axis in the proximal segment frame.
+    pub axis: [f64; 3],
+    pub spread_max_rad: f64,
+    pub spread_rms_rad: f64,
+    pub angle_min_rad: f64,
+    pub angle_max_rad: f64,
+    pub samples_used: u64,
+    pub samples_dropped: u64,
+    pub quality: CalibrationQuality,
+    /// The gyroscope estimate of a raw recording.
+    pub gyro: Option<GyroRecord>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CalibrationQuality {
+    Good,
+    Acceptable,
+    Poor,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GyroRecord {
+    pub axis: [f64; 3],
+    pub residual_rms_rad_s: f64,
+    pub agreement_rad: f64,
+    pub proximal_via_orientation: bool,
 }
 
 #[cfg(test)]
@@ -121,6 +162,37 @@ mod tests {
         let old = r#"{"scaling_method":"buchholz1992","coefficients":"c","segments":[],"changed_by":"a","reason":"r","created_at":1}"#;
         let p: Provenance = serde_json::from_str(old).unwrap();
         assert_eq!(p.hand_length_definition, HAND_LENGTH_DEFINITION);
+        let again: Provenance = serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
+        assert_eq!(again, p);
+    }
+
+    #[test]
+    fn a_calibration_record_round_trips_and_older_provenance_has_none() {
+        let old = r#"{"scaling_method":"uniform","coefficients":"c","segments":[],"changed_by":"a","reason":"r","created_at":1}"#;
+        let mut p: Provenance = serde_json::from_str(old).unwrap();
+        assert_eq!(p.calibration, None);
+        assert!(
+            !serde_json::to_string(&p).unwrap().contains("calibration"),
+            "absent, not null"
+        );
+        p.calibration = Some(CalibrationRecord {
+            recording: "patients/p/recordings/r".to_owned(),
+            joint: JointId::IndexPIP,
+            axis: [0.1, -0.7, 0.7],
+            spread_max_rad: 0.01,
+            spread_rms_rad: 0.005,
+            angle_min_rad: -0.1,
+            angle_max_rad: 1.4,
+            samples_used: 900,
+            samples_dropped: 3,
+            quality: CalibrationQuality::Acceptable,
+            gyro: Some(GyroRecord {
+                axis: [1.0, 0.0, 0.0],
+                residual_rms_rad_s: 0.02,
+                agreement_rad: 0.003,
+                proximal_via_orientation: true,
+            }),
+        });
         let again: Provenance = serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
         assert_eq!(again, p);
     }

@@ -157,6 +157,15 @@ pub trait ModelRepository: Send + Sync {
         new: NewModelVersion,
         request_id: Option<Uuid>,
     ) -> Result<Created<ModelVersionRecord>, StoreError>;
+    /// The version that a create with `request_id` stored for `patient`, if one did: a retry looks
+    /// before it redoes work whose inputs may be gone since. `RequestIdReused` when the id made
+    /// something else (another kind, another patient).
+    async fn model_version_of_request(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        request_id: Uuid,
+    ) -> Result<Option<ModelVersionRecord>, StoreError>;
     async fn get_model_version(
         &self,
         clinic: ClinicId,

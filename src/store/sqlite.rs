@@ -846,6 +846,30 @@ impl ModelRepository for SqliteStore {
         })
     }
 
+    async fn model_version_of_request(
+        &self,
+        clinic: ClinicId,
+        patient: Uuid,
+        request_id: Uuid,
+    ) -> Result<Option<ModelVersionRecord>, StoreError> {
+        let version = match fetch_idempotency_key(&self.pool, clinic, request_id).await? {
+            None => return Ok(None),
+            Some(IdempotentResult::ModelVersion {
+                patient: first,
+                version,
+            }) if first == patient => version,
+            Some(_) => return Err(StoreError::RequestIdReused(request_id)),
+        };
+        fetch_model_version(&self.pool, clinic, patient, version)
+            .await?
+            .ok_or_else(|| {
+                StoreError::Corrupt(format!(
+                    "an idempotency key names missing model version {version} of patient {patient}"
+                ))
+            })
+            .map(Some)
+    }
+
     async fn get_model_version(
         &self,
         clinic: ClinicId,

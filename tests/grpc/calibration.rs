@@ -1031,6 +1031,68 @@ async fn apply_calibration_makes_a_version_that_turns_about_the_identified_axis(
     );
 }
 
+/// A retried ApplyCalibration (same request_id) answers what the first call made even when the
+/// recording was deleted in between (the identification is kept with the version, all but the
+/// trajectory); a request_id that made a calibration from another recording is REQUEST_ID_REUSED,
+/// and without a request_id a deleted recording is NOT_FOUND.
+#[tokio::test]
+async fn a_retried_calibration_answers_the_first_call_after_its_recording_was_deleted() {
+    let app = TestApp::spawn().await;
+    let patient = app.create_patient("P-1").await;
+    app.create_model(&patient.name, spec(RIGHT, 0.185)).await;
+    let upload =
+        |joint: i32, seed: u64| app.upload(orientation_upload(&patient.name, joint, RIGHT, &hinge_recording(seed)));
+    let pip = upload(INDEX_PIP, 51).await.unwrap();
+    let dip = upload(INDEX_DIP, 52).await.unwrap();
+    let mut req = apply_request(&pip.name, "");
+    req.request_id = Uuid::new_v4().to_string();
+    req.options = Some(proto::IdentifyOptions {
+        include_trajectory: true,
+        ..Default::default()
+    });
+    let first = apply(&app, req.clone()).await.expect("applied");
+    let identification = first.identification.clone().expect("identification");
+    assert!(!identification.trajectory.is_empty(), "asked for the trajectory");
+
+    app.calibration()
+        .delete_recording(proto::DeleteRecordingRequest { name: pip.name.clone() })
+        .await
+        .expect("deleted");
+    let (versions, audit) = (app.count("model_versions").await, app.count("audit_log").await);
+    let again = apply(&app, req.clone()).await.expect("the retry answers");
+    assert_eq!(again.version, first.version, "the same version");
+    assert_eq!(
+        again.identification,
+        Some(proto::AxisIdentification {
+            trajectory: Vec::new(),
+            ..identification
+        }),
+        "the same identification, but the samples' trajectory"
+    );
+    assert_eq!(
+        (app.count("model_versions").await, app.count("audit_log").await),
+        (versions, audit),
+        "a replay stores nothing"
+    );
+
+    // The same request_id with another recording: another call's id.
+    let other = proto::ApplyCalibrationRequest {
+        recording: dip.name.clone(),
+        ..req.clone()
+    };
+    let e = apply(&app, other).await.unwrap_err();
+    assert_error(&e, Code::AlreadyExists, "request_id", "REQUEST_ID_REUSED");
+    // Without a request_id nothing is replayed: the recording is gone.
+    let e = apply(&app, apply_request(&pip.name, "")).await.unwrap_err();
+    assert_reason(&e, Code::NotFound, "RECORDING_NOT_FOUND");
+    // A fresh request_id on the deleted recording: nothing made, NOT_FOUND.
+    let mut fresh = req.clone();
+    fresh.request_id = Uuid::new_v4().to_string();
+    let e = apply(&app, fresh).await.unwrap_err();
+    assert_reason(&e, Code::NotFound, "RECORDING_NOT_FOUND");
+    assert_eq!(app.count("model_versions").await, versions, "refusals store nothing");
+}
+
 #[tokio::test]
 async fn a_left_hand_calibrates_from_a_left_recording_and_sides_must_match() {
     let app = TestApp::spawn().await;
