@@ -76,8 +76,9 @@ pub struct ServeConfig {
     /// Streaming calls one clinic may have open at once.
     #[arg(long, env = "HANDMODEL_MAX_STREAMS_PER_CLINIC", default_value_t = 8)]
     pub max_streams_per_clinic: usize,
-    /// Seconds a client stream (session ingest, recording upload) may go without a message before
-    /// the call ends with DEADLINE_EXCEEDED and frees its stream slot (0: no limit).
+    /// Seconds a client stream (session ingest, recording upload) may go without a message, and a
+    /// streaming answer (batch results, acks, session samples) may wait for the client to read,
+    /// before the call ends with DEADLINE_EXCEEDED and frees its stream slot (0: no limit).
     #[arg(long, env = "HANDMODEL_STREAM_IDLE_TIMEOUT_S", default_value_t = 60)]
     pub stream_idle_timeout_s: u64,
     /// Seconds between HTTP/2 keepalive pings on each connection (0: no pings). Off by default:

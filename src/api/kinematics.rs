@@ -2,7 +2,6 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Instant;
 
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
@@ -14,7 +13,7 @@ use super::convert::{
 };
 use super::error::{ApiError, ApiResult};
 use super::models::resolve_model;
-use super::streams::{Outbound, StreamSlot, answers};
+use super::streams::{Outbound, StreamClock, StreamSlot, answers};
 use super::{AppState, rpc};
 use crate::kinematics::ik::MAX_ORIENTATION_WEIGHT;
 use crate::kinematics::workspace::{WorkspaceError, WorkspaceOptions, WorkspacePoint, sample_workspace};
@@ -430,7 +429,7 @@ fn check_batch(state: &AppState, field: &str, n: usize) -> ApiResult<()> {
 struct StreamTicket {
     method: &'static str,
     slot: StreamSlot,
-    deadline: Option<Instant>,
+    clock: StreamClock,
 }
 
 impl StreamTicket {
@@ -438,7 +437,10 @@ impl StreamTicket {
         Ok(StreamTicket {
             method,
             slot: state.streams.acquire(ctx.caller.clinic)?,
-            deadline: ctx.deadline,
+            clock: StreamClock {
+                deadline: ctx.deadline,
+                idle: state.limits.stream_idle_timeout,
+            },
         })
     }
 }
@@ -459,8 +461,8 @@ where
     R: Send + 'static,
     F: FnMut(usize) -> R + Send + 'static,
 {
-    let StreamTicket { method, slot, deadline } = ticket;
-    let (out, answers) = answers(slot, deadline, 4);
+    let StreamTicket { method, slot, clock } = ticket;
+    let (out, answers) = answers(slot, clock, 4);
     tokio::spawn(async move {
         let result = send_chunks(&out, n, chunk, compute, wrap).await;
         out.finish(method, result);

@@ -957,7 +957,7 @@ impl SessionService for Sessions {
             };
             // Acks go back through a small channel: a client that stops reading them stops the
             // ingest after a few chunks instead of letting acknowledged work pile up.
-            let (out, answers) = answers(slot, ctx.client_deadline, 8);
+            let (out, answers) = answers(slot, clock, 8);
             tokio::spawn(async move {
                 let result = ingest.run(&mut inbound, clock, &out).await;
                 out.finish("RecordSamples", result);
@@ -1099,7 +1099,11 @@ impl SessionService for Sessions {
                 .get_session(clinic, name.patient.0, name.session)
                 .await?;
             let state = self.state.clone();
-            let (out, answers) = answers(slot, ctx.deadline, 4);
+            let clock = StreamClock {
+                deadline: ctx.deadline,
+                idle: self.state.limits.stream_idle_timeout,
+            };
+            let (out, answers) = answers(slot, clock, 4);
             tokio::spawn(async move {
                 let result = send_samples(&state, clinic, name, r.from_seq, &out).await;
                 out.finish("StreamSessionSamples", result);

@@ -121,9 +121,9 @@ impl Cutoff {
 }
 
 impl StreamClock {
-    /// Where a wait for the client's next message that starts at `now` gives up: the idle limit
-    /// from `now` or the deadline, the sooner (the deadline on a tie, since it is the client's
-    /// own).
+    /// Where a wait on the client that starts at `now` (for its next message, or for room in
+    /// the answer) gives up: the idle limit from `now` or the deadline, the sooner (the deadline
+    /// on a tie, since it is the client's own).
     pub fn read_cutoff(&self, now: Instant) -> Option<Cutoff> {
         // An idle limit too long to add to the clock is no limit.
         let idle = self
@@ -164,7 +164,8 @@ pub struct Outbound<T> {
     // Declared first so that it is dropped first: the slot is free before the client can see the
     // end of the answer (and open its next stream).
     slot: StreamSlot,
-    deadline: Option<Instant>,
+    /// The deadline, and the idle limit on waiting for the client to take the next message.
+    clock: StreamClock,
     messages: mpsc::Sender<Result<T, Status>>,
     ending: oneshot::Sender<Status>,
 }
@@ -177,13 +178,15 @@ pub struct Answers<T> {
 }
 
 /// An answer whose worker holds `slot`, buffers up to `capacity` messages (how far the worker
-/// runs ahead of a client that reads slowly) and stops waiting for room at `deadline`.
-pub fn answers<T>(slot: StreamSlot, deadline: Option<Instant>, capacity: usize) -> (Outbound<T>, Answers<T>) {
+/// runs ahead of a client that reads slowly) and stops waiting for room at the clock's deadline,
+/// or once the client has taken nothing for its idle limit (a client that is connected but no
+/// longer reads must not hold the slot until the deadline).
+pub fn answers<T>(slot: StreamSlot, clock: StreamClock, capacity: usize) -> (Outbound<T>, Answers<T>) {
     let (tx, rx) = mpsc::channel(capacity);
     let (end_tx, end_rx) = oneshot::channel();
     let out = Outbound {
         slot,
-        deadline,
+        clock,
         messages: tx,
         ending: end_tx,
     };
@@ -197,22 +200,19 @@ pub fn answers<T>(slot: StreamSlot, deadline: Option<Instant>, capacity: usize) 
 impl<T> Outbound<T> {
     /// DEADLINE_EXCEEDED once the request's deadline has passed.
     pub fn check_deadline(&self) -> ApiResult<()> {
-        StreamClock {
-            deadline: self.deadline,
-            idle: None,
-        }
-        .check(Instant::now())
+        self.clock.check(Instant::now())
     }
 
-    /// Queues `message`, waiting for room no later than the deadline (a message for which there
-    /// is room goes out even then): `Ok(false)` when the client has gone.
+    /// Queues `message`, waiting for room no later than the deadline or the idle limit from now
+    /// (a message for which there is room goes out even then): `Ok(false)` when the client has
+    /// gone.
     pub async fn send(&self, message: T) -> ApiResult<bool> {
         let send = self.messages.send(Ok(message));
-        let sent = match self.deadline {
+        let sent = match self.clock.read_cutoff(Instant::now()) {
             None => send.await,
-            Some(deadline) => tokio::time::timeout_at(deadline.into(), send)
+            Some(cutoff) => tokio::time::timeout_at(cutoff.at().into(), send)
                 .await
-                .map_err(|_| ApiError::DeadlineExceeded)?,
+                .map_err(|_| cutoff.error())?,
         };
         Ok(sent.is_ok())
     }
@@ -395,14 +395,33 @@ mod tests {
     async fn an_answer_ends_with_the_workers_error_after_its_messages() {
         let slots = StreamSlots::new(1);
         let clinic = ClinicId(uuid::Uuid::new_v4());
-        let (out, mut reader) = answers::<u32>(slots.acquire(clinic).expect("slot"), None, 1);
+        let unlimited = StreamClock {
+            deadline: None,
+            idle: None,
+        };
+        let (out, mut reader) = answers::<u32>(slots.acquire(clinic).expect("slot"), unlimited, 1);
         assert!(out.send(1).await.expect("room"));
-        let far = Some(Instant::now() + Duration::from_millis(50));
-        let (blocked, _unread) = answers::<u32>(StreamSlots::new(1).acquire(clinic).expect("slot"), far, 1);
+        let soon = StreamClock {
+            deadline: Some(Instant::now() + Duration::from_millis(50)),
+            idle: None,
+        };
+        let (blocked, _unread) = answers::<u32>(StreamSlots::new(1).acquire(clinic).expect("slot"), soon, 1);
         assert!(blocked.send(1).await.expect("room for one"));
         assert!(
             matches!(blocked.send(2).await, Err(ApiError::DeadlineExceeded)),
             "no room until the deadline"
+        );
+        // A client that takes nothing for the idle limit ends the answer, long before a far deadline.
+        let idle = StreamClock {
+            deadline: Some(Instant::now() + Duration::from_secs(300)),
+            idle: Some(Duration::from_millis(50)),
+        };
+        let (stalled, _unread) = answers::<u32>(StreamSlots::new(1).acquire(clinic).expect("slot"), idle, 1);
+        assert!(stalled.send(1).await.expect("room for one"));
+        // StreamIdle, not DeadlineExceeded: the idle limit ended the wait.
+        assert!(
+            matches!(stalled.send(2).await, Err(ApiError::StreamIdle { idle_timeout }) if idle_timeout == Duration::from_millis(50)),
+            "no room within the idle limit"
         );
         out.finish(
             "Test",
@@ -420,10 +439,10 @@ mod tests {
         assert_eq!(reason.as_deref(), Some("STREAM_IDLE_TIMEOUT"));
         assert!(reader.next().await.is_none());
 
-        let (out, mut reader) = answers::<u32>(slots.acquire(clinic).expect("slot"), None, 1);
+        let (out, mut reader) = answers::<u32>(slots.acquire(clinic).expect("slot"), unlimited, 1);
         out.finish("Test", Ok(()));
         assert!(reader.next().await.is_none(), "OK: the stream just ends");
-        let (out, reader_gone) = answers::<u32>(slots.acquire(clinic).expect("slot"), None, 1);
+        let (out, reader_gone) = answers::<u32>(slots.acquire(clinic).expect("slot"), unlimited, 1);
         drop(reader_gone);
         assert!(!out.send(1).await.expect("not a timeout"), "the client has gone");
     }

@@ -960,6 +960,75 @@ async fn batches_stream_every_answer_and_respect_the_limit() {
     assert_error(&e, Code::OutOfRange, "inputs[3]", "JOINT_OUT_OF_ROM");
 }
 
+/// A client that opens a batch answer and then stops reading holds its stream slot only until the
+/// idle limit, not the request deadline: the worker, waiting for room, ends the answer with
+/// DEADLINE_EXCEEDED (STREAM_IDLE_TIMEOUT) and frees the slot.
+#[tokio::test]
+async fn a_batch_answer_nobody_reads_ends_at_the_idle_limit_and_frees_its_slot() {
+    let app = TestApp::spawn_with(|c| {
+        c.max_streams_per_clinic = 1;
+        c.stream_idle_timeout_s = 1;
+    })
+    .await;
+    let p = app.create_patient("P").await;
+    let v = app.create_model(&p.name, spec(RIGHT, 0.18)).await;
+    let request = |n: usize| proto::BatchForwardKinematicsRequest {
+        model: version_ref(&v.name),
+        modality: 0,
+        inputs: (0..n)
+            .map(|i| q_input(vec![jv(INDEX_MCP_FE, (i % 90) as f64 * 0.01)]).unwrap())
+            .collect(),
+        clamp: false,
+        include_joint_frames: true,
+        include_joint_angles: false,
+    };
+    // 20 messages of 1,000 answers with all joint frames (megabytes each): far beyond HTTP/2's
+    // flow-control window and the worker's buffer of 4 messages.
+    let n = 20_000;
+    let mut unread = app
+        .kinematics()
+        .batch_forward_kinematics(request(n))
+        .await
+        .expect("the answer starts")
+        .into_inner();
+    let started = std::time::Instant::now();
+    let e = app.kinematics().batch_forward_kinematics(request(1)).await.unwrap_err();
+    assert_reason(&e, Code::ResourceExhausted, "TOO_MANY_STREAMS");
+    let freed_after = loop {
+        match app.kinematics().batch_forward_kinematics(request(1)).await {
+            Ok(answer) => {
+                let mut answer = answer.into_inner();
+                let first = answer.message().await.expect("answers").expect("one message");
+                assert_eq!(first.results.len(), 1);
+                break started.elapsed();
+            }
+            Err(e) => {
+                assert_reason(&e, Code::ResourceExhausted, "TOO_MANY_STREAMS");
+                assert!(
+                    started.elapsed() < std::time::Duration::from_secs(30),
+                    "the slot was never freed"
+                );
+                tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+            }
+        }
+    };
+    assert!(
+        freed_after >= std::time::Duration::from_millis(900),
+        "freed after {freed_after:?}"
+    );
+    // The stalled client, reading now: what was queued, then the idle limit's error.
+    let mut got = 0;
+    let end = loop {
+        match unread.message().await {
+            Ok(Some(m)) => got += m.results.len(),
+            Ok(None) => panic!("the answer ended OK after {got} results"),
+            Err(e) => break e,
+        }
+    };
+    assert_reason(&end, Code::DeadlineExceeded, "STREAM_IDLE_TIMEOUT");
+    assert!(got < n, "{got} results");
+}
+
 #[tokio::test]
 async fn oversized_messages_are_resource_exhausted() {
     let app = TestApp::spawn_with(|c| c.max_message_bytes = 64 * 1024).await;
