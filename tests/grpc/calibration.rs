@@ -880,6 +880,23 @@ async fn apply_calibration_makes_a_version_that_turns_about_the_identified_axis(
     assert_eq!(provenance.changed_by, "calibration test");
     assert!(provenance.reason.contains(&stored.name), "{}", provenance.reason);
     assert!(provenance.reason.contains("IndexPIP"), "{}", provenance.reason);
+    // The identification it was made from, kept with the version.
+    assert_eq!(
+        provenance.calibration,
+        Some(proto::CalibrationSource {
+            recording: stored.name.clone(),
+            joint: INDEX_PIP,
+            axis: identified.axis,
+            spread_max_rad: identified.spread_max_rad,
+            spread_rms_rad: identified.spread_rms_rad,
+            angle_min_rad: identified.angle_min_rad,
+            angle_max_rad: identified.angle_max_rad,
+            samples_used: identified.samples_used,
+            samples_dropped: identified.samples_dropped,
+            quality: identified.quality,
+        })
+    );
+    assert_eq!(base.provenance.as_ref().and_then(|p| p.calibration.as_ref()), None);
     // A retry returns the same version; the base is unchanged and no longer the latest.
     let again = apply(&app, req).await.unwrap();
     assert_eq!(again.version.as_ref(), Some(&version));
