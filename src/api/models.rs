@@ -80,6 +80,14 @@ fn calibration_source_to_proto(c: &CalibrationRecord) -> proto::CalibrationSourc
         samples_used: u32::try_from(c.samples_used).unwrap_or(u32::MAX),
         samples_dropped: u32::try_from(c.samples_dropped).unwrap_or(u32::MAX),
         quality: calibration_quality_to_proto(c.quality),
+        gyro: c.gyro.as_ref().map(|g| {
+            let [x, y, z] = g.axis;
+            proto::GyroAxisEstimate {
+                axis: Some(proto::Vector3 { x, y, z }),
+                residual_rms_rad_s: g.residual_rms_rad_s,
+                agreement_rad: g.agreement_rad,
+            }
+        }),
     }
 }
 

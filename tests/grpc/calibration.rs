@@ -651,6 +651,16 @@ async fn identify_axis_finds_the_synthesised_axis() {
         id.trajectory.len(),
         stored.sample_count as usize - static_samples(&rec.timestamps_s, 1.0)
     );
+    // Applied, the version keeps the gyroscope estimate with the rest of the identification.
+    app.create_model(&patient.name, spec(RIGHT, 0.185)).await;
+    let applied = apply(&app, apply_request(&stored.name, "")).await.expect("applied");
+    let kept = applied
+        .version
+        .and_then(|v| v.provenance)
+        .and_then(|p| p.calibration)
+        .expect("the identification is kept");
+    assert_eq!(kept.gyro.as_ref(), id.gyro.as_ref());
+    assert_eq!((kept.axis.as_ref(), kept.quality), (id.axis.as_ref(), id.quality));
 
     // Leaving the proximal mounting out of the header shifts the axis by the mounting.
     let mut header = recording_header(&patient.name, INDEX_PIP, RIGHT);
@@ -894,6 +904,7 @@ async fn apply_calibration_makes_a_version_that_turns_about_the_identified_axis(
             samples_used: identified.samples_used,
             samples_dropped: identified.samples_dropped,
             quality: identified.quality,
+            gyro: None,
         })
     );
     assert_eq!(base.provenance.as_ref().and_then(|p| p.calibration.as_ref()), None);
