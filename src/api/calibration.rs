@@ -363,13 +363,13 @@ fn quality_to_proto(q: Quality) -> i32 {
 }
 
 fn identification_to_proto(
-    name: &RecordingName,
+    recording: String,
     joint: JointId,
     e: &AxisEstimate,
     include_trajectory: bool,
 ) -> proto::AxisIdentification {
     proto::AxisIdentification {
-        recording: name.name(),
+        recording,
         joint: joint_to_proto(joint),
         axis: Some(vector_to_proto(&e.axis)),
         spread_max_rad: e.spread_max_rad,
@@ -453,6 +453,12 @@ fn estimate_of(r: &CalibrationRecord) -> AxisEstimate {
     }
 }
 
+/// The identification a calibration version keeps, as IdentifyAxis answered it but without the
+/// trajectory (`Provenance.calibration`, and the answer of a replayed ApplyCalibration).
+pub(super) fn kept_identification(r: &CalibrationRecord) -> proto::AxisIdentification {
+    identification_to_proto(r.recording.clone(), r.joint, &estimate_of(r), false)
+}
+
 /// The answer of the ApplyCalibration that `request_id` made from `recording`, if it made one:
 /// its version and the identification kept with it (no trajectory: the samples may be gone). A
 /// request_id that made something else is REQUEST_ID_REUSED.
@@ -473,7 +479,7 @@ async fn replayed_calibration(
     match provenance.calibration {
         Some(c) if c.recording == recording.name() => Ok(Some(proto::ApplyCalibrationResponse {
             version: Some(version_to_proto(&first)?),
-            identification: Some(identification_to_proto(recording, c.joint, &estimate_of(&c), false)),
+            identification: Some(kept_identification(&c)),
         })),
         Some(_) => Err(StoreError::RequestIdReused(request_id).into()),
         // A CreateModelVersion's version, or a calibration stored before versions kept their
@@ -715,7 +721,7 @@ impl CalibrationService for Calibration {
             let (options, trajectory) = identify_options("options", r.options.as_ref())?;
             let (_, joint, samples) = load_recording(&self.state, ctx.caller.clinic, &name).await?;
             let estimate = identify(samples, options).await?;
-            Ok(identification_to_proto(&name, joint, &estimate, trajectory))
+            Ok(identification_to_proto(name.name(), joint, &estimate, trajectory))
         })
         .await
     }
@@ -830,7 +836,7 @@ impl CalibrationService for Calibration {
             }
             Ok(proto::ApplyCalibrationResponse {
                 version: Some(version_to_proto(&created.record)?),
-                identification: Some(identification_to_proto(&name, joint, &estimate, trajectory)),
+                identification: Some(identification_to_proto(name.name(), joint, &estimate, trajectory)),
             })
         })
         .await

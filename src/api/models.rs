@@ -12,10 +12,7 @@ use super::error::{ApiError, ApiResult};
 use super::patients::{page_size, split_page};
 use super::{AppState, record_patient, rpc};
 use crate::calibration::scaling::{build_model, coefficients_source};
-use crate::domain::{
-    CalibrationQuality, CalibrationRecord, ClinicId, HAND_LENGTH_DEFINITION, ModelSpec, ModelVersionName, PatientId,
-    Provenance, RequestId,
-};
+use crate::domain::{ClinicId, HAND_LENGTH_DEFINITION, ModelSpec, ModelVersionName, PatientId, Provenance, RequestId};
 use crate::proto;
 use crate::proto::model_service_server::ModelService;
 use crate::store::{ModelVersionRecord, NewModelVersion, StoreError};
@@ -62,41 +59,9 @@ pub(super) fn version_to_proto(r: &ModelVersionRecord) -> ApiResult<proto::Model
             reason: p.reason,
             create_time: Some(timestamp(p.created_at)),
             hand_length_definition: p.hand_length_definition,
-            calibration: p.calibration.as_ref().map(calibration_source_to_proto),
+            calibration: p.calibration.as_ref().map(super::calibration::kept_identification),
         }),
     })
-}
-
-fn calibration_source_to_proto(c: &CalibrationRecord) -> proto::CalibrationSource {
-    let [x, y, z] = c.axis;
-    proto::CalibrationSource {
-        recording: c.recording.clone(),
-        joint: super::convert::joint_to_proto(c.joint),
-        axis: Some(proto::Vector3 { x, y, z }),
-        spread_max_rad: c.spread_max_rad,
-        spread_rms_rad: c.spread_rms_rad,
-        angle_min_rad: c.angle_min_rad,
-        angle_max_rad: c.angle_max_rad,
-        samples_used: u32::try_from(c.samples_used).unwrap_or(u32::MAX),
-        samples_dropped: u32::try_from(c.samples_dropped).unwrap_or(u32::MAX),
-        quality: calibration_quality_to_proto(c.quality),
-        gyro: c.gyro.as_ref().map(|g| {
-            let [x, y, z] = g.axis;
-            proto::GyroAxisEstimate {
-                axis: Some(proto::Vector3 { x, y, z }),
-                residual_rms_rad_s: g.residual_rms_rad_s,
-                agreement_rad: g.agreement_rad,
-            }
-        }),
-    }
-}
-
-fn calibration_quality_to_proto(q: CalibrationQuality) -> i32 {
-    (match q {
-        CalibrationQuality::Good => proto::CalibrationQuality::Good,
-        CalibrationQuality::Acceptable => proto::CalibrationQuality::Acceptable,
-        CalibrationQuality::Poor => proto::CalibrationQuality::Poor,
-    }) as i32
 }
 
 /// Builds a stored version (versions are immutable, so a cached build stays right).

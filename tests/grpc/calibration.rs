@@ -659,8 +659,15 @@ async fn identify_axis_finds_the_synthesised_axis() {
         .and_then(|v| v.provenance)
         .and_then(|p| p.calibration)
         .expect("the identification is kept");
-    assert_eq!(kept.gyro.as_ref(), id.gyro.as_ref());
-    assert_eq!((kept.axis.as_ref(), kept.quality), (id.axis.as_ref(), id.quality));
+    assert_eq!(
+        kept,
+        proto::AxisIdentification {
+            trajectory: Vec::new(),
+            ..id.clone()
+        },
+        "the identification but its trajectory, gyroscope estimate included"
+    );
+    assert!(kept.gyro.is_some());
 
     // Leaving the proximal mounting out of the header shifts the axis by the mounting.
     let mut header = recording_header(&patient.name, INDEX_PIP, RIGHT);
@@ -890,23 +897,9 @@ async fn apply_calibration_makes_a_version_that_turns_about_the_identified_axis(
     assert_eq!(provenance.changed_by, "calibration test");
     assert!(provenance.reason.contains(&stored.name), "{}", provenance.reason);
     assert!(provenance.reason.contains("IndexPIP"), "{}", provenance.reason);
-    // The identification it was made from, kept with the version.
-    assert_eq!(
-        provenance.calibration,
-        Some(proto::CalibrationSource {
-            recording: stored.name.clone(),
-            joint: INDEX_PIP,
-            axis: identified.axis,
-            spread_max_rad: identified.spread_max_rad,
-            spread_rms_rad: identified.spread_rms_rad,
-            angle_min_rad: identified.angle_min_rad,
-            angle_max_rad: identified.angle_max_rad,
-            samples_used: identified.samples_used,
-            samples_dropped: identified.samples_dropped,
-            quality: identified.quality,
-            gyro: None,
-        })
-    );
+    // The identification it was made from, kept with the version (as IdentifyAxis answered it;
+    // no trajectory was asked for).
+    assert_eq!(provenance.calibration.as_ref(), Some(&identified));
     assert_eq!(base.provenance.as_ref().and_then(|p| p.calibration.as_ref()), None);
     // A retry returns the same version; the base is unchanged and no longer the latest.
     let again = apply(&app, req).await.unwrap();
