@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# What one unary call costs, in instructions, on each side of the FK throughput measurement of
-# issues 3 and 4: a figure that, unlike throughput on a shared 2-core machine, is the same from
+# What one unary call costs, in instructions, on each side of the unary FK throughput measurement
+# (FK against Health and GetCaller): a figure that, unlike throughput on a shared 2-core machine, is the same from
 # one run to the next. Valgrind's callgrind counts the instructions of `handmodel serve` (then of
 # `loadgen`) during a window of steady load of one RPC, Health/Check or ForwardKinematics (the
 # loadgen's requests: 64 in flight, authenticated FK, Health without a key), and

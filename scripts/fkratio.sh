@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The unary FK throughput ratio of issues 3 and 4, repeated: one run is not a figure on a shared
+# The unary FK throughput ratio (FK / GetCaller, FK / Health), repeated: one run is not a figure on a shared
 # 2-core machine (runs differ by about +/- 0.05). Builds the release binaries, then per run starts
 # `handmodel serve` on a fresh database (no effective rate limit, so the limiter is in the path
 # but never refuses), runs `loadgen --phases health,fk,health,fk,health,fk,health` against it

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# SessionService benchmarks on loopback (issue 6, "Speed (benchmarks)"): builds the release
+# SessionService benchmarks on loopback: builds the release
 # binaries, starts `handmodel serve` on a fresh database in a temporary directory with
 # `--synchronous-full` (every acknowledged chunk fsynced), no effective rate limit and 32 streams
 # per clinic, waits until it answers SERVING, runs `sessionload` (ingest on one stream and on 16,

@@ -156,3 +156,38 @@ fn workspace_of_the_index_tip_has_the_papers_sample_count() {
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("MiddlePIP"));
 }
+
+/// A text log written to a pipe (a file, a log collector) carries no ANSI colour codes.
+#[test]
+fn text_log_to_a_pipe_has_no_colour_codes() {
+    use std::io::{BufRead, BufReader};
+    use std::process::Stdio;
+
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_handmodel"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--log-format", "text", "--database"])
+        .arg(dir.path().join("hm.db"))
+        .env_remove("NO_COLOR")
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("the server starts");
+    let stderr = child.stderr.take().expect("stderr is piped");
+    let mut lines = Vec::new();
+    for line in BufReader::new(stderr).lines() {
+        let line = line.expect("utf-8 log line");
+        let ready = line.contains("serving handmodel.v1");
+        lines.push(line);
+        if ready || lines.len() > 200 {
+            break;
+        }
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    let log = lines.join("\n");
+    assert!(
+        log.contains("serving handmodel.v1"),
+        "the server logged its start:\n{log}"
+    );
+    assert!(!log.contains('\u{1b}'), "no escape sequences in a piped log:\n{log:?}");
+}

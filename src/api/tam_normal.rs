@@ -1,4 +1,4 @@
-//! The TAM normal a session is graded against (issue 6: "260 deg, or the patient's unaffected
+//! The TAM normal a session is graded against (DESIGN.md section 6: "260 deg, or the unaffected
 //! hand when sessions of it exist"), chosen when metrics are read, not when a session closes.
 //!
 //! Rule: a session of hand H is graded against the other hand's TAM only when the patient's

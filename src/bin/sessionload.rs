@@ -1,4 +1,4 @@
-//! `sessionload`: load generator for `SessionService` (issue 6, "Speed (benchmarks)").
+//! `sessionload`: load generator for `SessionService`: session ingest, CloseSession and GetProgress.
 //!
 //! ```text
 //! cargo run --release --bin sessionload -- --addr HOST:PORT --key-file FILE \

@@ -934,7 +934,7 @@ pub(crate) mod tests {
     fn missing_metrics_add_no_point() {
         let names = names(3);
         let times = [T0, T0 + SECONDS_PER_WEEK, T0 + 2.0 * SECONDS_PER_WEEK];
-        // Session 1 measured only the middle finger and found no movement.
+        // The second session measured only the middle finger and found no movement.
         let metrics = vec![
             session_metrics(&[Finger::Index, Finger::Middle], 150.0, 2),
             session_metrics(&[Finger::Middle], 160.0, 0),
