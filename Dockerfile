@@ -12,11 +12,13 @@ COPY proto ./proto
 COPY migrations ./migrations
 COPY benches ./benches
 COPY src ./src
+# The workspace names tools/ (the load generators) as a member; only the service is built.
+COPY tools ./tools
 # The cache mounts keep the crate registry and the target directory between builds; the binary
 # is copied out of the mounted target directory within the same step.
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
     --mount=type=cache,target=/src/target \
-    cargo build --release --locked --bin handmodel \
+    cargo build --release --locked -p handmodel --bin handmodel \
     && install -D -m 0755 target/release/handmodel /out/handmodel
 
 # ---- runtime: glibc and libgcc only, both in debian:bookworm-slim ----

@@ -36,8 +36,8 @@ if [ -n "${SESSIONLOAD_BIN_DIR:-}" ]; then
     bin_dir=$SESSIONLOAD_BIN_DIR
     log "using the binaries in $bin_dir (no build)"
 else
-    log "building: cargo build --release --bins"
-    cargo build --release --bins
+    log "building: cargo build --release --workspace --bins"
+    cargo build --release --workspace --bins
     bin_dir="${CARGO_TARGET_DIR:-target}/release"
 fi
 handmodel="$bin_dir/handmodel"

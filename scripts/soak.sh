@@ -42,8 +42,8 @@ esac
 cd "$(dirname "$0")/.."
 t_start=$(date +%s)
 
-log "building ($PROFILE): cargo build ${build_flags[*]} --bin handmodel --bin soak"
-cargo build "${build_flags[@]}" --bin handmodel --bin soak
+log "building ($PROFILE): cargo build ${build_flags[*]} --workspace --bin handmodel --bin soak"
+cargo build "${build_flags[@]}" --workspace --bin handmodel --bin soak
 bin_dir="${CARGO_TARGET_DIR:-target}/$PROFILE"
 handmodel="$bin_dir/handmodel"
 soak="$bin_dir/soak"

@@ -84,8 +84,8 @@ release_binaries() {
         bin_dir=$1
         log "using the binaries in $bin_dir (no build)"
     else
-        log "building: cargo build --release --bin handmodel --bin loadgen"
-        cargo build --release --bin handmodel --bin loadgen
+        log "building: cargo build --release --workspace --bin handmodel --bin loadgen"
+        cargo build --release --workspace --bin handmodel --bin loadgen
         bin_dir="${CARGO_TARGET_DIR:-target}/release"
     fi
 }

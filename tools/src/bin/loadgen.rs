@@ -1,7 +1,7 @@
 //! `loadgen`: load generator for the gRPC service.
 //!
 //! ```text
-//! cargo run --release --bin loadgen -- [--addr HOST:PORT --key-file PATH] [--seconds N] [--concurrency 64] [--channels 1]
+//! cargo run --release -p handmodel-tools --bin loadgen -- [--addr HOST:PORT --key-file PATH] [--seconds N] [--concurrency 64] [--channels 1]
 //! ```
 //!
 //! Without `--addr` it starts the real server in this process (port 0, a fresh SQLite file in
@@ -32,7 +32,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use clap::Parser;
 use handmodel::api::convert::{finger_to_proto, joint_to_proto};
-use handmodel::client::{AuthChannel, BearerAuth, run_load_tool};
+use handmodel::client::{AuthChannel, BearerAuth};
 use handmodel::config::{LogFormat, ServeConfig};
 use handmodel::kinematics::grid::{PAPER_GRID_LEN, paper_grid_q};
 use handmodel::kinematics::{Finger, HandModel, JointId, Modality};
@@ -42,6 +42,7 @@ use handmodel::proto::kinematics_service_client::KinematicsServiceClient;
 use handmodel::proto::model_service_client::ModelServiceClient;
 use handmodel::proto::patient_service_client::PatientServiceClient;
 use handmodel::startup::Application;
+use handmodel_tools::run_load_tool;
 use serde_json::json;
 use tokio_stream::StreamExt as _;
 use tonic::service::interceptor::InterceptedService;

@@ -1,7 +1,7 @@
 //! `sessionload`: load generator for `SessionService`: session ingest, CloseSession and GetProgress.
 //!
 //! ```text
-//! cargo run --release --bin sessionload -- --addr HOST:PORT --key-file FILE \
+//! cargo run --release -p handmodel-tools --bin sessionload -- --addr HOST:PORT --key-file FILE \
 //!     [--phases ingest,ingest16,close,progress] [--samples 600000]
 //! ```
 //!
@@ -41,12 +41,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use clap::Parser;
-use handmodel::client::{AuthChannel, BearerAuth, run_load_tool};
+use handmodel::client::{AuthChannel, BearerAuth};
 use handmodel::kinematics::{HandModel, JOINT_COUNT, JointId};
 use handmodel::proto;
 use handmodel::proto::model_service_client::ModelServiceClient;
 use handmodel::proto::patient_service_client::PatientServiceClient;
 use handmodel::proto::session_service_client::SessionServiceClient;
+use handmodel_tools::run_load_tool;
 use prost::Message as _;
 use serde_json::json;
 use tokio::sync::{Semaphore, mpsc};
