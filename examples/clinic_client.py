@@ -13,13 +13,14 @@ Run it (from the repository root, against a server started with `handmodel serve
     HANDMODEL_ADDR=127.0.0.1:50051 HANDMODEL_KEY_FILE=handmodel.db.key \\
         .venv/bin/python examples/clinic_client.py --chart progress.svg
 
-Where it connects and with which API key (flags win over the environment):
+Where it connects and with which API key (a flag wins over the environment):
 
     --addr HOST:PORT   or HANDMODEL_ADDR       default 127.0.0.1:50051
-    HANDMODEL_KEY      the key itself (hm1.<id>.<secret>), e.g. from your secret store
-    --key-file PATH    or HANDMODEL_KEY_FILE   used when HANDMODEL_KEY is unset; default
-                                               ./handmodel.db.key, the file the server's first
-                                               start writes beside its database
+    --key-file PATH                            the file holding the API key; without the flag:
+    or HANDMODEL_KEY                           the key itself (hm1.<id>.<secret>), e.g. from your
+                                               secret store, else
+    or HANDMODEL_KEY_FILE                      the file, default ./handmodel.db.key (the file the
+                                               server's first start writes beside its database)
     --tls-ca PATH      or HANDMODEL_TLS_CA     PEM CA: talk TLS to a server run with --tls-cert
     --tls-domain NAME  or HANDMODEL_TLS_DOMAIN the name in the server's certificate (default: the
                                                host of --addr)
@@ -34,7 +35,8 @@ into your own project instead:
     python -m grpc_tools.protoc -I proto --python_out=gen --grpc_python_out=gen proto/handmodel/v1/*.proto
 
 Exit status: 0 when every step answered; 1 when a call failed (its gRPC code, message and the
-server's ErrorInfo reason are printed); 2 for a usage error (no key, a missing file).
+server's ErrorInfo reason are printed) or answered something unexpected; 2 for a usage error (no
+key, a missing file, a read-only key).
 """
 
 from __future__ import annotations
@@ -42,7 +44,6 @@ from __future__ import annotations
 import argparse
 import collections
 import importlib
-import json
 import math
 import os
 import subprocess
@@ -101,15 +102,19 @@ def generate_stubs(proto_dir: Path, out_dir: Path) -> SimpleNamespace:
     return pb
 
 
-def read_api_key(key_file: Path) -> str:
-    """The API key: HANDMODEL_KEY if set, else the first line of the key file."""
-    key = os.environ.get("HANDMODEL_KEY", "").strip()
-    if key:
-        return key
+def read_api_key(key_file: Path | None) -> str:
+    """The API key: from --key-file if given, else HANDMODEL_KEY, else the file HANDMODEL_KEY_FILE
+    names (default ./handmodel.db.key)."""
+    if key_file is None:
+        key = os.environ.get("HANDMODEL_KEY", "").strip()
+        if key:
+            return key
+        key_file = Path(os.environ.get("HANDMODEL_KEY_FILE") or "handmodel.db.key")
     try:
         key = key_file.read_text().strip()
     except OSError as e:
-        raise UsageError(f"no HANDMODEL_KEY and cannot read the key file {key_file}: {e.strerror}") from e
+        raise UsageError(f"cannot read the key file {key_file}: {e.strerror} (give --key-file, "
+                         "HANDMODEL_KEY or HANDMODEL_KEY_FILE)") from e
     if not key:
         raise UsageError(f"the key file {key_file} is empty")
     return key
@@ -187,11 +192,13 @@ def new_request_id() -> str:
     return str(uuid.uuid4())
 
 
-def describe_rpc_error(pb, e: grpc.RpcError) -> str:
+def describe_rpc_error(e: grpc.RpcError) -> str:
     """The code, message and google.rpc.ErrorInfo of a refused call.
 
     ErrorInfo.reason is the stable, machine-readable part (e.g. JOINT_OUT_OF_ROM, RATE_LIMITED):
-    branch on it, not on the message text."""
+    branch on it, not on the message text. A RESOURCE_EXHAUSTED refusal with reason RATE_LIMITED
+    also carries a google.rpc.RetryInfo: wait that long, then send the same request again (with
+    the same request_id)."""
     from google.rpc import error_details_pb2
     from grpc_status import rpc_status
 
@@ -297,7 +304,7 @@ def show_out_of_range_refusal(pb, api: Api, version):
     except grpc.RpcError as e:
         if e.code() != grpc.StatusCode.OUT_OF_RANGE:
             raise
-        say("refused", describe_rpc_error(pb, e))
+        say("refused", describe_rpc_error(e))
         return
     raise RuntimeError("ForwardKinematics accepted an index MCP of 2.0 rad (115 deg), beyond its range")
 
@@ -472,8 +479,9 @@ def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--addr", default=env("HANDMODEL_ADDR", "127.0.0.1:50051"), help="server HOST:PORT")
-    ap.add_argument("--key-file", type=Path, default=Path(env("HANDMODEL_KEY_FILE", "handmodel.db.key")),
-                    help="file holding the API key (when HANDMODEL_KEY is unset)")
+    ap.add_argument("--key-file", type=Path,
+                    help="file holding the API key (default: HANDMODEL_KEY, else the file HANDMODEL_KEY_FILE "
+                         "names, else ./handmodel.db.key)")
     ap.add_argument("--tls-ca", type=Path, default=env("HANDMODEL_TLS_CA"), help="PEM CA: connect with TLS")
     ap.add_argument("--tls-domain", default=env("HANDMODEL_TLS_DOMAIN"), help="server name in its certificate")
     ap.add_argument("--tls-client-cert", type=Path, help="PEM client certificate (mutual TLS)")
@@ -485,8 +493,6 @@ def parse_args(argv):
     ap.add_argument("--hand-length-m", type=float, default=0.185, help="measured hand length, metres")
     ap.add_argument("--chart", type=Path, default=Path("progress.svg"), help="where to save the SVG chart")
     args = ap.parse_args(argv)
-    if args.tls_ca is not None:
-        args.tls_ca = Path(args.tls_ca)
     if (args.tls_client_cert is None) != (args.tls_client_key is None):
         ap.error("--tls-client-cert and --tls-client-key go together")
     if args.tls_client_cert is not None and args.tls_ca is None:
@@ -498,7 +504,6 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    pb = None
     try:
         key = read_api_key(args.key_file)
         with tempfile.TemporaryDirectory(prefix="handmodel-stubs-") as stubs:
@@ -509,7 +514,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except grpc.RpcError as e:
-        print(f"error: a call failed: {describe_rpc_error(pb, e)}", file=sys.stderr)
+        print(f"error: a call failed: {describe_rpc_error(e)}", file=sys.stderr)
         return 1
     except RuntimeError as e:
         print(f"error: {e}", file=sys.stderr)

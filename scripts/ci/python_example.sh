@@ -142,7 +142,7 @@ check_run() {
   expect "$out" "^progress +index TAM: 3 sessions, baseline [0-9.]+ %, change \+[0-9.]+ %, trend \+[0-9.]+ %/week$" \
     1 "the progress, rising"
   expect "$out" "^chart +.*progress-$1.svg \([0-9]+ bytes, 1 series\)$" 1 "the saved chart"
-  [[ "$(tail -n 1 "$out")" == done ]] || fail "example-$1.out: the last line is not 'done'"
+  [[ "$(tail -n 1 "$out")" == "done" ]] || fail "example-$1.out: the last line is not 'done'"
   [[ -s "$chart" ]] || fail "no chart file $chart"
   "$python" - "$chart" <<'EOF' || fail "$chart is not an SVG document"
 import sys
@@ -178,12 +178,13 @@ ec=(-newkey ec -pkeyopt ec_paramgen_curve:prime256v1 -nodes)
 openssl req -x509 "${ec[@]}" -keyout "$pki/ca.key" -out "$pki/ca.pem" -days 2 -subj "/CN=handmodel example CA" \
   -addext "basicConstraints=critical,CA:TRUE" -addext "keyUsage=critical,keyCertSign" 2>"$pki/openssl.log" \
   || fail "openssl could not make the CA: $(cat "$pki/openssl.log")"
-leaf() { # leaf NAME SUBJECT EXTENSIONS
-  openssl req "${ec[@]}" -keyout "$pki/$1.key" -out "$pki/$1.csr" -subj "$2" 2>>"$pki/openssl.log" \
-    && printf '%b' "$3" >"$pki/$1.ext" \
-    && openssl x509 -req -in "$pki/$1.csr" -CA "$pki/ca.pem" -CAkey "$pki/ca.key" -CAcreateserial \
-      -out "$pki/$1.pem" -days 2 -extfile "$pki/$1.ext" 2>>"$pki/openssl.log" \
-    || fail "openssl could not make the $1 certificate: $(cat "$pki/openssl.log")"
+leaf() { # leaf NAME SUBJECT EXTENSIONS: a key and a certificate signed by the CA
+  printf '%b' "$3" >"$pki/$1.ext"
+  if ! openssl req "${ec[@]}" -keyout "$pki/$1.key" -out "$pki/$1.csr" -subj "$2" 2>>"$pki/openssl.log" \
+    || ! openssl x509 -req -in "$pki/$1.csr" -CA "$pki/ca.pem" -CAkey "$pki/ca.key" -CAcreateserial \
+      -out "$pki/$1.pem" -days 2 -extfile "$pki/$1.ext" 2>>"$pki/openssl.log"; then
+    fail "openssl could not make the $1 certificate: $(cat "$pki/openssl.log")"
+  fi
 }
 # Only the DNS name, not 127.0.0.1: the client must check the name given with --tls-domain.
 leaf server "/CN=localhost" "basicConstraints=CA:FALSE\nsubjectAltName=DNS:localhost\nextendedKeyUsage=serverAuth\n"
