@@ -5,7 +5,8 @@
 #
 # It builds nothing: give it a built server binary. The virtualenv is $HANDMODEL_CI_VENV
 # (default target/ci-venv, the one .ci/run uses; created when missing), filled from
-# examples/requirements.txt. Two runs, each against a server on a free loopback port with a fresh
+# examples/requirements.txt (whose pins must equal those of tests/python/requirements.txt, which
+# shares the virtualenv in CI). Two runs, each against a server on a free loopback port with a fresh
 # temporary database:
 #   1. plaintext; the example finds the server and the key as a user's shell gives them
 #      (HANDMODEL_ADDR, HANDMODEL_KEY_FILE = the key file the server's first start wrote);
@@ -29,6 +30,14 @@ fail() {
 [[ -x "$binary" && -f "$binary" ]] || fail "$binary is not an executable file (cargo build --bin handmodel first)"
 binary=$(cd "$(dirname "$binary")" && pwd)/$(basename "$binary")
 command -v openssl >/dev/null || fail "openssl is needed for the TLS run's certificates"
+
+# The example pins what the client tests pin (they share CI's virtualenv): a bump of one file
+# without the other fails here rather than installing two versions in turn.
+while IFS='=' read -r pkg _ version; do
+  theirs=$(grep -E "^${pkg}==" tests/python/requirements.txt | cut -d= -f3 || true)
+  [[ -z "$theirs" || "$theirs" == "$version" ]] \
+    || fail "examples/requirements.txt pins $pkg==$version, tests/python/requirements.txt $pkg==$theirs"
+done < <(grep -E '^[A-Za-z0-9_.-]+==' examples/requirements.txt)
 
 echo "== python example: virtualenv $venv from examples/requirements.txt"
 if ! "$venv/bin/python" -c 'import sys' 2>/dev/null; then
