@@ -6,8 +6,8 @@
 # It builds nothing: give it a built server binary. The virtualenv is $HANDMODEL_CI_VENV
 # (default target/ci-venv, the one .ci/run uses; created when missing), filled from
 # examples/requirements.txt (whose pins must equal those of tests/python/requirements.txt, which
-# shares the virtualenv in CI). Two runs, each against a server on a free loopback port with a fresh
-# temporary database:
+# shares the virtualenv in CI). Two runs, each against a server started on a free loopback port,
+# both on one fresh temporary database (the second server finds the key the first one wrote):
 #   1. plaintext; the example finds the server and the key as a user's shell gives them
 #      (HANDMODEL_ADDR, HANDMODEL_KEY_FILE = the key file the server's first start wrote);
 #   2. mutual TLS with a throwaway CA made by openssl; the address from --addr, the key from
