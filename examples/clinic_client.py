@@ -30,9 +30,11 @@ There is no flag for the key itself: a command line is visible to every user of 
 
 The Python stubs are generated from the repository's proto/ files when the script starts, into
 a temporary directory that is removed at exit (nothing generated is kept). To generate them once
-into your own project instead:
+into your own project instead (then `from handmodel.v1 import patient_pb2, patient_pb2_grpc` with
+gen/ on sys.path):
 
-    python -m grpc_tools.protoc -I proto --python_out=gen --grpc_python_out=gen proto/handmodel/v1/*.proto
+    mkdir -p gen && python -m grpc_tools.protoc -I proto --python_out=gen --grpc_python_out=gen \
+        proto/handmodel/v1/*.proto
 
 Exit status: 0 when every step answered; 1 when a call failed (its gRPC code, message and the
 server's ErrorInfo reason are printed) or answered something unexpected; 2 for a usage error (no
@@ -476,14 +478,17 @@ def run(pb, api: Api, args):
 
 def parse_args(argv):
     env = os.environ.get
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--addr", default=env("HANDMODEL_ADDR", "127.0.0.1:50051"), help="server HOST:PORT")
+    ap.add_argument("--addr", default=env("HANDMODEL_ADDR", "127.0.0.1:50051"),
+                    help="server HOST:PORT (now %(default)s)")
     ap.add_argument("--key-file", type=Path,
                     help="file holding the API key (default: HANDMODEL_KEY, else the file HANDMODEL_KEY_FILE "
                          "names, else ./handmodel.db.key)")
-    ap.add_argument("--tls-ca", type=Path, default=env("HANDMODEL_TLS_CA"), help="PEM CA: connect with TLS")
-    ap.add_argument("--tls-domain", default=env("HANDMODEL_TLS_DOMAIN"), help="server name in its certificate")
+    ap.add_argument("--tls-ca", type=Path, default=env("HANDMODEL_TLS_CA"),
+                    help="PEM CA: connect with TLS (or HANDMODEL_TLS_CA)")
+    ap.add_argument("--tls-domain", default=env("HANDMODEL_TLS_DOMAIN"),
+                    help="server name in its certificate (or HANDMODEL_TLS_DOMAIN)")
     ap.add_argument("--tls-client-cert", type=Path, help="PEM client certificate (mutual TLS)")
     ap.add_argument("--tls-client-key", type=Path, help="PEM client key (mutual TLS)")
     ap.add_argument("--proto-dir", type=Path, default=HERE.parent / "proto", help="the repository's proto/ directory")
