@@ -79,13 +79,18 @@ previous_versions() {
         return 1
     fi
     if is_shallow_boundary "$last"; then
-        say "shallow clone: the history before $last is missing; git fetch --unshallow"
-        if ! git fetch --unshallow --quiet; then
-            say "git fetch --unshallow failed: clone with full history (no --depth) to check the image"
-            return 1
+        # Without a remote, git fetch succeeds doing nothing: the clone is checked again after it.
+        if [[ -z "${unshallow_tried:-}" ]]; then
+            unshallow_tried=1
+            say "shallow clone: the history before $(git rev-parse --short "$last") is missing; git fetch --unshallow"
+            if git fetch --unshallow --quiet; then
+                previous_versions
+                return
+            fi
         fi
-        previous_versions
-        return
+        say "this shallow clone lacks the image's previous version and git fetch --unshallow"
+        say "could not get it: clone with full history (no --depth) to check the image"
+        return 1
     fi
     read -r -a parents <<<"$(git rev-list --parents -n 1 "$last" | cut -d' ' -f2-)"
     [[ "${parents[0]}" == "$last" ]] && parents=()
