@@ -3,6 +3,7 @@
 # installed by hand on a fresh machine. Sourced, not run; the caller is at the repository root.
 #
 # The virtualenv is $CI_VENV (default target/ci-venv, the one .ci/run uses; never committed).
+# CI_VENV_INSTALLED=1 skips pip for a virtualenv that a calling script has just installed into.
 
 # ci_venv_install REQUIREMENTS_FILE...: makes "$CI_VENV" usable and pip-installs the files into
 # it; sets CI_VENV_BIN to its bin directory (absolute path). Exits non-zero on failure.
@@ -15,6 +16,10 @@ ci_venv_install() {
             echo "cannot create a virtualenv with python3 -m venv at $venv (apt-get install python3-venv)" >&2
             exit 1
         }
+    fi
+    if [[ "${CI_VENV_INSTALLED:-}" == 1 ]]; then
+        CI_VENV_BIN=$(cd "$venv/bin" && pwd)
+        return 0
     fi
     local req args=()
     for req in "$@"; do args+=(-r "$req"); done
