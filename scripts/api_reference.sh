@@ -8,9 +8,9 @@
 # Environment: CI_VENV (virtualenv for buf and protobuf, default target/ci-venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# shellcheck source=lib/ci_venv.sh
+# shellcheck source=scripts/lib/ci_venv.sh
 source scripts/lib/ci_venv.sh
-# shellcheck source=lib/api_reference.sh
+# shellcheck source=scripts/lib/api_reference.sh
 source scripts/lib/api_reference.sh
 
 ci_venv_install scripts/ci/requirements.txt

@@ -8,9 +8,9 @@
 # Environment: CI_VENV (virtualenv for buf, default target/ci-venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# shellcheck source=lib/ci_venv.sh
+# shellcheck source=scripts/lib/ci_venv.sh
 source scripts/lib/ci_venv.sh
-# shellcheck source=lib/contract.sh
+# shellcheck source=scripts/lib/contract.sh
 source scripts/lib/contract.sh
 
 ci_venv_install scripts/ci/requirements.txt

@@ -16,9 +16,9 @@
 # (git fetch --unshallow) and fails if it cannot: it never passes without comparing.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-# shellcheck source=../lib/ci_venv.sh
+# shellcheck source=scripts/lib/ci_venv.sh
 source scripts/lib/ci_venv.sh
-# shellcheck source=../lib/contract.sh
+# shellcheck source=scripts/lib/contract.sh
 source scripts/lib/contract.sh
 
 say() { printf 'contract.sh: %s\n' "$*"; }

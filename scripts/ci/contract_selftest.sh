@@ -15,7 +15,7 @@
 # Environment: CI_VENV (virtualenv for buf, default target/ci-venv).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-# shellcheck source=../lib/ci_venv.sh
+# shellcheck source=scripts/lib/ci_venv.sh
 source scripts/lib/ci_venv.sh
 ci_venv_install scripts/ci/requirements.txt
 # The clones reuse this virtualenv (absolute path, pip already done) instead of making their own.

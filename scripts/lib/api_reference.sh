@@ -1,8 +1,11 @@
+# shellcheck shell=bash
 # Shared by scripts/api_reference.sh (writes docs/api.md) and scripts/ci/api_reference.sh
 # (checks it): the one command that renders the API reference. Sourced, not run; the caller is at
 # the repository root and has run ci_venv_install (CI_VENV_BIN set).
 
+# shellcheck disable=SC2034 # constants for the sourcing scripts
 API_REFERENCE=docs/api.md
+# shellcheck disable=SC2034
 API_REFERENCE_COMMAND="bash scripts/api_reference.sh"
 
 # api_reference_render OUT: renders the reference of proto/ as it is in the working tree into

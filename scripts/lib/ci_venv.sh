@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # Shared by the scripts that need Python tools (buf from PyPI, the protobuf runtime): creates the
 # CI virtualenv if needed and installs pinned requirements into it, so that nothing has to be
 # installed by hand on a fresh machine. Sourced, not run; the caller is at the repository root.
@@ -27,5 +28,6 @@ ci_venv_install() {
         echo "pip install ${args[*]} into $venv failed" >&2
         exit 1
     }
+    # shellcheck disable=SC2034 # read by the sourcing script
     CI_VENV_BIN=$(cd "$venv/bin" && pwd)
 }

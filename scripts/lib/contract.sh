@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # Shared by scripts/contract_image.sh (writes the committed image of the v1 contract) and
 # scripts/ci/contract.sh (checks the proto and the image against it): where the image lives, the
 # buf configuration and the one command that builds an image. Sourced, not run; the caller is at
@@ -5,6 +6,7 @@
 
 # The committed image of the v1 contract: every file under proto/ (and the well-known types they
 # import), without source info, so that editing comments does not change it.
+# shellcheck disable=SC2034 # constants for the sourcing scripts
 CONTRACT_IMAGE=contract/handmodel.v1.binpb
 
 # The rules are fixed here rather than read from buf.yaml so that loosening buf.yaml cannot let a
@@ -14,6 +16,7 @@ CONTRACT_IMAGE=contract/handmodel.v1.binpb
 CONTRACT_BUF_CONFIG='{"version":"v2","modules":[{"path":"proto"}],"breaking":{"use":["FILE"]}}'
 
 # The command a developer runs after an additive change to proto/.
+# shellcheck disable=SC2034
 CONTRACT_UPDATE_COMMAND="bash scripts/contract_image.sh"
 
 # contract_build_image OUT: builds the image of proto/ as it is in the working tree into OUT.
