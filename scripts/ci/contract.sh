@@ -3,8 +3,9 @@
 # (wire, JSON and generated-code compatibility; a type moved between files counts as breaking):
 #
 #   1. proto/ against the committed image contract/handmodel.v1.binpb;
-#   2. the committed image against its previous version in git history, so that a breaking
-#      change cannot pass by rewriting the image in the same commit;
+#   2. the committed image against its previous version in git history (first parents: the
+#      mainline's), so that a breaking change cannot pass by rewriting the image in the same
+#      commit, nor by deleting it in one commit and adding a new one in the next;
 #   3. the image is exactly what proto/ builds to: an additive change to proto/ must come with
 #      the regenerated image (bash scripts/contract_image.sh), or a later removal of the new
 #      element would pass check 1 unseen.
@@ -50,60 +51,84 @@ is_shallow_boundary() {
     [[ -f "$shallow_file" ]] && grep -qx "$(git rev-parse "$1")" "$shallow_file"
 }
 
-# previous_versions: sets `previous` to the revisions whose image the current image must extend
-# (all parents of the last commit that changed it, or HEAD for an uncommitted change) and `why`
-# to a description; `previous` stays empty for the first version. Returns 1 if the history
-# needed is not available.
-previous_versions() {
-    local last parents p
-    previous=()
+# first_parent REV: prints REV's first parent, or nothing for a root commit.
+first_parent() { git rev-list --parents -n 1 "$1" | cut -s -d' ' -f2; }
+
+# has_image REV: true when REV has the image.
+has_image() { git cat-file -e "$1:$CONTRACT_IMAGE" 2>/dev/null; }
+
+# last_change REV: the last commit on REV's first-parent line (the mainline, or the branch itself)
+# whose image differs from its first parent's; nothing if the image never existed on that line.
+last_change() { git log --first-parent -n 1 --format=%H "$1" -- "$CONTRACT_IMAGE"; }
+
+# previous_version: sets `previous` to the revision holding the image's previous version on this
+# line of history, or to nothing for its first version, and `why` to a description. The previous
+# version is the one in the first parent of the last commit that changed the image; if that
+# commit added it, the version before an earlier deletion (deleting the image in one commit and
+# adding a rewritten one in the next does not make a first version). Returns 1 if the history
+# needed is missing from a shallow clone and cannot be fetched.
+#
+# Only first parents count: a version that exists only on a merged side branch never reached
+# clients of this line; the merge into the mainline is checked against the mainline's version.
+previous_version() {
+    local last="" p1="" deleted="" gap=""
+    previous=""
     if ! git rev-parse --git-dir >/dev/null 2>&1; then
         say "not a git checkout: the image's previous version cannot be found"
         return 1
     fi
-    if ! git cat-file -e "HEAD:$CONTRACT_IMAGE" 2>/dev/null; then
-        why="the image is not in HEAD yet (first version)"
-        return 0
+    if ! git diff --quiet HEAD -- "$CONTRACT_IMAGE" 2>/dev/null || ! has_image HEAD; then
+        # An uncommitted image: its previous version is HEAD's, or the last one before HEAD.
+        if has_image HEAD; then
+            previous=$(git rev-parse HEAD)
+            why="the image has uncommitted changes; its previous version is HEAD's"
+            return 0
+        fi
+        p1=$(git rev-parse HEAD)
+        why="the image is not in HEAD yet"
+    else
+        last=$(last_change HEAD)
+        if [[ -z "$last" ]]; then
+            say "git log finds no commit that added $CONTRACT_IMAGE although HEAD has it"
+            return 1
+        fi
+        if is_shallow_boundary "$last"; then gap=$last; fi
+        p1=$(first_parent "$last")
+        if [[ -n "$p1" ]] && has_image "$p1"; then
+            previous=$p1
+            why="commit $(git rev-parse --short "$last") changed the image"
+            return 0
+        fi
+        why="commit $(git rev-parse --short "$last") added the image"
     fi
-    if ! git diff --quiet HEAD -- "$CONTRACT_IMAGE"; then
-        previous=(HEAD)
-        why="the image has uncommitted changes; its previous version is HEAD's"
-        return 0
+    if [[ -z "$gap" && -n "$p1" ]]; then
+        deleted=$(last_change "$p1")
+        if [[ -n "$deleted" ]]; then
+            if is_shallow_boundary "$deleted"; then
+                gap=$deleted
+            else
+                previous=$(first_parent "$deleted")
+                why="$why after commit $(git rev-parse --short "$deleted") deleted it"
+                return 0
+            fi
+        fi
     fi
-    # The last commit on this line of history (first parents: the mainline, or the branch
-    # itself) whose image differs from its first parent's. A merge is compared with every parent,
-    # so a merge cannot drop what either side added.
-    last=$(git log --first-parent -n 1 --format=%H -- "$CONTRACT_IMAGE")
-    if [[ -z "$last" ]]; then
-        say "git log finds no commit that added $CONTRACT_IMAGE although HEAD has it"
-        return 1
-    fi
-    if is_shallow_boundary "$last"; then
+    # A shallow clone may lack the older history that would hold a previous version.
+    if [[ -n "$gap" || "$(git rev-parse --is-shallow-repository)" == true ]]; then
         # Without a remote, git fetch succeeds doing nothing: the clone is checked again after it.
         if [[ -z "${unshallow_tried:-}" ]]; then
             unshallow_tried=1
-            say "shallow clone: the history before $(git rev-parse --short "$last") is missing; git fetch --unshallow"
-            if git fetch --unshallow --quiet; then
-                previous_versions
+            say "shallow clone: older history may hold the image's previous version; git fetch --unshallow"
+            if git fetch --unshallow --quiet && [[ "$(git rev-parse --is-shallow-repository)" != true ]]; then
+                previous_version
                 return
             fi
         fi
-        say "this shallow clone lacks the image's previous version and git fetch --unshallow"
-        say "could not get it: clone with full history (no --depth) to check the image"
+        say "this shallow clone may lack the image's previous version and git fetch --unshallow"
+        say "could not get the full history: clone without --depth to check the image"
         return 1
     fi
-    read -r -a parents <<<"$(git rev-list --parents -n 1 "$last" | cut -d' ' -f2-)"
-    [[ "${parents[0]}" == "$last" ]] && parents=()
-    for p in "${parents[@]}"; do
-        if git cat-file -e "$p:$CONTRACT_IMAGE" 2>/dev/null; then
-            previous+=("$p")
-        fi
-    done
-    if ((${#previous[@]} == 0)); then
-        why="commit $(git rev-parse --short "$last") added the image (first version)"
-    else
-        why="commit $(git rev-parse --short "$last") changed the image"
-    fi
+    why="$why (first version)"
 }
 
 echo "== contract 1/3: proto/ against $CONTRACT_IMAGE (buf breaking, FILE rules)"
@@ -119,22 +144,21 @@ else
 fi
 
 echo "== contract 2/3: $CONTRACT_IMAGE against its previous version in git history"
-if previous_versions; then
+if previous_version; then
     say "$why"
-    if ((${#previous[@]} == 0)); then
+    if [[ -z "$previous" ]]; then
         say "ok: no previous version of $CONTRACT_IMAGE in git history, nothing to compare"
-    fi
-    for rev in "${previous[@]}"; do
-        short=$(git rev-parse --short "$rev")
-        git show "$rev:$CONTRACT_IMAGE" >"$tmp/previous-$short.binpb"
-        if breaking "$CONTRACT_IMAGE" "$tmp/previous-$short.binpb"; then
+    else
+        short=$(git rev-parse --short "$previous")
+        git show "$previous:$CONTRACT_IMAGE" >"$tmp/previous.binpb"
+        if breaking "$CONTRACT_IMAGE" "$tmp/previous.binpb"; then
             say "ok: the image only grew since its version in $short"
         else
-            say "FAIL: the committed image breaks its version in $short (violations above):"
-            say "the image must never be rewritten to accept a breaking change."
+            say "FAIL: the image breaks its version in $short (violations above): the image"
+            say "must never be rewritten to accept a breaking change."
             failures+=("the image breaks its version in $short")
         fi
-    done
+    fi
 else
     failures+=("the image's previous version could not be checked")
 fi

@@ -7,10 +7,11 @@
 #   bash scripts/ci/contract_selftest.sh
 #
 # Cases: a renamed field (check 1); a renamed field and a moved message with the image rewritten
-# in the same commit (check 2); an uncommitted field removal with a rewritten image (check 2); an
-# additive change without the image (check 3), then with it (passes); a merge that takes one
-# side's image and drops the other side's addition (check 2, against each parent); a shallow
-# clone with and without a remote; contract_image.sh refusing a breaking change.
+# in the same commit, or deleted in one commit and rewritten in the next (check 2); an additive
+# change without the image (check 3), then with it (passes); a merge that takes the side branch's
+# image and drops the main line's addition (check 2); the first merge of the contract into a line
+# without it (passes); a shallow clone with and without a remote; contract_image.sh refusing a
+# breaking change.
 #
 # Environment: CI_VENV (virtualenv for buf, default target/ci-venv).
 set -euo pipefail
@@ -31,6 +32,7 @@ fail() {
     log "FAIL: $*"
     exit 1
 }
+first_parent_of() { git rev-parse "$1^"; }
 git_scratch() { git -c user.name=selftest -c user.email=selftest@invalid -c commit.gpgsign=false "$@"; }
 
 git clone -q "$REPO" "$work/repo"
@@ -83,6 +85,18 @@ git_scratch commit -qam "selftest: rename a field and rewrite the image"
 expect rename-image-rewritten-committed 1 'changed name from "x" to "x_renamed"'
 
 reset
+git rm -q "$IMAGE"
+git_scratch commit -qm "selftest: delete the image"
+rename_field
+rewrite_image
+expect readd-uncommitted 1 "FAIL: the image breaks its version in"
+git add -A
+git_scratch commit -qm "selftest: rename a field and add a rewritten image"
+expect readd-committed 1 "after commit [0-9a-f]+ deleted it"
+grep -q "FAIL: the image breaks its version in" "$work/readd-committed.log" \
+    || fail "readd-committed: the rewritten image was not compared with the deleted one"
+
+reset
 # Vector3 moves to a new file that common.proto imports publicly: every file still compiles and
 # the wire is unchanged, but generated code now declares it elsewhere.
 python3 - "$COMMON" <<'EOF'
@@ -133,6 +147,22 @@ EOF
 git add -A
 git_scratch commit -qm "selftest: merge that loses the main line's message"
 expect merge-drops-one-side 1 'Previously present message "SelftestMain" was deleted'
+
+# The first merge of the contract into a line of history that has no image yet, and whose proto
+# changed meanwhile in a way the branch's image calls breaking: regenerated from scratch in the
+# merge, it is that line's first version.
+reset
+added=$(git log --diff-filter=A --format=%H -n 1 -- "$IMAGE")
+git checkout -q -b pre-contract "$(first_parent_of "$added")"
+rename_field
+git_scratch commit -qam "selftest: a line without the contract renames a field"
+git_scratch merge -q --no-commit selftest >/dev/null 2>&1 || fail "merge into pre-contract failed"
+rm "$IMAGE"
+bash scripts/contract_image.sh >/dev/null
+git add -A
+git_scratch commit -qm "selftest: merge the contract with the image regenerated"
+expect merge-into-line-without-image 0 "added the image \(first version\)"
+git checkout -q selftest
 
 # Shallow clones whose only commit changed the image: its previous version is not in the clone.
 reset
