@@ -98,10 +98,15 @@ impl Authenticator {
     }
 
     async fn key(&self, id: ApiKeyId) -> ApiResult<Option<KnownKey>> {
+        self.key_fetched_within(id, self.settings.key_cache_ttl).await
+    }
+
+    /// The key as the store had it no longer than `max_age` ago (the cache, or a fresh read).
+    async fn key_fetched_within(&self, id: ApiKeyId, max_age: Duration) -> ApiResult<Option<KnownKey>> {
         let now = Instant::now();
         if let Ok(cache) = self.cache.read()
             && let Some(entry) = cache.get(&id)
-            && now.duration_since(entry.fetched) < self.settings.key_cache_ttl
+            && now.duration_since(entry.fetched) < max_age
         {
             return Ok(entry.key);
         }
@@ -163,6 +168,54 @@ impl Authenticator {
             method: method.name,
         })
     }
+}
+
+/// Shortest interval between the key checks of an open stream (with a key cache TTL of 0, the
+/// streams of a key would otherwise read the store on every message).
+const MIN_STREAM_KEY_RECHECK: Duration = Duration::from_millis(20);
+
+/// The key of a streaming call, checked again while the stream runs: a stream outlives the
+/// auth layer's check at its start, and a revoked key must end it, not only refuse new calls.
+#[derive(Clone)]
+pub struct KeyWatch {
+    auth: Arc<Authenticator>,
+    key: ApiKeyId,
+}
+
+impl std::fmt::Debug for KeyWatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("KeyWatch")
+            .field("key", &self.key)
+            .finish_non_exhaustive()
+    }
+}
+
+impl KeyWatch {
+    /// How often a stream that waits re-checks its key: half the key cache TTL, so that a
+    /// revocation ends the stream within the TTL (a check reads the store once the cached entry
+    /// is older than this).
+    pub fn period(&self) -> Duration {
+        (self.auth.settings.key_cache_ttl / 2).max(MIN_STREAM_KEY_RECHECK)
+    }
+
+    /// UNAUTHENTICATED once the key has been revoked or deleted.
+    pub async fn check(&self) -> ApiResult<()> {
+        match self.auth.key_fetched_within(self.key, self.period()).await? {
+            Some(key) if !key.revoked => Ok(()),
+            Some(_) => Err(ApiError::Unauthenticated(
+                "the API key was revoked while the stream was open",
+            )),
+            None => Err(ApiError::Unauthenticated("the API key no longer exists")),
+        }
+    }
+}
+
+/// The key watch of a request (present behind [`AuthLayer`]; its absence is refused).
+pub fn key_watch<T>(req: &Request<T>) -> ApiResult<KeyWatch> {
+    req.extensions()
+        .get::<KeyWatch>()
+        .cloned()
+        .ok_or(ApiError::Unauthenticated("the request was not authenticated"))
 }
 
 /// Answers are cut this much before the deadline so that the caller gets this service's
@@ -280,6 +333,10 @@ where
                         return Ok(Status::from(e).into_http());
                     }
                 };
+                req.extensions_mut().insert(KeyWatch {
+                    auth: auth.clone(),
+                    key: caller.key,
+                });
                 req.extensions_mut().insert(RequestContext {
                     caller,
                     deadline,

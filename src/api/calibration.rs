@@ -5,7 +5,7 @@ use std::sync::Arc;
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
 use tonic::{Request, Response, Status, Streaming};
 
-use super::auth::context;
+use super::auth::{context, key_watch};
 use super::convert::{joint, joint_to_proto, side, side_to_proto, timestamp, vector_to_proto};
 use super::error::{ApiError, ApiResult};
 use super::models::{bounded_text, decode_record, new_version, now_micros, version_to_proto};
@@ -551,6 +551,7 @@ impl CalibrationService for Calibration {
             let clock = StreamClock {
                 deadline: ctx.deadline,
                 idle: limits.stream_idle_timeout,
+                key: Some(key_watch(&req)?),
             };
             let mut stream = req.into_inner();
             let first = clock

@@ -74,13 +74,21 @@ pub enum ApiError {
         code: &'static str,
         reason: String,
     },
-    /// A client stream sent nothing for the server's idle limit (a client that vanished without
-    /// closing its connection, such as a glove whose Wi-Fi died).
+    /// A stream's client was idle for the server's idle limit: it sent nothing on its request
+    /// stream, or read nothing of the streamed answer (a client that vanished without closing its
+    /// connection, such as a glove whose Wi-Fi died).
     #[error(
-        "the request stream sent no message for {} s; the call is closed (what was acknowledged is kept)",
+        "{} for {} s; the call is closed (what was acknowledged is kept)",
+        match side {
+            super::streams::IdleSide::Request => "the client's request stream sent no message",
+            super::streams::IdleSide::Answer => "the client read none of the streamed answer",
+        },
         idle_timeout.as_secs_f64()
     )]
-    StreamIdle { idle_timeout: std::time::Duration },
+    StreamIdle {
+        idle_timeout: std::time::Duration,
+        side: super::streams::IdleSide,
+    },
     /// A client stream failed to deliver a message (transport error, oversized message).
     #[error("request stream: {}", .0.message())]
     Stream(Status),
@@ -170,8 +178,15 @@ impl From<ApiError> for Status {
             // DEADLINE_EXCEEDED rather than CANCELLED: CANCELLED tells a client that it cancelled
             // the call, which it did not; time ran out, only a different clock than the call's
             // deadline, and the reason tells the two apart. Clients retry both by resuming.
-            ApiError::StreamIdle { idle_timeout } => {
-                let meta = HashMap::from([("idle_timeout_ms".to_owned(), idle_timeout.as_millis().to_string())]);
+            ApiError::StreamIdle { idle_timeout, side } => {
+                let side = match side {
+                    super::streams::IdleSide::Request => "request",
+                    super::streams::IdleSide::Answer => "answer",
+                };
+                let meta = HashMap::from([
+                    ("idle_timeout_ms".to_owned(), idle_timeout.as_millis().to_string()),
+                    ("idle_side".to_owned(), side.to_owned()),
+                ]);
                 status(Code::DeadlineExceeded, "STREAM_IDLE_TIMEOUT", message, meta, None)
             }
             ApiError::RecordingUnfit(e) => {

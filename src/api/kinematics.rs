@@ -2,11 +2,12 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
+use std::time::Instant;
 
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
-use super::auth::{RequestContext, context};
+use super::auth::{KeyWatch, RequestContext, context, key_watch};
 use super::cache::LoadedModel;
 use super::convert::{
     finger, finger_to_proto, joint, joint_to_proto, modality, pose_to_proto, quaternion, vector, vector_to_proto,
@@ -433,13 +434,14 @@ struct StreamTicket {
 }
 
 impl StreamTicket {
-    fn new(state: &AppState, ctx: &RequestContext, method: &'static str) -> ApiResult<StreamTicket> {
+    fn new(state: &AppState, ctx: &RequestContext, key: KeyWatch, method: &'static str) -> ApiResult<StreamTicket> {
         Ok(StreamTicket {
             method,
             slot: state.streams.acquire(ctx.caller.clinic)?,
             clock: StreamClock {
                 deadline: ctx.deadline,
                 idle: state.limits.stream_idle_timeout,
+                key: Some(key),
             },
         })
     }
@@ -482,17 +484,28 @@ where
     R: Send + 'static,
     F: FnMut(usize) -> R + Send + 'static,
 {
+    let deadline = out.deadline();
     let mut offset = 0;
     while offset < n {
         out.check_deadline()?;
         let end = (offset + chunk).min(n);
+        // The deadline is checked before every item, not only between chunks: a chunk of slow
+        // solves would otherwise answer its whole compute time late, after the caller's own
+        // timer had fired.
         let (back, results) = tokio::task::spawn_blocking(move || {
-            let results: Vec<R> = (offset..end).map(&mut compute).collect();
-            (compute, results)
+            let mut results = Vec::with_capacity(end - offset);
+            for i in offset..end {
+                if deadline.is_some_and(|at| Instant::now() >= at) {
+                    return (compute, Err(ApiError::DeadlineExceeded));
+                }
+                results.push(compute(i));
+            }
+            (compute, Ok(results))
         })
         .await
         .map_err(|e| ApiError::CorruptModel(format!("batch task failed: {e}")))?;
         compute = back;
+        let results = results?;
         if !out.send(wrap(offset as u32, results)).await? {
             return Ok(()); // the client went away
         }
@@ -555,6 +568,7 @@ impl KinematicsService for Kinematics {
     ) -> Result<Response<Self::BatchForwardKinematicsStream>, Status> {
         rpc("BatchForwardKinematics", async {
             let ctx = context(&req)?;
+            let key = key_watch(&req)?;
             let r = req.into_inner();
             check_batch(&self.state, "inputs", r.inputs.len())?;
             let modality = modality("modality", r.modality)?;
@@ -571,7 +585,7 @@ impl KinematicsService for Kinematics {
             let (frames, angles) = (r.include_joint_frames, r.include_joint_angles);
             let n = inputs.len();
             let stream = stream_chunks(
-                StreamTicket::new(&self.state, &ctx, "BatchForwardKinematics")?,
+                StreamTicket::new(&self.state, &ctx, key, "BatchForwardKinematics")?,
                 n,
                 self.state.limits.stream_chunk,
                 move |i| {
@@ -598,6 +612,7 @@ impl KinematicsService for Kinematics {
     ) -> Result<Response<Self::BatchInverseKinematicsStream>, Status> {
         rpc("BatchInverseKinematics", async {
             let ctx = context(&req)?;
+            let key = key_watch(&req)?;
             let r = req.into_inner();
             check_batch(&self.state, "problems", r.problems.len())?;
             let modality = modality("modality", r.modality)?;
@@ -614,7 +629,7 @@ impl KinematicsService for Kinematics {
             let options = ik_options(r.options.as_ref())?;
             let n = problems.len();
             let stream = stream_chunks(
-                StreamTicket::new(&self.state, &ctx, "BatchInverseKinematics")?,
+                StreamTicket::new(&self.state, &ctx, key, "BatchInverseKinematics")?,
                 n,
                 self.state.limits.stream_chunk,
                 move |i| {
@@ -642,6 +657,7 @@ impl KinematicsService for Kinematics {
     ) -> Result<Response<Self::WorkspaceStream>, Status> {
         rpc("Workspace", async {
             let ctx = context(&req)?;
+            let key = key_watch(&req)?;
             let r = req.into_inner();
             let modality = modality("modality", r.modality)?;
             let finger = finger("finger", r.finger)?;
@@ -652,7 +668,7 @@ impl KinematicsService for Kinematics {
             let (loaded, _) = resolve_model(&self.state, ctx.caller.clinic, r.model.as_ref()).await?;
             within_safe_rom(loaded.model.modality(modality))?;
             // Taken before sampling: the sampling is the expensive part.
-            let ticket = StreamTicket::new(&self.state, &ctx, "Workspace")?;
+            let ticket = StreamTicket::new(&self.state, &ctx, key, "Workspace")?;
             let options = WorkspaceOptions {
                 step: if r.step_rad == 0.0 {
                     1f64.to_radians()

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use nalgebra::{Quaternion, UnitQuaternion};
 use tonic::{Request, Response, Status, Streaming};
 
-use super::auth::context;
+use super::auth::{context, key_watch};
 use super::cache::LoadedModel;
 use super::convert::{
     finger, finger_to_proto, joint_to_proto, modality, modality_to_proto, optional_side, side_to_proto, timestamp,
@@ -451,7 +451,7 @@ impl Ingest {
     async fn run(
         &mut self,
         inbound: &mut Streaming<proto::SessionChunk>,
-        clock: StreamClock,
+        clock: &StreamClock,
         out: &Outbound<proto::ChunkAck>,
     ) -> ApiResult<()> {
         loop {
@@ -944,7 +944,6 @@ impl SessionService for Sessions {
         rpc("RecordSamples", async {
             let ctx = context(&req)?;
             let slot = self.state.streams.acquire(ctx.caller.clinic)?;
-            let mut inbound = req.into_inner();
             let mut ingest = Ingest {
                 state: self.state.clone(),
                 caller: ctx.caller,
@@ -954,12 +953,14 @@ impl SessionService for Sessions {
             let clock = StreamClock {
                 deadline: ctx.client_deadline,
                 idle: self.state.limits.stream_idle_timeout,
+                key: Some(key_watch(&req)?),
             };
+            let mut inbound = req.into_inner();
             // Acks go back through a small channel: a client that stops reading them stops the
             // ingest after a few chunks instead of letting acknowledged work pile up.
-            let (out, answers) = answers(slot, clock, 8);
+            let (out, answers) = answers(slot, clock.clone(), 8);
             tokio::spawn(async move {
-                let result = ingest.run(&mut inbound, clock, &out).await;
+                let result = ingest.run(&mut inbound, &clock, &out).await;
                 out.finish("RecordSamples", result);
             });
             let stream: Self::RecordSamplesStream = Box::pin(answers);
@@ -1088,6 +1089,7 @@ impl SessionService for Sessions {
     ) -> Result<Response<Self::StreamSessionSamplesStream>, Status> {
         rpc("StreamSessionSamples", async {
             let ctx = context(&req)?;
+            let key = key_watch(&req)?;
             let slot = self.state.streams.acquire(ctx.caller.clinic)?;
             let r = req.into_inner();
             let name = SessionName::parse("name", &r.name)?;
@@ -1102,6 +1104,7 @@ impl SessionService for Sessions {
             let clock = StreamClock {
                 deadline: ctx.deadline,
                 idle: self.state.limits.stream_idle_timeout,
+                key: Some(key),
             };
             let (out, answers) = answers(slot, clock, 4);
             tokio::spawn(async move {

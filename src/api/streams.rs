@@ -18,6 +18,7 @@ use tokio::sync::{mpsc, oneshot};
 use tokio_stream::{Stream, StreamExt};
 use tonic::Status;
 
+use super::auth::KeyWatch;
 use super::error::{ApiError, ApiResult};
 use crate::domain::ClinicId;
 
@@ -87,22 +88,38 @@ impl Drop for StreamSlot {
     }
 }
 
-/// The time limits of a stream's worker: the request's deadline and, while it waits for the
-/// client's next message, the idle limit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// The limits of a stream's worker: the request's deadline, the idle limit while it waits for
+/// the client, and the caller's key, checked again while the stream runs.
+#[derive(Debug, Clone)]
 pub struct StreamClock {
     /// When the answer is due: the request's deadline, or for a session's sample ingest the
     /// client's own `grpc-timeout` alone (see `RequestContext::client_deadline`).
     pub deadline: Option<Instant>,
     /// Longest wait for the client's next message (`None`: no limit).
     pub idle: Option<Duration>,
+    /// The caller's key: checked before each wait and every [`KeyWatch::period`] during one,
+    /// so a revoked key ends the stream within the key cache TTL (`None`: not checked).
+    pub key: Option<KeyWatch>,
 }
 
 /// Where a wait gives up, and why.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Cutoff {
     Deadline(Instant),
-    Idle { at: Instant, after: Duration },
+    Idle {
+        at: Instant,
+        after: Duration,
+        side: IdleSide,
+    },
+}
+
+/// Which side of a stream was idle when the idle limit ended it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IdleSide {
+    /// The client sent no message on its request stream.
+    Request,
+    /// The client read nothing of the streamed answer.
+    Answer,
 }
 
 impl Cutoff {
@@ -115,20 +132,23 @@ impl Cutoff {
     pub fn error(self) -> ApiError {
         match self {
             Cutoff::Deadline(_) => ApiError::DeadlineExceeded,
-            Cutoff::Idle { after, .. } => ApiError::StreamIdle { idle_timeout: after },
+            Cutoff::Idle { after, side, .. } => ApiError::StreamIdle {
+                idle_timeout: after,
+                side,
+            },
         }
     }
 }
 
 impl StreamClock {
-    /// Where a wait on the client that starts at `now` (for its next message, or for room in
-    /// the answer) gives up: the idle limit from `now` or the deadline, the sooner (the deadline
-    /// on a tie, since it is the client's own).
-    pub fn read_cutoff(&self, now: Instant) -> Option<Cutoff> {
+    /// Where a wait on the client that starts at `now` (on `side`: for its next message, or for
+    /// room in the answer) gives up: the idle limit from `now` or the deadline, the sooner (the
+    /// deadline on a tie, since it is the client's own).
+    pub fn read_cutoff(&self, now: Instant, side: IdleSide) -> Option<Cutoff> {
         // An idle limit too long to add to the clock is no limit.
         let idle = self
             .idle
-            .and_then(|after| now.checked_add(after).map(|at| Cutoff::Idle { at, after }));
+            .and_then(|after| now.checked_add(after).map(|at| Cutoff::Idle { at, after, side }));
         match (self.deadline, idle) {
             (Some(deadline), Some(idle)) if idle.at() < deadline => Some(idle),
             (Some(deadline), _) => Some(Cutoff::Deadline(deadline)),
@@ -145,16 +165,46 @@ impl StreamClock {
     }
 
     /// The client's next message (`None` at the end of its stream), or the cutoff's error when
-    /// none comes in time. Past the deadline it fails even with a message waiting: a client that
-    /// always has one ready must still stop there.
+    /// none comes in time, or UNAUTHENTICATED once the caller's key is revoked. Past the
+    /// deadline it fails even with a message waiting: a client that always has one ready must
+    /// still stop there.
     pub async fn next<S: Stream + Unpin>(&self, inbound: &mut S) -> ApiResult<Option<S::Item>> {
         let now = Instant::now();
         self.check(now)?;
-        match self.read_cutoff(now) {
-            None => Ok(inbound.next().await),
-            Some(cutoff) => tokio::time::timeout_at(cutoff.at().into(), inbound.next())
-                .await
-                .map_err(|_| cutoff.error()),
+        let cutoff = self.read_cutoff(now, IdleSide::Request);
+        self.wait(cutoff, inbound.next()).await
+    }
+
+    /// Runs `attempt` to completion, giving up at `cutoff` (its error) and checking the caller's
+    /// key before and every [`KeyWatch::period`] during the wait (the attempt is kept across
+    /// checks, never restarted).
+    async fn wait<Fut: Future>(&self, cutoff: Option<Cutoff>, attempt: Fut) -> ApiResult<Fut::Output> {
+        let mut attempt = std::pin::pin!(attempt);
+        loop {
+            let recheck = match &self.key {
+                Some(watch) => {
+                    watch.check().await?;
+                    Instant::now().checked_add(watch.period())
+                }
+                None => None,
+            };
+            let wake = match (cutoff.map(Cutoff::at), recheck) {
+                (Some(a), Some(b)) => Some(a.min(b)),
+                (a, b) => a.or(b),
+            };
+            let Some(wake) = wake else {
+                return Ok(attempt.await);
+            };
+            match tokio::time::timeout_at(wake.into(), attempt.as_mut()).await {
+                Ok(output) => return Ok(output),
+                Err(_) => {
+                    if let Some(cutoff) = cutoff
+                        && Instant::now() >= cutoff.at()
+                    {
+                        return Err(cutoff.error());
+                    }
+                }
+            }
         }
     }
 }
@@ -203,17 +253,17 @@ impl<T> Outbound<T> {
         self.clock.check(Instant::now())
     }
 
+    /// The request's deadline, for work that checks it while it computes.
+    pub fn deadline(&self) -> Option<Instant> {
+        self.clock.deadline
+    }
+
     /// Queues `message`, waiting for room no later than the deadline or the idle limit from now
     /// (a message for which there is room goes out even then): `Ok(false)` when the client has
-    /// gone.
+    /// gone. UNAUTHENTICATED once the caller's key is revoked.
     pub async fn send(&self, message: T) -> ApiResult<bool> {
-        let send = self.messages.send(Ok(message));
-        let sent = match self.clock.read_cutoff(Instant::now()) {
-            None => send.await,
-            Some(cutoff) => tokio::time::timeout_at(cutoff.at().into(), send)
-                .await
-                .map_err(|_| cutoff.error())?,
-        };
+        let cutoff = self.clock.read_cutoff(Instant::now(), IdleSide::Answer);
+        let sent = self.clock.wait(cutoff, self.messages.send(Ok(message))).await?;
         Ok(sent.is_ok())
     }
 
@@ -302,39 +352,48 @@ mod tests {
     fn a_wait_gives_up_at_the_sooner_of_idle_limit_and_deadline() {
         let now = Instant::now();
         let s = Duration::from_secs;
-        let clock = |deadline: Option<Instant>, idle: Option<Duration>| StreamClock { deadline, idle };
-        assert_eq!(clock(None, None).read_cutoff(now), None);
+        let clock = |deadline: Option<Instant>, idle: Option<Duration>| StreamClock {
+            deadline,
+            idle,
+            key: None,
+        };
+        assert_eq!(clock(None, None).read_cutoff(now, IdleSide::Request), None);
         assert_eq!(
-            clock(None, Some(s(60))).read_cutoff(now),
+            clock(None, Some(s(60))).read_cutoff(now, IdleSide::Request),
             Some(Cutoff::Idle {
                 at: now + s(60),
-                after: s(60)
+                after: s(60),
+                side: IdleSide::Request
             })
         );
         assert_eq!(
-            clock(Some(now + s(5)), None).read_cutoff(now),
+            clock(Some(now + s(5)), None).read_cutoff(now, IdleSide::Request),
             Some(Cutoff::Deadline(now + s(5)))
         );
         // The deadline is sooner, or the same instant: the deadline's error.
         assert_eq!(
-            clock(Some(now + s(5)), Some(s(60))).read_cutoff(now),
+            clock(Some(now + s(5)), Some(s(60))).read_cutoff(now, IdleSide::Request),
             Some(Cutoff::Deadline(now + s(5)))
         );
         assert_eq!(
-            clock(Some(now + s(60)), Some(s(60))).read_cutoff(now),
+            clock(Some(now + s(60)), Some(s(60))).read_cutoff(now, IdleSide::Request),
             Some(Cutoff::Deadline(now + s(60)))
         );
         assert_eq!(
-            clock(Some(now + s(300)), Some(s(60))).read_cutoff(now),
+            clock(Some(now + s(300)), Some(s(60))).read_cutoff(now, IdleSide::Request),
             Some(Cutoff::Idle {
                 at: now + s(60),
-                after: s(60)
+                after: s(60),
+                side: IdleSide::Request
             })
         );
         // An idle limit beyond what the clock can hold is no limit (and no panic).
-        assert_eq!(clock(None, Some(Duration::MAX)).read_cutoff(now), None);
         assert_eq!(
-            clock(Some(now + s(1)), Some(Duration::MAX)).read_cutoff(now),
+            clock(None, Some(Duration::MAX)).read_cutoff(now, IdleSide::Request),
+            None
+        );
+        assert_eq!(
+            clock(Some(now + s(1)), Some(Duration::MAX)).read_cutoff(now, IdleSide::Request),
             Some(Cutoff::Deadline(now + s(1)))
         );
     }
@@ -346,18 +405,21 @@ mod tests {
         let idle = Cutoff::Idle {
             at: now,
             after: Duration::from_secs(7),
+            side: IdleSide::Request,
         };
         assert!(
-            matches!(idle.error(), ApiError::StreamIdle { idle_timeout } if idle_timeout == Duration::from_secs(7))
+            matches!(idle.error(), ApiError::StreamIdle { idle_timeout, .. } if idle_timeout == Duration::from_secs(7))
         );
         let past = StreamClock {
             deadline: Some(now),
             idle: None,
+            key: None,
         };
         assert!(matches!(past.check(now), Err(ApiError::DeadlineExceeded)));
         let future = StreamClock {
             deadline: Some(now + Duration::from_secs(1)),
             idle: None,
+            key: None,
         };
         assert!(future.check(now).is_ok());
     }
@@ -368,6 +430,7 @@ mod tests {
         let clock = StreamClock {
             deadline: None,
             idle: Some(idle),
+            key: None,
         };
         let (tx, rx) = mpsc::channel::<u32>(4);
         let mut inbound = tokio_stream::wrappers::ReceiverStream::new(rx);
@@ -375,13 +438,14 @@ mod tests {
         assert_eq!(clock.next(&mut inbound).await.expect("a message"), Some(1));
         assert!(matches!(
             clock.next(&mut inbound).await,
-            Err(ApiError::StreamIdle { idle_timeout }) if idle_timeout == idle
+            Err(ApiError::StreamIdle { idle_timeout, .. }) if idle_timeout == idle
         ));
         // Past the deadline a waiting message is not taken.
         tx.send(2).await.expect("room");
         let late = StreamClock {
             deadline: Some(Instant::now()),
             idle: Some(idle),
+            key: None,
         };
         assert!(matches!(late.next(&mut inbound).await, Err(ApiError::DeadlineExceeded)));
         drop(tx);
@@ -398,12 +462,14 @@ mod tests {
         let unlimited = StreamClock {
             deadline: None,
             idle: None,
+            key: None,
         };
-        let (out, mut reader) = answers::<u32>(slots.acquire(clinic).expect("slot"), unlimited, 1);
+        let (out, mut reader) = answers::<u32>(slots.acquire(clinic).expect("slot"), unlimited.clone(), 1);
         assert!(out.send(1).await.expect("room"));
         let soon = StreamClock {
             deadline: Some(Instant::now() + Duration::from_millis(50)),
             idle: None,
+            key: None,
         };
         let (blocked, _unread) = answers::<u32>(StreamSlots::new(1).acquire(clinic).expect("slot"), soon, 1);
         assert!(blocked.send(1).await.expect("room for one"));
@@ -415,18 +481,20 @@ mod tests {
         let idle = StreamClock {
             deadline: Some(Instant::now() + Duration::from_secs(300)),
             idle: Some(Duration::from_millis(50)),
+            key: None,
         };
         let (stalled, _unread) = answers::<u32>(StreamSlots::new(1).acquire(clinic).expect("slot"), idle, 1);
         assert!(stalled.send(1).await.expect("room for one"));
         // StreamIdle, not DeadlineExceeded: the idle limit ended the wait.
         assert!(
-            matches!(stalled.send(2).await, Err(ApiError::StreamIdle { idle_timeout }) if idle_timeout == Duration::from_millis(50)),
+            matches!(stalled.send(2).await, Err(ApiError::StreamIdle { idle_timeout, .. }) if idle_timeout == Duration::from_millis(50)),
             "no room within the idle limit"
         );
         out.finish(
             "Test",
             Err(ApiError::StreamIdle {
                 idle_timeout: Duration::from_secs(1),
+                side: IdleSide::Answer,
             }),
         );
         assert_eq!(slots.open(clinic), 0, "the slot is free before the answer is read");
@@ -439,10 +507,10 @@ mod tests {
         assert_eq!(reason.as_deref(), Some("STREAM_IDLE_TIMEOUT"));
         assert!(reader.next().await.is_none());
 
-        let (out, mut reader) = answers::<u32>(slots.acquire(clinic).expect("slot"), unlimited, 1);
+        let (out, mut reader) = answers::<u32>(slots.acquire(clinic).expect("slot"), unlimited.clone(), 1);
         out.finish("Test", Ok(()));
         assert!(reader.next().await.is_none(), "OK: the stream just ends");
-        let (out, reader_gone) = answers::<u32>(slots.acquire(clinic).expect("slot"), unlimited, 1);
+        let (out, reader_gone) = answers::<u32>(slots.acquire(clinic).expect("slot"), unlimited.clone(), 1);
         drop(reader_gone);
         assert!(!out.send(1).await.expect("not a timeout"), "the client has gone");
     }

@@ -1026,7 +1026,139 @@ async fn a_batch_answer_nobody_reads_ends_at_the_idle_limit_and_frees_its_slot()
         }
     };
     assert_reason(&end, Code::DeadlineExceeded, "STREAM_IDLE_TIMEOUT");
+    let side = tonic_types::StatusExt::get_error_details(&end)
+        .error_info()
+        .and_then(|i| i.metadata.get("idle_side").cloned());
+    assert_eq!(side.as_deref(), Some("answer"), "the answer side was idle");
+    assert!(
+        end.message().contains("read none of the streamed answer"),
+        "{}",
+        end.message()
+    );
     assert!(got < n, "{got} results");
+}
+
+/// A revoked key ends the streams it opened, not only its new calls: a batch answer whose client
+/// reads nothing (its worker waiting for room) ends with UNAUTHENTICATED and frees its slot
+/// within the key cache TTL, long before the idle limit.
+#[tokio::test]
+async fn a_revoked_key_ends_a_batch_answer_it_opened_and_frees_its_slot() {
+    let app = TestApp::spawn_with(|c| {
+        c.max_streams_per_clinic = 1;
+        c.key_cache_ttl_ms = 300;
+    })
+    .await;
+    let p = app.create_patient("P").await;
+    let v = app.create_model(&p.name, spec(RIGHT, 0.18)).await;
+    let store = app.store().await;
+    let clinic = app.clinic_of(&app.key).await;
+    let key = app.new_key(&store, clinic, handmodel::domain::Role::ReadWrite).await;
+    let request = |n: usize| proto::BatchForwardKinematicsRequest {
+        model: version_ref(&v.name),
+        modality: 0,
+        inputs: (0..n)
+            .map(|i| q_input(vec![jv(INDEX_MCP_FE, (i % 90) as f64 * 0.01)]).unwrap())
+            .collect(),
+        clamp: false,
+        include_joint_frames: true,
+        include_joint_angles: false,
+    };
+    let n = 20_000;
+    let mut unread = app
+        .client_as(&key)
+        .kinematics()
+        .batch_forward_kinematics(request(n))
+        .await
+        .expect("the answer starts")
+        .into_inner();
+    handmodel::store::TenancyRepository::revoke_api_key(&store, key_id(&key))
+        .await
+        .expect("revoked");
+    let revoked = std::time::Instant::now();
+    // The idle limit (60 s) is far off: only the revocation can free the slot soon.
+    loop {
+        match app.kinematics().batch_forward_kinematics(request(1)).await {
+            Ok(answer) => {
+                let first = answer
+                    .into_inner()
+                    .message()
+                    .await
+                    .expect("answers")
+                    .expect("one message");
+                assert_eq!(first.results.len(), 1);
+                break;
+            }
+            Err(e) => {
+                assert_reason(&e, Code::ResourceExhausted, "TOO_MANY_STREAMS");
+                assert!(
+                    revoked.elapsed() < std::time::Duration::from_secs(30),
+                    "the revoked key's stream kept its slot"
+                );
+                tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            }
+        }
+    }
+    let mut got = 0;
+    let end = loop {
+        match unread.message().await {
+            Ok(Some(m)) => got += m.results.len(),
+            Ok(None) => panic!("the answer ended OK after {got} results"),
+            Err(e) => break e,
+        }
+    };
+    assert_reason(&end, Code::Unauthenticated, "UNAUTHENTICATED");
+    assert!(end.message().contains("revoked"), "{}", end.message());
+    assert!(got < n, "{got} results");
+    store.close().await;
+}
+
+/// A batch checks its deadline inside a chunk's work, not only between chunks of 1,000: with
+/// slow solves (targets out of reach, every restart tried) the service's DEADLINE_EXCEEDED, with
+/// its ErrorInfo, arrives near the deadline instead of a whole chunk's compute later.
+#[tokio::test]
+async fn a_batch_of_slow_solves_answers_deadline_exceeded_near_its_deadline() {
+    let app = TestApp::spawn().await;
+    let p = app.create_patient("P").await;
+    let v = app.create_model(&p.name, spec(RIGHT, 0.18)).await;
+    let problems: Vec<proto::IkProblem> = (0..1_000)
+        .map(|i| proto::IkProblem {
+            targets: vec![proto::IkTarget {
+                finger: FINGER_INDEX,
+                // 0.5 m from the hand: out of reach, so every solve runs all its restarts.
+                position: Some(proto::Vector3 {
+                    x: 0.5,
+                    y: -0.1 - 0.0001 * i as f64,
+                    z: 0.1,
+                }),
+                orientation: None,
+            }],
+            seed: vec![],
+        })
+        .collect();
+    let deadline = std::time::Duration::from_millis(300);
+    let mut req = tonic::Request::new(proto::BatchInverseKinematicsRequest {
+        model: version_ref(&v.name),
+        modality: 0,
+        problems,
+        options: None,
+    });
+    req.set_timeout(deadline);
+    let started = std::time::Instant::now();
+    let end = match app.kinematics().batch_inverse_kinematics(req).await {
+        Err(e) => e,
+        Ok(answer) => match answer.into_inner().message().await {
+            Ok(Some(m)) => panic!("a chunk of {} slow solves within 300 ms", m.results.len()),
+            Ok(None) => panic!("the batch ended OK"),
+            Err(e) => e,
+        },
+    };
+    let took = started.elapsed();
+    assert_reason(&end, Code::DeadlineExceeded, "DEADLINE_EXCEEDED");
+    // A whole chunk of these solves takes many seconds in a debug build; one solve a few ms.
+    assert!(
+        took < deadline + std::time::Duration::from_secs(1),
+        "the answer came {took:?} after the call, for a {deadline:?} deadline"
+    );
 }
 
 #[tokio::test]

@@ -906,6 +906,12 @@ async fn a_silent_ingest_stream_ends_at_the_idle_limit_frees_its_slot_and_keeps_
     let end = end_of(&mut acks).await;
     assert_reason(&end, Code::DeadlineExceeded, "STREAM_IDLE_TIMEOUT");
     assert_eq!(metadata(&end, "idle_timeout_ms").as_deref(), Some("1000"));
+    assert_eq!(metadata(&end, "idle_side").as_deref(), Some("request"));
+    assert!(
+        end.message().contains("request stream sent no message"),
+        "{}",
+        end.message()
+    );
 
     // The session stays open with the acknowledged chunk, and a new stream goes on after it.
     let session = app.get_session(&s.name).await;
@@ -920,6 +926,43 @@ async fn a_silent_ingest_stream_ends_at_the_idle_limit_frees_its_slot_and_keeps_
     let (sent_t, sent_values) = joined(&chunks);
     assert_eq!((bits(&t), bits(&values)), (bits(&sent_t), bits(&sent_values)));
     drop(tx);
+}
+
+/// A revoked key ends the ingest stream it opened within the key cache TTL, long before the idle
+/// limit: the stream stops accepting chunks, and what it acknowledged stays stored.
+#[tokio::test]
+async fn a_revoked_key_ends_its_open_ingest_stream() {
+    let app = TestApp::spawn_with(|c| c.key_cache_ttl_ms = 300).await;
+    let (_, s, chunks) = joint_angle_session(&app, 0..2, 25).await;
+    let store = app.store().await;
+    let clinic = app.clinic_of(&app.key).await;
+    let key = app.new_key(&store, clinic, Role::ReadWrite).await;
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    let mut acks = app
+        .client_as(&key)
+        .sessions()
+        .record_samples(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    tx.send(chunks[0].clone()).await.unwrap();
+    assert_eq!(acks.message().await.unwrap().expect("the first ack").seq, 0);
+    handmodel::store::TenancyRepository::revoke_api_key(&store, key_id(&key))
+        .await
+        .expect("revoked");
+    let revoked = std::time::Instant::now();
+    // The client keeps its stream open and silent: the server ends it (the idle limit is 60 s).
+    let end = end_of(&mut acks).await;
+    assert_reason(&end, Code::Unauthenticated, "UNAUTHENTICATED");
+    assert!(end.message().contains("revoked"), "{}", end.message());
+    assert!(
+        revoked.elapsed() < Duration::from_secs(30),
+        "ended by the revocation, not a timer"
+    );
+    let _ = tx.send(chunks[1].clone()).await;
+    drop(tx);
+    assert_eq!(stored(&app, &s.name).await.0, vec![0], "nothing after the revocation");
+    store.close().await;
 }
 
 #[tokio::test]
