@@ -6,6 +6,7 @@ mod calibration;
 mod helpers;
 mod sessions;
 mod tam_normal;
+mod validation;
 
 use handmodel::proto::{self, model_ref::Source, pose_input::Angles};
 use helpers::*;

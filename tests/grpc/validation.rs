@@ -16,19 +16,15 @@
 //! The properties of the recording reads, DeleteRecording and SessionService count the cases each
 //! RPC accepted and rejected, and fail unless both happened (`Tally`).
 
-#[path = "grpc/helpers.rs"]
-#[allow(dead_code)]
-mod helpers;
-
 use std::f64::consts::PI;
 use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
+use super::helpers::*;
 use handmodel::kinematics::{Finger, HandModel, JointAngles, Modality};
 use handmodel::proto::{self, model_ref::Source, pose_input::Angles};
 use handmodel::sessions::imu::Segment;
-use helpers::*;
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
 use proptest::collection::vec;
 use proptest::prelude::*;
@@ -1460,7 +1456,7 @@ async fn fresh_recording(app: &TestApp, parent: &str) -> String {
             .collect(),
         raw: Vec::new(),
     };
-    app.upload(helpers::upload_messages(
+    app.upload(super::helpers::upload_messages(
         recording_header(parent, INDEX_PIP, RIGHT),
         vec![chunk],
     ))
