@@ -1,3 +1,4 @@
+# buf configuration: lint and breaking-change rules for the handmodel.v1 contract.
 version: v2
 modules:
   - path: proto
@@ -6,6 +7,8 @@ lint:
     - STANDARD
     - COMMENTS
   except:
+    # The API follows Google's AIP resource style: Get/Delete answer the resource or Empty, and
+    # several RPCs share a request or response type.
     - RPC_REQUEST_STANDARD_NAME
     - RPC_RESPONSE_STANDARD_NAME
     - RPC_REQUEST_RESPONSE_UNIQUE
