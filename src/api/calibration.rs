@@ -16,7 +16,7 @@ use crate::calibration::identify::{
     AxisEstimate, GyroEstimate, IdentifyOptions, OrientationRecording, Quality, RawRecording, RawSamples,
     identify_axis, identify_axis_raw,
 };
-use crate::calibration::scaling::{build_model, coefficients_source};
+use crate::calibration::scaling::{build_model_with_rules, coefficients_source};
 use crate::domain::recording::{self, RecordingSamples, StoredHeader};
 use crate::domain::{
     AxisOverride, CalibrationQuality, CalibrationRecord, ClinicId, GyroRecord, HAND_LENGTH_DEFINITION,
@@ -789,20 +789,23 @@ impl CalibrationService for Calibration {
                 });
             }
             let estimate = identify(samples, options).await?;
-            let (base_spec, _) = decode_record(&base)?;
+            let (base_spec, base_provenance) = decode_record(&base)?;
+            // The new version keeps the base's geometry rules: only this joint's axis changes.
+            let rules = super::models::recorded_rules(&base_provenance)?;
             // The new spec: the base with this joint's axis replaced.
             let mut spec = base_spec;
             spec.axis_overrides.retain(|o| o.joint != joint);
             let mut right = spec.clone();
             right.side = Side::Right;
-            let (right_model, _) = build_model(&right).map_err(|e| ApiError::CorruptModel(e.to_string()))?;
+            let (right_model, _) =
+                build_model_with_rules(&right, rules).map_err(|e| ApiError::CorruptModel(e.to_string()))?;
             let local = override_from_segment_axis(&right_model, joint, record.side, &estimate.axis)
                 .map_err(|e| ApiError::CorruptModel(e.to_string()))?;
             spec.axis_overrides.push(AxisOverride {
                 joint,
                 axis: local.into(),
             });
-            let (_, segments) = build_model(&spec).map_err(|e| ApiError::Precondition {
+            let (_, segments) = build_model_with_rules(&spec, rules).map_err(|e| ApiError::Precondition {
                 field: "recording".to_owned(),
                 code: "AXIS_NOT_APPLICABLE",
                 reason: format!("the identified axis does not fit the model: {}", e.field),
@@ -824,6 +827,7 @@ impl CalibrationService for Calibration {
                 created_at: now_micros(),
                 hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
                 calibration: Some(calibration_record(&name, joint, &estimate)),
+                geometry_rules: rules.number(),
             };
             let new = new_version(&spec, &provenance)?;
             let created = self

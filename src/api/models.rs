@@ -11,8 +11,9 @@ use super::convert::{modality, model_spec, model_spec_to_proto, optional_side, s
 use super::error::{ApiError, ApiResult};
 use super::patients::{page_size, split_page};
 use super::{AppState, record_patient, rpc};
-use crate::calibration::scaling::{build_model, coefficients_source};
+use crate::calibration::scaling::{build_model, build_model_with_rules, coefficients_source};
 use crate::domain::{ClinicId, HAND_LENGTH_DEFINITION, ModelSpec, ModelVersionName, PatientId, Provenance, RequestId};
+use crate::kinematics::GeometryRules;
 use crate::proto;
 use crate::proto::model_service_server::ModelService;
 use crate::store::{ModelVersionRecord, NewModelVersion, StoreError};
@@ -60,14 +61,27 @@ pub(super) fn version_to_proto(r: &ModelVersionRecord) -> ApiResult<proto::Model
             create_time: Some(timestamp(p.created_at)),
             hand_length_definition: p.hand_length_definition,
             calibration: p.calibration.as_ref().map(super::calibration::kept_identification),
+            geometry_rules: p.geometry_rules,
         }),
     })
 }
 
-/// Builds a stored version (versions are immutable, so a cached build stays right).
+/// The geometry rules a stored version was built with (its provenance records them).
+pub(super) fn recorded_rules(p: &Provenance) -> ApiResult<GeometryRules> {
+    GeometryRules::from_number(p.geometry_rules).ok_or_else(|| {
+        ApiError::CorruptModel(format!(
+            "geometry rules {} are unknown to this server (a newer one stored the version)",
+            p.geometry_rules
+        ))
+    })
+}
+
+/// Builds a stored version by the geometry rules it was made with (versions are immutable, so
+/// their geometry never changes and a cached build stays right).
 fn load_record(clinic: ClinicId, r: &ModelVersionRecord) -> ApiResult<Arc<LoadedModel>> {
-    let (spec, _) = decode_record(r)?;
-    let (model, _) = build_model(&spec).map_err(|e| ApiError::CorruptModel(e.to_string()))?;
+    let (spec, provenance) = decode_record(r)?;
+    let (model, _) = build_model_with_rules(&spec, recorded_rules(&provenance)?)
+        .map_err(|e| ApiError::CorruptModel(e.to_string()))?;
     Ok(Arc::new(LoadedModel {
         clinic,
         patient: PatientId(r.patient_id),
@@ -214,6 +228,7 @@ impl ModelService for Models {
                 created_at: now_micros(),
                 hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
                 calibration: None,
+                geometry_rules: GeometryRules::CURRENT.number(),
             };
             let new = new_version(&spec, &provenance)?;
             let created = self

@@ -3,7 +3,9 @@
 //! every length. Implausible input is a `FieldError` naming the field.
 
 use crate::domain::{FieldError, ModelSpec, ScalingMethod, SegmentLength};
-use crate::kinematics::{CouplingSet, Finger, HandModel, HandModelBuilder, JOINT_COUNT, JointId, Modality, ModelError};
+use crate::kinematics::{
+    CouplingSet, Finger, GeometryRules, HandModel, HandModelBuilder, JOINT_COUNT, JointId, Modality, ModelError,
+};
 
 /// Hand lengths outside this range (m) are rejected as implausible.
 pub const HAND_LENGTH_RANGE_M: (f64, f64) = (0.100, 0.300);
@@ -27,8 +29,17 @@ pub const BUCHHOLZ_SOURCE: &str =
     "Buchholz, Armstrong & Goldstein 1992, Ergonomics 35:261 (segment_ratios_buchholz1992.csv)";
 const UNIFORM_SOURCE: &str = "seed median male model (default_fingers.csv, seed URDF thumb) x hand_length / 174 mm";
 
-/// Builds the model of a spec and lists where each segment length came from.
+/// Builds the model of a spec under the current geometry rules and lists where each segment
+/// length came from.
 pub fn build_model(spec: &ModelSpec) -> Result<(HandModel, Vec<SegmentLength>), FieldError> {
+    build_model_with_rules(spec, GeometryRules::CURRENT)
+}
+
+/// As [`build_model`], under given geometry rules (a stored version's own).
+pub fn build_model_with_rules(
+    spec: &ModelSpec,
+    rules: GeometryRules,
+) -> Result<(HandModel, Vec<SegmentLength>), FieldError> {
     let hl = spec.hand_length_m;
     if !(hl.is_finite() && hl >= HAND_LENGTH_RANGE_M.0 && hl <= HAND_LENGTH_RANGE_M.1) {
         return Err(FieldError::new(
@@ -52,7 +63,10 @@ pub fn build_model(spec: &ModelSpec) -> Result<(HandModel, Vec<SegmentLength>), 
             ),
         ));
     }
-    let reference = HandModel::default_median_male();
+    let reference = HandModelBuilder::median_male()
+        .geometry_rules(rules)
+        .build()
+        .map_err(|e| model_error("", e))?;
     let scale = hl / REFERENCE_HAND_LENGTH_M;
     // Scaled lengths: [finger][segment - 1], thumb in row 4 (three segments).
     let mut lengths = [[0.0f64; 4]; 5];
@@ -70,7 +84,7 @@ pub fn build_model(spec: &ModelSpec) -> Result<(HandModel, Vec<SegmentLength>), 
                 }
                 ScalingMethod::Uniform => {
                     let base = match f {
-                        Finger::Thumb => reference.thumb_geometry().segment_lengths()[s],
+                        Finger::Thumb => reference.thumb_segment_lengths()[s],
                         _ => reference.finger_geometry(f).map(|g| g.lengths[s]).unwrap_or(0.0),
                     };
                     (base * scale, format!("uniform: {:.5} m x {hl} m / 0.174 m", base))
@@ -81,6 +95,8 @@ pub fn build_model(spec: &ModelSpec) -> Result<(HandModel, Vec<SegmentLength>), 
         }
     }
     let mut seen = [[false; 4]; 5];
+    // The field a thumb metacarpal too short for the hand is refused under.
+    let mut thumb_metacarpal_field = "hand_length_m".to_owned();
     for (i, o) in spec.segment_overrides.iter().enumerate() {
         let field = format!("segment_overrides[{i}]");
         let n = segment_count(o.finger) as u32;
@@ -111,9 +127,15 @@ pub fn build_model(spec: &ModelSpec) -> Result<(HandModel, Vec<SegmentLength>), 
         }
         lengths[o.finger.index()][s] = o.length_m;
         sources[o.finger.index()][s] = "measured".to_owned();
+        if o.finger == Finger::Thumb && o.segment == 1 {
+            thumb_metacarpal_field = format!("{field}.length_m");
+        }
     }
 
-    let mut b = HandModelBuilder::median_male().side(spec.side).palm_scale(scale);
+    let mut b = HandModelBuilder::median_male()
+        .geometry_rules(rules)
+        .side(spec.side)
+        .palm_scale(scale);
     for f in Finger::LONG {
         b = b
             .finger_lengths(f, lengths[f.index()])
@@ -154,7 +176,10 @@ pub fn build_model(spec: &ModelSpec) -> Result<(HandModel, Vec<SegmentLength>), 
         }
         b = b.axis_override(a.joint, a.axis);
     }
-    let model = b.build().map_err(|e| model_error("", e))?;
+    let model = b.build().map_err(|e| match e {
+        ModelError::ThumbMetacarpalTooShort { .. } => model_error(&thumb_metacarpal_field, e),
+        e => model_error("", e),
+    })?;
 
     let mut segments = Vec::new();
     for f in Finger::ALL {
@@ -214,6 +239,7 @@ fn model_error(context: &str, e: ModelError) -> FieldError {
         }
         ModelError::BadLimits { .. } => ("safe_limits", "LIMITS_INVALID"),
         ModelError::NotALongFinger(_) => ("betas", "FINGER_INVALID"),
+        ModelError::ThumbMetacarpalTooShort { .. } => ("segment_overrides", "THUMB_METACARPAL_TOO_SHORT"),
         ModelError::Coupling { .. } => ("couplings", "COUPLING_INVALID"),
         ModelError::Rom { .. } => ("safe_limits", "ROM_EMPTY"),
     };
@@ -297,5 +323,117 @@ mod tests {
             .find(|s| s.finger == Finger::Middle && s.segment == 3)
             .unwrap();
         assert_eq!(s.source, "measured");
+    }
+
+    /// TMC_FE axis point, TMC_AA and MCP centres of a model at neutral.
+    fn thumb_centres(model: &HandModel) -> [nalgebra::Vector3<f64>; 3] {
+        let chain = model.chain(Finger::Thumb);
+        [0, 1, 2].map(|i| chain.neutral_axis(i).1)
+    }
+
+    fn urdf_offset(name: &str) -> nalgebra::Vector3<f64> {
+        nalgebra::Vector3::from(crate::kinematics::defaults::urdf_joint(name).origin_xyz)
+    }
+
+    /// DESIGN.md section 3: the thumb metacarpal length runs from TMC_FE to the MCP, the
+    /// TMC_FE -> TMC_AA offset scales with the hand, the TMC_AA -> MCP leg keeps its direction.
+    #[test]
+    fn the_thumb_metacarpal_runs_from_tmc_fe_to_the_mcp() {
+        let mut spec = ModelSpec::from_hand_length(Side::Right, 0.185);
+        let measured = 0.045;
+        for overridden in [false, true] {
+            if overridden {
+                spec.segment_overrides.push(SegmentOverride {
+                    finger: Finger::Thumb,
+                    segment: 1,
+                    length_m: measured,
+                });
+            }
+            let (model, segments) = build_model(&spec).unwrap();
+            let stored = segments
+                .iter()
+                .find(|s| s.finger == Finger::Thumb && s.segment == 1)
+                .unwrap()
+                .length_m;
+            assert_eq!(stored, if overridden { measured } else { 0.251 * 0.185 });
+            let [fe, aa, mcp] = thumb_centres(&model);
+            assert!(((mcp - fe).norm() - stored).abs() < 1e-12, "{}", (mcp - fe).norm());
+            let offset = urdf_offset("ThumbTMC_AA") * (0.185 / 0.174);
+            assert!(((aa - fe) - model.chain(Finger::Thumb).neutral_frame(0).rotation * offset).norm() < 1e-15);
+            let leg = urdf_offset("ThumbMCP").normalize();
+            let got = model.thumb_geometry().offsets[1].normalize();
+            assert!((got - leg).norm() < 1e-15);
+            assert!((model.thumb_segment_lengths()[0] - stored).abs() < 1e-15);
+        }
+    }
+
+    #[test]
+    fn uniform_scaling_at_174_mm_keeps_the_urdf_thumb() {
+        let mut spec = ModelSpec::from_hand_length(Side::Right, 0.174);
+        spec.scaling_method = ScalingMethod::Uniform;
+        let (model, segments) = build_model(&spec).unwrap();
+        let stored = segments
+            .iter()
+            .find(|s| s.finger == Finger::Thumb && s.segment == 1)
+            .unwrap()
+            .length_m;
+        assert!((stored - 0.04459).abs() < 5e-6, "{stored}");
+        let urdf = [urdf_offset("ThumbTMC_AA"), urdf_offset("ThumbMCP"), urdf_offset("ThumbIP")];
+        for (got, want) in model.thumb_geometry().offsets.iter().zip(&urdf) {
+            assert!((got - want).norm() < 1e-15, "{got:?} vs {want:?}");
+        }
+    }
+
+    #[test]
+    fn a_thumb_metacarpal_not_longer_than_the_tmc_offset_is_refused() {
+        let offset = urdf_offset("ThumbTMC_AA").norm() * (0.2 / 0.174);
+        for length in [offset, offset * 0.5] {
+            let mut spec = ModelSpec::from_hand_length(Side::Left, 0.2);
+            spec.segment_overrides.push(SegmentOverride {
+                finger: Finger::Index,
+                segment: 1,
+                length_m: 0.07,
+            });
+            spec.segment_overrides.push(SegmentOverride {
+                finger: Finger::Thumb,
+                segment: 1,
+                length_m: length,
+            });
+            let e = build_model(&spec).unwrap_err();
+            assert_eq!(e.field, "segment_overrides[1].length_m");
+            assert_eq!(e.code, "THUMB_METACARPAL_TOO_SHORT");
+            assert!(e.reason.contains("TMC_FE"), "{}", e.reason);
+        }
+        let mut spec = ModelSpec::from_hand_length(Side::Left, 0.2);
+        spec.segment_overrides.push(SegmentOverride {
+            finger: Finger::Thumb,
+            segment: 1,
+            length_m: offset * 1.01,
+        });
+        let (model, _) = build_model(&spec).unwrap();
+        let [fe, _, mcp] = thumb_centres(&model);
+        assert!(((mcp - fe).norm() - offset * 1.01).abs() < 1e-12);
+    }
+
+    /// The first rules, kept for versions stored under them: the metacarpal length ran from
+    /// TMC_AA, the offset scaled with it, and beta1 moved nothing.
+    #[test]
+    fn the_first_rules_rebuild_what_they_built() {
+        let mut spec = ModelSpec::from_hand_length(Side::Right, 0.185);
+        let (model, _) = build_model_with_rules(&spec, GeometryRules::V1).unwrap();
+        let [fe, aa, mcp] = thumb_centres(&model);
+        let stored = 0.251 * 0.185;
+        assert!(((mcp - aa).norm() - stored).abs() < 1e-12);
+        let s = stored / urdf_offset("ThumbMCP").norm();
+        assert!(((aa - fe).norm() - urdf_offset("ThumbTMC_AA").norm() * s).abs() < 1e-12);
+        assert_eq!(model.geometry_rules(), GeometryRules::V1);
+        let th = crate::kinematics::JointAngles::ZERO;
+        spec.betas.push((Finger::Index, [0.2, 0.0, 0.0, 0.0]));
+        let (turned, _) = build_model_with_rules(&spec, GeometryRules::V1).unwrap();
+        let mcp = |m: &HandModel| m.chain(Finger::Index).neutral_axis(1).1;
+        assert!((mcp(&turned) - mcp(&model)).norm() < 1e-15);
+        assert!((turned.tip_position(Finger::Middle, &th) - model.tip_position(Finger::Middle, &th)).norm() < 1e-15);
+        let (now, _) = build_model(&spec).unwrap();
+        assert!((mcp(&now) - mcp(&model)).norm() > 1e-3, "the current rules move it");
     }
 }

@@ -97,6 +97,14 @@ fn hand_length_definition() -> String {
     HAND_LENGTH_DEFINITION.to_owned()
 }
 
+/// The geometry rules of versions stored before provenance recorded them: the first rules
+/// (`GeometryRules::V1`), the only ones the service had until then.
+pub const GEOMETRY_RULES_BEFORE_RECORDING: u32 = 1;
+
+fn geometry_rules_before_recording() -> u32 {
+    GEOMETRY_RULES_BEFORE_RECORDING
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Provenance {
     pub scaling_method: ScalingMethod,
@@ -110,6 +118,11 @@ pub struct Provenance {
     /// measured the same way (the service has only ever accepted this definition).
     #[serde(default = "hand_length_definition")]
     pub hand_length_definition: String,
+    /// The geometry rules the version was built with (`GeometryRules::number`); the version is
+    /// always rebuilt by them, so its geometry never changes. Absent in versions stored before
+    /// the field existed: those were built by the first rules.
+    #[serde(default = "geometry_rules_before_recording")]
+    pub geometry_rules: u32,
     /// The identification behind a version made by ApplyCalibration (none for other versions,
     /// and for calibration versions stored before the field existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -164,6 +177,16 @@ mod tests {
         assert_eq!(p.hand_length_definition, HAND_LENGTH_DEFINITION);
         let again: Provenance = serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
         assert_eq!(again, p);
+    }
+
+    #[test]
+    fn provenance_stored_before_geometry_rules_were_recorded_reads_as_the_first_rules() {
+        let old = r#"{"scaling_method":"buchholz1992","coefficients":"c","segments":[],"changed_by":"a","reason":"r","created_at":1}"#;
+        let mut p: Provenance = serde_json::from_str(old).unwrap();
+        assert_eq!(p.geometry_rules, 1);
+        p.geometry_rules = 2;
+        let again: Provenance = serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
+        assert_eq!(again.geometry_rules, 2);
     }
 
     #[test]

@@ -22,7 +22,8 @@ pub use fk::{CoordinateJacobian, HandPose, MAX_COORDINATES};
 pub use ik::{IkError, IkOptions, IkSolution, IkStatus, IkTarget};
 pub use joint::{Finger, JOINT_COUNT, JointAngles, JointId, UnknownName};
 pub use model::{
-    CoordinateError, FingerGeometry, HandModel, HandModelBuilder, ModalityModel, ModelError, Side, ThumbGeometry,
+    CoordinateError, FingerGeometry, GeometryRules, HandModel, HandModelBuilder, ModalityModel, ModelError, Side,
+    ThumbGeometry,
 };
 pub use rom::{Bound, BoundSide, CoordinateBounds, JointLimits, LimitKind, LimitSource, RomError, RomViolation};
 pub use workspace::{

@@ -41,9 +41,53 @@ pub struct ThumbGeometry {
 }
 
 impl ThumbGeometry {
-    /// Metacarpal (TMC_AA->MCP), proximal (MCP->IP) and distal (IP->tip) lengths.
-    pub fn segment_lengths(&self) -> [f64; 3] {
-        [self.offsets[1].norm(), self.offsets[2].norm(), self.distal]
+    /// Metacarpal, proximal (MCP->IP) and distal (IP->tip) lengths, the metacarpal measured as
+    /// `rules` define it: TMC_FE->MCP ([`GeometryRules::V2`]) or TMC_AA->MCP ([`GeometryRules::V1`]).
+    pub fn segment_lengths(&self, rules: GeometryRules) -> [f64; 3] {
+        let metacarpal = match rules {
+            GeometryRules::V1 => self.offsets[1].norm(),
+            GeometryRules::V2 => (self.offsets[0] + self.offsets[1]).norm(),
+        };
+        [metacarpal, self.offsets[2].norm(), self.distal]
+    }
+}
+
+/// The rules by which a model's parameters become geometry. A stored model version keeps the
+/// rules it was made with, so that its forward kinematics never changes; new models use
+/// [`GeometryRules::CURRENT`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum GeometryRules {
+    /// The first rules: a long finger's base frame was turned by the model's own beta1, which
+    /// cancelled the metacarpal's -beta1 (beta1 moved nothing); the thumb metacarpal length ran
+    /// from TMC_AA to the MCP, and the TMC_FE -> TMC_AA offset scaled with it.
+    V1,
+    /// DESIGN.md section 3: the base frame's orientation is the default model's (built with the
+    /// default beta1), so a model's beta1 turns the metacarpal about the base z axis by
+    /// (default beta1 - beta1); the thumb metacarpal length runs from the TMC_FE axis point to
+    /// the MCP centre, the TMC_FE -> TMC_AA offset is the URDF's x palm scale, and the
+    /// TMC_AA -> MCP leg keeps the URDF direction with its length solved to match.
+    V2,
+}
+
+impl GeometryRules {
+    /// What new models are built with.
+    pub const CURRENT: GeometryRules = GeometryRules::V2;
+
+    /// The number recorded with a stored version (1, 2, ...).
+    pub fn number(self) -> u32 {
+        match self {
+            GeometryRules::V1 => 1,
+            GeometryRules::V2 => 2,
+        }
+    }
+
+    /// The rules of a recorded number; `None` for a number this build does not know.
+    pub fn from_number(n: u32) -> Option<GeometryRules> {
+        match n {
+            1 => Some(GeometryRules::V1),
+            2 => Some(GeometryRules::V2),
+            _ => None,
+        }
     }
 }
 
@@ -70,6 +114,10 @@ pub enum ModelError {
         lo: f64,
         hi: f64,
     },
+    #[error(
+        "thumb metacarpal {length} m: it runs from the TMC_FE axis point to the MCP centre and must be longer than the TMC_FE -> TMC_AA offset of this hand ({offset} m)"
+    )]
+    ThumbMetacarpalTooShort { length: f64, offset: f64 },
     #[error("{0} is the thumb: use the thumb geometry, not the long-finger parameters")]
     NotALongFinger(Finger),
     #[error("{modality} couplings: {source}")]
@@ -192,6 +240,7 @@ impl ModalityModel {
 /// The hand model. Build it with [`HandModelBuilder`]; it never changes afterwards.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HandModel {
+    rules: GeometryRules,
     side: Side,
     fingers: [FingerGeometry; 4],
     thumb: ThumbGeometry,
@@ -217,9 +266,11 @@ impl HandModel {
     /// A builder holding this model's parameters, to derive a new version from it.
     pub fn to_builder(&self) -> HandModelBuilder {
         HandModelBuilder {
+            rules: self.rules,
             side: self.side,
             fingers: self.fingers,
             thumb: self.thumb,
+            thumb_lengths: None,
             palm_scale: self.palm_scale,
             axis_overrides: self.axis_overrides,
             anatomical: self.limits.anatomical,
@@ -230,6 +281,16 @@ impl HandModel {
 
     pub fn side(&self) -> Side {
         self.side
+    }
+
+    /// The rules this model was built with.
+    pub fn geometry_rules(&self) -> GeometryRules {
+        self.rules
+    }
+
+    /// Thumb metacarpal, proximal and distal lengths as this model's rules measure them.
+    pub fn thumb_segment_lengths(&self) -> [f64; 3] {
+        self.thumb.segment_lengths(self.rules)
     }
 
     pub fn finger_geometry(&self, finger: Finger) -> Option<&FingerGeometry> {
@@ -292,9 +353,12 @@ impl HandModel {
 /// Validating builder for [`HandModel`]: every setter stores, `build` checks everything.
 #[derive(Debug, Clone)]
 pub struct HandModelBuilder {
+    rules: GeometryRules,
     side: Side,
     fingers: [FingerGeometry; 4],
     thumb: ThumbGeometry,
+    /// Requested thumb lengths, resolved by `build` (they depend on the rules and palm scale).
+    thumb_lengths: Option<[f64; 3]>,
     palm_scale: f64,
     axis_overrides: [Option<Vector3<f64>>; JOINT_COUNT],
     anatomical: [(f64, f64); JOINT_COUNT],
@@ -318,9 +382,11 @@ impl HandModelBuilder {
         let anatomical =
             defaults::JOINT_LIMITS.map(|row| (row.anatomical_deg.0.to_radians(), row.anatomical_deg.1.to_radians()));
         HandModelBuilder {
+            rules: GeometryRules::CURRENT,
             side: Side::Right,
             fingers,
             thumb,
+            thumb_lengths: None,
             palm_scale: 1.0,
             axis_overrides: [None; JOINT_COUNT],
             anatomical,
@@ -331,6 +397,13 @@ impl HandModelBuilder {
 
     pub fn side(mut self, side: Side) -> Self {
         self.side = side;
+        self
+    }
+
+    /// The rules to build by (default [`GeometryRules::CURRENT`]; a stored version's own rules
+    /// when rebuilding it).
+    pub fn geometry_rules(mut self, rules: GeometryRules) -> Self {
+        self.rules = rules;
         self
     }
 
@@ -353,9 +426,11 @@ impl HandModelBuilder {
         }
     }
 
-    /// Thumb metacarpal (TMC_AA->MCP), proximal (MCP->IP) and distal (IP->tip) lengths, metres;
-    /// directions stay those of the seed URDF (the TMC inter-axis offset scales with the
-    /// metacarpal).
+    /// Thumb metacarpal, proximal (MCP->IP) and distal (IP->tip) lengths, metres. How the
+    /// metacarpal length places the joints depends on the rules ([`GeometryRules`]); `build`
+    /// resolves it with the palm scale, and refuses a metacarpal not longer than the scaled
+    /// TMC_FE -> TMC_AA offset ([`ModelError::ThumbMetacarpalTooShort`]). The proximal segment
+    /// keeps the URDF direction.
     pub fn thumb_segment_lengths(mut self, lengths: [f64; 3]) -> Result<Self, ModelError> {
         for (name, v) in ["thumb metacarpal", "thumb proximal", "thumb distal"]
             .iter()
@@ -363,12 +438,7 @@ impl HandModelBuilder {
         {
             check_length(name, v)?;
         }
-        let [meta, prox, _] = self.thumb.segment_lengths();
-        let s_meta = lengths[0] / meta;
-        self.thumb.offsets[0] *= s_meta;
-        self.thumb.offsets[1] *= s_meta;
-        self.thumb.offsets[2] *= lengths[1] / prox;
-        self.thumb.distal = lengths[2];
+        self.thumb_lengths = Some(lengths);
         Ok(self)
     }
 
@@ -420,16 +490,20 @@ impl HandModelBuilder {
                 }
             }
         }
-        for (i, o) in self.thumb.offsets.iter().enumerate() {
-            check_length(&format!("thumb offset {}", i + 1), o.norm())?;
-        }
-        check_length("thumb distal", self.thumb.distal)?;
         if !(self.palm_scale.is_finite() && self.palm_scale > 0.0) {
             return Err(ModelError::BadScale {
                 field: "palm_scale".into(),
                 value: self.palm_scale,
             });
         }
+        let thumb = match self.thumb_lengths {
+            None => self.thumb,
+            Some(lengths) => resolve_thumb(&self.thumb, lengths, self.rules, self.palm_scale)?,
+        };
+        for (i, o) in thumb.offsets.iter().enumerate() {
+            check_length(&format!("thumb offset {}", i + 1), o.norm())?;
+        }
+        check_length("thumb distal", thumb.distal)?;
         for j in JointId::ALL {
             let (lo, hi) = self.anatomical[j.index()];
             check_limits("anatomical limits", j, lo, hi)?;
@@ -438,7 +512,7 @@ impl HandModelBuilder {
             }
         }
 
-        let mut chains = Finger::ALL.map(|f| default_chain(f, &self.fingers, &self.thumb, self.palm_scale));
+        let mut chains = Finger::ALL.map(|f| default_chain(f, &self.fingers, &thumb, self.palm_scale, self.rules));
         let mut axis_overrides = [None; JOINT_COUNT];
         for j in JointId::ALL {
             let Some(axis) = self.axis_overrides[j.index()] else {
@@ -475,9 +549,10 @@ impl HandModelBuilder {
         }
         let modalities: [ModalityModel; 5] = modalities.try_into().expect("one entry per modality was pushed");
         Ok(HandModel {
+            rules: self.rules,
             side: self.side,
             fingers: self.fingers,
-            thumb: self.thumb,
+            thumb,
             palm_scale: self.palm_scale,
             axis_overrides,
             limits,
@@ -485,6 +560,43 @@ impl HandModelBuilder {
             modalities,
         })
     }
+}
+
+/// The thumb offsets for requested lengths (see [`GeometryRules`]).
+fn resolve_thumb(
+    thumb: &ThumbGeometry,
+    [metacarpal, proximal, distal]: [f64; 3],
+    rules: GeometryRules,
+    palm_scale: f64,
+) -> Result<ThumbGeometry, ModelError> {
+    let mut out = *thumb;
+    match rules {
+        GeometryRules::V1 => {
+            // The inter-axis offset scaled with the TMC_AA -> MCP leg.
+            let s = metacarpal / thumb.offsets[1].norm();
+            out.offsets[0] *= s;
+            out.offsets[1] *= s;
+        }
+        GeometryRules::V2 => {
+            // |o + t u| = metacarpal for the scaled offset o and the leg's URDF direction u:
+            // t = -(o.u) + sqrt((o.u)^2 - |o|^2 + metacarpal^2), positive iff metacarpal > |o|.
+            let o = Vector3::from(defaults::urdf_joint("ThumbTMC_AA").origin_xyz) * palm_scale;
+            if !(metacarpal > o.norm()) {
+                return Err(ModelError::ThumbMetacarpalTooShort {
+                    length: metacarpal,
+                    offset: o.norm(),
+                });
+            }
+            let u = thumb.offsets[1].normalize();
+            let ou = o.dot(&u);
+            let t = -ou + (ou * ou - o.norm_squared() + metacarpal * metacarpal).sqrt();
+            out.offsets[0] = o;
+            out.offsets[1] = u * t;
+        }
+    }
+    out.offsets[2] = thumb.offsets[2] * (proximal / thumb.offsets[2].norm());
+    out.distal = distal;
+    Ok(out)
 }
 
 fn check_length(field: &str, value: f64) -> Result<(), ModelError> {
@@ -542,9 +654,11 @@ fn urdf_origin(name: &str, palm_scale: f64) -> Frame {
 }
 
 /// The DH base of a long finger in the hand frame (DESIGN.md section 3): z along the URDF FE axis,
-/// origin the point of the CMC axis line nearest the URDF MCP centre, x towards that centre
-/// rotated by +beta1 about z.
-pub fn finger_base(finger: Finger, beta1: f64, palm_scale: f64) -> Frame {
+/// origin the point of the CMC axis line nearest the URDF MCP centre (both scaled by
+/// `palm_scale`), x towards that centre rotated by `base_beta1` about z. The metacarpal leaves the
+/// base at -beta1 (Table 5), so with `base_beta1` = the default beta1 a model's own beta1 turns
+/// it by (default beta1 - beta1) from the URDF's MCP direction ([`GeometryRules::V2`]).
+pub fn finger_base(finger: Finger, base_beta1: f64, palm_scale: f64) -> Frame {
     let cmc_name = finger.joints()[0].name();
     let mcp_name = finger.joints()[1].name();
     let cmc = urdf_origin(cmc_name, palm_scale);
@@ -558,17 +672,32 @@ pub fn finger_base(finger: Finger, beta1: f64, palm_scale: f64) -> Frame {
     let r0 = Rotation3::from_basis_unchecked(&[x0, y0, axis]);
     Frame::from_parts(
         Translation3::from(origin),
-        r0 * Rotation3::from_axis_angle(&Vector3::z_axis(), beta1),
+        r0 * Rotation3::from_axis_angle(&Vector3::z_axis(), base_beta1),
     )
 }
 
-fn default_chain(finger: Finger, fingers: &[FingerGeometry; 4], thumb: &ThumbGeometry, palm_scale: f64) -> Chain {
+/// The default model's beta1 of a long finger (`default_fingers.csv`), radians.
+pub fn default_beta1(finger: Finger) -> f64 {
+    defaults::DEFAULT_FINGERS[finger.index()].beta_deg[0].to_radians()
+}
+
+fn default_chain(
+    finger: Finger,
+    fingers: &[FingerGeometry; 4],
+    thumb: &ThumbGeometry,
+    palm_scale: f64,
+    rules: GeometryRules,
+) -> Chain {
     match finger {
         Finger::Thumb => thumb_chain(thumb, palm_scale),
         f => {
             let g = &fingers[f.index()];
             let (links, tip) = table5_links(g.lengths, g.betas);
-            chain_from_dh(&finger_base(f, g.betas[0], palm_scale), &links, &tip)
+            let base_beta1 = match rules {
+                GeometryRules::V1 => g.betas[0],
+                GeometryRules::V2 => default_beta1(f),
+            };
+            chain_from_dh(&finger_base(f, base_beta1, palm_scale), &links, &tip)
         }
     }
 }

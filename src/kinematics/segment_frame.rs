@@ -2,9 +2,14 @@
 //! (DESIGN.md section 5), and the axis override that puts such an axis into a model.
 //!
 //! At the neutral pose: x = the joint's default axis (positive rotation flexes), y = along the
-//! segment towards distal (the direction from the joint centre to the next distinct joint centre,
-//! or the tip, made orthogonal to x), z = x cross y. Segments are aligned at neutral, so "the
-//! segment" is the same direction for the proximal and the distal one.
+//! proximal segment: the direction from the nearest distinct proximal joint centre to the joint's
+//! own centre, made orthogonal to x; z = x cross y. For a chain's first joint (CMC, TMC_FE) the
+//! proximal point is the origin of the joint's URDF parent, going up past parents whose origin
+//! is the joint's centre: the CMC's parent is the Wrist; TMC_FE's is the trapezium, whose origin
+//! is TMC_FE's centre, so it is the Wrist too, i.e. the hand-frame origin for both. Joints that
+//! share a centre (MCP_FE and MCP_AA, TMC_FE and the trapezium) look past each other: MCP_AA's
+//! y runs from the CMC centre, like MCP_FE's. With non-zero betas this is not the distal
+//! segment's direction (for the index PIP, beta3 = 7 deg apart).
 //!
 //! Overrides are given in the joint's neutral frame of the right-hand chain (the left hand is its
 //! mirror image): for a left hand, the mirrored frame is (-S x, S y, S z) for the mirror S, so a
@@ -22,16 +27,21 @@ pub enum SegmentFrameError {
     Degenerate(JointId),
 }
 
+/// Joint centres closer than this (m) are the same centre.
+const SAME_CENTRE_M: f64 = 1e-6;
+
 /// Columns x, y, z of the joint's proximal segment frame, in the hand frame.
 pub fn segment_frame(model: &HandModel, joint: JointId) -> Result<Matrix3<f64>, SegmentFrameError> {
     let chain = model.chain(joint.finger());
     let i = joint.position_in_chain();
     let (axis, centre) = chain.neutral_axis(i);
-    let next = (i + 1..chain.len())
+    // Nearest distinct proximal centre; past the chain's first joint, the Wrist origin.
+    let proximal = (0..i)
+        .rev()
         .map(|k| chain.neutral_axis(k).1)
-        .find(|c| (c - centre).norm() > 1e-6)
-        .unwrap_or(chain.neutral_tip().translation.vector);
-    let d = next - centre;
+        .find(|c| (centre - c).norm() > SAME_CENTRE_M)
+        .unwrap_or_else(Vector3::zeros);
+    let d = centre - proximal;
     let along = d - axis * axis.dot(&d);
     if along.norm() < 1e-9 * d.norm().max(1e-12) {
         return Err(SegmentFrameError::Degenerate(joint));
@@ -108,6 +118,36 @@ mod tests {
                 assert!((got - a).norm() < 1e-12, "{joint:?} {side:?}: {got:?} vs {a:?}");
             }
         }
+    }
+
+    /// y follows the proximal segment (from the nearest distinct proximal centre to the joint's),
+    /// not the distal one: for the index PIP (beta3 = 7 deg) the two differ by about 7 deg.
+    #[test]
+    fn y_runs_along_the_proximal_segment() {
+        let model = HandModel::default_median_male();
+        let centre = |j: JointId| model.chain(j.finger()).neutral_axis(j.position_in_chain()).1;
+        let y_of = |j: JointId| segment_frame(&model, j).expect("frame").column(1).into_owned();
+        let along = |x: &Vector3<f64>, d: Vector3<f64>| (d - x * x.dot(&d)).normalize();
+        let cases = [
+            (JointId::IndexCMC, Vector3::zeros()),
+            (JointId::IndexMCP_FE, centre(JointId::IndexCMC)),
+            (JointId::IndexMCP_AA, centre(JointId::IndexCMC)),
+            (JointId::IndexPIP, centre(JointId::IndexMCP_FE)),
+            (JointId::IndexDIP, centre(JointId::IndexPIP)),
+            (JointId::ThumbTMC_FE, Vector3::zeros()),
+            (JointId::ThumbTMC_AA, centre(JointId::ThumbTMC_FE)),
+            (JointId::ThumbMCP, centre(JointId::ThumbTMC_AA)),
+            (JointId::ThumbIP, centre(JointId::ThumbMCP)),
+        ];
+        for (joint, from) in cases {
+            let x = axis_in_hand(&model, joint);
+            let want = along(&x, centre(joint) - from);
+            assert!((y_of(joint) - want).norm() < 1e-12, "{joint:?}");
+        }
+        let x = axis_in_hand(&model, JointId::IndexPIP);
+        let distal = along(&x, centre(JointId::IndexDIP) - centre(JointId::IndexPIP));
+        let apart = y_of(JointId::IndexPIP).angle(&distal).to_degrees();
+        assert!((apart - 7.0).abs() < 0.5, "PIP: proximal and distal directions {apart} deg apart");
     }
 
     #[test]
