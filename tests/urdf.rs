@@ -133,7 +133,25 @@ fn models() -> Vec<(&'static str, HandModel)> {
             "left with axis overrides",
             overrides(HandModel::builder().side(Side::Left)).build().unwrap(),
         ),
+        ("right with changed beta1 and thumb", changed_geometry(Side::Right)),
+        ("left with changed beta1 and thumb", changed_geometry(Side::Left)),
     ]
+}
+
+/// Every long finger's beta1 away from its default (by +5, -4, +8, -6 deg), a scaled palm and a
+/// measured thumb (metacarpal from TMC_FE to MCP), with an axis override on top.
+fn changed_geometry(side: Side) -> HandModel {
+    let mut b = HandModel::builder().side(side).palm_scale(1.07);
+    for (f, delta) in Finger::LONG.into_iter().zip([5.0f64, -4.0, 8.0, -6.0]) {
+        let mut betas = HandModel::default_median_male().finger_geometry(f).unwrap().betas;
+        betas[0] += delta.to_radians();
+        b = b.finger_betas(f, betas).unwrap();
+    }
+    b.thumb_segment_lengths([0.047, 0.033, 0.026])
+        .unwrap()
+        .axis_override(JointId::IndexPIP, [0.05, 0.02, (1.0f64 - 0.05 * 0.05 - 0.02 * 0.02).sqrt()])
+        .build()
+        .unwrap()
 }
 
 /// Max position error over every joint origin and fingertip, and max rotation-matrix entry error

@@ -161,12 +161,12 @@ async fn pip_axis_in_hand(app: &TestApp, version: &str, theta: f64) -> (Vector3<
 }
 
 /// Columns x, y, z of the index PIP's proximal segment frame in the hand frame of `version`
-/// (which has no override of the PIP): x = the default axis (from FK), y = from the PIP's centre
-/// towards the DIP's, made orthogonal to x; z = x cross y.
+/// (which has no override of the PIP): x = the default axis (from FK), y = along the proximal
+/// phalanx, from the MCP's centre to the PIP's, made orthogonal to x; z = x cross y.
 async fn pip_segment_frame(app: &TestApp, version: &str) -> Matrix3<f64> {
     let (x, _) = pip_axis_in_hand(app, version, 0.5).await;
     let neutral = fk(app, version, vec![]).await;
-    let d = joint_centre(&neutral, INDEX_DIP) - joint_centre(&neutral, INDEX_PIP);
+    let d = joint_centre(&neutral, INDEX_PIP) - joint_centre(&neutral, INDEX_MCP_FE);
     let y = (d - x * x.dot(&d)).normalize();
     Matrix3::from_columns(&[x, y, x.cross(&y)])
 }
@@ -1592,9 +1592,10 @@ async fn chunks_and_recordings_are_limited_by_the_server() {
 }
 
 /// Every joint of both hands: the calibrated joint turns about the identified axis of its own
-/// proximal segment frame (x = the base's axis of the joint, y = towards the next distinct joint
-/// centre or the tip, from the base's joint frames at neutral and its URDF axes), and no other
-/// joint's axis changes.
+/// proximal segment frame (x = the base's axis of the joint, y = from the nearest distinct
+/// proximal joint centre, or the hand-frame origin for a chain's first joint, to the joint's
+/// centre, from the base's joint frames at neutral and its URDF axes), and no other joint's axis
+/// changes.
 #[tokio::test]
 async fn every_joint_of_both_hands_takes_the_identified_axis_of_its_segment_frame() {
     use handmodel::kinematics::JointId;
@@ -1631,12 +1632,15 @@ async fn every_joint_of_both_hands_takes_the_identified_axis_of_its_segment_fram
             let (rotation, centre) = frame_of(joint);
             let x = rotation * urdf_axis(&base_urdf, &name).normalize();
             let finger = joint.finger();
-            let next = finger.joints()[joint.position_in_chain() + 1..]
+            // The Wrist link's origin: the parent of CMC and (past the trapezium, whose origin
+            // is TMC_FE's centre) of TMC_FE.
+            let proximal = finger.joints()[..joint.position_in_chain()]
                 .iter()
+                .rev()
                 .map(|&k| frame_of(k).1)
                 .find(|c| (c - centre).norm() > 1e-6)
-                .unwrap_or_else(|| tip(&neutral, finger.index() as i32 + 1).0);
-            let d = next - centre;
+                .unwrap_or_else(Vector3::zeros);
+            let d = centre - proximal;
             let y = (d - x * x.dot(&d)).normalize();
             let segment = Matrix3::from_columns(&[x, y, x.cross(&y)]);
             let turned = segment.transpose() * (rotation * urdf_axis(&urdf, &name).normalize());

@@ -3,6 +3,7 @@
 
 mod auth;
 mod calibration;
+mod geometry;
 mod helpers;
 mod sessions;
 mod tam_normal;
