@@ -97,6 +97,15 @@ FINGERS = (
 HAND_LENGTH_M = 0.185
 BUCHHOLZ_INDEX_L1 = 0.374  # Buchholz et al. 1992, index metacarpal (CMC-MCP) / hand length
 URDF_SAMPLES = 50
+# beta1..beta4 (deg) of a version whose beta1 differs from the default of every long finger
+# (defaults: default_fingers.csv, index 2/0/7/-3, middle 0/-0.12/4.2/0, ring 0/-1.25/0.48/0,
+# little 0/1.31/1.64/0).
+CHANGED_BETAS_DEG = {
+    "FINGER_INDEX": (7.0, 0.0, 7.0, -3.0),
+    "FINGER_MIDDLE": (-4.0, -0.12, 4.2, 0.0),
+    "FINGER_RING": (6.0, -1.25, 0.48, 0.0),
+    "FINGER_LITTLE": (-5.0, 1.31, 1.64, 0.0),
+}
 URDF_TOLERANCE_M = 1e-9
 IK_SUCCESS_M = 1e-6
 
@@ -665,14 +674,39 @@ def check_out_of_range(ctx: Ctx):
 
 
 def check_urdf(ctx: Ctx):
+    m, c = ctx.m, ctx.c
+    version = ctx.need("version", "a model version")
+    default_betas = _urdf_matches_fk(ctx, version, "model.urdf")
+    # A version whose every long finger has a beta1 off the default (the metacarpal turns about
+    # the CMC axis, DESIGN.md section 3) and a measured thumb metacarpal (TMC_FE -> MCP).
+    patient = ctx.need("patient", "a patient")
+    spec = m.ModelSpec(
+        side=c.SIDE_RIGHT, hand_length_m=HAND_LENGTH_M, scaling_method=m.SCALING_METHOD_BUCHHOLZ_1992,
+        betas=[m.FingerBetas(finger=getattr(c, f), betas_rad=[math.radians(d) for d in deg])
+               for f, deg in CHANGED_BETAS_DEG.items()],
+        segment_overrides=[m.SegmentOverride(finger=c.FINGER_THUMB, segment=1, length_m=0.047)])
+    changed = ctx.models.CreateModelVersion(m.CreateModelVersionRequest(
+        parent=patient, spec=spec, changed_by="python-client", reason="changed beta1"), timeout=10)
+    check(changed.provenance.geometry_rules == 2,
+          f"a new version's provenance.geometry_rules: expected 2, got {changed.provenance.geometry_rules}")
+    before = ctx.tips(ctx.fk(joints={}))
+    after = ctx.tips(ctx.fk(model_ref=ctx.k.ModelRef(version=changed.name), joints={}))
+    moved = dist(before["FINGER_INDEX"], after["FINGER_INDEX"])
+    check(moved > 1e-3, f"changing the index beta1 by 5 deg moved its tip by only {moved:.3e} m")
+    changed_betas = _urdf_matches_fk(ctx, changed.name, "changed-beta1.urdf")
+    return f"{default_betas}; changed beta1 (index tip {moved * 1000:.2f} mm away at neutral): {changed_betas}"
+
+
+def _urdf_matches_fk(ctx: Ctx, version: str, file_name: str) -> str:
+    """Loads the version's URDF export in yourdfpy and compares its FK with the service's."""
     import numpy as np
     import yourdfpy
 
     m, c = ctx.m, ctx.c
-    version = ctx.need("version", "a model version")
+    ref = ctx.k.ModelRef(version=version)
     r = ctx.models.ExportUrdf(m.ExportUrdfRequest(name=version, modality=c.MODALITY_CIRCULAR), timeout=10)
     check(r.urdf.lstrip().startswith("<?xml") and "<robot" in r.urdf, f"ExportUrdf: not a URDF document: {r.urdf[:200]!r}")
-    path = ctx.workdir / "model.urdf"
+    path = ctx.workdir / file_name
     path.write_text(r.urdf)
     robot = yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=True,
                                build_collision_scene_graph=False, load_collision_meshes=False)
@@ -689,7 +723,7 @@ def check_urdf(ctx: Ctx):
                   f"{j.name} mimics {j.mimic.joint}, which is not an independent joint")
 
     # The independent (actuated) joints are the modality's coordinates as the service reports them.
-    coordinates = [f"{ctx.joint_name[v.joint]}_joint" for v in ctx.fk(q=ctx.q()).q]
+    coordinates = [f"{ctx.joint_name[v.joint]}_joint" for v in ctx.fk(model_ref=ref, q=ctx.q()).q]
     actuated = list(robot.actuated_joint_names)
     check(sorted(actuated) == sorted(coordinates),
           f"URDF independent joints {sorted(actuated)} != the service's circular coordinates {sorted(coordinates)}")
@@ -723,8 +757,8 @@ def check_urdf(ctx: Ctx):
 
         angles = {n: full[f"{n}_joint"] for n, _ in JOINTS}
         try:
-            by_joints = ctx.fk(joints=angles)
-            by_q = ctx.fk(q=ctx.q(**{n[:-len('_joint')]: v for n, v in cfg.items()}))
+            by_joints = ctx.fk(model_ref=ref, joints=angles)
+            by_q = ctx.fk(model_ref=ref, q=ctx.q(**{n[:-len('_joint')]: v for n, v in cfg.items()}))
         except grpc.RpcError as e:
             raise CheckFailed(f"sample {i}: FK refused a configuration inside the URDF's limits: "
                               f"{e.code()}: {e.details()}; q = {cfg}")
@@ -746,7 +780,7 @@ def check_urdf(ctx: Ctx):
     check(max_err_q < URDF_TOLERANCE_M, f"yourdfpy vs FK(q): max tip error {max_err_q:.3e} m >= {URDF_TOLERANCE_M} m")
     check(max_angle_diff < 1e-12,
           f"the URDF's mimic tags and the service's couplings disagree: max joint-angle difference {max_angle_diff:.3e} rad")
-    ctx.notes.append(f"URDF max tip error: {max_err_joints:.3e} m (joints input), {max_err_q:.3e} m (q input)")
+    ctx.notes.append(f"URDF {file_name} max tip error: {max_err_joints:.3e} m (joints input), {max_err_q:.3e} m (q input)")
     return (f"{URDF_SAMPLES} random configurations of the {len(actuated)} independent joints (index tip bounding "
             f"box diagonal {spread * 1000:.1f} mm): max fingertip error "
             f"{max_err_joints:.2e} m vs FK(joints), {max_err_q:.2e} m vs FK(q); mimic angles = service angles "
