@@ -149,7 +149,10 @@ fn changed_geometry(side: Side) -> HandModel {
     }
     b.thumb_segment_lengths([0.047, 0.033, 0.026])
         .unwrap()
-        .axis_override(JointId::IndexPIP, [0.05, 0.02, (1.0f64 - 0.05 * 0.05 - 0.02 * 0.02).sqrt()])
+        .axis_override(
+            JointId::IndexPIP,
+            [0.05, 0.02, (1.0f64 - 0.05 * 0.05 - 0.02 * 0.02).sqrt()],
+        )
         .build()
         .unwrap()
 }

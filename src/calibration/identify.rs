@@ -6,7 +6,8 @@
 //! - A mounting rotation `M` is the sensor's orientation in its segment's frame, so the segment's
 //!   orientation is `R_segment = R_sensor * M^-1`. Identity when not given.
 //! - The proximal segment frame at neutral: x = the joint's default flexion axis (positive rotation
-//!   flexes), y = along the segment towards distal, z = x cross y.
+//!   flexes), y = along the proximal segment, into the joint (`kinematics::segment_frame`),
+//!   z = x cross y.
 //! - The motion since the reference pose, in the proximal frame:
 //!   `R_i = (R_prox,i^T R_dist,i)(R_prox,0^T R_dist,0)^T`, with the reference pose the mean over
 //!   the static stretch at the start.

@@ -378,7 +378,11 @@ mod tests {
             .unwrap()
             .length_m;
         assert!((stored - 0.04459).abs() < 5e-6, "{stored}");
-        let urdf = [urdf_offset("ThumbTMC_AA"), urdf_offset("ThumbMCP"), urdf_offset("ThumbIP")];
+        let urdf = [
+            urdf_offset("ThumbTMC_AA"),
+            urdf_offset("ThumbMCP"),
+            urdf_offset("ThumbIP"),
+        ];
         for (got, want) in model.thumb_geometry().offsets.iter().zip(&urdf) {
             assert!((got - want).norm() < 1e-15, "{got:?} vs {want:?}");
         }

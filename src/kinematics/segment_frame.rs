@@ -147,7 +147,10 @@ mod tests {
         let x = axis_in_hand(&model, JointId::IndexPIP);
         let distal = along(&x, centre(JointId::IndexDIP) - centre(JointId::IndexPIP));
         let apart = y_of(JointId::IndexPIP).angle(&distal).to_degrees();
-        assert!((apart - 7.0).abs() < 0.5, "PIP: proximal and distal directions {apart} deg apart");
+        assert!(
+            (apart - 7.0).abs() < 0.5,
+            "PIP: proximal and distal directions {apart} deg apart"
+        );
     }
 
     #[test]

@@ -34,7 +34,11 @@ fn quat(q: Option<&proto::Quaternion>) -> UnitQuaternion<f64> {
 }
 
 fn centre(r: &proto::ForwardKinematicsResponse, joint: i32) -> Vector3<f64> {
-    let f = r.joint_frames.iter().find(|f| f.joint == joint).expect("the joint's frame");
+    let f = r
+        .joint_frames
+        .iter()
+        .find(|f| f.joint == joint)
+        .expect("the joint's frame");
     v3(f.pose.as_ref().expect("pose").position.as_ref())
 }
 
@@ -82,7 +86,11 @@ async fn fk_at(app: &TestApp, model: Source, input: Option<proto::PoseInput>) ->
         .into_inner()
 }
 
-async fn batch_fk(app: &TestApp, model: Source, inputs: Vec<proto::PoseInput>) -> Vec<proto::ForwardKinematicsResponse> {
+async fn batch_fk(
+    app: &TestApp,
+    model: Source,
+    inputs: Vec<proto::PoseInput>,
+) -> Vec<proto::ForwardKinematicsResponse> {
     let n = inputs.len();
     let mut stream = app
         .kinematics()
@@ -147,9 +155,18 @@ async fn the_papers_curvature_figures_hold_in_the_hand_frame() {
         hi = hi.max(d);
     }
     println!("MCP moved by {lo:.7e} .. {hi:.7e} m over 64,000 grid points");
-    assert!((lo - 2.2130e-3).abs() <= 1e-7 && (hi - 2.2130e-3).abs() <= 1e-7, "{lo} .. {hi}");
+    assert!(
+        (lo - 2.2130e-3).abs() <= 1e-7 && (hi - 2.2130e-3).abs() <= 1e-7,
+        "{lo} .. {hi}"
+    );
 
-    let pose = || coordinates(vec![jv(INDEX_MCP_FE, 90f64.to_radians()), jv(INDEX_MCP_AA, 0.0), jv(LITTLE_CMC, 0.0)]);
+    let pose = || {
+        coordinates(vec![
+            jv(INDEX_MCP_FE, 90f64.to_radians()),
+            jv(INDEX_MCP_AA, 0.0),
+            jv(LITTLE_CMC, 0.0),
+        ])
+    };
     let (x, y) = (fk_at(&app, curved, pose()).await, fk_at(&app, straight, pose()).await);
     let moved = (tip(&x, FINGER_INDEX).0 - tip(&y, FINGER_INDEX).0).norm();
     let base_origin = centre(&x, 1);
@@ -169,7 +186,13 @@ async fn raising_beta1_turns_each_long_finger_towards_extension_about_its_cmc_ax
     let base = app.create_model(&patient.name, spec(RIGHT, 0.185)).await;
     let flexed = |f: i32| {
         let b = (f - 1) * 5;
-        vec![jv(b + 1, 0.03), jv(b + 2, 0.6), jv(b + 3, 0.1), jv(b + 4, 0.45), jv(b + 5, 0.3)]
+        vec![
+            jv(b + 1, 0.03),
+            jv(b + 2, 0.6),
+            jv(b + 3, 0.1),
+            jv(b + 4, 0.45),
+            jv(b + 5, 0.3),
+        ]
     };
     let mut worst = 0.0f64;
     for finger in 1..=4 {
@@ -194,7 +217,10 @@ async fn raising_beta1_turns_each_long_finger_towards_extension_about_its_cmc_ax
         let at_cmc = fk_at(&app, version(&base), joints(vec![jv(cmc, 0.05)])).await;
         let turn = tip(&at_cmc, finger).1 * tip(&at_zero, finger).1.inverse();
         let axis: Unit<Vector3<f64>> = turn.axis().expect("the CMC turns the tip");
-        assert!((turn.angle() - 0.05).abs() < 1e-12, "positive CMC angles turn about +axis");
+        assert!(
+            (turn.angle() - 0.05).abs() < 1e-12,
+            "positive CMC angles turn about +axis"
+        );
         let pivot = centre(&at_zero, cmc);
         let about = Rotation3::from_axis_angle(&axis, -5f64.to_radians());
         let turned = |p: Vector3<f64>| pivot + about * (p - pivot);
@@ -206,12 +232,18 @@ async fn raising_beta1_turns_each_long_finger_towards_extension_about_its_cmc_ax
             if pose.is_empty() {
                 let moved = (centre(&new, cmc + 1) - centre(&old, cmc + 1)).norm();
                 let want = 2.0 * l1 * 2.5f64.to_radians().sin();
-                assert!((moved - want).abs() < 1e-9, "finger {finger}: MCP moved {moved} m, want {want} m");
+                assert!(
+                    (moved - want).abs() < 1e-9,
+                    "finger {finger}: MCP moved {moved} m, want {want} m"
+                );
             }
             for joint in cmc..cmc + 5 {
                 let e = (centre(&new, joint) - turned(centre(&old, joint))).norm();
                 worst = worst.max(e);
-                assert!(e < 1e-9, "finger {finger}, joint {joint}: {e} m off the turned position");
+                assert!(
+                    e < 1e-9,
+                    "finger {finger}, joint {joint}: {e} m off the turned position"
+                );
             }
             let (p_old, q_old) = tip(&old, finger);
             let (p_new, q_new) = tip(&new, finger);
@@ -219,7 +251,10 @@ async fn raising_beta1_turns_each_long_finger_towards_extension_about_its_cmc_ax
             let q_want = UnitQuaternion::from_rotation_matrix(&about) * q_old;
             assert!(q_new.angle_to(&q_want) < 1e-9, "finger {finger} tip orientation");
             for other in (1..=5).filter(|&o| o != finger) {
-                assert!((tip(&new, other).0 - tip(&old, other).0).norm() < 1e-15, "finger {other} moved");
+                assert!(
+                    (tip(&new, other).0 - tip(&old, other).0).norm() < 1e-15,
+                    "finger {other} moved"
+                );
             }
         }
     }
@@ -273,7 +308,10 @@ async fn the_thumb_metacarpal_is_the_stored_length_from_tmc_fe_to_the_mcp() {
         let r = fk_at(&app, Source::Version(v.name.clone()), joints(vec![])).await;
         let got = (centre(&r, THUMB_MCP) - centre(&r, THUMB_TMC_FE)).norm();
         println!("{what}: TMC_FE -> MCP {got:.9} m, stored {stored:.9} m");
-        assert!((got - stored).abs() < 1e-9, "{what}: TMC_FE -> MCP {got} m, stored {stored} m");
+        assert!(
+            (got - stored).abs() < 1e-9,
+            "{what}: TMC_FE -> MCP {got} m, stored {stored} m"
+        );
     }
     // The scaled TMC_FE -> TMC_AA offset at 200 mm: 7.76 mm x 200/174 = 8.92 mm.
     for length in [0.0089, 0.005] {
@@ -352,8 +390,14 @@ async fn versions_stored_before_the_geometry_rules_keep_their_geometry() {
             .await
             .expect("the old version reads")
             .into_inner();
-        assert_eq!(stored.provenance.as_ref().expect("provenance").geometry_rules, 1, "{name}");
-        let again = app.create_model(fixture["patient"].as_str().unwrap(), stored.spec.clone().expect("spec")).await;
+        assert_eq!(
+            stored.provenance.as_ref().expect("provenance").geometry_rules,
+            1,
+            "{name}"
+        );
+        let again = app
+            .create_model(fixture["patient"].as_str().unwrap(), stored.spec.clone().expect("spec"))
+            .await;
         assert_eq!(again.provenance.as_ref().expect("provenance").geometry_rules, 2);
         let mut changed = 0.0f64;
         for pose in v["poses"].as_array().expect("poses") {
@@ -367,14 +411,22 @@ async fn versions_stored_before_the_geometry_rules_keep_their_geometry() {
     }
     println!("the same specs under the current rules move by up to {moved_by_rules:?} m");
     // Non-default beta1 and a Buchholz or measured thumb move; the uniform 174 mm default does not.
-    assert!(moved_by_rules[0] > 1e-3 && moved_by_rules[1] > 1e-3, "{moved_by_rules:?}");
+    assert!(
+        moved_by_rules[0] > 1e-3 && moved_by_rules[1] > 1e-3,
+        "{moved_by_rules:?}"
+    );
     assert!(moved_by_rules[2] < 1e-12, "{moved_by_rules:?}");
 
     // A calibration of an old version changes its joint's axis only.
     let first = &versions[0];
     let base = first["name"].as_str().unwrap();
     let recording = app
-        .upload(orientation_upload(fixture["patient"].as_str().unwrap(), INDEX_DIP, RIGHT, &hinge_recording(7)))
+        .upload(orientation_upload(
+            fixture["patient"].as_str().unwrap(),
+            INDEX_DIP,
+            RIGHT,
+            &hinge_recording(7),
+        ))
         .await
         .expect("upload");
     let applied = app
@@ -396,5 +448,8 @@ async fn versions_stored_before_the_geometry_rules_keep_their_geometry() {
     assert!(recorded_pose(neutral).is_empty());
     let r = fk_at(&app, Source::Version(applied.name.clone()), joints(vec![])).await;
     let e = largest_difference(neutral, &r);
-    assert!(e < 1e-12, "the calibrated old version at neutral is {e} m from its base");
+    assert!(
+        e < 1e-12,
+        "the calibrated old version at neutral is {e} m from its base"
+    );
 }
