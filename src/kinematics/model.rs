@@ -581,7 +581,8 @@ fn resolve_thumb(
             // |o + t u| = metacarpal for the scaled offset o and the leg's URDF direction u:
             // t = -(o.u) + sqrt((o.u)^2 - |o|^2 + metacarpal^2), positive iff metacarpal > |o|.
             let o = Vector3::from(defaults::urdf_joint("ThumbTMC_AA").origin_xyz) * palm_scale;
-            if !(metacarpal > o.norm()) {
+            // The setter checked that `metacarpal` is finite and positive.
+            if metacarpal <= o.norm() {
                 return Err(ModelError::ThumbMetacarpalTooShort {
                     length: metacarpal,
                     offset: o.norm(),
