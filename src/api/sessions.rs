@@ -256,6 +256,7 @@ fn metrics_to_proto(m: &SessionMetrics) -> proto::SessionMetrics {
                 })
                 .collect(),
             repetitions: m.smoothness.repetitions,
+            repetition_rule: m.smoothness.repetition_rule.clone(),
             sparc_median: m.smoothness.sparc_median,
             ldlj_median: m.smoothness.ldlj_median,
         }),

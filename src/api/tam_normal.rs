@@ -197,6 +197,7 @@ mod tests {
                 segmentation_rule: String::new(),
                 movements: Vec::new(),
                 repetitions: 0,
+                repetition_rule: String::new(),
                 sparc_median: 0.0,
                 ldlj_median: 0.0,
             },

@@ -8,12 +8,14 @@
 //! * [`smoothness`]: SPARC and LDLJ of a speed profile, and resampling to a uniform rate.
 //! * [`clinical`]: per joint active range and peak angular speed, per finger TAM with the ASSH
 //!   grade, and the Strickland PIP+DIP score.
+//! * [`repetitions`]: flexion-extension cycles of a flexion signal (turning points with hysteresis).
 //! * [`trend`]: the least squares trend per week of a metric series, with its standard error.
 //! * [`series`]: progress series of stored session metrics (baseline, change, weekly trend, band).
 //! * [`chart`]: an SVG chart of progress series (plotters, in memory).
 
 pub mod chart;
 pub mod clinical;
+pub mod repetitions;
 pub mod series;
 pub mod smoothness;
 pub mod trend;
@@ -23,13 +25,14 @@ pub use clinical::{
     JointArc, JointRange, STRICKLAND_NORMAL_DEG, StricklandGrade, StricklandScore, TAM_NORMAL_DEG, TamGrade, TamScore,
     joint_range, strickland, tam, tam_deg, tam_grade,
 };
+pub use repetitions::rising_swings;
 pub use series::{
     MetricKind, MetricScope, MetricSelector, MetricSeries, SelectorError, SeriesPoint, SessionPoint, WeeklyTrend,
     build_series,
 };
 pub use smoothness::{
-    LDLJ_RESAMPLE_HZ, MovementSmoothness, Resampled, SparcParams, dimensionless_jerk, ldlj, movement_smoothness,
-    resample_uniform, sparc,
+    LDLJ_RESAMPLE_HZ, MovementSmoothness, Resampled, SparcParams, dimensionless_jerk, dimensionless_jerk_over, ldlj,
+    movement_ldlj, movement_smoothness, resample_uniform, sparc,
 };
 pub use trend::{SECONDS_PER_WEEK, Trend, weekly_trend};
 

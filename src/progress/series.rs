@@ -697,6 +697,7 @@ pub(crate) mod tests {
             smoothness: Smoothness {
                 segmentation_rule: "test".into(),
                 repetitions: movements.len() as u32,
+                repetition_rule: "test".into(),
                 sparc_median: if movements.is_empty() { 0.0 } else { -1.6 },
                 ldlj_median: if movements.is_empty() { 0.0 } else { -7.0 },
                 movements,

@@ -178,8 +178,19 @@ fn peak_magnitude(spectrum: &[Complex<f64>]) -> f64 {
 ///
 /// Returns NaN for fewer than 3 samples, a non-finite sample, an all-zero profile or bad `fs`.
 pub fn dimensionless_jerk(speed: &[f64], fs: f64) -> f64 {
+    dimensionless_jerk_over(speed, fs, speed.len() as f64 / fs)
+}
+
+/// [`dimensionless_jerk`] with the movement's duration `duration_s` as `T` instead of `n / fs`.
+///
+/// NaN also for a non-positive or non-finite duration.
+pub fn dimensionless_jerk_over(speed: &[f64], fs: f64, duration_s: f64) -> f64 {
     let n = speed.len();
-    if n < 3 || !(fs > 0.0 && fs.is_finite()) || speed.iter().any(|x| !x.is_finite()) {
+    if n < 3
+        || !(fs > 0.0 && fs.is_finite())
+        || !(duration_s > 0.0 && duration_s.is_finite())
+        || speed.iter().any(|x| !x.is_finite())
+    {
         return f64::NAN;
     }
     let v_peak = speed.iter().fold(0.0_f64, |m, x| m.max(x.abs()));
@@ -187,7 +198,7 @@ pub fn dimensionless_jerk(speed: &[f64], fs: f64) -> f64 {
         return f64::NAN;
     }
     let dt = 1.0 / fs;
-    let duration = n as f64 * dt;
+    let duration = duration_s;
     let sum_sq: f64 = speed
         .windows(3)
         .map(|w| {
@@ -203,6 +214,16 @@ pub fn dimensionless_jerk(speed: &[f64], fs: f64) -> f64 {
 /// [`dimensionless_jerk`]).
 pub fn ldlj(speed: &[f64], fs: f64) -> f64 {
     -(-dimensionless_jerk(speed, fs)).ln()
+}
+
+/// LDLJ of one movement whose speed is sampled from its first to its last sample at `fs`:
+/// `-ln(T^3 / v_peak^2 * sum(jerk^2) / fs)` as [`ldlj`], but with `T = (n - 1) / fs`, the time
+/// from the first to the last sample (the movement's `end_s - start_s`). The reference code's
+/// `T = n / fs` counts one sample interval more than the movement lasts: for a 1 s movement at
+/// 100 Hz that lowers LDLJ by `3 ln(1.01) = 0.03`.
+pub fn movement_ldlj(speed: &[f64], fs: f64) -> f64 {
+    let duration = speed.len().saturating_sub(1) as f64 / fs;
+    -(-dimensionless_jerk_over(speed, fs, duration)).ln()
 }
 
 /// A signal on a uniform time grid.

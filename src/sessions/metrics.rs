@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::kinematics::{Finger, HandModel, JOINT_COUNT, JointId, Modality, ModalityModel};
 use crate::progress::{
     self, JointArc, JointRange, LDLJ_RESAMPLE_HZ, MetricsError, SparcParams, StricklandGrade, TAM_NORMAL_DEG, TamGrade,
-    joint_range, ldlj, resample_uniform, sparc, strickland, tam_grade,
+    joint_range, movement_ldlj, resample_uniform, rising_swings, sparc, strickland, tam_grade,
 };
 
 /// Everything stored about a closed session's movement.
@@ -86,7 +86,12 @@ pub struct Smoothness {
     /// The rule that found the movements, in words (stored with the values).
     pub segmentation_rule: String,
     pub movements: Vec<Movement>,
+    /// Flexion-extension cycles by [`repetition_rule`] (sessions stored before that rule hold
+    /// the number of movements, and an empty `repetition_rule`).
     pub repetitions: u32,
+    /// How repetitions were counted, in words (stored with the value).
+    #[serde(default)]
+    pub repetition_rule: String,
     /// Medians over the movements; 0 without movements.
     pub sparc_median: f64,
     pub ldlj_median: f64,
@@ -133,6 +138,14 @@ pub const MOVEMENT_MERGE_GAP_S: f64 = 0.1;
 /// cost of SPARC, whose FFT grows with the movement's length.
 pub const MOVEMENT_MAX_DURATION_S: f64 = 10.0;
 
+/// A repetition is a flexion swing of at least this fraction of the session's range of the
+/// flexion signal (and at least [`REPETITION_MIN_SWING_RAD`]).
+pub const REPETITION_HYSTERESIS_FRACTION: f64 = 0.25;
+
+/// The smallest swing of the flexion signal that counts, radians: a hand at rest with sensor
+/// noise counts no repetition.
+pub const REPETITION_MIN_SWING_RAD: f64 = 0.05;
+
 /// The samples of a session, already turned into joint angles.
 #[derive(Debug, Clone, Copy)]
 pub struct SessionSamples<'a> {
@@ -178,7 +191,7 @@ pub fn segmentation_rule(coordinates: &[JointId]) -> String {
          {min_s} s, then extended on each side to the nearest local minimum of the speed; a movement \
          longer than {max_s} s is split at the lowest speed of its middle half, repeatedly, until no \
          part exceeds {max_s} s; SPARC (fc {fc} Hz, threshold {amp}, pad level {pad}) and LDLJ on \
-         each movement's {hz} Hz speed; repetitions = number of movements",
+         each movement's {hz} Hz speed, LDLJ with T = end - start of the movement",
         hz = SEGMENTATION_HZ,
         min_s = MOVEMENT_MIN_DURATION_S,
         pct = MOVEMENT_THRESHOLD_FRACTION * 100.0,
@@ -189,6 +202,53 @@ pub fn segmentation_rule(coordinates: &[JointId]) -> String {
         amp = SparcParams::default().amp_threshold,
         pad = SparcParams::default().pad_level,
     )
+}
+
+/// The repetition rule in words, with its numbers (stored with the value).
+pub fn repetition_rule(flexion: &[JointId]) -> String {
+    let names: Vec<&str> = flexion.iter().map(|j| j.name()).collect();
+    let signal = if names.is_empty() {
+        "no measured independent flexion coordinate: no repetitions".to_owned()
+    } else {
+        names.join(" + ")
+    };
+    format!(
+        "repetitions = flexion-extension cycles of the flexion signal (sum of the measured independent \
+         flexion coordinates, abduction left out: {signal}), one per rising swing between turning points \
+         with a hysteresis of {pct} % of the signal's range over the session (at least {floor} rad): \
+         a turn counts once the signal has moved that far back from its extreme; a closure the \
+         session ends on counts, an opening alone does not",
+        pct = REPETITION_HYSTERESIS_FRACTION * 100.0,
+        floor = REPETITION_MIN_SWING_RAD,
+    )
+}
+
+/// The independent coordinates of a session that flex (abduction, `*_AA`, left out).
+fn flexion_coordinates(coordinates: &[JointId]) -> Vec<JointId> {
+    coordinates
+        .iter()
+        .copied()
+        .filter(|j| !j.name().ends_with("_AA"))
+        .collect()
+}
+
+/// Flexion-extension cycles (see [`repetition_rule`]) of the row-major joint angles.
+fn count_repetitions(joints: &[f64], flexion: &[JointId]) -> u32 {
+    if flexion.is_empty() {
+        return 0;
+    }
+    let idx: Vec<usize> = flexion.iter().map(|j| j.index()).collect();
+    let signal = || {
+        joints
+            .chunks_exact(JOINT_COUNT)
+            .map(|row| idx.iter().map(|&k| row[k]).sum::<f64>())
+    };
+    let (lo, hi) = signal().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)));
+    if !(hi - lo).is_finite() {
+        return 0;
+    }
+    let hysteresis = (REPETITION_HYSTERESIS_FRACTION * (hi - lo)).max(REPETITION_MIN_SWING_RAD);
+    rising_swings(signal(), hysteresis)
 }
 
 /// Computes the metrics of a closed session.
@@ -428,15 +488,18 @@ pub fn graded_tam(f: &FingerMetrics, other_hand_tam_deg: Option<f64>) -> FingerM
 /// The speed profile, its segmentation and the smoothness of each movement.
 fn smoothness(t: &[f64], joints: &[f64], coordinates: &[JointId]) -> Result<Smoothness, MetricsError> {
     let segmentation_rule = segmentation_rule(coordinates);
-    let none = |segmentation_rule| Smoothness {
-        segmentation_rule,
-        movements: Vec::new(),
-        repetitions: 0,
-        sparc_median: 0.0,
-        ldlj_median: 0.0,
-    };
+    let flexion = flexion_coordinates(coordinates);
+    let repetition_rule = repetition_rule(&flexion);
+    let repetitions = count_repetitions(joints, &flexion);
     if t.len() < 2 || coordinates.is_empty() {
-        return Ok(none(segmentation_rule));
+        return Ok(Smoothness {
+            segmentation_rule,
+            movements: Vec::new(),
+            repetitions,
+            repetition_rule,
+            sparc_median: 0.0,
+            ldlj_median: 0.0,
+        });
     }
     let speed = coordinate_speed(t, joints, coordinates);
     let uniform = resample_uniform(t, &speed, SEGMENTATION_HZ)?;
@@ -449,7 +512,7 @@ fn smoothness(t: &[f64], joints: &[f64], coordinates: &[JointId]) -> Result<Smoo
                 start_s: uniform.t[a],
                 end_s: uniform.t[b],
                 sparc: finite_or_zero(sparc(v, SEGMENTATION_HZ, SparcParams::default())),
-                ldlj: finite_or_zero(ldlj(v, SEGMENTATION_HZ)),
+                ldlj: finite_or_zero(movement_ldlj(v, SEGMENTATION_HZ)),
                 peak_speed_rad_s: v.iter().copied().fold(0.0, f64::max),
             }
         })
@@ -458,7 +521,8 @@ fn smoothness(t: &[f64], joints: &[f64], coordinates: &[JointId]) -> Result<Smoo
     let ldlj_median = median(movements.iter().map(|m| m.ldlj));
     Ok(Smoothness {
         segmentation_rule,
-        repetitions: u32::try_from(movements.len()).unwrap_or(u32::MAX),
+        repetitions,
+        repetition_rule,
         movements,
         sparc_median,
         ldlj_median,
@@ -957,7 +1021,8 @@ mod tests {
         for reps in [2, 5, 8] {
             let m = compute(&c, &repetitions_session(reps));
             let sm = &m.smoothness;
-            assert_eq!(sm.repetitions as usize, reps);
+            // Each movement is half a cycle (flex, then extend): the closures are the flexions.
+            assert_eq!(sm.repetitions as usize, reps.div_ceil(2));
             assert_eq!(sm.movements.len(), reps);
             for (k, mv) in sm.movements.iter().enumerate() {
                 let start = 1.0 + 2.0 * k as f64;
@@ -983,8 +1048,109 @@ mod tests {
         let glitch = 250 * JOINT_COUNT + JointId::IndexMCP_FE.index();
         s.joints[glitch] += 0.5;
         let m = compute(&c, &s);
-        assert_eq!(m.smoothness.repetitions, 3);
+        assert_eq!(m.smoothness.movements.len(), 3);
+        // Flex, extend, flex: two closures; the spike at the top only turns the signal earlier.
+        assert_eq!(m.smoothness.repetitions, 2);
         assert!(m.joints[0].peak_speed_rad_s > 20.0);
+    }
+
+    /// Minimum-jerk position from 0 to 1 over `[0, 1]` (0 before, 1 after).
+    fn min_jerk(u: f64) -> f64 {
+        let u = u.clamp(0.0, 1.0);
+        u * u * u * (10.0 - 15.0 * u + 6.0 * u * u)
+    }
+
+    #[test]
+    fn the_readme_tours_three_fist_closures_in_6_s_count_3() {
+        // The tour's samples: the nine circular coordinates in the model's order, values
+        // f, 0, f, f, 0.13, f, 0, 0, 0.5 f with f = 0.35 (1 - cos(2 pi t / 2)), t = k / 100.
+        let model = HandModel::default_median_male();
+        let coords = model.modality(Modality::Circular).coordinates().to_vec();
+        assert_eq!(coords.len(), 9);
+        let s = Session::from_fn(600, |t, q| {
+            let f = 0.35 * (1.0 - (2.0 * PI * t / 2.0).cos());
+            for (j, v) in coords.iter().zip([f, 0.0, f, f, 0.13, f, 0.0, 0.0, 0.5 * f]) {
+                q[j.index()] = v;
+            }
+        });
+        let m = compute(&ctx(&model, Modality::Circular, &coords), &s);
+        assert_eq!(m.smoothness.repetitions, 3, "{:?}", m.smoothness.repetition_rule);
+        assert!(m.smoothness.repetition_rule.contains("25 % of the signal's range"));
+        assert!(!m.smoothness.repetition_rule.contains("_AA"));
+    }
+
+    #[test]
+    fn two_hundred_and_fifty_noisy_cycles_count_250() {
+        // 250 closures over 500 s (2 s each, no pause), 0 to 1.2 rad, with uniform noise of
+        // +-0.03 rad on every sample: the movement segmentation sees one continuous motion.
+        let model = HandModel::default_median_male();
+        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut noise = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            0.06 * ((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5)
+        };
+        let s = Session::from_fn(50_000, |t, q| {
+            q[JointId::IndexMCP_FE.index()] = 0.6 * (1.0 - (PI * t).cos()) + noise();
+        });
+        let m = compute(&ctx(&model, Modality::Circular, &[JointId::IndexMCP_FE]), &s);
+        assert_eq!(m.smoothness.repetitions, 250);
+        assert!(m.smoothness.movements.len() < 250, "{}", m.smoothness.movements.len());
+    }
+
+    #[test]
+    fn separated_minimum_jerk_closures_keep_their_movements_and_count_one_each() {
+        // Five closures: 1 s minimum-jerk flexion to 1 rad, 0.5 s hold, 1 s extension, 1 s rest.
+        let model = HandModel::default_median_male();
+        let s = Session::from_fn(1 + 100 + 5 * 350, |t, q| {
+            let u = t - 1.0;
+            let k = (u / 3.5).floor().clamp(0.0, 4.0);
+            let w = u - 3.5 * k;
+            q[JointId::IndexMCP_FE.index()] = if u < 0.0 {
+                0.0
+            } else {
+                min_jerk(w) - min_jerk(w - 1.5)
+            };
+        });
+        let m = compute(&ctx(&model, Modality::Circular, &[JointId::IndexMCP_FE]), &s);
+        assert_eq!(m.smoothness.repetitions, 5);
+        // Every flexion and every extension is its own movement, as before.
+        assert_eq!(m.smoothness.movements.len(), 10);
+        for (k, mv) in m.smoothness.movements.iter().enumerate() {
+            let start = 1.0 + 3.5 * (k / 2) as f64 + 1.5 * (k % 2) as f64;
+            assert!(
+                close(mv.start_s, start - 0.01, 1e-9) && close(mv.end_s, start + 1.01, 1e-9),
+                "{k}: {mv:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_one_second_minimum_jerk_stroke_has_the_closed_form_ldlj() {
+        // Closed form: v = 30 u^2 (1 - u)^2 over T = 1 s, v_peak = 1.875, integral of
+        // (d2v/dt2)^2 = 720, so the dimensionless jerk is 720 / 1.875^2 = 204.8.
+        let model = HandModel::default_median_male();
+        let s = Session::from_fn(301, |t, q| q[JointId::IndexMCP_FE.index()] = min_jerk(t - 1.0));
+        let m = compute(&ctx(&model, Modality::Circular, &[JointId::IndexMCP_FE]), &s);
+        assert_eq!(m.smoothness.movements.len(), 1);
+        let mv = &m.smoothness.movements[0];
+        let closed_form = -(204.8_f64.ln());
+        assert!(close(closed_form, -5.322, 5e-4));
+        assert!(close(mv.ldlj, closed_form, 0.02), "{} vs {closed_form}", mv.ldlj);
+        // The reference code's duration n / fs (one interval more) is 0.03 lower.
+        let speed: Vec<f64> = {
+            let coords = [JointId::IndexMCP_FE];
+            let v = coordinate_speed(&s.t, &s.joints, &coords);
+            v[99..=201].to_vec()
+        };
+        assert!(close(movement_ldlj(&speed, HZ), mv.ldlj, 1e-12));
+        assert!(close(
+            progress::ldlj(&speed, HZ) - mv.ldlj,
+            -3.0 * (103.0_f64 / 102.0).ln(),
+            1e-9
+        ));
+        assert_eq!(m.smoothness.repetitions, 1);
     }
 
     #[test]
