@@ -64,6 +64,7 @@ pub const METHODS: &[Method] = methods![
     "SessionService" / "StreamSessionSamples": Read,
     "SessionService" / "GetProgress": Read,
     "SessionService" / "RenderProgressChart": Read,
+    "SessionService" / "RenderProgressReport": Read,
     "SessionService" / "DeleteSession": Write,
     "ClinicService" / "GetCaller": Read,
 ];

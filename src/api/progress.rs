@@ -12,8 +12,12 @@ use super::sessions::{stored_metrics, time_filter};
 use super::tam_normal::{MetricsReader, TamNormals};
 use crate::domain::{ClinicId, PatientId, SessionName};
 use crate::kinematics::Side;
-use crate::progress::chart::{DEFAULT_HEIGHT, DEFAULT_WIDTH};
-use crate::progress::{ChartError, MetricKind, MetricSelector, MetricSeries, SessionPoint, build_series, render_svg};
+use crate::progress::chart::{DEFAULT_WIDTH, Rendered, check_size};
+use crate::progress::figures::{self, DefaultContext, TamNormalInUse, default_chart, default_selectors, series_chart};
+use crate::progress::report::{
+    FingerTam, REPORT_CHART_WIDTH, ReportInput, ReportSession, ReportTrend, report_html, table_row_count,
+};
+use crate::progress::{ChartError, MetricKind, MetricSelector, MetricSeries, SessionPoint, build_series, render};
 use crate::proto;
 use crate::sessions::SessionMetrics;
 use crate::store::{Micros, StoreError};
@@ -207,9 +211,14 @@ async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query)
     Ok(out)
 }
 
-/// The series of a query and the number of sessions behind them. TAM % and grades are those of
-/// the normal chosen now (src/api/tam_normal.rs), not necessarily those stored.
-async fn series(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiResult<(Vec<MetricSeries>, u32)> {
+/// The sessions of a query, graded against the normal chosen now (src/api/tam_normal.rs), not
+/// necessarily the one stored, with the normals that graded them.
+struct Loaded {
+    found: Vec<Found>,
+    normals: TamNormals,
+}
+
+async fn load(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiResult<Loaded> {
     let (normals, mut found) = tokio::try_join!(
         TamNormals::load(reader, clinic, q.patient, |s| s == q.side),
         session_metrics(reader, clinic, q)
@@ -219,6 +228,11 @@ async fn series(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiRe
             f.metrics = Arc::new(m);
         }
     }
+    Ok(Loaded { found, normals })
+}
+
+/// The series of `selectors` (or of the query's) over loaded sessions.
+fn series_of(q: &Query, found: &[Found], selectors: Option<&[MetricSelector]>) -> Vec<MetricSeries> {
     let names: Vec<String> = found
         .iter()
         .map(|f| {
@@ -231,17 +245,23 @@ async fn series(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiRe
         .collect();
     let points: Vec<SessionPoint> = names
         .iter()
-        .zip(&found)
+        .zip(found)
         .map(|(name, f)| SessionPoint {
             session: name,
             start_time_s: f.start_time as f64 / 1e6,
             metrics: f.metrics.as_ref(),
         })
         .collect();
-    Ok((
-        build_series(&points, &q.selectors, q.finger, q.joint),
-        found.len() as u32,
-    ))
+    match selectors {
+        Some(sel) => build_series(&points, sel, None, None),
+        None => build_series(&points, &q.selectors, q.finger, q.joint),
+    }
+}
+
+/// The series of a query and the number of sessions behind them.
+async fn series(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiResult<(Vec<MetricSeries>, u32)> {
+    let loaded = load(reader, clinic, q).await?;
+    Ok((series_of(q, &loaded.found, None), loaded.found.len() as u32))
 }
 
 fn micros_of(t_s: f64) -> i64 {
@@ -294,20 +314,75 @@ pub async fn progress(
     })
 }
 
-fn size(field: &str, v: u32, default: u32) -> ApiResult<u32> {
-    let v = if v == 0 { default } else { v };
-    if !(crate::progress::chart::MIN_SIZE..=crate::progress::chart::MAX_SIZE).contains(&v) {
-        return Err(ApiError::field(
-            field,
-            "CHART_SIZE_INVALID",
-            format!(
-                "{v} px is outside {}..={}",
-                crate::progress::chart::MIN_SIZE,
-                crate::progress::chart::MAX_SIZE
-            ),
-        ));
+/// A requested chart size: width 0 means 800, height 0 what the panels need.
+fn size(width: u32, height: u32) -> ApiResult<(u32, u32)> {
+    let width = if width == 0 { DEFAULT_WIDTH } else { width };
+    check_size(width, height).map_err(|e| match e {
+        ChartError::BadSize { dimension, .. } => ApiError::field(dimension, "CHART_SIZE_INVALID", e.to_string()),
+    })?;
+    Ok((width, height))
+}
+
+/// The chart of a query: the default chart when it names no metric, finger or joint, else the
+/// series it names (or lists) laid out by the same rules; with the rendered session count.
+async fn chart_of(
+    reader: MetricsReader<'_>,
+    clinic: ClinicId,
+    q: &Query,
+    width: u32,
+    height: u32,
+) -> ApiResult<(Rendered, usize, Loaded, String)> {
+    let (patient, loaded) = tokio::try_join!(
+        async {
+            reader
+                .patients
+                .get_patient(clinic, q.patient.0)
+                .await
+                .map_err(ApiError::from)
+        },
+        load(reader, clinic, q)
+    )?;
+    let side = match q.side {
+        Side::Left => "left",
+        Side::Right => "right",
+    };
+    let default = q.selectors.is_empty() && q.finger.is_none() && q.joint.is_none();
+    let (chart, count) = if default {
+        let series = series_of(q, &loaded.found, Some(&default_selectors()));
+        let title = figures::title(&patient.clinic_reference, side, figures::time_span(&series));
+        let ctx = DefaultContext {
+            other_hand: loaded
+                .found
+                .last()
+                .and_then(|f| loaded.normals.other_hand_ranges(q.side, &f.modality, &f.exercise))
+                .copied(),
+            tam_normal: tam_normal_in_use(&loaded.found),
+        };
+        let chart = default_chart(title, &series, &ctx);
+        (chart, series.len())
+    } else {
+        let series = series_of(q, &loaded.found, None);
+        let title = figures::title(&patient.clinic_reference, side, figures::time_span(&series));
+        (series_chart(title, &series), series.len())
+    };
+    let rendered = render(&chart, width, height).map_err(|e| match e {
+        ChartError::BadSize { dimension, .. } => ApiError::field(dimension, "CHART_SIZE_INVALID", e.to_string()),
+    })?;
+    Ok((rendered, count, loaded, chart.title))
+}
+
+/// Which normal graded the fingers of the sessions (None without fingers).
+fn tam_normal_in_use(found: &[Found]) -> Option<TamNormalInUse> {
+    let flags: Vec<bool> = found
+        .iter()
+        .flat_map(|f| f.metrics.fingers.iter().map(|x| x.normal_from_other_hand))
+        .collect();
+    match (flags.iter().any(|x| *x), flags.iter().all(|x| *x)) {
+        _ if flags.is_empty() => None,
+        (true, true) => Some(TamNormalInUse::OtherHand),
+        (true, false) => Some(TamNormalInUse::Mixed),
+        (false, _) => Some(TamNormalInUse::Population),
     }
-    Ok(v)
 }
 
 /// RenderProgressChart against any store.
@@ -316,27 +391,100 @@ pub async fn chart(
     clinic: ClinicId,
     r: &proto::RenderProgressChartRequest,
 ) -> ApiResult<proto::ProgressChart> {
-    let width = size("width", r.width, DEFAULT_WIDTH)?;
-    let height = size("height", r.height, DEFAULT_HEIGHT)?;
+    let (width, height) = size(r.width, r.height)?;
     let request = r
         .query
         .as_ref()
         .ok_or_else(|| ApiError::field("query", "FIELD_REQUIRED", "the progress query is required"))?;
     let q = query("query.", request)?;
     super::record_patient(&q.patient);
-    let (series, _) = series(reader, clinic, &q).await?;
-    let side = if request.side == proto::Side::Left as i32 {
-        "left"
-    } else {
-        "right"
-    };
-    let title = format!("Progress, {side} hand");
-    let svg = render_svg(&series, width, height, &title).map_err(|e| match e {
-        ChartError::BadSize { dimension, .. } => ApiError::field(dimension, "CHART_SIZE_INVALID", e.to_string()),
-        ChartError::Render(_) => ApiError::Store(StoreError::Corrupt(e.to_string())),
-    })?;
+    let (rendered, series_count, _, _) = chart_of(reader, clinic, &q, width, height).await?;
     Ok(proto::ProgressChart {
-        svg,
-        series_count: series.len() as u32,
+        svg: rendered.svg,
+        series_count: series_count as u32,
+        height: rendered.height.ceil() as u32,
+        panel_count: rendered.panels.len() as u32,
+    })
+}
+
+/// RenderProgressReport against any store.
+pub async fn report(
+    reader: MetricsReader<'_>,
+    clinic: ClinicId,
+    r: &proto::RenderProgressReportRequest,
+) -> ApiResult<proto::ProgressReport> {
+    let request = r
+        .query
+        .as_ref()
+        .ok_or_else(|| ApiError::field("query", "FIELD_REQUIRED", "the progress query is required"))?;
+    let q = query("query.", request)?;
+    super::record_patient(&q.patient);
+    let (rendered, _, loaded, title) = chart_of(reader, clinic, &q, REPORT_CHART_WIDTH, 0).await?;
+    let sessions: Vec<ReportSession> = loaded
+        .found
+        .iter()
+        .map(|f| ReportSession {
+            start_time_s: f.start_time as f64 / 1e6,
+            exercise: f.exercise.clone(),
+            duration_s: f.metrics.duration_s,
+            fingers: f
+                .metrics
+                .fingers
+                .iter()
+                .map(|x| FingerTam {
+                    finger: x.finger,
+                    tam_deg: x.tam_deg,
+                    percent_of_normal: x.tam_percent_of_normal,
+                    grade: x.tam_grade,
+                })
+                .collect(),
+        })
+        .collect();
+    let mut trend_selectors: Vec<MetricSelector> = crate::kinematics::Finger::ALL
+        .iter()
+        .map(|&f| MetricSelector::finger(MetricKind::TamPercent, f))
+        .collect();
+    trend_selectors.extend([
+        MetricSelector::session(MetricKind::Sparc),
+        MetricSelector::session(MetricKind::Repetitions),
+    ]);
+    let trends = series_of(&q, &loaded.found, Some(&trend_selectors))
+        .into_iter()
+        .filter(|s| !s.points.is_empty())
+        .map(|s| ReportTrend {
+            label: s.metric.label(),
+            unit: match s.unit {
+                "1" => String::new(),
+                u => u.to_owned(),
+            },
+            points: s.trend.points,
+            change_from_baseline: s.change_from_baseline,
+            slope_per_week: s.trend.slope_per_week,
+            slope_stderr: s.trend.slope_stderr,
+            better: match s.metric.kind {
+                MetricKind::Sparc => "closer to 0 (smoother)",
+                MetricKind::Repetitions => "as prescribed",
+                _ => "higher",
+            },
+        })
+        .collect();
+    let normal_note = match tam_normal_in_use(&loaded.found) {
+        Some(TamNormalInUse::OtherHand) => "TAM normal: the unaffected hand",
+        Some(TamNormalInUse::Mixed) => "TAM normal: the unaffected hand where it has one, else 260° (thumb 140°)",
+        _ => "TAM normal: 260° (thumb 140°)",
+    };
+    let input = ReportInput {
+        title,
+        chart_svg: rendered.svg,
+        normal_note: normal_note.to_owned(),
+        sessions,
+        trends,
+    };
+    let table_rows = table_row_count(&input.sessions) as u32;
+    let session_count = input.sessions.len() as u32;
+    Ok(proto::ProgressReport {
+        html: report_html(&input),
+        session_count,
+        table_rows,
     })
 }

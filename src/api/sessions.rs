@@ -1139,6 +1139,19 @@ impl SessionService for Sessions {
         .await
     }
 
+    async fn render_progress_report(
+        &self,
+        req: Request<proto::RenderProgressReportRequest>,
+    ) -> Result<Response<proto::ProgressReport>, Status> {
+        rpc("RenderProgressReport", async {
+            let ctx = context(&req)?;
+            let answer = super::progress::report(self.state.metrics_reader(), ctx.caller.clinic, req.get_ref()).await?;
+            super::check_answer_size("query.metrics", &answer, self.state.limits.max_message_bytes)?;
+            Ok(answer)
+        })
+        .await
+    }
+
     async fn delete_session(&self, req: Request<proto::DeleteSessionRequest>) -> Result<Response<()>, Status> {
         rpc("DeleteSession", async {
             let ctx = context(&req)?;

@@ -21,7 +21,7 @@ use super::error::ApiResult;
 use super::metrics_cache::MetricsCache;
 use super::sessions::stored_metrics;
 use crate::domain::{AffectedHands, ClinicId, PatientId};
-use crate::kinematics::Side;
+use crate::kinematics::{JOINT_COUNT, Side};
 use crate::sessions::SessionMetrics;
 use crate::sessions::metrics::graded_tam;
 use crate::store::{ClosedSessionKey, PatientRepository, SessionFilter, SessionRepository, StoreError};
@@ -40,8 +40,18 @@ pub struct MetricsReader<'a> {
 /// TAM (deg) per finger (`Finger::index()`) of one closed session.
 type FingerTams = [Option<f64>; 5];
 
-/// The latest TAMs of one hand per (modality, exercise).
-type TamsByExercise = HashMap<(String, String), FingerTams>;
+/// (min, max) per joint (`JointId::index()`), rad, of one closed session.
+pub type JointRanges = [Option<(f64, f64)>; JOINT_COUNT];
+
+/// What one closed session of the unaffected hand gives as a normal.
+#[derive(Debug, Clone)]
+struct OtherHand {
+    tams: FingerTams,
+    ranges: JointRanges,
+}
+
+/// The latest session of one hand per (modality, exercise).
+type TamsByExercise = HashMap<(String, String), OtherHand>;
 
 /// The normals of one patient's sessions.
 #[derive(Debug, Default)]
@@ -102,7 +112,17 @@ impl TamNormals {
         if *graded != side {
             return None;
         }
-        tams.get(&(modality.to_owned(), exercise.to_owned()))
+        tams.get(&(modality.to_owned(), exercise.to_owned())).map(|o| &o.tams)
+    }
+
+    /// The unaffected hand's joint ranges for sessions of `side`, `modality` and `exercise`
+    /// (its latest closed session of them), when `side` is graded against the other hand.
+    pub fn other_hand_ranges(&self, side: Side, modality: &str, exercise: &str) -> Option<&JointRanges> {
+        let (graded, tams) = self.other_hand.as_ref()?;
+        if *graded != side {
+            return None;
+        }
+        tams.get(&(modality.to_owned(), exercise.to_owned())).map(|o| &o.ranges)
     }
 }
 
@@ -133,7 +153,13 @@ async fn latest_tams(
         for f in &m.fingers {
             tams[f.finger.index()] = Some(f.tam_deg);
         }
-        out.insert(exercise, tams);
+        let mut ranges = [None; JOINT_COUNT];
+        for j in &m.joints {
+            if j.min_rad.is_finite() && j.max_rad.is_finite() && j.max_rad > j.min_rad {
+                ranges[j.joint.index()] = Some((j.min_rad, j.max_rad));
+            }
+        }
+        out.insert(exercise, OtherHand { tams, ranges });
     }
     Ok(out)
 }
@@ -214,7 +240,10 @@ mod tests {
         let mut tams = HashMap::new();
         tams.insert(
             ("circular".to_owned(), "fist".to_owned()),
-            [Some(200.0), Some(0.0), None, None, None],
+            OtherHand {
+                tams: [Some(200.0), Some(0.0), None, None, None],
+                ranges: [None; JOINT_COUNT],
+            },
         );
         TamNormals {
             other_hand: Some((Side::Right, tams)),

@@ -1,280 +1,502 @@
-//! Progress chart: an SVG of metric series over sessions (DESIGN.md section 6), drawn with
-//! `plotters` into a `String`.
+//! Progress chart: panels of metric series over session dates, as one SVG (DESIGN.md section 6).
 //!
-//! Pure: no file, no font file, no system library. `plotters` is built with only its SVG backend
-//! and the line and point series; without its `ttf` / `ab_glyph` features text is written as SVG
-//! `<text>` elements (the viewer picks the font) and laid out with a width estimate.
+//! Written directly as SVG rather than with `plotters`: the layout rules below need every text
+//! measured and placed by the layout itself (legends outside the plot area, labels that never
+//! overlap or leave their panel, one font family) and each panel as a `<g class="panel">`
+//! with its bounding `<rect>`; plotters draws legends inside the plot area, writes its own font
+//! list and has no groups.
 //!
-//! Layout:
-//! * x: days since the first session of any series (the date of day 0, UTC, is in the axis
-//!   title); every panel shares the same x range so the sessions line up.
-//! * Series with different units are not normalised (a therapist reads degrees and percent, not
-//!   z-scores): one panel per unit, stacked vertically in the order the units first appear. The
-//!   dimensionless metrics (SPARC, LDLJ, repetitions, coupling ratio, all unit "1") are not on
-//!   one scale either, so each of those kinds gets its own panel.
-//! * Each series: a line through its points with a marker per session; its normal band, when it
-//!   has one, as a rectangle across the panel shaded in the series' colour; a legend entry with
-//!   the metric, its unit and its band.
-//! * No point in any series: a valid SVG with the title and "no sessions".
+//! Layout rules (any request):
+//! * A chart is a title (above every panel) and panels: full-width panels stacked, and small
+//!   multiples packed in rows of up to three (one column per 230 px of width).
+//! * A line panel holds at most [`MAX_SERIES_PER_PANEL`] series (the caller splits more over
+//!   more panels); a range panel holds one group of min-max bars per joint.
+//! * Bands: one per reference, drawn once behind the data, listed once in the legend.
+//! * Legends sit outside the plot area: in a column on the right when the panel is at least
+//!   [`LEGEND_RIGHT_MIN_WIDTH`] px wide, else in rows under the x axis.
+//! * Every axis says its unit; the time axis shows session dates (day and month; the years are
+//!   in the chart title), thinned so no two overlap.
+//! * Text is at least 9 px; every text is cut (with "…") to the room it has, so nothing leaves
+//!   its panel at any width from [`MIN_SIZE`] px; the layout is designed for 480 px and wider.
+//! * The height is what the panels need; a larger requested height stretches the plots.
 
-use plotters::coord::Shift;
-use plotters::prelude::*;
-use plotters::style::text_anchor::{HPos, Pos, VPos};
-
-use super::series::{MetricKind, MetricSeries};
+use super::svg::{Anchor, Svg, text_width};
 
 /// Smallest accepted width or height, pixels.
 pub const MIN_SIZE: u32 = 200;
 /// Largest accepted width or height, pixels.
 pub const MAX_SIZE: u32 = 4000;
-/// Size the API uses when a request leaves width / height 0.
+/// Width the API uses when a request leaves it 0; a height of 0 is what the panels need.
 pub const DEFAULT_WIDTH: u32 = 800;
+/// The height the API used to default to; kept as the smallest default chart height.
 pub const DEFAULT_HEIGHT: u32 = 480;
+/// Series one line panel draws at most.
+pub const MAX_SERIES_PER_PANEL: usize = 6;
+/// A panel at least this wide has its legend on the right of the plot, else under it.
+pub const LEGEND_RIGHT_MIN_WIDTH: f64 = 520.0;
 
-/// Series colours (Tableau 10, yellow last for contrast on white), cycled within a panel.
-const COLORS: [RGBColor; 10] = [
-    RGBColor(0x4e, 0x79, 0xa7),
-    RGBColor(0xf2, 0x8e, 0x2b),
-    RGBColor(0xe1, 0x57, 0x59),
-    RGBColor(0x59, 0xa1, 0x4f),
-    RGBColor(0xb0, 0x7a, 0xa1),
-    RGBColor(0x76, 0xb7, 0xb2),
-    RGBColor(0x9c, 0x75, 0x5f),
-    RGBColor(0xff, 0x9d, 0xa7),
-    RGBColor(0xba, 0xb0, 0xac),
-    RGBColor(0xed, 0xc9, 0x48),
-];
-
-/// Opacity of the normal band rectangles.
-const BAND_OPACITY: f64 = 0.15;
+/// Font sizes, px.
+const TITLE_PX: f64 = 14.0;
+const PANEL_TITLE_PX: f64 = 11.0;
+const TEXT_PX: f64 = 10.0;
+const TICK_PX: f64 = 9.0;
+/// Padding inside a panel, and gap between panels.
+const PAD: f64 = 6.0;
+const GAP: f64 = 8.0;
+/// Line height of a legend entry.
+const LEGEND_ROW: f64 = 13.0;
+const MIN_PLOT_H: f64 = 70.0;
+const SMALL_MULTIPLE_MIN_W: f64 = 230.0;
 const SECONDS_PER_DAY: f64 = 86_400.0;
+
+/// Series colours (Tableau 10), cycled within a panel.
+pub const COLORS: [&str; 10] = [
+    "#4e79a7", "#f28e2b", "#e15759", "#59a14f", "#b07aa1", "#76b7b2", "#9c755f", "#ff9da7", "#bab0ac", "#edc948",
+];
+const AXIS: &str = "#555555";
+const GRID: &str = "#e4e4e4";
+const INK: &str = "#222222";
+const MUTED: &str = "#666666";
 
 /// Why a chart could not be drawn.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ChartError {
-    /// Width or height outside `MIN_SIZE..=MAX_SIZE`.
+    /// Width or height outside `MIN_SIZE..=MAX_SIZE` (a height of 0 means "as needed").
     #[error("{dimension} {value} px is outside {MIN_SIZE}..={MAX_SIZE}")]
     BadSize { dimension: &'static str, value: u32 },
-    /// The drawing backend failed (not expected with the in-memory SVG backend).
-    #[error("chart rendering failed: {0}")]
-    Render(String),
 }
 
-impl<E: std::error::Error + Send + Sync> From<DrawingAreaErrorKind<E>> for ChartError {
-    fn from(e: DrawingAreaErrorKind<E>) -> Self {
-        ChartError::Render(e.to_string())
+/// A reference band, in the panel's unit. Infinite ends reach the edge of the axis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Band {
+    pub lo: f64,
+    pub hi: f64,
+    /// Legend text, e.g. "good 75–100 %".
+    pub label: String,
+    pub color: &'static str,
+    pub opacity: f64,
+}
+
+/// One series of a line panel: (unix seconds, value in the panel's unit).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Line {
+    pub label: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// One joint of a range panel: per session (unix seconds, min, max) in the panel's unit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RangeGroup {
+    /// Short joint name, e.g. "PIP".
+    pub label: String,
+    pub bars: Vec<(f64, f64, f64)>,
+    /// The group's reference band (index into [`Panel::bands`]).
+    pub band: Option<usize>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum PanelKind {
+    Lines(Vec<Line>),
+    Ranges(Vec<RangeGroup>),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Panel {
+    pub title: String,
+    /// One line under the title (e.g. what "better" means).
+    pub note: Option<String>,
+    /// The y axis' unit, e.g. "degrees", "% of normal".
+    pub y_unit: String,
+    pub kind: PanelKind,
+    /// Distinct bands; a line panel draws each across the plot, a range panel behind the
+    /// groups that name it.
+    pub bands: Vec<Band>,
+    /// Values the y axis shows even without data there (e.g. 0 and 100 %).
+    pub y_include: Vec<f64>,
+    /// Full width (stacked) or a small multiple.
+    pub full_width: bool,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Chart {
+    pub title: String,
+    pub panels: Vec<Panel>,
+}
+
+/// A text drawn, with the box the layout reserved for it (for the layout's own checks).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TextBox {
+    pub x0: f64,
+    pub y0: f64,
+    pub x1: f64,
+    pub y1: f64,
+    /// Index of the panel it belongs to, `None` for the chart title.
+    pub panel: Option<usize>,
+}
+
+/// What was drawn: the SVG, its height, the panel rectangles and the text boxes.
+#[derive(Debug, Clone)]
+pub struct Rendered {
+    pub svg: String,
+    pub height: f64,
+    pub panels: Vec<(f64, f64, f64, f64)>,
+    pub texts: Vec<TextBox>,
+}
+
+/// Checks a requested size: width in range, height 0 (as needed) or in range.
+pub fn check_size(width: u32, height: u32) -> Result<(), ChartError> {
+    if !(MIN_SIZE..=MAX_SIZE).contains(&width) {
+        return Err(ChartError::BadSize {
+            dimension: "width",
+            value: width,
+        });
     }
-}
-
-/// Which panel a series is drawn in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum PanelKey {
-    Unit(&'static str),
-    Dimensionless(MetricKind),
-}
-
-impl PanelKey {
-    fn of(series: &MetricSeries) -> Self {
-        if series.unit == "1" {
-            PanelKey::Dimensionless(series.metric.kind)
-        } else {
-            PanelKey::Unit(series.unit)
-        }
-    }
-
-    fn axis_title(self) -> String {
-        match self {
-            PanelKey::Unit(unit) => unit.to_owned(),
-            PanelKey::Dimensionless(kind) => kind.name().to_owned(),
-        }
-    }
-}
-
-/// Renders `series` as an SVG document of `width` x `height` pixels (each in
-/// `MIN_SIZE..=MAX_SIZE`) with `title` on top. See the module doc for the layout.
-pub fn render_svg(series: &[MetricSeries], width: u32, height: u32, title: &str) -> Result<String, ChartError> {
-    for (dimension, value) in [("width", width), ("height", height)] {
-        if !(MIN_SIZE..=MAX_SIZE).contains(&value) {
-            return Err(ChartError::BadSize { dimension, value });
-        }
-    }
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (width, height)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let body = if title.is_empty() {
-            root.clone()
-        } else {
-            root.titled(title, ("sans-serif", title_size(height)))?
-        };
-        let first_start = series
-            .iter()
-            .flat_map(|s| finite_points(s).map(|(t, _)| t))
-            .min_by(f64::total_cmp);
-        match first_start {
-            None => draw_no_sessions(&body)?,
-            Some(t0) => draw_panels(&body, series, t0)?,
-        }
-        root.present()?;
-    }
-    Ok(svg)
-}
-
-/// A series' points with finite time and value, as (unix seconds, value).
-fn finite_points(s: &MetricSeries) -> impl Iterator<Item = (f64, f64)> + '_ {
-    s.points
-        .iter()
-        .map(|p| (p.start_time_s, p.value))
-        .filter(|(t, v)| t.is_finite() && v.is_finite())
-}
-
-fn finite_band(s: &MetricSeries) -> Option<(f64, f64)> {
-    s.normal_band
-        .filter(|(lo, hi)| lo.is_finite() && hi.is_finite() && lo <= hi)
-}
-
-fn title_size(height: u32) -> u32 {
-    (height / 24).clamp(12, 28)
-}
-
-fn draw_no_sessions<DB: DrawingBackend>(
-    area: &DrawingArea<DB, Shift>,
-) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
-    let (w, h) = area.dim_in_pixel();
-    let grey = BLACK.mix(0.6);
-    let style = TextStyle::from(("sans-serif", (h / 10).clamp(14, 40)).into_font())
-        .color(&grey)
-        .pos(Pos::new(HPos::Center, VPos::Center));
-    area.draw_text("no sessions", &style, ((w / 2) as i32, (h / 2) as i32))
-}
-
-fn draw_panels<DB: DrawingBackend>(
-    area: &DrawingArea<DB, Shift>,
-    series: &[MetricSeries],
-    t0: f64,
-) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
-    let mut panels: Vec<(PanelKey, Vec<usize>)> = Vec::new();
-    for (i, s) in series.iter().enumerate() {
-        let key = PanelKey::of(s);
-        match panels.iter_mut().find(|(k, _)| *k == key) {
-            Some((_, members)) => members.push(i),
-            None => panels.push((key, vec![i])),
-        }
-    }
-    let days = |t: f64| (t - t0) / SECONDS_PER_DAY;
-    let last_day = series
-        .iter()
-        .flat_map(|s| finite_points(s).map(|(t, _)| days(t)))
-        .fold(0.0, f64::max);
-    let x_range = padded(0.0, last_day, 1.0);
-    let x_title = format!("days since {} (UTC)", utc_date(t0));
-
-    let areas = area.split_evenly((panels.len(), 1));
-    let panel_h = areas.first().map_or(0, |a| a.dim_in_pixel().1);
-    let total_w = area.dim_in_pixel().0;
-    let font = (panel_h / 16).clamp(9, 14);
-    let last = panels.len() - 1;
-    for (p, ((key, members), panel)) in panels.iter().zip(&areas).enumerate() {
-        let mut lo = f64::INFINITY;
-        let mut hi = f64::NEG_INFINITY;
-        for &i in members {
-            for (_, v) in finite_points(&series[i]) {
-                lo = lo.min(v);
-                hi = hi.max(v);
-            }
-            if let Some((b_lo, b_hi)) = finite_band(&series[i]) {
-                lo = lo.min(b_lo);
-                hi = hi.max(b_hi);
-            }
-        }
-        if !lo.is_finite() {
-            (lo, hi) = (0.0, 1.0);
-        }
-        let y_range = padded(lo, hi, (hi.abs().max(lo.abs()) * 0.1).max(1e-3));
-
-        let bottom = p == last;
-        let x_label_area = if bottom {
-            (font * 3).min(panel_h / 3)
-        } else {
-            (font * 2).min(panel_h / 4)
-        };
-        let mut chart = ChartBuilder::on(panel)
-            .margin(4)
-            .margin_right(12)
-            .x_label_area_size(x_label_area)
-            .y_label_area_size((font * 5).min(total_w / 5))
-            .build_cartesian_2d(x_range.0..x_range.1, y_range.0..y_range.1)?;
-        let mut mesh = chart.configure_mesh();
-        mesh.x_labels(8)
-            .y_labels(((panel_h / 40) as usize).clamp(2, 8))
-            .x_label_formatter(&|x| fmt_num(*x))
-            .y_label_formatter(&|y| fmt_num(*y))
-            .bold_line_style(BLACK.mix(0.12))
-            .light_line_style(TRANSPARENT)
-            .y_desc(key.axis_title())
-            .label_style(("sans-serif", font))
-            .axis_desc_style(("sans-serif", font));
-        if bottom {
-            mesh.x_desc(x_title.as_str());
-        }
-        mesh.draw()?;
-
-        let color_of = |k: usize| COLORS[k % COLORS.len()].to_rgba();
-        for (k, &i) in members.iter().enumerate() {
-            let s = &series[i];
-            let color = color_of(k);
-            if let Some((b_lo, b_hi)) = finite_band(s) {
-                chart.draw_series(std::iter::once(Rectangle::new(
-                    [(x_range.0, b_lo), (x_range.1, b_hi)],
-                    color.mix(BAND_OPACITY).filled(),
-                )))?;
-            }
-        }
-        for (k, &i) in members.iter().enumerate() {
-            let s = &series[i];
-            let color = color_of(k);
-            let pts: Vec<(f64, f64)> = finite_points(s).map(|(t, v)| (days(t), v)).collect();
-            let mut label = s.label_with_unit();
-            if let Some((b_lo, b_hi)) = finite_band(s) {
-                label.push_str(&format!(", normal {} to {}", fmt_num(b_lo), fmt_num(b_hi)));
-            }
-            if pts.is_empty() {
-                label.push_str(" (no data)");
-            }
-            chart
-                .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))?
-                .label(label)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(2)));
-            chart.draw_series(PointSeries::of_element(pts, 3, color.filled(), &|c, size, style| {
-                EmptyElement::at(c) + Circle::new((0, 0), size, style)
-            }))?;
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .label_font(("sans-serif", font))
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK.mix(0.4))
-            .draw()?;
+    if height != 0 && !(MIN_SIZE..=MAX_SIZE).contains(&height) {
+        return Err(ChartError::BadSize {
+            dimension: "height",
+            value: height,
+        });
     }
     Ok(())
 }
 
-/// `[lo, hi]` widened by 5 % of its span on both sides, or by `min_pad` when it is narrower.
-fn padded(lo: f64, hi: f64, min_pad: f64) -> (f64, f64) {
-    let pad = ((hi - lo) * 0.05).max(if hi > lo { 0.0 } else { min_pad });
-    (lo - pad, hi + pad)
+/// Renders `chart` `width` px wide; `height` 0 is what the panels need, a larger one stretches
+/// the plots (a smaller one is exceeded: panels never shrink below their minimum).
+pub fn render(chart: &Chart, width: u32, height: u32) -> Result<Rendered, ChartError> {
+    check_size(width, height)?;
+    let w = f64::from(width);
+    let mut r = Renderer {
+        svg: None,
+        texts: Vec::new(),
+        panel: None,
+    };
+    let layout = layout(chart, w, f64::from(height));
+    let total_h = layout.height;
+    r.svg = Some(Svg::new(w, total_h));
+    let title = fit(&chart.title, TITLE_PX, w - 2.0 * PAD);
+    r.text(PAD, PAD + TITLE_PX, TITLE_PX, Anchor::Start, true, INK, &title);
+    let domain = time_domain(chart);
+    let mut rects = Vec::with_capacity(chart.panels.len());
+    for (i, (panel, rect)) in chart.panels.iter().zip(&layout.rects).enumerate() {
+        r.panel = Some(i);
+        draw_panel(&mut r, panel, *rect, domain);
+        rects.push(*rect);
+    }
+    if chart.panels.is_empty() {
+        r.panel = None;
+        r.text(w / 2.0, total_h / 2.0, TEXT_PX * 1.4, Anchor::Middle, false, MUTED, "no sessions");
+    }
+    let svg = r.svg.take().map(Svg::finish).unwrap_or_default();
+    Ok(Rendered {
+        svg,
+        height: total_h,
+        panels: rects,
+        texts: r.texts,
+    })
 }
 
-/// A number with at most 3 decimals and no trailing zeros.
-fn fmt_num(x: f64) -> String {
-    let s = format!("{x:.3}");
-    let s = s.trim_end_matches('0').trim_end_matches('.');
-    if s == "-0" { "0".to_owned() } else { s.to_owned() }
+struct Renderer {
+    svg: Option<Svg>,
+    texts: Vec<TextBox>,
+    panel: Option<usize>,
 }
 
-/// The UTC calendar date of a unix time, "YYYY-MM-DD" (proleptic Gregorian, Hinnant's algorithm).
-fn utc_date(unix_s: f64) -> String {
+impl Renderer {
+    fn svg(&mut self) -> &mut Svg {
+        self.svg.get_or_insert_with(|| Svg::new(0.0, 0.0))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn text(&mut self, x: f64, y: f64, size: f64, anchor: Anchor, bold: bool, fill: &str, s: &str) {
+        if s.is_empty() {
+            return;
+        }
+        let w = text_width(s, size) * if bold { 1.1 } else { 1.0 };
+        let x0 = match anchor {
+            Anchor::Start => x,
+            Anchor::Middle => x - w / 2.0,
+            Anchor::End => x - w,
+        };
+        self.texts.push(TextBox {
+            x0,
+            y0: y - 0.96 * size,
+            x1: x0 + w,
+            y1: y + 0.24 * size,
+            panel: self.panel,
+        });
+        self.svg().text(x, y, size, anchor, bold, fill, s);
+    }
+}
+
+/// `s` cut to fit `max_w` at `size`, with "…" when cut.
+pub fn fit(s: &str, size: f64, max_w: f64) -> String {
+    if text_width(s, size) <= max_w {
+        return s.to_owned();
+    }
+    let mut out = String::new();
+    for c in s.chars() {
+        let candidate = format!("{out}{c}…");
+        if text_width(&candidate, size) > max_w {
+            break;
+        }
+        out.push(c);
+    }
+    if out.is_empty() {
+        String::new()
+    } else {
+        out.push('…');
+        out
+    }
+}
+
+struct Layout {
+    height: f64,
+    rects: Vec<(f64, f64, f64, f64)>,
+}
+
+/// Panel rectangles: full-width panels stacked, runs of small multiples in rows.
+fn layout(chart: &Chart, w: f64, requested_h: f64) -> Layout {
+    let top = PAD + TITLE_PX + 8.0;
+    let cols = ((w / SMALL_MULTIPLE_MIN_W).floor() as usize).clamp(1, 3);
+    // Rows: (panel indices, is a row of small multiples).
+    let mut rows: Vec<Vec<usize>> = Vec::new();
+    let mut i = 0;
+    while i < chart.panels.len() {
+        if chart.panels[i].full_width {
+            rows.push(vec![i]);
+            i += 1;
+        } else {
+            let mut row = Vec::new();
+            while i < chart.panels.len() && !chart.panels[i].full_width && row.len() < cols {
+                row.push(i);
+                i += 1;
+            }
+            rows.push(row);
+        }
+    }
+    let inner_w = w - 2.0 * PAD;
+    let row_widths: Vec<f64> = rows
+        .iter()
+        .map(|row| {
+            if chart.panels[row[0]].full_width {
+                inner_w
+            } else {
+                (inner_w - GAP * (cols as f64 - 1.0)) / cols as f64
+            }
+        })
+        .collect();
+    let mut heights: Vec<f64> = rows
+        .iter()
+        .zip(&row_widths)
+        .map(|(row, &pw)| {
+            row.iter()
+                .map(|&p| needed_height(&chart.panels[p], pw))
+                .fold(0.0, f64::max)
+        })
+        .collect();
+    let needed = top + heights.iter().sum::<f64>() + GAP * rows.len() as f64;
+    if requested_h > needed && !rows.is_empty() {
+        let extra = (requested_h - needed) / rows.len() as f64;
+        for h in &mut heights {
+            *h += extra;
+        }
+    }
+    let mut rects = vec![(0.0, 0.0, 0.0, 0.0); chart.panels.len()];
+    let mut y = top;
+    for ((row, &pw), &h) in rows.iter().zip(&row_widths).zip(&heights) {
+        for (k, &p) in row.iter().enumerate() {
+            rects[p] = (PAD + k as f64 * (pw + GAP), y, pw, h);
+        }
+        y += h + GAP;
+    }
+    let height = if chart.panels.is_empty() {
+        requested_h.max(120.0)
+    } else {
+        y.max(requested_h)
+    };
+    Layout { height, rects }
+}
+
+/// A legend entry.
+#[derive(Debug, Clone)]
+enum Entry<'a> {
+    Line(&'a str, &'static str),
+    Band(&'a Band),
+    Bar(&'static str),
+}
+
+impl Entry<'_> {
+    fn label(&self) -> &str {
+        match self {
+            Entry::Line(l, _) => l,
+            Entry::Band(b) => &b.label,
+            Entry::Bar(_) => "session min–max",
+        }
+    }
+
+    fn width(&self) -> f64 {
+        20.0 + text_width(self.label(), TEXT_PX)
+    }
+}
+
+fn entries(panel: &Panel) -> Vec<Entry<'_>> {
+    let mut out = Vec::new();
+    match &panel.kind {
+        PanelKind::Lines(lines) => {
+            for (k, l) in lines.iter().enumerate() {
+                out.push(Entry::Line(&l.label, COLORS[k % COLORS.len()]));
+            }
+        }
+        PanelKind::Ranges(_) => out.push(Entry::Bar(COLORS[0])),
+    }
+    out.extend(panel.bands.iter().filter(|b| !b.label.is_empty()).map(Entry::Band));
+    out
+}
+
+/// Header: title, note, unit line.
+fn header_height(panel: &Panel) -> f64 {
+    PAD + PANEL_TITLE_PX + if panel.note.is_some() { TEXT_PX + 3.0 } else { 0.0 } + TICK_PX + 4.0 + PLOT_BELOW_UNIT
+}
+
+/// Room between the unit line and the plot: the top tick label is centred on the plot's top.
+const PLOT_BELOW_UNIT: f64 = 9.0;
+/// Room between the plot and the first line under it: the bottom tick label is centred on it.
+const PLOT_ABOVE_FOOTER: f64 = 7.0;
+
+/// Under the plot: ticks and the axis caption (line panels) or group labels, bands and dates.
+fn footer_height(panel: &Panel) -> f64 {
+    match panel.kind {
+        PanelKind::Lines(_) => PLOT_ABOVE_FOOTER + 2.0 * (TICK_PX + 3.0),
+        PanelKind::Ranges(_) => PLOT_ABOVE_FOOTER + 3.0 * (TICK_PX + 3.0),
+    }
+}
+
+struct LegendPlacement {
+    right: bool,
+    /// Width of the right column, or the rows under the plot.
+    column_w: f64,
+    rows: Vec<Vec<usize>>,
+}
+
+fn legend_placement(panel: &Panel, pw: f64) -> LegendPlacement {
+    let entries = entries(panel);
+    let inner = pw - 2.0 * PAD;
+    if pw >= LEGEND_RIGHT_MIN_WIDTH {
+        let widest = entries.iter().map(Entry::width).fold(0.0, f64::max);
+        return LegendPlacement {
+            right: true,
+            column_w: widest.min(0.38 * inner) + 8.0,
+            rows: (0..entries.len()).map(|k| vec![k]).collect(),
+        };
+    }
+    // Rows under the plot, entries flowing left to right.
+    let mut rows: Vec<Vec<usize>> = Vec::new();
+    let mut used = f64::INFINITY;
+    for (k, e) in entries.iter().enumerate() {
+        let ew = e.width().min(inner) + 10.0;
+        if used + ew > inner {
+            rows.push(Vec::new());
+            used = 0.0;
+        }
+        if let Some(row) = rows.last_mut() {
+            row.push(k);
+        }
+        used += ew;
+    }
+    LegendPlacement {
+        right: false,
+        column_w: 0.0,
+        rows,
+    }
+}
+
+fn needed_height(panel: &Panel, pw: f64) -> f64 {
+    let legend = legend_placement(panel, pw);
+    let legend_h = legend.rows.len() as f64 * LEGEND_ROW;
+    let (plot, below) = if legend.right {
+        (MIN_PLOT_H.max(legend_h), 0.0)
+    } else {
+        (MIN_PLOT_H, legend_h + 2.0)
+    };
+    header_height(panel) + plot + footer_height(panel) + below + PAD
+}
+
+/// The first and last session time over every panel, padded; `None` without data.
+fn time_domain(chart: &Chart) -> Option<(f64, f64)> {
+    let mut lo = f64::INFINITY;
+    let mut hi = f64::NEG_INFINITY;
+    for p in &chart.panels {
+        match &p.kind {
+            PanelKind::Lines(lines) => {
+                for (t, _) in lines.iter().flat_map(|l| &l.points) {
+                    lo = lo.min(*t);
+                    hi = hi.max(*t);
+                }
+            }
+            PanelKind::Ranges(groups) => {
+                for (t, _, _) in groups.iter().flat_map(|g| &g.bars) {
+                    lo = lo.min(*t);
+                    hi = hi.max(*t);
+                }
+            }
+        }
+    }
+    if !lo.is_finite() {
+        return None;
+    }
+    let span = (hi - lo).max(SECONDS_PER_DAY);
+    let pad = 0.04 * span;
+    Some((lo - pad, hi + pad.max(if hi > lo { 0.0 } else { SECONDS_PER_DAY })))
+}
+
+/// Nice ticks covering `[lo, hi]`, at most `max_ticks`.
+fn ticks(lo: f64, hi: f64, max_ticks: usize) -> (f64, f64, Vec<f64>) {
+    let (lo, hi) = if hi > lo { (lo, hi) } else { (lo - 1.0, hi + 1.0) };
+    let raw = (hi - lo) / (max_ticks.max(2) - 1) as f64;
+    let mag = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 2.5, 5.0, 10.0]
+        .iter()
+        .map(|m| m * mag)
+        .find(|s| ((hi / s).ceil() - (lo / s).floor()) as usize + 1 <= max_ticks.max(2))
+        .unwrap_or(10.0 * mag);
+    let a = (lo / step).floor() * step;
+    let b = (hi / step).ceil() * step;
+    let n = ((b - a) / step).round() as usize;
+    let t = (0..=n).map(|k| a + k as f64 * step).collect();
+    (a, b, t)
+}
+
+fn tick_label(v: f64, step: f64) -> String {
+    let decimals = if step >= 1.0 {
+        0
+    } else {
+        (-step.log10().floor()) as usize + usize::from((step * 10f64.powi(-step.log10().floor() as i32) - 2.5).abs() < 1e-9)
+    };
+    let s = format!("{v:.decimals$}");
+    if s.starts_with('-') && s[1..].chars().all(|c| c == '0' || c == '.') {
+        s[1..].to_owned()
+    } else {
+        s.replace('-', "−")
+    }
+}
+
+/// Day and month of a unix time, e.g. "8 Jan" (UTC).
+pub fn day_month(unix_s: f64) -> String {
+    let (_, m, d) = civil(unix_s);
+    const MONTHS: [&str; 12] = [
+        "Jan", "Feb", "Mar", "Apr", "May", "Jun", "Jul", "Aug", "Sep", "Oct", "Nov", "Dec",
+    ];
+    format!("{d} {}", MONTHS[(m - 1) as usize % 12])
+}
+
+/// "YYYY-MM-DD" of a unix time (UTC).
+pub fn iso_date(unix_s: f64) -> String {
+    let (y, m, d) = civil(unix_s);
+    format!("{y:04}-{m:02}-{d:02}")
+}
+
+/// (year, month, day) of a unix time, UTC (Hinnant's algorithm).
+fn civil(unix_s: f64) -> (i64, i64, i64) {
     let days = (unix_s / SECONDS_PER_DAY).floor() as i64 + 719_468;
     let era = days.div_euclid(146_097);
     let doe = days.rem_euclid(146_097);
@@ -283,19 +505,305 @@ fn utc_date(unix_s: f64) -> String {
     let mp = (5 * doy + 2) / 153;
     let day = doy - (153 * mp + 2) / 5 + 1;
     let month = if mp < 10 { mp + 3 } else { mp - 9 };
-    let year = yoe + era * 400 + i64::from(month <= 2);
-    format!("{year:04}-{month:02}-{day:02}")
+    (yoe + era * 400 + i64::from(month <= 2), month, day)
+}
+
+/// The y range of a panel's data, bands and includes.
+fn y_extent(panel: &Panel) -> (f64, f64) {
+    let mut lo = f64::INFINITY;
+    let mut hi = f64::NEG_INFINITY;
+    let mut see = |v: f64| {
+        if v.is_finite() {
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+    };
+    match &panel.kind {
+        PanelKind::Lines(lines) => lines.iter().flat_map(|l| &l.points).for_each(|p| see(p.1)),
+        PanelKind::Ranges(groups) => groups.iter().flat_map(|g| &g.bars).for_each(|b| {
+            see(b.1);
+            see(b.2);
+        }),
+    }
+    for b in &panel.bands {
+        see(b.lo);
+        see(b.hi);
+    }
+    panel.y_include.iter().for_each(|v| see(*v));
+    if !lo.is_finite() { (0.0, 1.0) } else { (lo, hi) }
+}
+
+fn draw_panel(r: &mut Renderer, panel: &Panel, rect: (f64, f64, f64, f64), domain: Option<(f64, f64)>) {
+    let (px, py, pw, ph) = rect;
+    r.svg().open_group("panel", &panel.title);
+    r.svg().rect("panel-frame", px, py, pw, ph, "none", 0.0, "#cccccc");
+    let inner_w = pw - 2.0 * PAD;
+    let mut y = py + PAD + PANEL_TITLE_PX;
+    let title = fit(&panel.title, PANEL_TITLE_PX, inner_w / 1.1);
+    r.text(px + PAD, y, PANEL_TITLE_PX, Anchor::Start, true, INK, &title);
+    if let Some(note) = &panel.note {
+        y += TEXT_PX + 3.0;
+        let note = fit(note, TEXT_PX, inner_w);
+        r.text(px + PAD, y, TEXT_PX, Anchor::Start, false, MUTED, &note);
+    }
+    let legend = legend_placement(panel, pw);
+    let unit_y = y + TICK_PX + 4.0;
+    let plot_top = unit_y + PLOT_BELOW_UNIT;
+    let below_h = if legend.right {
+        0.0
+    } else {
+        legend.rows.len() as f64 * LEGEND_ROW + 2.0
+    };
+    let plot_bottom = py + ph - PAD - below_h - footer_height(panel);
+
+    // Y axis: ticks sized to the plot height, labels right-aligned left of the plot.
+    let max_ticks = (((plot_bottom - plot_top) / 22.0).floor() as usize + 1).clamp(2, 8);
+    let (lo, hi) = y_extent(panel);
+    let (y0, y1, yticks) = ticks(lo, hi, max_ticks);
+    let step = if yticks.len() > 1 { yticks[1] - yticks[0] } else { 1.0 };
+    let labels: Vec<String> = yticks.iter().map(|v| tick_label(*v, step)).collect();
+    let label_w = labels.iter().map(|l| text_width(l, TICK_PX)).fold(0.0, f64::max);
+    let plot_left = px + PAD + label_w + 4.0;
+    let plot_right = if legend.right {
+        px + pw - PAD - legend.column_w
+    } else {
+        px + pw - PAD
+    };
+    let unit = fit(&panel.y_unit, TICK_PX, plot_right - px - PAD);
+    r.text(px + PAD, unit_y, TICK_PX, Anchor::Start, false, MUTED, &unit);
+    let sy = |v: f64| plot_bottom - (v - y0) / (y1 - y0) * (plot_bottom - plot_top);
+
+    // Bands behind everything else.
+    if let PanelKind::Lines(_) = panel.kind {
+        for b in &panel.bands {
+            let (a, c) = (b.lo.max(y0), b.hi.min(y1));
+            if c > a {
+                r.svg()
+                    .rect("band", plot_left, sy(c), plot_right - plot_left, sy(a) - sy(c), b.color, b.opacity, "none");
+            }
+        }
+    }
+    for (v, l) in yticks.iter().zip(&labels) {
+        let yy = sy(*v);
+        r.svg().line(plot_left, yy, plot_right, yy, GRID, 1.0);
+        r.text(plot_left - 4.0, yy + 0.35 * TICK_PX, TICK_PX, Anchor::End, false, AXIS, l);
+    }
+    r.svg().rect("plot", plot_left, plot_top, plot_right - plot_left, plot_bottom - plot_top, "none", 0.0, AXIS);
+
+    match &panel.kind {
+        PanelKind::Lines(lines) => {
+            draw_lines(r, lines, (plot_left, plot_right, plot_bottom), domain, &sy);
+            draw_date_axis(r, lines, (px, pw, plot_left, plot_right, plot_bottom), domain);
+        }
+        PanelKind::Ranges(groups) => {
+            draw_ranges(r, panel, groups, (plot_left, plot_right, plot_bottom), domain, &sy);
+        }
+    }
+    let has_data = match &panel.kind {
+        PanelKind::Lines(lines) => lines.iter().any(|l| !l.points.is_empty()),
+        PanelKind::Ranges(groups) => groups.iter().any(|g| !g.bars.is_empty()),
+    };
+    if !has_data {
+        let cy = (plot_top + plot_bottom) / 2.0;
+        r.text((plot_left + plot_right) / 2.0, cy, TEXT_PX, Anchor::Middle, false, MUTED, "no sessions");
+    }
+    draw_legend(r, panel, &legend, (px, pw, plot_top, plot_right, py + ph - PAD - below_h + 2.0));
+    r.svg().close_group();
+}
+
+fn x_of(t: f64, domain: Option<(f64, f64)>, left: f64, right: f64) -> f64 {
+    match domain {
+        Some((a, b)) if b > a => left + (t - a) / (b - a) * (right - left),
+        _ => (left + right) / 2.0,
+    }
+}
+
+fn draw_lines(
+    r: &mut Renderer,
+    lines: &[Line],
+    (left, right, _bottom): (f64, f64, f64),
+    domain: Option<(f64, f64)>,
+    sy: &dyn Fn(f64) -> f64,
+) {
+    for (k, l) in lines.iter().enumerate() {
+        let color = COLORS[k % COLORS.len()];
+        let pts: Vec<(f64, f64)> = l
+            .points
+            .iter()
+            .map(|&(t, v)| (x_of(t, domain, left, right), sy(v)))
+            .collect();
+        r.svg().polyline(&pts, color, 1.8);
+        for (x, y) in pts {
+            r.svg().circle(x, y, 2.4, color);
+        }
+    }
+}
+
+/// Session dates under a line panel, thinned left to right (the last one kept), and the caption.
+fn draw_date_axis(
+    r: &mut Renderer,
+    lines: &[Line],
+    (px, pw, left, right, bottom): (f64, f64, f64, f64, f64),
+    domain: Option<(f64, f64)>,
+) {
+    let mut days: Vec<f64> = lines
+        .iter()
+        .flat_map(|l| l.points.iter().map(|p| (p.0 / SECONDS_PER_DAY).floor()))
+        .collect();
+    days.sort_by(f64::total_cmp);
+    days.dedup();
+    // (x of the tick, first session time of that day, label, width)
+    let ticks: Vec<(f64, String, f64)> = days
+        .iter()
+        .map(|d| {
+            let t = lines
+                .iter()
+                .flat_map(|l| l.points.iter().map(|p| p.0))
+                .filter(|t| (t / SECONDS_PER_DAY).floor() == *d)
+                .fold(f64::INFINITY, f64::min);
+            let label = day_month(t);
+            let w = text_width(&label, TICK_PX);
+            (x_of(t, domain, left, right), label, w)
+        })
+        .collect();
+    let (min_x, max_x) = (px + PAD, px + pw - PAD);
+    let fits = |x: f64, w: f64| x - w / 2.0 >= min_x && x + w / 2.0 <= max_x;
+    let mut chosen: Vec<usize> = Vec::new();
+    for (k, (x, _, w)) in ticks.iter().enumerate() {
+        if !fits(*x, *w) {
+            continue;
+        }
+        let clear = chosen
+            .last()
+            .is_none_or(|&j| ticks[j].0 + ticks[j].2 / 2.0 + 6.0 <= x - w / 2.0);
+        if clear {
+            chosen.push(k);
+        }
+    }
+    // Keep the last session's date: drop the chosen ones it would touch.
+    if let Some(last) = ticks.len().checked_sub(1)
+        && !chosen.contains(&last)
+        && fits(ticks[last].0, ticks[last].2)
+    {
+        let left_edge = ticks[last].0 - ticks[last].2 / 2.0;
+        chosen.retain(|&j| ticks[j].0 + ticks[j].2 / 2.0 + 6.0 <= left_edge);
+        chosen.push(last);
+    }
+    for (x, _, _) in &ticks {
+        r.svg().line(*x, bottom, *x, bottom + 3.0, AXIS, 1.0);
+    }
+    let y = bottom + PLOT_ABOVE_FOOTER + TICK_PX;
+    for &k in &chosen {
+        let (x, label, _) = &ticks[k];
+        r.text(*x, y, TICK_PX, Anchor::Middle, false, AXIS, label);
+    }
+    let caption = fit("session date", TICK_PX, right - left);
+    r.text((left + right) / 2.0, y + TICK_PX + 3.0, TICK_PX, Anchor::Middle, false, MUTED, &caption);
+}
+
+fn draw_ranges(
+    r: &mut Renderer,
+    panel: &Panel,
+    groups: &[RangeGroup],
+    (left, right, bottom): (f64, f64, f64),
+    domain: Option<(f64, f64)>,
+    sy: &dyn Fn(f64) -> f64,
+) {
+    if groups.is_empty() {
+        return;
+    }
+    let n = groups.len() as f64;
+    let gap = 6.0;
+    let gw = ((right - left) - gap * (n + 1.0)) / n;
+    for (k, g) in groups.iter().enumerate() {
+        let gl = left + gap + k as f64 * (gw + gap);
+        let gr = gl + gw;
+        let band = g.band.and_then(|b| panel.bands.get(b));
+        if let Some(b) = band {
+            let (top, bot) = (sy(b.hi), sy(b.lo));
+            r.svg().rect("band", gl, top, gw, bot - top, b.color, b.opacity, "none");
+        }
+        let bar_w = (gw / (g.bars.len().max(1) as f64) * 0.6).clamp(1.0, 4.0);
+        for &(t, lo, hi) in &g.bars {
+            let x = x_of(t, domain, gl + bar_w, gr - bar_w);
+            let (a, b) = (sy(hi), sy(lo));
+            r.svg().line(x, a, x, b.max(a + 1.0), COLORS[0], bar_w);
+        }
+        // Joint name, its band, and the first / last session dates under the group.
+        let mid = (gl + gr) / 2.0;
+        let y1 = bottom + PLOT_ABOVE_FOOTER + TICK_PX;
+        let label = fit(&g.label, TICK_PX, gw);
+        r.text(mid, y1, TICK_PX, Anchor::Middle, true, INK, &label);
+        if let Some(b) = band {
+            let s = fit(&band_numbers(b), TICK_PX, gw);
+            r.text(mid, y1 + TICK_PX + 3.0, TICK_PX, Anchor::Middle, false, MUTED, &s);
+        }
+        if let (Some(first), Some(last)) = (g.bars.first(), g.bars.last()) {
+            let (a, b) = (day_month(first.0), day_month(last.0));
+            let y3 = y1 + 2.0 * (TICK_PX + 3.0);
+            if first.0 == last.0 || text_width(&a, TICK_PX) + text_width(&b, TICK_PX) + 6.0 > gw {
+                if text_width(&b, TICK_PX) <= gw {
+                    r.text(mid, y3, TICK_PX, Anchor::Middle, false, AXIS, &b);
+                }
+            } else {
+                r.text(gl, y3, TICK_PX, Anchor::Start, false, AXIS, &a);
+                r.text(gr, y3, TICK_PX, Anchor::End, false, AXIS, &b);
+            }
+        }
+    }
+}
+
+/// "−30 to 90" of a band, in its unit's numbers.
+fn band_numbers(b: &Band) -> String {
+    let f = |v: f64| tick_label(v.round(), 1.0);
+    format!("{} to {}", f(b.lo), f(b.hi))
+}
+
+fn draw_legend(
+    r: &mut Renderer,
+    panel: &Panel,
+    legend: &LegendPlacement,
+    (px, pw, plot_top, plot_right, below_top): (f64, f64, f64, f64, f64),
+) {
+    let entries = entries(panel);
+    let inner = pw - 2.0 * PAD;
+    let (x0, y0) = if legend.right {
+        (plot_right + 8.0, plot_top)
+    } else {
+        (px + PAD, below_top)
+    };
+    for (row_k, row) in legend.rows.iter().enumerate() {
+        let y = y0 + row_k as f64 * LEGEND_ROW;
+        let mut x = x0;
+        for &k in row {
+            let e = &entries[k];
+            let cy = y + LEGEND_ROW / 2.0;
+            match e {
+                Entry::Line(_, color) => {
+                    r.svg().line(x, cy, x + 14.0, cy, color, 1.8);
+                    r.svg().circle(x + 7.0, cy, 2.4, color);
+                }
+                Entry::Band(b) => r.svg().rect("legend-band", x, cy - 4.5, 14.0, 9.0, b.color, b.opacity.max(0.25), "#999999"),
+                Entry::Bar(color) => r.svg().line(x + 7.0, cy - 5.0, x + 7.0, cy + 5.0, color, 3.0),
+            }
+            let room = if legend.right {
+                px + pw - PAD - (x + 18.0)
+            } else {
+                (inner - (x - x0) - 18.0).min(e.width() - 20.0 + 1.0)
+            };
+            let label = fit(e.label(), TEXT_PX, room);
+            r.text(x + 18.0, cy + 0.35 * TEXT_PX, TEXT_PX, Anchor::Start, false, INK, &label);
+            x += e.width().min(inner) + 10.0;
+        }
+    }
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
-    use crate::kinematics::{Finger, JointId};
-    use crate::progress::series::tests::{hundred_sessions, session_metrics};
-    use crate::progress::series::{MetricSelector, SessionPoint, build_series};
 
     /// Start and end tags balance (a minimal well-formedness check without an XML crate).
-    fn assert_well_formed(svg: &str) {
+    pub(crate) fn assert_well_formed(svg: &str) {
         assert!(svg.starts_with("<svg"), "{}", &svg[..svg.len().min(80)]);
         let mut stack: Vec<&str> = Vec::new();
         let mut rest = svg;
@@ -305,88 +813,147 @@ mod tests {
             assert!(!tag.contains('<'), "'<' inside a tag: {tag}");
             if let Some(name) = tag.strip_prefix('/') {
                 assert_eq!(stack.pop(), Some(name.trim()), "mismatched </{name}>");
-            } else if !tag.ends_with('/') && !tag.starts_with('?') && !tag.starts_with('!') {
+            } else if !tag.ends_with('/') {
                 stack.push(tag.split_whitespace().next().unwrap_or(""));
             }
             rest = &rest[close + 1..];
         }
         assert!(stack.is_empty(), "unclosed: {stack:?}");
-        assert!(svg.trim_end().ends_with("</svg>"));
+        assert!(svg.ends_with("</svg>"));
     }
 
-    fn sample_series() -> Vec<MetricSeries> {
-        let names: Vec<String> = (0..6).map(|k| format!("patients/p/sessions/s{k}")).collect();
-        let metrics: Vec<_> = (0..6)
-            .map(|k| session_metrics(&[Finger::Index], 150.0 + 8.0 * k as f64, 3))
-            .collect();
-        let pts: Vec<SessionPoint> = (0..6)
-            .map(|k| SessionPoint {
-                session: &names[k],
-                start_time_s: 1_735_689_600.0 + k as f64 * 7.0 * SECONDS_PER_DAY,
-                metrics: &metrics[k],
-            })
-            .collect();
-        build_series(
-            &pts,
-            &[
-                MetricSelector::finger(MetricKind::Tam, Finger::Index),
-                MetricSelector::finger(MetricKind::TamPercent, Finger::Index),
-                MetricSelector::joint(MetricKind::JointPeakSpeed, JointId::IndexPIP),
-                MetricSelector::session(MetricKind::Sparc),
-                MetricSelector::session(MetricKind::Repetitions),
+    /// No two text boxes overlap, and each panel's texts lie inside its rectangle.
+    pub(crate) fn assert_layout_clean(r: &Rendered) {
+        for (i, a) in r.texts.iter().enumerate() {
+            if let Some(p) = a.panel {
+                let (x, y, w, h) = r.panels[p];
+                assert!(
+                    a.x0 >= x - 0.01 && a.x1 <= x + w + 0.01 && a.y0 >= y - 0.01 && a.y1 <= y + h + 0.01,
+                    "text {a:?} leaves panel {p} {:?}",
+                    r.panels[p]
+                );
+            }
+            for b in &r.texts[i + 1..] {
+                let overlap = a.x0 < b.x1 && b.x0 < a.x1 && a.y0 < b.y1 && b.y0 < a.y1;
+                assert!(!overlap, "texts overlap: {a:?} {b:?}");
+            }
+        }
+    }
+
+    pub(crate) const T0: f64 = 1_735_689_600.0; // 2025-01-01
+
+    fn line_panel(n_lines: usize, n_points: usize) -> Panel {
+        Panel {
+            title: "TAM % of normal per finger".into(),
+            note: Some("higher is better".into()),
+            y_unit: "% of normal".into(),
+            kind: PanelKind::Lines(
+                (0..n_lines)
+                    .map(|k| Line {
+                        label: format!("series {k} with a long label"),
+                        points: (0..n_points)
+                            .map(|i| (T0 + i as f64 * 3.0 * SECONDS_PER_DAY, 40.0 + 2.0 * i as f64 + k as f64))
+                            .collect(),
+                    })
+                    .collect(),
+            ),
+            bands: vec![Band {
+                lo: 75.0,
+                hi: 100.0,
+                label: "good 75–100 %".into(),
+                color: "#59a14f",
+                opacity: 0.15,
+            }],
+            y_include: vec![0.0, 100.0],
+            full_width: true,
+        }
+    }
+
+    fn range_panel(title: &str) -> Panel {
+        Panel {
+            title: title.into(),
+            note: None,
+            y_unit: "degrees".into(),
+            kind: PanelKind::Ranges(
+                ["MCP", "PIP", "DIP"]
+                    .iter()
+                    .map(|j| RangeGroup {
+                        label: (*j).into(),
+                        bars: (0..12)
+                            .map(|i| (T0 + i as f64 * 7.0 * SECONDS_PER_DAY, -5.0 + i as f64, 50.0 + 2.0 * i as f64))
+                            .collect(),
+                        band: Some(0),
+                    })
+                    .collect(),
+            ),
+            bands: vec![Band {
+                lo: -30.0,
+                hi: 90.0,
+                label: "AAOS normal active range".into(),
+                color: "#4e79a7",
+                opacity: 0.12,
+            }],
+            y_include: vec![0.0],
+            full_width: false,
+        }
+    }
+
+    #[test]
+    fn panels_are_groups_with_rects_and_the_layout_is_clean_at_every_width() {
+        let chart = Chart {
+            title: "A-0001 · right hand · 2025-01-01 to 2025-03-20".into(),
+            panels: vec![
+                line_panel(5, 26),
+                range_panel("Index"),
+                range_panel("Middle"),
+                range_panel("Ring"),
+                range_panel("Little"),
+                range_panel("Thumb"),
+                line_panel(1, 1),
             ],
-            None,
-            None,
-        )
+        };
+        for width in [200, 320, 480, 640, 700, 800, 1200, 2000] {
+            let r = render(&chart, width, 0).unwrap();
+            assert_well_formed(&r.svg);
+            assert_layout_clean(&r);
+            assert_eq!(r.svg.matches(r#"<g class="panel""#).count(), 7);
+            assert_eq!(r.svg.matches(r#"class="panel-frame""#).count(), 7);
+            assert_eq!(r.panels.len(), 7);
+            // Every font size is at least 9 px; one font family.
+            for part in r.svg.split(r#"font-size=""#).skip(1) {
+                let size: f64 = part.split('"').next().unwrap().parse().unwrap();
+                assert!(size >= 9.0, "{size}");
+            }
+            assert_eq!(r.svg.matches("font-family=").count(), 1);
+            assert!(r.svg.contains(r#"font-family="DejaVu Sans""#));
+        }
+        // Small multiples share rows: three per row at 800 px, two at 480.
+        let r = render(&chart, 800, 0).unwrap();
+        assert_eq!(r.panels[1].1, r.panels[3].1);
+        assert!(r.panels[4].1 > r.panels[1].1);
+        let r = render(&chart, 480, 0).unwrap();
+        assert_eq!(r.panels[1].1, r.panels[2].1);
+        assert!(r.panels[3].1 > r.panels[1].1);
     }
 
     #[test]
-    fn chart_is_an_svg_with_series_bands_and_dates() {
-        let series = sample_series();
-        let svg = render_svg(&series, 900, 900, "Patient <p> & progress").unwrap();
-        assert_well_formed(&svg);
-        assert!(svg.contains(r#"width="900""#));
-        for s in &series {
-            assert!(
-                svg.contains(&s.label_with_unit()),
-                "legend misses {}",
-                s.label_with_unit()
-            );
-        }
-        assert!(svg.contains("Index TAM [deg], normal 195 to 260"));
-        assert!(svg.contains("Index TAM % of normal [%], normal 75 to 100"));
-        assert!(svg.contains("Patient &lt;p&gt; &amp; progress"));
-        assert!(svg.contains("days since 2025-01-01 (UTC)"));
-        // One band rectangle per series with a band (TAM, TAM %).
-        let bands = svg
-            .match_indices("<rect")
-            .filter(|(i, _)| svg[*i..].split('>').next().unwrap().contains(r#"opacity="0.15""#))
-            .count();
-        assert_eq!(bands, 2);
-        // Markers: 6 sessions x 5 series.
-        assert_eq!(svg.matches("<circle").count(), 30);
-        assert!(!svg.contains("NaN") && !svg.contains("inf"));
-    }
-
-    #[test]
-    fn empty_input_says_no_sessions() {
-        for series in [
-            Vec::new(),
-            build_series(&[], &[MetricSelector::session(MetricKind::Ldlj)], None, None),
-        ] {
-            let svg = render_svg(&series, DEFAULT_WIDTH, DEFAULT_HEIGHT, "Progress").unwrap();
-            assert_well_formed(&svg);
-            assert!(svg.contains("no sessions"));
-            assert!(svg.contains("Progress"));
-        }
-        let svg = render_svg(&[], MIN_SIZE, MIN_SIZE, "").unwrap();
-        assert_well_formed(&svg);
-        assert!(svg.contains("no sessions"));
+    fn a_larger_height_stretches_and_a_smaller_one_is_exceeded() {
+        let chart = Chart {
+            title: "t".into(),
+            panels: vec![line_panel(2, 3), line_panel(2, 3), line_panel(1, 3)],
+        };
+        let natural = render(&chart, 800, 0).unwrap().height;
+        assert!((render(&chart, 800, 1000).unwrap().height - 1000.0).abs() < 1e-9);
+        assert!(natural > 300.0, "{natural}");
+        assert!((render(&chart, 800, 300).unwrap().height - natural).abs() < 1e-9);
     }
 
     #[test]
     fn sizes_outside_the_range_are_rejected() {
-        let series = sample_series();
+        let chart = Chart {
+            title: "t".into(),
+            panels: vec![],
+        };
         for (w, h, dimension, value) in [
             (199, 480, "width", 199),
             (0, 480, "width", 0),
@@ -395,58 +962,30 @@ mod tests {
             (800, 5000, "height", 5000),
         ] {
             assert_eq!(
-                render_svg(&series, w, h, "t"),
+                render(&chart, w, h).map(|r| r.svg),
                 Err(ChartError::BadSize { dimension, value })
             );
         }
-        assert_eq!(
-            ChartError::BadSize {
-                dimension: "width",
-                value: 10
-            }
-            .to_string(),
-            "width 10 px is outside 200..=4000"
-        );
-        assert!(render_svg(&series, MIN_SIZE, MIN_SIZE, "t").is_ok());
-        assert!(render_svg(&series, MAX_SIZE, MAX_SIZE, "t").is_ok());
-    }
-
-    #[test]
-    fn single_session_and_many_panels_render() {
-        let mut series = sample_series();
-        for s in &mut series {
-            s.points.truncate(1);
-        }
-        let svg = render_svg(&series, 200, 200, "one").unwrap();
-        assert_well_formed(&svg);
-
-        let (names, times, metrics) = hundred_sessions();
-        let pts: Vec<SessionPoint> = (0..names.len())
-            .map(|k| SessionPoint {
-                session: &names[k],
-                start_time_s: times[k],
-                metrics: &metrics[k],
-            })
-            .collect();
-        let all = build_series(&pts, &[], None, None);
-        let svg = render_svg(&all, 1200, 2000, "everything").unwrap();
-        assert_well_formed(&svg);
-        assert!(svg.contains("IndexPIP range [rad]"));
-        let svg = render_svg(&all, 200, 200, "everything, small").unwrap();
-        assert_well_formed(&svg);
+        assert!(render(&chart, 800, 0).unwrap().svg.contains("no sessions"));
     }
 
     #[test]
     fn helpers() {
-        assert_eq!(utc_date(0.0), "1970-01-01");
-        assert_eq!(utc_date(1_735_689_600.0), "2025-01-01");
-        assert_eq!(utc_date(951_782_400.0), "2000-02-29");
-        assert_eq!(utc_date(-86_400.0), "1969-12-31");
-        assert_eq!(fmt_num(1.5), "1.5");
-        assert_eq!(fmt_num(260.0), "260");
-        assert_eq!(fmt_num(-0.0001), "0");
-        assert_eq!(fmt_num(0.12345), "0.123");
-        assert_eq!(padded(1.0, 1.0, 0.5), (0.5, 1.5));
-        assert_eq!(padded(0.0, 10.0, 1.0), (-0.5, 10.5));
+        assert_eq!(iso_date(0.0), "1970-01-01");
+        assert_eq!(iso_date(T0), "2025-01-01");
+        assert_eq!(iso_date(951_782_400.0), "2000-02-29");
+        assert_eq!(iso_date(-86_400.0), "1969-12-31");
+        assert_eq!(day_month(T0 + 7.0 * SECONDS_PER_DAY), "8 Jan");
+        let (a, b, t) = ticks(3.0, 97.0, 6);
+        assert_eq!((a, b), (0.0, 100.0));
+        assert_eq!(t, [0.0, 20.0, 40.0, 60.0, 80.0, 100.0]);
+        assert_eq!(tick_label(-0.0, 1.0), "0");
+        assert_eq!(tick_label(-30.0, 10.0), "−30");
+        assert_eq!(tick_label(0.25, 0.25), "0.25");
+        assert_eq!(tick_label(1.5, 0.5), "1.5");
+        assert_eq!(fit("abcdef", 10.0, 1000.0), "abcdef");
+        let cut = fit("a long title that does not fit", 10.0, 60.0);
+        assert!(cut.ends_with('…') && text_width(&cut, 10.0) <= 60.0, "{cut}");
+        assert_eq!(fit("abc", 10.0, 1.0), "");
     }
 }

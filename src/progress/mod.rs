@@ -11,16 +11,24 @@
 //! * [`repetitions`]: flexion-extension cycles of a flexion signal (turning points with hysteresis).
 //! * [`trend`]: the least squares trend per week of a metric series, with its standard error.
 //! * [`series`]: progress series of stored session metrics (baseline, change, weekly trend, band).
-//! * [`chart`]: an SVG chart of progress series (plotters, in memory).
+//! * [`chart`]: the SVG chart layout (panels, bands, legends outside the plots), in memory.
+//! * [`figures`]: the default chart and any series as chart panels, in clinical units.
+//! * [`report`]: the progress report, one self-contained HTML page for A4.
+//! * [`reference`]: the AAOS normal active arcs per joint.
+//! * [`svg`]: the SVG writer and the font metrics the layout uses.
 
 pub mod chart;
 pub mod clinical;
+pub mod figures;
+pub mod reference;
+pub mod report;
 pub mod repetitions;
 pub mod series;
 pub mod smoothness;
+pub mod svg;
 pub mod trend;
 
-pub use chart::{ChartError, render_svg};
+pub use chart::{ChartError, render};
 pub use clinical::{
     JointArc, JointRange, STRICKLAND_NORMAL_DEG, StricklandGrade, StricklandScore, TAM_NORMAL_DEG, TamGrade, TamScore,
     joint_range, strickland, tam, tam_deg, tam_grade,

@@ -21,17 +21,16 @@
 //! | TAM % of normal | [75, 100] % | ASSH "good or better" (good >= 75 %, excellent = normal) |
 //! | TAM, degrees | [0.75 n, n], n = the latest session's normal (260 long finger, 140 thumb, or the other hand) | same band in degrees |
 //! | Strickland % | [70, 100] % | Strickland "good or better" (good >= 70 %, excellent >= 85 %) |
-//! | joint min / max | the default model's anatomical envelope [lo, hi], rad | where the joint can go |
-//! | joint range | [0, hi - lo] rad of that envelope | the full anatomical arc on top |
+//! | joint range | [0.75 a, a] rad, a = the AAOS normal active arc of the joint clipped to the anatomical envelope (`reference`) | the TAM rule ("good or better" from 75 % of normal) applied to one joint |
+//! | joint min / max, and joint range of joints without an AAOS row | none | an extreme angle has no normal band of its own (the default chart shows min-max bars against the arc); the anatomical envelope is where a joint can go, not what is normal |
 //! | peak speed, SPARC, LDLJ, repetitions, samples outside safe, coupling ratio | none | no defensible population band for finger exercises |
 //!
 //! The TAM and Strickland bands use the same "good or better" rule so the two scores read alike;
 //! the open-ended ASSH "excellent" band (>= 100 %) cannot be drawn as a finite band. The joint
-//! bands come from `HandModel::default_median_male()`, not from the patient's personalised model.
+//! arcs are clipped to the envelope of `HandModel::default_median_male()`, not to the patient's
+//! personalised model.
 
-use std::sync::OnceLock;
-
-use crate::kinematics::{Finger, HandModel, JOINT_COUNT, JointId};
+use crate::kinematics::{Finger, JOINT_COUNT, JointId};
 use crate::sessions::SessionMetrics;
 use crate::sessions::metrics::{CouplingFidelity, FingerMetrics, JointMetrics};
 
@@ -537,18 +536,14 @@ pub fn normal_band(metric: &MetricSelector) -> Option<(f64, f64)> {
             };
             Some((normal * TAM_GOOD_PERCENT / 100.0, normal))
         }
-        MetricKind::JointMin | MetricKind::JointMax | MetricKind::JointRange => {
-            let (lo, hi) = default_anatomical()[metric.joint?.index()];
-            if !(lo.is_finite() && hi.is_finite() && hi > lo) {
-                return None;
-            }
-            Some(if metric.kind == MetricKind::JointRange {
-                (0.0, hi - lo)
-            } else {
-                (lo, hi)
-            })
+        MetricKind::JointRange => {
+            let (lo, hi) = super::reference::aaos_arc_deg(metric.joint?)?;
+            let arc = (hi - lo).to_radians();
+            Some((arc * JOINT_GOOD_FRACTION, arc))
         }
-        MetricKind::JointPeakSpeed
+        MetricKind::JointMin
+        | MetricKind::JointMax
+        | MetricKind::JointPeakSpeed
         | MetricKind::Sparc
         | MetricKind::Ldlj
         | MetricKind::Repetitions
@@ -560,11 +555,8 @@ pub fn normal_band(metric: &MetricSelector) -> Option<(f64, f64)> {
 /// Normal thumb TAM (MCP 60 + IP 80 degrees), as stored by the session metrics.
 const THUMB_TAM_NORMAL_DEG: f64 = 140.0;
 
-/// The default model's anatomical envelope per joint, radians (built once).
-fn default_anatomical() -> &'static [(f64, f64); JOINT_COUNT] {
-    static LIMITS: OnceLock<[(f64, f64); JOINT_COUNT]> = OnceLock::new();
-    LIMITS.get_or_init(|| HandModel::default_median_male().limits().anatomical)
-}
+/// A joint range band's lower bound as a fraction of the normal arc (the TAM rule).
+pub const JOINT_GOOD_FRACTION: f64 = 0.75;
 
 /// The weekly trend of a series, with the conventions of the module doc.
 fn trend_of(points: &[SeriesPoint]) -> WeeklyTrend {
@@ -1128,20 +1120,19 @@ pub(crate) mod tests {
     #[test]
     fn units_labels_and_bands() {
         let pip = JointId::IndexPIP;
-        let (lo, hi) = HandModel::default_median_male().limits().anatomical[pip.index()];
+        assert_eq!(normal_band(&MetricSelector::joint(MetricKind::JointMin, pip)), None);
+        assert_eq!(normal_band(&MetricSelector::joint(MetricKind::JointMax, pip)), None);
+        // AAOS PIP flexion 100 deg clipped to the envelope's 92.5 deg, from 0 (no extension).
+        let (lo, hi) = normal_band(&MetricSelector::joint(MetricKind::JointRange, pip)).unwrap();
+        assert!((hi - 92.5_f64.to_radians()).abs() < 1e-12 && (lo - 0.75 * hi).abs() < 1e-12);
+        // MCP: 45 deg hyperextension clipped to 30, flexion 90: a 120 deg arc.
+        let (_, hi) = normal_band(&MetricSelector::joint(MetricKind::JointRange, JointId::RingMCP_FE)).unwrap();
+        assert!((hi - 120.0_f64.to_radians()).abs() < 1e-12);
+        // No AAOS row: no band, rather than the anatomical envelope.
         assert_eq!(
-            normal_band(&MetricSelector::joint(MetricKind::JointMin, pip)),
-            Some((lo, hi))
+            normal_band(&MetricSelector::joint(MetricKind::JointRange, JointId::IndexCMC)),
+            None
         );
-        assert_eq!(
-            normal_band(&MetricSelector::joint(MetricKind::JointMax, pip)),
-            Some((lo, hi))
-        );
-        assert_eq!(
-            normal_band(&MetricSelector::joint(MetricKind::JointRange, pip)),
-            Some((0.0, hi - lo))
-        );
-        assert!((hi - 92.5_f64.to_radians()).abs() < 1e-9);
         assert_eq!(
             normal_band(&MetricSelector::joint(MetricKind::JointPeakSpeed, pip)),
             None
