@@ -1,5 +1,6 @@
-//! `handmodel chart`: a patient's progress chart (SVG) from a running server or, for the
-//! operator, straight from a database file. Both paths answer the same RenderProgressChart query.
+//! `handmodel chart` and `handmodel report`: a patient's progress chart (SVG) or report (one
+//! HTML page for A4) from a running server or, for the operator, straight from a database file.
+//! Both paths answer the same RenderProgressChart / RenderProgressReport query.
 
 use std::path::PathBuf;
 use std::str::FromStr;
@@ -12,8 +13,9 @@ use crate::kinematics::{Finger, JointId, Modality};
 use crate::proto;
 use crate::store::sqlite::SqliteStore;
 
+/// Which sessions and metrics (shared by `chart` and `report`).
 #[derive(Debug, clap::Args)]
-pub struct ChartArgs {
+pub struct QueryArgs {
     /// The patient: "patients/{id}".
     #[arg(long)]
     pub patient: String,
@@ -23,7 +25,9 @@ pub struct ChartArgs {
     /// A metric to draw, `KIND[:JOINT|FINGER]`, e.g. `tam_percent:index`, `joint_range:IndexPIP`,
     /// `sparc`; repeat for more. Kinds: joint_range, joint_min, joint_max, joint_peak_speed, tam,
     /// tam_percent, strickland_percent, sparc, ldlj, repetitions, samples_outside_safe,
-    /// coupling_ratio. None: every metric (narrowed by --finger / --joint).
+    /// coupling_ratio. None (and no --finger / --joint): the default chart (TAM % with the ASSH
+    /// grades, joint ranges in degrees per finger, SPARC); with --finger / --joint: every metric
+    /// of that finger / joint.
     #[arg(long = "metric")]
     pub metrics: Vec<String>,
     #[arg(long)]
@@ -42,11 +46,12 @@ pub struct ChartArgs {
     /// Sessions starting before this day (YYYY-MM-DD, UTC).
     #[arg(long)]
     pub before: Option<String>,
-    #[arg(long, default_value_t = 800)]
-    pub width: u32,
-    #[arg(long, default_value_t = 480)]
-    pub height: u32,
-    /// Write the SVG here (default: standard output).
+}
+
+/// Where the answer comes from and goes to (shared by `chart` and `report`).
+#[derive(Debug, clap::Args)]
+pub struct SourceArgs {
+    /// Write the SVG / HTML here (default: standard output).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Ask this server (with --key-file).
@@ -58,6 +63,28 @@ pub struct ChartArgs {
     /// Read this database file instead of asking a server (as its operator).
     #[arg(long)]
     pub database: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ChartArgs {
+    #[command(flatten)]
+    pub query: QueryArgs,
+    /// Pixels (200 to 4000); designed for 480 and wider.
+    #[arg(long, default_value_t = 800)]
+    pub width: u32,
+    /// Pixels (200 to 4000), or 0: as tall as the panels need.
+    #[arg(long, default_value_t = 0)]
+    pub height: u32,
+    #[command(flatten)]
+    pub source: SourceArgs,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    #[command(flatten)]
+    pub query: QueryArgs,
+    #[command(flatten)]
+    pub source: SourceArgs,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -149,8 +176,8 @@ fn day(flag: &str, text: &str) -> Result<prost_types::Timestamp, ChartCommandErr
     })
 }
 
-/// The RenderProgressChart request the arguments describe.
-pub fn request(a: &ChartArgs) -> Result<proto::RenderProgressChartRequest, ChartCommandError> {
+/// The progress query the arguments describe.
+pub fn query(a: &QueryArgs) -> Result<proto::GetProgressRequest, ChartCommandError> {
     let patient = PatientId::parse_name("--patient", &a.patient).map_err(|e| input(e.to_string()))?;
     let side = match a.side.to_ascii_lowercase().as_str() {
         "right" => proto::Side::Right,
@@ -163,24 +190,46 @@ pub fn request(a: &ChartArgs) -> Result<proto::RenderProgressChartRequest, Chart
             .map(crate::api::convert::modality_to_proto)
             .map_err(|_| input(format!("--modality {m:?} is not a modality")))?,
     };
+    Ok(proto::GetProgressRequest {
+        parent: patient.name(),
+        side: side as i32,
+        start_after: a.after.as_deref().map(|t| day("--after", t)).transpose()?,
+        start_before: a.before.as_deref().map(|t| day("--before", t)).transpose()?,
+        modality,
+        exercise: a.exercise.clone().unwrap_or_default(),
+        metrics: a.metrics.iter().map(|m| metric(m)).collect::<Result<_, _>>()?,
+        finger: a.finger.as_deref().map(finger_number).transpose()?.unwrap_or(0),
+        joint: a.joint.as_deref().map(joint_number).transpose()?.unwrap_or(0),
+    })
+}
+
+/// The RenderProgressChart request the arguments describe.
+pub fn request(a: &ChartArgs) -> Result<proto::RenderProgressChartRequest, ChartCommandError> {
     Ok(proto::RenderProgressChartRequest {
-        query: Some(proto::GetProgressRequest {
-            parent: patient.name(),
-            side: side as i32,
-            start_after: a.after.as_deref().map(|t| day("--after", t)).transpose()?,
-            start_before: a.before.as_deref().map(|t| day("--before", t)).transpose()?,
-            modality,
-            exercise: a.exercise.clone().unwrap_or_default(),
-            metrics: a.metrics.iter().map(|m| metric(m)).collect::<Result<_, _>>()?,
-            finger: a.finger.as_deref().map(finger_number).transpose()?.unwrap_or(0),
-            joint: a.joint.as_deref().map(joint_number).transpose()?.unwrap_or(0),
-        }),
+        query: Some(query(&a.query)?),
         width: a.width,
         height: a.height,
     })
 }
 
-async fn from_server(addr: &str, key: &str, r: proto::RenderProgressChartRequest) -> Result<String, ChartCommandError> {
+/// What is asked for.
+#[derive(Debug, Clone)]
+enum Ask {
+    Chart(proto::RenderProgressChartRequest),
+    Report(proto::RenderProgressReportRequest),
+}
+
+impl Ask {
+    fn parent(&self) -> String {
+        let q = match self {
+            Ask::Chart(r) => r.query.as_ref(),
+            Ask::Report(r) => r.query.as_ref(),
+        };
+        q.map(|q| q.parent.clone()).unwrap_or_default()
+    }
+}
+
+async fn from_server(addr: &str, key: &str, r: Ask) -> Result<String, ChartCommandError> {
     let auth = BearerAuth::new(key).ok_or_else(|| input("the API key holds characters a header cannot carry"))?;
     let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
         .map_err(|e| input(format!("--addr: {e}")))?
@@ -188,25 +237,29 @@ async fn from_server(addr: &str, key: &str, r: proto::RenderProgressChartRequest
         .await
         .map_err(|e| ChartCommandError::Failure(format!("cannot connect to {addr}: {e}")))?;
     let mut clients = Clients::new(channel, auth, 64 * 1024 * 1024);
-    let chart = clients
-        .sessions
-        .render_progress_chart(r)
-        .await
-        .map_err(|s| ChartCommandError::Failure(format!("{:?}: {}", s.code(), s.message())))?;
-    Ok(chart.into_inner().svg)
+    let failure = |s: tonic::Status| ChartCommandError::Failure(format!("{:?}: {}", s.code(), s.message()));
+    Ok(match r {
+        Ask::Chart(r) => clients.sessions.render_progress_chart(r).await.map_err(failure)?.into_inner().svg,
+        Ask::Report(r) => {
+            clients
+                .sessions
+                .render_progress_report(r)
+                .await
+                .map_err(failure)?
+                .into_inner()
+                .html
+        }
+    })
 }
 
-async fn from_database(
-    path: &std::path::Path,
-    r: proto::RenderProgressChartRequest,
-) -> Result<String, ChartCommandError> {
+async fn from_database(path: &std::path::Path, r: Ask) -> Result<String, ChartCommandError> {
     if !path.exists() {
         return Err(input(format!("--database {}: no such file", path.display())));
     }
     let store = SqliteStore::open(path)
         .await
         .map_err(|e| ChartCommandError::Failure(format!("cannot open {}: {e}", path.display())))?;
-    let parent = r.query.as_ref().map(|q| q.parent.clone()).unwrap_or_default();
+    let parent = r.parent();
     let patient = PatientId::parse_name("--patient", &parent).map_err(|e| input(e.to_string()))?;
     let result = async {
         let clinic = store
@@ -220,10 +273,11 @@ async fn from_database(
             cache: &MetricsCache::default(),
             max_sessions: crate::api::DEFAULT_MAX_PROGRESS_SESSIONS,
         };
-        let chart = crate::api::progress::chart(reader, clinic, &r)
-            .await
-            .map_err(|e| input(e.to_string()))?;
-        Ok(chart.svg)
+        match &r {
+            Ask::Chart(r) => crate::api::progress::chart(reader, clinic, r).await.map(|c| c.svg),
+            Ask::Report(r) => crate::api::progress::report(reader, clinic, r).await.map(|c| c.html),
+        }
+        .map_err(|e| input(e.to_string()))
     }
     .await;
     store.close().await;
@@ -232,7 +286,18 @@ async fn from_database(
 
 /// Runs `chart` and returns the SVG (or writes it to --out and returns a line saying so).
 pub async fn run(a: &ChartArgs) -> Result<String, ChartCommandError> {
-    let r = request(a)?;
+    fetch(&a.source, Ask::Chart(request(a)?)).await
+}
+
+/// Runs `report` and returns the HTML (or writes it to --out and returns a line saying so).
+pub async fn run_report(a: &ReportArgs) -> Result<String, ChartCommandError> {
+    let r = proto::RenderProgressReportRequest {
+        query: Some(query(&a.query)?),
+    };
+    fetch(&a.source, Ask::Report(r)).await
+}
+
+async fn fetch(a: &SourceArgs, r: Ask) -> Result<String, ChartCommandError> {
     let svg = match (&a.database, &a.addr) {
         (Some(db), _) => from_database(db, r).await?,
         (None, Some(addr)) => {

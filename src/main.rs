@@ -48,6 +48,9 @@ enum Command {
     Admin(handmodel::admin::AdminArgs),
     /// A patient's progress chart (SVG) from a running server or a database file.
     Chart(handmodel::chart_command::ChartArgs),
+    /// A patient's progress report (one self-contained HTML page for A4: chart, weekly trends,
+    /// session table) from a running server or a database file.
+    Report(handmodel::chart_command::ReportArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -307,14 +310,24 @@ fn admin(args: &handmodel::admin::AdminArgs) -> Result<String, CliError> {
     })
 }
 
-/// `chart ...`: see `handmodel::chart_command`.
+/// `chart ...` / `report ...`: see `handmodel::chart_command`.
 fn chart(args: &handmodel::chart_command::ChartArgs) -> Result<String, CliError> {
+    chart_or_report(handmodel::chart_command::run(args))
+}
+
+fn report(args: &handmodel::chart_command::ReportArgs) -> Result<String, CliError> {
+    chart_or_report(handmodel::chart_command::run_report(args))
+}
+
+fn chart_or_report(
+    work: impl std::future::Future<Output = Result<String, handmodel::chart_command::ChartCommandError>>,
+) -> Result<String, CliError> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(|e| CliError::Failure(format!("cannot start the runtime: {e}")))?;
     runtime
-        .block_on(handmodel::chart_command::run(args))
+        .block_on(work)
         .map_err(|e| match e {
             handmodel::chart_command::ChartCommandError::Input(msg) => CliError::Input(msg),
             handmodel::chart_command::ChartCommandError::Failure(msg) => CliError::Failure(msg),
@@ -360,6 +373,7 @@ fn main() -> ExitCode {
         Command::Health(args) => return health(&args),
         Command::Admin(args) => admin(&args),
         Command::Chart(args) => chart(&args),
+        Command::Report(args) => report(&args),
     };
     match result {
         Ok(out) => {

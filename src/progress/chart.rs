@@ -48,6 +48,8 @@ const LEGEND_ROW: f64 = 13.0;
 const MIN_PLOT_H: f64 = 70.0;
 const SMALL_MULTIPLE_MIN_W: f64 = 230.0;
 const SECONDS_PER_DAY: f64 = 86_400.0;
+/// DejaVu Sans Bold is up to 15 % wider than the book weight.
+const BOLD_WIDTH: f64 = 1.15;
 
 /// Series colours (Tableau 10), cycled within a panel.
 pub const COLORS: [&str; 10] = [
@@ -173,7 +175,7 @@ pub fn render(chart: &Chart, width: u32, height: u32) -> Result<Rendered, ChartE
     let layout = layout(chart, w, f64::from(height));
     let total_h = layout.height;
     r.svg = Some(Svg::new(w, total_h));
-    let title = fit(&chart.title, TITLE_PX, w - 2.0 * PAD);
+    let title = fit(&chart.title, TITLE_PX, (w - 2.0 * PAD) / BOLD_WIDTH);
     r.text(PAD, PAD + TITLE_PX, TITLE_PX, Anchor::Start, true, INK, &title);
     let domain = time_domain(chart);
     let mut rects = Vec::with_capacity(chart.panels.len());
@@ -211,7 +213,7 @@ impl Renderer {
         if s.is_empty() {
             return;
         }
-        let w = text_width(s, size) * if bold { 1.1 } else { 1.0 };
+        let w = text_width(s, size) * if bold { BOLD_WIDTH } else { 1.0 };
         let x0 = match anchor {
             Anchor::Start => x,
             Anchor::Middle => x - w / 2.0,
@@ -530,7 +532,14 @@ fn y_extent(panel: &Panel) -> (f64, f64) {
         see(b.hi);
     }
     panel.y_include.iter().for_each(|v| see(*v));
-    if !lo.is_finite() { (0.0, 1.0) } else { (lo, hi) }
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    // A few tenths below 0 (noise at rest) would add a whole tick step below the axis.
+    if lo < 0.0 && -lo < 0.02 * (hi - lo) && panel.y_include.contains(&0.0) {
+        lo = 0.0;
+    }
+    (lo, hi)
 }
 
 fn draw_panel(r: &mut Renderer, panel: &Panel, rect: (f64, f64, f64, f64), domain: Option<(f64, f64)>) {
@@ -539,7 +548,7 @@ fn draw_panel(r: &mut Renderer, panel: &Panel, rect: (f64, f64, f64, f64), domai
     r.svg().rect("panel-frame", px, py, pw, ph, "none", 0.0, "#cccccc");
     let inner_w = pw - 2.0 * PAD;
     let mut y = py + PAD + PANEL_TITLE_PX;
-    let title = fit(&panel.title, PANEL_TITLE_PX, inner_w / 1.1);
+    let title = fit(&panel.title, PANEL_TITLE_PX, inner_w / BOLD_WIDTH);
     r.text(px + PAD, y, PANEL_TITLE_PX, Anchor::Start, true, INK, &title);
     if let Some(note) = &panel.note {
         y += TEXT_PX + 3.0;
@@ -732,7 +741,7 @@ fn draw_ranges(
         // Joint name, its band, and the first / last session dates under the group.
         let mid = (gl + gr) / 2.0;
         let y1 = bottom + PLOT_ABOVE_FOOTER + TICK_PX;
-        let label = fit(&g.label, TICK_PX, gw);
+        let label = fit(&g.label, TICK_PX, gw / BOLD_WIDTH);
         r.text(mid, y1, TICK_PX, Anchor::Middle, true, INK, &label);
         if let Some(b) = band {
             let s = fit(&band_numbers(b), TICK_PX, gw);

@@ -320,7 +320,12 @@ pub fn series_chart(title: String, series: &[MetricSeries]) -> Chart {
                 y_unit: unit.to_owned(),
                 kind: PanelKind::Lines(lines),
                 bands,
-                y_include: if unit == "%" { vec![0.0, 100.0] } else { Vec::new() },
+                y_include: match key {
+                    // Room above 100 % so the "excellent" band shows.
+                    MetricKind::TamPercent => vec![0.0, 110.0],
+                    _ if unit == "%" => vec![0.0, 100.0],
+                    _ => Vec::new(),
+                },
                 full_width: true,
             });
         }

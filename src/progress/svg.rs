@@ -9,8 +9,8 @@ use std::fmt::Write;
 /// The one font family of every chart.
 pub const FONT_FAMILY: &str = "DejaVu Sans";
 
-/// Advance width of `c` in DejaVu Sans, in em, rounded up to 0.02 em (from the font's hmtx:
-/// digits 0.636, space 0.318, lower case 0.28 to 0.98, upper case 0.56 to 1.0).
+/// Advance width of `c` in DejaVu Sans, in em, rounded up (from the font's hmtx: digits 0.636,
+/// space 0.318, lower case 0.28 to 0.98, upper case 0.30 to 0.99).
 fn advance_em(c: char) -> f64 {
     match c {
         '0'..='9' => 0.64,
@@ -21,13 +21,14 @@ fn advance_em(c: char) -> f64 {
         'w' => 0.84,
         'W' => 1.0,
         'M' => 0.88,
-        'a'..='z' => 0.62,
-        'A'..='Z' => 0.76,
+        'a'..='z' => 0.64,
+        'A'..='Z' => 0.8,
         '%' => 0.96,
         '°' => 0.52,
         '–' | '-' => 0.52,
         '≥' | '≤' | '±' | '+' | '=' | '<' | '>' => 0.84,
         '·' => 0.34,
+        '…' | '—' => 1.0,
         _ => 0.9,
     }
 }

@@ -460,6 +460,13 @@ async fn invoke(c: &Client, method: &str, names: &Names, by: ModelBy) -> Result<
             })
             .await
             .map(drop),
+        "RenderProgressReport" => c
+            .sessions()
+            .render_progress_report(proto::RenderProgressReportRequest {
+                query: Some(progress_request(names)),
+            })
+            .await
+            .map(drop),
         other => panic!("no request for {other}: add one to `invoke`"),
     }
 }
@@ -585,6 +592,7 @@ async fn walk_as_another_clinic(other: &Client, owned: &Names) {
         "StreamSessionSamples",
         "GetProgress",
         "RenderProgressChart",
+        "RenderProgressReport",
         "DeleteSession",
     ] {
         assert!(walked.contains(expected), "{expected} was not walked");
@@ -633,6 +641,7 @@ async fn another_clinics_ids_are_not_found_exactly_like_missing_ones() {
         "CloseSession",
         "GetProgress",
         "RenderProgressChart",
+        "RenderProgressReport",
     ] {
         invoke(&a, method, &owned, ModelBy::Version)
             .await

@@ -5,6 +5,7 @@ mod auth;
 mod calibration;
 mod helpers;
 mod sessions;
+mod report;
 mod tam_normal;
 
 use handmodel::proto::{self, model_ref::Source, pose_input::Angles};

@@ -15,7 +15,7 @@ const AFFECTED_RIGHT: i32 = proto::AffectedHands::Right as i32;
 const AFFECTED_BOTH: i32 = proto::AffectedHands::Both as i32;
 
 /// A patient with `affected_hands` and a model of each hand.
-async fn patient(app: &TestApp, reference: &str, affected_hands: i32) -> proto::Patient {
+pub(super) async fn patient(app: &TestApp, reference: &str, affected_hands: i32) -> proto::Patient {
     let p = app
         .patients()
         .create_patient(proto::CreatePatientRequest {
@@ -38,7 +38,7 @@ async fn patient(app: &TestApp, reference: &str, affected_hands: i32) -> proto::
 /// A closed JOINT_ANGLES session of `side` starting `hour` hours after T0: one second at 100 Hz
 /// in which the index MCP, PIP and DIP flex from 0 to `index_deg` (so the index TAM is their sum)
 /// and every other joint stays at 0 (TAM 0).
-async fn closed(
+pub(super) async fn closed(
     app: &TestApp,
     parent: &str,
     side: i32,
