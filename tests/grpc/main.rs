@@ -4,8 +4,8 @@
 mod auth;
 mod calibration;
 mod helpers;
-mod sessions;
 mod report;
+mod sessions;
 mod tam_normal;
 
 use handmodel::proto::{self, model_ref::Source, pose_input::Angles};

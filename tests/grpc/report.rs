@@ -71,7 +71,8 @@ async fn the_default_chart_answers_grades_joint_ranges_against_references_and_sm
     assert!(t.iter().any(|x| x.starts_with("Closer to 0 is smoother")), "{t:?}");
     assert!(t.contains(&"degrees (flexion +)") && t.contains(&"% of normal"));
     assert!(
-        !t.iter().any(|x| x.contains("rad/s") || x.contains("[rad]") || x.ends_with(" rad")),
+        !t.iter()
+            .any(|x| x.contains("rad/s") || x.contains("[rad]") || x.ends_with(" rad")),
         "angles in degrees only: {t:?}"
     );
     assert!(svg.contains(r#"font-family="DejaVu Sans""#));
@@ -104,6 +105,45 @@ async fn the_default_chart_answers_grades_joint_ranges_against_references_and_sm
     assert_eq!(html.matches("<tr><td>2026-03-").count(), 4);
     assert!(html.contains("<svg") && html.contains("Trend per week"));
     assert!(html.contains("TAM normal: the unaffected hand"));
+
+    // `handmodel report` and `handmodel chart` give the same pages, from the database file (as
+    // its operator) and through the server.
+    let dir = tempfile::tempdir().expect("temp dir");
+    let key_file = dir.path().join("key");
+    std::fs::write(&key_file, &app.key).expect("key file written");
+    let db = app.db_path.to_string_lossy().into_owned();
+    let addr = app.addr.to_string();
+    let key = key_file.to_string_lossy().into_owned();
+    for (command, source) in [
+        ("report", ["--database", db.as_str(), "", ""]),
+        ("report", ["--addr", addr.as_str(), "--key-file", key.as_str()]),
+        ("chart", ["--database", db.as_str(), "", ""]),
+    ] {
+        let mut args = vec![command, "--patient", p.name.as_str()];
+        args.extend(source.iter().filter(|a| !a.is_empty()));
+        let args: Vec<String> = args.into_iter().map(str::to_owned).collect();
+        let out = tokio::task::spawn_blocking(move || {
+            std::process::Command::new(env!("CARGO_BIN_EXE_handmodel"))
+                .args(&args)
+                .env_remove("HANDMODEL_DATABASE")
+                .output()
+                .expect("the binary runs")
+        })
+        .await
+        .expect("joins");
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{command} {source:?}: {}", String::from_utf8_lossy(&out.stderr));
+        if command == "report" {
+            assert_eq!(text.trim_end(), html.trim_end(), "{command} {source:?}");
+        } else {
+            let svg = c_default_svg(&app, &p.name).await;
+            assert_eq!(text.trim_end(), svg.trim_end(), "{command} {source:?}");
+        }
+    }
+}
+
+async fn c_default_svg(app: &TestApp, parent: &str) -> String {
+    chart(app, query(parent), 0).await.svg
 }
 
 #[tokio::test]
