@@ -239,7 +239,15 @@ async fn from_server(addr: &str, key: &str, r: Ask) -> Result<String, ChartComma
     let mut clients = Clients::new(channel, auth, 64 * 1024 * 1024);
     let failure = |s: tonic::Status| ChartCommandError::Failure(format!("{:?}: {}", s.code(), s.message()));
     Ok(match r {
-        Ask::Chart(r) => clients.sessions.render_progress_chart(r).await.map_err(failure)?.into_inner().svg,
+        Ask::Chart(r) => {
+            clients
+                .sessions
+                .render_progress_chart(r)
+                .await
+                .map_err(failure)?
+                .into_inner()
+                .svg
+        }
         Ask::Report(r) => {
             clients
                 .sessions

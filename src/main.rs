@@ -326,12 +326,10 @@ fn chart_or_report(
         .enable_all()
         .build()
         .map_err(|e| CliError::Failure(format!("cannot start the runtime: {e}")))?;
-    runtime
-        .block_on(work)
-        .map_err(|e| match e {
-            handmodel::chart_command::ChartCommandError::Input(msg) => CliError::Input(msg),
-            handmodel::chart_command::ChartCommandError::Failure(msg) => CliError::Failure(msg),
-        })
+    runtime.block_on(work).map_err(|e| match e {
+        handmodel::chart_command::ChartCommandError::Input(msg) => CliError::Input(msg),
+        handmodel::chart_command::ChartCommandError::Failure(msg) => CliError::Failure(msg),
+    })
 }
 
 /// Runs the service until SIGINT/SIGTERM.

@@ -1968,6 +1968,31 @@ fn render_progress_chart_validates() {
     tally.check("render_progress_chart_validates", &["RenderProgressChart"]);
 }
 
+#[test]
+fn render_progress_report_validates() {
+    let rt = runtime();
+    let ss = rt.block_on(with_sessions(|_| {}));
+    let s = &ss.s;
+    let strategy = proptest::option::weighted(0.95, progress_query(s.patients.clone()));
+    let tally = Tally::default();
+    run(48, strategy, |query| {
+        rt.block_on(async {
+            let before = s.fx.counts().await;
+            let context = format!("RenderProgressReport {query:?}");
+            let ok = unary(
+                &context,
+                s.fx.app
+                    .sessions()
+                    .render_progress_report(proto::RenderProgressReportRequest { query }),
+            )
+            .await?;
+            tally.note("RenderProgressReport", ok);
+            s.fx.check_read(&context, before).await
+        })
+    });
+    tally.check("render_progress_report_validates", &["RenderProgressReport"]);
+}
+
 // ---------------------------------------------------------------------------------------------
 // SessionService writes
 

@@ -186,7 +186,15 @@ pub fn render(chart: &Chart, width: u32, height: u32) -> Result<Rendered, ChartE
     }
     if chart.panels.is_empty() {
         r.panel = None;
-        r.text(w / 2.0, total_h / 2.0, TEXT_PX * 1.4, Anchor::Middle, false, MUTED, "no sessions");
+        r.text(
+            w / 2.0,
+            total_h / 2.0,
+            TEXT_PX * 1.4,
+            Anchor::Middle,
+            false,
+            MUTED,
+            "no sessions",
+        );
     }
     let svg = r.svg.take().map(Svg::finish).unwrap_or_default();
     Ok(Rendered {
@@ -472,7 +480,8 @@ fn tick_label(v: f64, step: f64) -> String {
     let decimals = if step >= 1.0 {
         0
     } else {
-        (-step.log10().floor()) as usize + usize::from((step * 10f64.powi(-step.log10().floor() as i32) - 2.5).abs() < 1e-9)
+        (-step.log10().floor()) as usize
+            + usize::from((step * 10f64.powi(-step.log10().floor() as i32) - 2.5).abs() < 1e-9)
     };
     let s = format!("{v:.decimals$}");
     if s.starts_with('-') && s[1..].chars().all(|c| c == '0' || c == '.') {
@@ -587,17 +596,42 @@ fn draw_panel(r: &mut Renderer, panel: &Panel, rect: (f64, f64, f64, f64), domai
         for b in &panel.bands {
             let (a, c) = (b.lo.max(y0), b.hi.min(y1));
             if c > a {
-                r.svg()
-                    .rect("band", plot_left, sy(c), plot_right - plot_left, sy(a) - sy(c), b.color, b.opacity, "none");
+                r.svg().rect(
+                    "band",
+                    plot_left,
+                    sy(c),
+                    plot_right - plot_left,
+                    sy(a) - sy(c),
+                    b.color,
+                    b.opacity,
+                    "none",
+                );
             }
         }
     }
     for (v, l) in yticks.iter().zip(&labels) {
         let yy = sy(*v);
         r.svg().line(plot_left, yy, plot_right, yy, GRID, 1.0);
-        r.text(plot_left - 4.0, yy + 0.35 * TICK_PX, TICK_PX, Anchor::End, false, AXIS, l);
+        r.text(
+            plot_left - 4.0,
+            yy + 0.35 * TICK_PX,
+            TICK_PX,
+            Anchor::End,
+            false,
+            AXIS,
+            l,
+        );
     }
-    r.svg().rect("plot", plot_left, plot_top, plot_right - plot_left, plot_bottom - plot_top, "none", 0.0, AXIS);
+    r.svg().rect(
+        "plot",
+        plot_left,
+        plot_top,
+        plot_right - plot_left,
+        plot_bottom - plot_top,
+        "none",
+        0.0,
+        AXIS,
+    );
 
     match &panel.kind {
         PanelKind::Lines(lines) => {
@@ -614,9 +648,22 @@ fn draw_panel(r: &mut Renderer, panel: &Panel, rect: (f64, f64, f64, f64), domai
     };
     if !has_data {
         let cy = (plot_top + plot_bottom) / 2.0;
-        r.text((plot_left + plot_right) / 2.0, cy, TEXT_PX, Anchor::Middle, false, MUTED, "no sessions");
+        r.text(
+            (plot_left + plot_right) / 2.0,
+            cy,
+            TEXT_PX,
+            Anchor::Middle,
+            false,
+            MUTED,
+            "no sessions",
+        );
     }
-    draw_legend(r, panel, &legend, (px, pw, plot_top, plot_right, py + ph - PAD - below_h + 2.0));
+    draw_legend(
+        r,
+        panel,
+        &legend,
+        (px, pw, plot_top, plot_right, py + ph - PAD - below_h + 2.0),
+    );
     r.svg().close_group();
 }
 
@@ -707,7 +754,15 @@ fn draw_date_axis(
         r.text(*x, y, TICK_PX, Anchor::Middle, false, AXIS, label);
     }
     let caption = fit("session date", TICK_PX, right - left);
-    r.text((left + right) / 2.0, y + TICK_PX + 3.0, TICK_PX, Anchor::Middle, false, MUTED, &caption);
+    r.text(
+        (left + right) / 2.0,
+        y + TICK_PX + 3.0,
+        TICK_PX,
+        Anchor::Middle,
+        false,
+        MUTED,
+        &caption,
+    );
 }
 
 fn draw_ranges(
@@ -792,7 +847,16 @@ fn draw_legend(
                     r.svg().line(x, cy, x + 14.0, cy, color, 1.8);
                     r.svg().circle(x + 7.0, cy, 2.4, color);
                 }
-                Entry::Band(b) => r.svg().rect("legend-band", x, cy - 4.5, 14.0, 9.0, b.color, b.opacity.max(0.25), "#999999"),
+                Entry::Band(b) => r.svg().rect(
+                    "legend-band",
+                    x,
+                    cy - 4.5,
+                    14.0,
+                    9.0,
+                    b.color,
+                    b.opacity.max(0.25),
+                    "#999999",
+                ),
                 Entry::Bar(color) => r.svg().line(x + 7.0, cy - 5.0, x + 7.0, cy + 5.0, color, 3.0),
             }
             let room = if legend.right {
@@ -801,7 +865,15 @@ fn draw_legend(
                 (inner - (x - x0) - 18.0).min(e.width() - 20.0 + 1.0)
             };
             let label = fit(e.label(), TEXT_PX, room);
-            r.text(x + 18.0, cy + 0.35 * TEXT_PX, TEXT_PX, Anchor::Start, false, INK, &label);
+            r.text(
+                x + 18.0,
+                cy + 0.35 * TEXT_PX,
+                TEXT_PX,
+                Anchor::Start,
+                false,
+                INK,
+                &label,
+            );
             x += e.width().min(inner) + 10.0;
         }
     }
@@ -889,7 +961,13 @@ pub(crate) mod tests {
                     .map(|j| RangeGroup {
                         label: (*j).into(),
                         bars: (0..12)
-                            .map(|i| (T0 + i as f64 * 7.0 * SECONDS_PER_DAY, -5.0 + i as f64, 50.0 + 2.0 * i as f64))
+                            .map(|i| {
+                                (
+                                    T0 + i as f64 * 7.0 * SECONDS_PER_DAY,
+                                    -5.0 + i as f64,
+                                    50.0 + 2.0 * i as f64,
+                                )
+                            })
                             .collect(),
                         band: Some(0),
                     })

@@ -255,12 +255,14 @@ pub fn default_chart(title: String, series: &[MetricSeries], ctx: &DefaultContex
 /// listed again).
 fn dedupe_band_labels(bands: &mut [Band]) {
     for k in 1..bands.len() {
-        if bands[..k].iter().any(|b| b.label == bands[k].label && !b.label.is_empty()) {
+        if bands[..k]
+            .iter()
+            .any(|b| b.label == bands[k].label && !b.label.is_empty())
+        {
             bands[k].label.clear();
         }
     }
 }
-
 
 /// Any series as panels (see the module doc): one metric kind (hence one unit) per panel, kinds
 /// in first-appearance order, cut into panels of at most [`MAX_SERIES_PER_PANEL`] series.
@@ -294,7 +296,10 @@ pub fn series_chart(title: String, series: &[MetricSeries]) -> Chart {
                 for s in chunk.iter() {
                     let Some((lo, hi)) = s.normal_band else { continue };
                     let (lo, hi) = (lo * scale, hi * scale);
-                    if bands.iter().any(|b| (b.lo - lo).abs() < 1e-9 && (b.hi - hi).abs() < 1e-9) {
+                    if bands
+                        .iter()
+                        .any(|b| (b.lo - lo).abs() < 1e-9 && (b.hi - hi).abs() < 1e-9)
+                    {
                         continue;
                     }
                     let f = |v: f64| format!("{}", (v * 10.0).round() / 10.0);
@@ -399,7 +404,13 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
-        assert!(chart.panels[6].note.as_deref().unwrap().contains("Closer to 0 is smoother"));
+        assert!(
+            chart.panels[6]
+                .note
+                .as_deref()
+                .unwrap()
+                .contains("Closer to 0 is smoother")
+        );
         for width in [480, 700, 800, 1200] {
             let r = render(&chart, width, 0).unwrap();
             assert_well_formed(&r.svg);
@@ -435,7 +446,11 @@ mod tests {
     #[test]
     fn no_sessions_give_a_chart_that_says_so() {
         let series = build_series(&[], &default_selectors(), None, None);
-        let chart = default_chart(title("A", "left", time_span(&series)), &series, &DefaultContext::default());
+        let chart = default_chart(
+            title("A", "left", time_span(&series)),
+            &series,
+            &DefaultContext::default(),
+        );
         assert!(chart.panels.is_empty());
         let r = render(&chart, 800, 0).unwrap();
         assert!(r.svg.contains("no sessions") && r.svg.contains("left hand"));
@@ -465,9 +480,17 @@ mod tests {
             .sum();
         assert_eq!(drawn, all.len());
         // TAM % panels carry the four grade bands once each, not one band per finger.
-        let tam = chart.panels.iter().find(|p| p.title.starts_with("TAM % of normal")).unwrap();
+        let tam = chart
+            .panels
+            .iter()
+            .find(|p| p.title.starts_with("TAM % of normal"))
+            .unwrap();
         assert_eq!(tam.bands.len(), 4);
-        let range = chart.panels.iter().find(|p| p.title.starts_with("range, degrees")).unwrap();
+        let range = chart
+            .panels
+            .iter()
+            .find(|p| p.title.starts_with("range, degrees"))
+            .unwrap();
         assert!(range.title.contains(" of "), "{}", range.title);
         for width in [480, 800] {
             let r = render(&chart, width, 0).unwrap();

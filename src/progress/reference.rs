@@ -28,13 +28,23 @@ pub struct AaosRow {
 /// The rows of `normal_rom_aaos.csv` that give joint motions (the TAM / TPM rows are the TAM
 /// normal, in `clinical`).
 pub const AAOS_ROWS: [AaosRow; 11] = [
-    row("finger MCP", "flexion", 90.0, "AAOS (Greene and Heckman) as quoted in clinical teaching sheets"),
+    row(
+        "finger MCP",
+        "flexion",
+        90.0,
+        "AAOS (Greene and Heckman) as quoted in clinical teaching sheets",
+    ),
     row("finger MCP", "hyperextension", 45.0, "AAOS (very variable)"),
     row("finger MCP", "abduction", 20.0, "AAOS (sources vary)"),
     row("finger PIP", "flexion", 100.0, "AAOS"),
     row("finger PIP", "extension", 0.0, "AAOS"),
     row("finger DIP", "flexion", 90.0, "AAOS"),
-    row("finger DIP", "extension", 0.0, "AAOS (some tables give 10 hyperextension)"),
+    row(
+        "finger DIP",
+        "extension",
+        0.0,
+        "AAOS (some tables give 10 hyperextension)",
+    ),
     row("thumb MCP", "flexion", 50.0, "AAOS"),
     row("thumb IP", "flexion", 80.0, "AAOS"),
     row("thumb IP", "hyperextension", 20.0, "AAOS"),

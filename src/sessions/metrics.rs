@@ -1107,11 +1107,7 @@ mod tests {
             let u = t - 1.0;
             let k = (u / 3.5).floor().clamp(0.0, 4.0);
             let w = u - 3.5 * k;
-            q[JointId::IndexMCP_FE.index()] = if u < 0.0 {
-                0.0
-            } else {
-                min_jerk(w) - min_jerk(w - 1.5)
-            };
+            q[JointId::IndexMCP_FE.index()] = if u < 0.0 { 0.0 } else { min_jerk(w) - min_jerk(w - 1.5) };
         });
         let m = compute(&ctx(&model, Modality::Circular, &[JointId::IndexMCP_FE]), &s);
         assert_eq!(m.smoothness.repetitions, 5);
