@@ -467,7 +467,7 @@ fn ticks(lo: f64, hi: f64, max_ticks: usize) -> (f64, f64, Vec<f64>) {
     let step = [1.0, 2.0, 2.5, 5.0, 10.0]
         .iter()
         .map(|m| m * mag)
-        .find(|s| ((hi / s).ceil() - (lo / s).floor()) as usize + 1 <= max_ticks.max(2))
+        .find(|s| (((hi / s).ceil() - (lo / s).floor()) as usize) < max_ticks.max(2))
         .unwrap_or(10.0 * mag);
     let a = (lo / step).floor() * step;
     let b = (hi / step).ceil() * step;

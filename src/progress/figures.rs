@@ -202,14 +202,13 @@ pub fn default_chart(title: String, series: &[MetricSeries], ctx: &DefaultContex
                     opacity: 0.14,
                 };
                 // One legend entry per reference: same label and colour share it.
-                let k = match bands.iter().position(|x| x.label == band.label) {
+                match bands.iter().position(|x| x.label == band.label) {
                     Some(k) if bands[k] == band => k,
                     _ => {
                         bands.push(band);
                         bands.len() - 1
                     }
-                };
-                k
+                }
             });
             groups.push(RangeGroup {
                 label: short_name(j).to_owned(),
