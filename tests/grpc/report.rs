@@ -132,7 +132,11 @@ async fn the_default_chart_answers_grades_joint_ranges_against_references_and_sm
         .await
         .expect("joins");
         let text = String::from_utf8_lossy(&out.stdout);
-        assert!(out.status.success(), "{command} {source:?}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{command} {source:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         if command == "report" {
             assert_eq!(text.trim_end(), html.trim_end(), "{command} {source:?}");
         } else {
