@@ -28,8 +28,6 @@ pub const MIN_SIZE: u32 = 200;
 pub const MAX_SIZE: u32 = 4000;
 /// Width the API uses when a request leaves it 0; a height of 0 is what the panels need.
 pub const DEFAULT_WIDTH: u32 = 800;
-/// The height the API used to default to; kept as the smallest default chart height.
-pub const DEFAULT_HEIGHT: u32 = 480;
 /// Series one line panel draws at most.
 pub const MAX_SERIES_PER_PANEL: usize = 6;
 /// A panel at least this wide has its legend on the right of the plot, else under it.
