@@ -256,6 +256,7 @@ fn metrics_to_proto(m: &SessionMetrics) -> proto::SessionMetrics {
                 })
                 .collect(),
             repetitions: m.smoothness.repetitions,
+            repetition_rule: m.smoothness.repetition_rule.clone(),
             sparc_median: m.smoothness.sparc_median,
             ldlj_median: m.smoothness.ldlj_median,
         }),
@@ -1135,6 +1136,19 @@ impl SessionService for Sessions {
         rpc("RenderProgressChart", async {
             let ctx = context(&req)?;
             let answer = super::progress::chart(self.state.metrics_reader(), ctx.caller.clinic, req.get_ref()).await?;
+            super::check_answer_size("query.metrics", &answer, self.state.limits.max_message_bytes)?;
+            Ok(answer)
+        })
+        .await
+    }
+
+    async fn render_progress_report(
+        &self,
+        req: Request<proto::RenderProgressReportRequest>,
+    ) -> Result<Response<proto::ProgressReport>, Status> {
+        rpc("RenderProgressReport", async {
+            let ctx = context(&req)?;
+            let answer = super::progress::report(self.state.metrics_reader(), ctx.caller.clinic, req.get_ref()).await?;
             super::check_answer_size("query.metrics", &answer, self.state.limits.max_message_bytes)?;
             Ok(answer)
         })

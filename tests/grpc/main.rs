@@ -5,6 +5,7 @@ mod auth;
 mod calibration;
 mod geometry;
 mod helpers;
+mod report;
 mod sessions;
 mod tam_normal;
 mod validation;
