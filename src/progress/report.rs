@@ -393,7 +393,7 @@ mod tests {
             .map(|d| d[12..].split(' ').next().unwrap().parse::<usize>().unwrap())
             .sum();
         assert_eq!(in_weeks, 29);
-        // Sessions 1 and 2 (days 2 and 4): mean TAM 151.5 deg.
+        // The second and third sessions (k = 1 and 2: days 2 and 4): mean TAM 151.5 deg.
         let (tam, _, _) = rows[1].fingers[Finger::Index.index()].unwrap();
         assert!((tam - 151.5).abs() < 1e-9);
         assert_eq!(rows.last().unwrap().date, iso_date(all[39].start_time_s));
