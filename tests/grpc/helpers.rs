@@ -50,6 +50,24 @@ impl TestApp {
         let app = Application::build(config).await.expect("server builds");
         assert_eq!(app.first_key_file.as_deref(), Some(key_file.as_path()));
         let key = std::fs::read_to_string(&key_file).expect("key file").trim().to_owned();
+        Self::serve(app, dir, db_path, key).await
+    }
+
+    /// The server on a copy of an existing database file (e.g. a fixture written by an older
+    /// build), called with `key`, one of its clinics' keys.
+    pub async fn spawn_on_copy_of(database: &std::path::Path, key: &str) -> TestApp {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let db_path = dir.path().join("test.db");
+        std::fs::copy(database, &db_path).expect("database copied");
+        let app = Application::build(ServeConfig::for_tests(db_path.clone()))
+            .await
+            .expect("server builds on the existing database");
+        assert_eq!(app.first_key_file, None, "the database already has its clinic and key");
+        Self::serve(app, dir, db_path, key.to_owned()).await
+    }
+
+    /// Runs a built server until the app is shut down, and connects to it.
+    async fn serve(app: Application, dir: tempfile::TempDir, db_path: PathBuf, key: String) -> TestApp {
         let addr = app.addr;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let server = tokio::spawn(app.run_until(async {
@@ -65,37 +83,6 @@ impl TestApp {
             addr,
             channel,
             key,
-            _dir: dir,
-            stop: Some(stop),
-            server: Some(server),
-        }
-    }
-
-    /// The server on a copy of an existing database file (e.g. a fixture written by an older
-    /// build), called with `key`, one of its clinics' keys.
-    pub async fn spawn_on_copy_of(database: &std::path::Path, key: &str) -> TestApp {
-        let dir = tempfile::tempdir().expect("temp dir");
-        let db_path = dir.path().join("test.db");
-        std::fs::copy(database, &db_path).expect("database copied");
-        let app = Application::build(ServeConfig::for_tests(db_path.clone()))
-            .await
-            .expect("server builds on the existing database");
-        assert_eq!(app.first_key_file, None, "the database already has its clinic and key");
-        let addr = app.addr;
-        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let server = tokio::spawn(app.run_until(async {
-            let _ = stopped.await;
-        }));
-        let channel = Channel::from_shared(format!("http://{addr}"))
-            .expect("uri")
-            .connect()
-            .await
-            .expect("connects");
-        TestApp {
-            db_path,
-            addr,
-            channel,
-            key: key.to_owned(),
             _dir: dir,
             stop: Some(stop),
             server: Some(server),
