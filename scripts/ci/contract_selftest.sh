@@ -150,13 +150,14 @@ expect merge-drops-one-side 1 'Previously present message "SelftestMain" was del
 
 # The first merge of the contract into a line of history that has no image yet, and whose proto
 # changed meanwhile in a way the branch's image calls breaking: regenerated from scratch in the
-# merge, it is that line's first version.
+# merge, it is that line's first version. Where both sides changed the same lines (comments
+# added next to the renamed field), the line's own change wins (-X ours).
 reset
 added=$(git log --diff-filter=A --format=%H -n 1 -- "$IMAGE")
 git checkout -q -b pre-contract "$(first_parent_of "$added")"
 rename_field
 git_scratch commit -qam "selftest: a line without the contract renames a field"
-git_scratch merge -q --no-commit selftest >/dev/null 2>&1 || fail "merge into pre-contract failed"
+git_scratch merge -q --no-commit -X ours selftest >/dev/null 2>&1 || fail "merge into pre-contract failed"
 rm "$IMAGE"
 bash scripts/contract_image.sh >/dev/null
 git add -A
