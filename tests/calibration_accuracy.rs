@@ -3,9 +3,10 @@
 //! Every accuracy test runs 50 seeded trials per axis and prints the median and 95th percentile
 //! of the axis error (`cargo test --test calibration_accuracy -- --nocapture`).
 
+use handmodel::calibration::accuracy::{self, Trial};
 use handmodel::calibration::identify::{
-    AxisEstimate, CalibrationError, IdentifyOptions, MIN_RANGE_RAD, Quality, identify_axis, identify_axis_raw,
-    madgwick_orientations, unit_quaternion,
+    AxisEstimate, CalibrationError, ConcernKind, IdentifyOptions, MIN_RANGE_RAD, Quality, T_S_ORIENTATIONS,
+    identify_axis, identify_axis_raw, madgwick_orientations, unit_quaternion,
 };
 use handmodel::calibration::synth::{RawOptions, SynthOptions, orientation_recording, raw_recording};
 use handmodel::kinematics::chain::{Chain, Frame, MAX_CHAIN};
@@ -142,60 +143,6 @@ fn distal_mounting_cancels_out() {
             assert!((with.spread_max_rad - without.spread_max_rad).abs() < 1e-9);
             assert!(deg(angle(&with.axis, &truth)) < 1.0);
         }
-    }
-}
-
-/// Spread max = the largest angle between the mean axis and the instantaneous axis at a joint
-/// angle (the angle-weighted mean axis of the samples in each 5 deg bin). The synthetic wobble
-/// tilts every finite rotation's axis by 3.5 deg sin(2 pi theta / range): its true spread about the
-/// true axis is 3.5 deg.
-#[test]
-fn wobble_of_3_5_deg_is_reported_as_spread() {
-    let wobble: f64 = 3.5;
-    for (name, truth, seed) in [("PIP", pip(), 8000), ("DIP", dip(), 9000)] {
-        let mut max_err = Vec::new();
-        let mut axis_err = Vec::new();
-        let mut rms = Vec::new();
-        for k in 0..TRIALS {
-            let mut o = SynthOptions::new(seed + k, truth);
-            o.wobble_rad = wobble.to_radians();
-            o.orientation_noise_rad = 0.5f64.to_radians();
-            let est = identify_axis(&orientation_recording(&o), &options()).unwrap();
-            let spread = deg(est.spread_max_rad);
-            assert!(
-                (spread - wobble).abs() <= 1.0,
-                "{name} seed {}: spread max {spread:.2} deg for a {wobble} deg wobble",
-                seed + k
-            );
-            assert!(est.spread_rms_rad <= est.spread_max_rad);
-            max_err.push((spread - wobble).abs());
-            axis_err.push(deg(angle(&est.axis, &truth)));
-            rms.push(deg(est.spread_rms_rad));
-            // Without the wobble the same recording's spread is small.
-            o.wobble_rad = 0.0;
-            let still = identify_axis(&orientation_recording(&o), &options()).unwrap();
-            assert!(deg(still.spread_max_rad) < 1.5, "{}", deg(still.spread_max_rad));
-        }
-        let (m, p) = stats(max_err);
-        let (rm, _) = stats(rms);
-        let (am, ap) = stats(axis_err);
-        println!(
-            "wobble +/-{wobble} deg, sigma 0.5 deg, {name}: |spread max - {wobble}| median {m:.2} deg, p95 {p:.2} deg; spread rms median {rm:.2} deg; axis error median {am:.2} deg, p95 {ap:.2} deg"
-        );
-        // At the standard 1 deg noise it holds for 95 % of the trials.
-        let at_1_deg: Vec<f64> = (0..TRIALS)
-            .map(|k| {
-                let mut o = SynthOptions::new(seed + 500 + k, truth);
-                o.wobble_rad = wobble.to_radians();
-                let est = identify_axis(&orientation_recording(&o), &options()).unwrap();
-                (deg(est.spread_max_rad) - wobble).abs()
-            })
-            .collect();
-        let (m1, p1) = stats(at_1_deg);
-        println!(
-            "wobble +/-{wobble} deg, sigma 1 deg, {name}: |spread max - {wobble}| median {m1:.2} deg, p95 {p1:.2} deg"
-        );
-        assert!(p1 <= 1.0, "{name}: sigma 1 deg, |spread max - wobble| p95 {p1:.2} deg");
     }
 }
 
@@ -347,7 +294,7 @@ fn time_going_backwards_is_an_input_error() {
         matches!(
             err,
             CalibrationError::Input {
-                field: "timestamps_s",
+                field: T_S_ORIENTATIONS,
                 ..
             }
         ),
@@ -357,7 +304,7 @@ fn time_going_backwards_is_an_input_error() {
     assert!(matches!(
         identify_axis(&rec, &options()),
         Err(CalibrationError::Input {
-            field: "timestamps_s",
+            field: T_S_ORIENTATIONS,
             ..
         })
     ));
@@ -370,7 +317,13 @@ fn mismatched_sample_counts_and_too_few_samples_are_input_errors() {
     let err = identify_axis(&rec, &options()).unwrap_err();
     println!("mismatched counts: {err}");
     assert!(
-        matches!(err, CalibrationError::Input { field: "distal", .. }),
+        matches!(
+            err,
+            CalibrationError::Input {
+                field: "chunks[].orientations[].distal",
+                ..
+            }
+        ),
         "{err:?}"
     );
     let mut short = orientation_recording(&base(20_401));
@@ -380,7 +333,7 @@ fn mismatched_sample_counts_and_too_few_samples_are_input_errors() {
     assert!(matches!(
         identify_axis(&short, &options()),
         Err(CalibrationError::Input {
-            field: "timestamps_s",
+            field: T_S_ORIENTATIONS,
             ..
         })
     ));
@@ -389,7 +342,7 @@ fn mismatched_sample_counts_and_too_few_samples_are_input_errors() {
     assert!(matches!(
         identify_axis_raw(&raw, &options()),
         Err(CalibrationError::Input {
-            field: "proximal.accel_m_s2",
+            field: "chunks[].raw[].proximal.accel_m_s2",
             ..
         })
     ));
@@ -407,7 +360,10 @@ fn non_unit_quaternion_is_refused_and_near_unit_normalised() {
     rec.proximal[3] = UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(1.1, 0.0, 0.0, 0.0));
     assert!(matches!(
         identify_axis(&rec, &options()),
-        Err(CalibrationError::Input { field: "proximal", .. })
+        Err(CalibrationError::Input {
+            field: "chunks[].orientations[].proximal",
+            ..
+        })
     ));
 }
 
@@ -431,7 +387,10 @@ fn moving_or_short_static_start_is_refused() {
     };
     assert!(matches!(
         identify_axis(&orientation_recording(&base(20_602)), &opts),
-        Err(CalibrationError::Input { field: "static_s", .. })
+        Err(CalibrationError::Input {
+            field: "options.static_s",
+            ..
+        })
     ));
 }
 
@@ -552,4 +511,203 @@ fn figure_6_fingertip_workspace_leaves_the_plane() {
     );
     assert!((identified * 1e3 - 1.05).abs() <= 0.05, "{} mm", identified * 1e3);
     assert!(parallel < 1e-9);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Seeded subsets of the accuracy campaigns (`handmodel::calibration::accuracy`; the full runs:
+// `cargo bench --bench calibration_accuracy`). Recordings of 10,000 samples at 100 Hz, 1 s
+// static start, 3 flexion cycles over 60 deg.
+
+const SUBSET: u64 = 6;
+
+fn spreads(trials: &[Trial]) -> Vec<f64> {
+    trials.iter().map(|t| t.spread_max_rad).collect()
+}
+
+/// Spread over 10 deg windows: a migrating axis' spread matches the noise-free computation; a
+/// fixed axis' spread is small at sigma 1 deg and within its own noise bound at sigma 3 deg.
+#[test]
+fn spread_over_windows_measures_migration_not_noise() {
+    let (migrating, differences) = accuracy::migrating_spread(0..SUBSET);
+    for (t, d) in migrating.iter().zip(&differences) {
+        println!(
+            "migrating +-3.5 deg, sigma 0.5 deg, seed {}: spread {:.2} deg, |diff to noise-free| {:.2} deg",
+            t.seed,
+            deg(t.spread_max_rad),
+            deg(*d)
+        );
+        assert!(deg(*d) <= 1.0, "seed {}: {:.2} deg", t.seed, deg(*d));
+        assert!(deg(t.spread_max_rad) >= 2.0, "seed {}: migration seen", t.seed);
+    }
+    let fixed_1 = accuracy::fixed_axis(1000..1000 + SUBSET, 1f64.to_radians());
+    let (median, _) = stats(spreads(&fixed_1));
+    println!("fixed axis, sigma 1 deg: spread median {:.3} deg", deg(median));
+    assert!(deg(median) <= 1.0);
+    let fixed_3 = accuracy::fixed_axis(2000..2000 + SUBSET, 3f64.to_radians());
+    for t in &fixed_3 {
+        println!(
+            "fixed axis, sigma 3 deg, seed {}: spread {:.2} deg, noise bound {:.2} deg",
+            t.seed,
+            deg(t.spread_max_rad),
+            deg(t.spread_noise_95_rad)
+        );
+        assert!(t.spread_max_rad <= t.spread_noise_95_rad, "seed {}", t.seed);
+    }
+}
+
+/// The robust range: both ends near the true 0 and 60 deg despite the noise.
+#[test]
+fn robust_range_ends_are_the_true_ones() {
+    for (sigma, limit, seed0) in [(1.0, 1.0, 1000), (3.0, 2.0, 2000)] {
+        let trials = accuracy::fixed_axis(seed0..seed0 + SUBSET, f64::to_radians(sigma));
+        let (lo, _) = stats(trials.iter().map(|t| deg(t.angle_min_rad).abs()).collect());
+        let (hi, _) = stats(trials.iter().map(|t| (deg(t.angle_max_rad) - 60.0).abs()).collect());
+        println!("sigma {sigma} deg: median |min| {lo:.2} deg, median |max - 60| {hi:.2} deg");
+        assert!(lo <= limit && hi <= limit, "sigma {sigma}: {lo:.2} / {hi:.2}");
+    }
+}
+
+/// A relative heading drift of 3 deg over the recording (6-axis filters) is found and removed.
+#[test]
+fn heading_drift_of_3_deg_is_removed() {
+    let trials = accuracy::drifting(3000..3000 + SUBSET, 1f64.to_radians(), 3f64.to_radians());
+    let (median, p95) = stats(trials.iter().map(|t| deg(t.error_rad)).collect());
+    println!("heading drift 3 deg: axis error median {median:.3} deg, p95 {p95:.3} deg");
+    assert!(median <= 1.0);
+}
+
+/// Raw recordings at both MEMS noise levels: the gyro-only estimate lands within 3 deg, GOOD
+/// never hides an error above 3 deg, an axis within 1.5 deg is not POOR, and the bound covers.
+#[test]
+fn raw_gyro_only_tails_and_verdict() {
+    for (level, seed0) in [(accuracy::GOOD_MEMS, 10_000u64), (accuracy::TYPICAL_MEMS, 20_000u64)] {
+        let trials = accuracy::raw_trials(seed0..seed0 + 4, &accuracy::raw_options(&level));
+        for t in &trials {
+            let gyro = deg(t.gyro_error_rad.expect("gyro estimate"));
+            println!(
+                "{}, seed {}: axis error {:.2} deg, bound {:.2} deg, {:?}; gyro-only error {gyro:.2} deg",
+                level.name,
+                t.seed,
+                deg(t.error_rad),
+                deg(t.uncertainty_95_rad),
+                t.quality
+            );
+            assert!(gyro <= 3.0, "seed {}", t.seed);
+            assert!(!(t.quality == Quality::Good && deg(t.error_rad) > 3.0), "seed {}", t.seed);
+            assert!(!(t.quality == Quality::Poor && deg(t.error_rad) <= 1.5), "seed {}", t.seed);
+            assert!(t.error_rad < t.uncertainty_95_rad, "seed {}", t.seed);
+        }
+    }
+}
+
+/// The uncertainty bound over orientation trials: true error below it, and not merely large.
+#[test]
+fn axis_uncertainty_covers_the_true_error() {
+    let mut trials = accuracy::migrating_spread(100..100 + SUBSET).0;
+    trials.extend(accuracy::fixed_axis(1100..1100 + SUBSET, 1f64.to_radians()));
+    trials.extend(accuracy::fixed_axis(2100..2100 + SUBSET, 3f64.to_radians()));
+    let (covered, median_bound, p95) = accuracy::coverage(&trials);
+    println!(
+        "coverage {:.0} %, median bound {:.3} deg, p95 error {:.3} deg",
+        covered * 100.0,
+        deg(median_bound),
+        deg(p95)
+    );
+    assert!(covered >= 0.9, "{covered}");
+    assert!(median_bound <= 2.0 * p95, "{median_bound} vs {p95}");
+    for t in &trials {
+        assert_eq!(
+            t.quality,
+            handmodel::calibration::quality::verdict(t.uncertainty_95_rad),
+            "the verdict is the bound's"
+        );
+    }
+}
+
+/// Magnetometers (field 60 deg dip, noise 0.01, hard iron 0.1) are used only when the heading is
+/// unobservable without them, so with a moving hand they change nothing.
+#[test]
+fn magnetometers_do_not_make_it_worse() {
+    let seeds = 30_000..30_000 + 4;
+    let level = accuracy::TYPICAL_MEMS;
+    let without = accuracy::raw_trials(seeds.clone(), &accuracy::raw_options(&level));
+    let with = accuracy::raw_trials(seeds, &accuracy::magnetometer(&level));
+    for (a, b) in without.iter().zip(&with) {
+        println!(
+            "seed {}: {:.3} deg without, {:.3} deg with magnetometers",
+            a.seed,
+            deg(a.error_rad),
+            deg(b.error_rad)
+        );
+        assert!(b.error_rad <= 1.05 * a.error_rad);
+    }
+}
+
+/// A gyroscope sent in deg/s is refused as implausible units naming the field, not as an
+/// unobservable heading.
+#[test]
+fn gyro_in_deg_per_s_is_implausible_units() {
+    let o = accuracy::recording_options(40_000, 0.0);
+    let mut rec = raw_recording(&o, &raw_options());
+    for g in &mut rec.distal.gyro_rad_s {
+        *g *= 180.0 / std::f64::consts::PI;
+    }
+    let err = identify_axis_raw(&rec, &options()).unwrap_err();
+    println!("deg/s: {err}");
+    assert!(
+        matches!(
+            err,
+            CalibrationError::UnitsImplausible {
+                field: "chunks[].raw[].distal.gyro_rad_s",
+                ..
+            }
+        ),
+        "{err:?}"
+    );
+}
+
+/// An axis 60 deg from the default, and swapped sensors (the range mirrored beyond PIP's
+/// -7.5 deg), are named concerns; a reference pose flexed by 70 deg makes the mirrored range
+/// plausible again.
+#[test]
+fn implausible_axis_and_swapped_sensors_are_concerns() {
+    let pip_limits = Some((-7.5f64.to_radians(), 110f64.to_radians()));
+    let opts = IdentifyOptions {
+        anatomical_limits_rad: pip_limits,
+        ..options()
+    };
+    let tilted = Unit::new_normalize(Vector3::new(60f64.to_radians().cos(), 60f64.to_radians().sin(), 0.0));
+    let est = identify_axis(&orientation_recording(&SynthOptions::new(41_000, tilted)), &opts).unwrap();
+    println!("60 deg axis: {:?}", est.concerns);
+    assert!(est.concerns.iter().any(|c| c.kind == ConcernKind::AxisFarFromDefault));
+    assert!(identify_axis(&orientation_recording(&SynthOptions::new(41_001, pip())), &opts)
+        .unwrap()
+        .concerns
+        .is_empty());
+    let mut swapped = orientation_recording(&SynthOptions::new(41_002, pip()));
+    std::mem::swap(&mut swapped.proximal, &mut swapped.distal);
+    let est = identify_axis(&swapped, &opts).unwrap();
+    println!(
+        "swapped: range {:.1}..{:.1} deg, {:?}",
+        deg(est.angle_min_rad),
+        deg(est.angle_max_rad),
+        est.concerns
+    );
+    let c = est
+        .concerns
+        .iter()
+        .find(|c| c.kind == ConcernKind::RangeBeyondLimits)
+        .expect("range concern");
+    assert!(c.message.contains("swapped"));
+    let flexed = IdentifyOptions {
+        reference_angle_rad: Some(70f64.to_radians()),
+        ..opts
+    };
+    assert!(
+        identify_axis(&swapped, &flexed)
+            .unwrap()
+            .concerns
+            .iter()
+            .all(|c| c.kind != ConcernKind::RangeBeyondLimits)
+    );
 }

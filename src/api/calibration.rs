@@ -13,15 +13,17 @@ use super::patients::{page_size, split_page};
 use super::streams::StreamClock;
 use super::{AppState, record_patient, rpc};
 use crate::calibration::identify::{
-    AxisEstimate, GyroEstimate, IdentifyOptions, OrientationRecording, Quality, RawRecording, RawSamples,
-    identify_axis, identify_axis_raw,
+    AxisEstimate, Concern, ConcernKind, GyroEstimate, IdentifyOptions, OrientationRecording, Quality, RawRecording,
+    RawSamples, check_gyro_units, identify_axis, identify_axis_raw,
 };
 use crate::calibration::scaling::{build_model, coefficients_source};
 use crate::domain::recording::{self, RecordingSamples, StoredHeader};
 use crate::domain::{
-    AxisOverride, CalibrationQuality, CalibrationRecord, ClinicId, GyroRecord, HAND_LENGTH_DEFINITION,
+    AxisOverride, CalibrationQuality, CalibrationRecord, ClinicId, ConcernKindRecord, ConcernRecord, GyroRecord,
+    HAND_LENGTH_DEFINITION,
     ModelVersionName, PatientId, Provenance, RecordingName, RequestId,
 };
+use crate::kinematics::model::HandModel;
 use crate::kinematics::segment_frame::override_from_segment_axis;
 use crate::kinematics::{JointId, Side};
 use crate::proto;
@@ -318,6 +320,12 @@ fn recording_to_proto(r: &RecordingRecord) -> ApiResult<proto::Recording> {
     })
 }
 
+/// The joint's anatomical limits the range check uses: the default model's (rad).
+fn anatomical_limits(joint: JointId) -> (f64, f64) {
+    static LIMITS: std::sync::OnceLock<crate::kinematics::rom::JointLimits> = std::sync::OnceLock::new();
+    LIMITS.get_or_init(|| HandModel::default_median_male().limits().clone()).anatomical[joint.index()]
+}
+
 fn identify_options(field: &str, o: Option<&proto::IdentifyOptions>) -> ApiResult<(IdentifyOptions, bool)> {
     let o = o.cloned().unwrap_or_default();
     let static_s = if o.static_s == 0.0 {
@@ -344,11 +352,23 @@ fn identify_options(field: &str, o: Option<&proto::IdentifyOptions>) -> ApiResul
             format!("{} rad is not within (0, 0.5]", o.min_angle_rad),
         ));
     }
+    if let Some(r) = o.reference_angle_rad
+        && !(r.is_finite() && r.abs() <= std::f64::consts::PI)
+    {
+        return Err(ApiError::field(
+            format!("{field}.reference_angle_rad"),
+            "REFERENCE_ANGLE_INVALID",
+            format!("{r} rad is not within [-pi, pi]"),
+        ));
+    }
     Ok((
         IdentifyOptions {
             static_s,
             min_angle_rad,
             default_axis: Unit::new_unchecked(Vector3::x()),
+            reference_angle_rad: o.reference_angle_rad,
+            // Set per joint once the recording is loaded.
+            anatomical_limits_rad: None,
         },
         o.include_trajectory,
     ))
@@ -367,6 +387,7 @@ fn identification_to_proto(
     joint: JointId,
     e: &AxisEstimate,
     include_trajectory: bool,
+    accepted: Accepted,
 ) -> proto::AxisIdentification {
     proto::AxisIdentification {
         recording,
@@ -383,6 +404,8 @@ fn identification_to_proto(
             axis: Some(vector_to_proto(&g.axis)),
             residual_rms_rad_s: g.residual_rms_rad_s,
             agreement_rad: g.agreement_rad,
+            proximal_via_orientation: g.proximal_via_orientation,
+            starts: g.starts as u32,
         }),
         trajectory: if include_trajectory {
             e.trajectory
@@ -393,6 +416,33 @@ fn identification_to_proto(
             Vec::new()
         },
         angle_to_default_rad: e.axis.x.clamp(-1.0, 1.0).acos(),
+        axis_uncertainty_95_rad: e.axis_uncertainty_95_rad,
+        spread_noise_95_rad: e.spread_noise_95_rad,
+        concerns: e
+            .concerns
+            .iter()
+            .map(|c| proto::CalibrationConcern {
+                kind: concern_kind_to_proto(c.kind) as i32,
+                message: c.message.clone(),
+            })
+            .collect(),
+        accepted_poor: accepted.poor,
+        accepted_implausible: accepted.implausible,
+    }
+}
+
+/// What ApplyCalibration's request overrode (in a version's provenance only).
+#[derive(Debug, Clone, Copy, Default)]
+struct Accepted {
+    poor: bool,
+    implausible: bool,
+}
+
+fn concern_kind_to_proto(k: ConcernKind) -> proto::CalibrationConcernKind {
+    match k {
+        ConcernKind::EstimatorsDisagree => proto::CalibrationConcernKind::EstimatorsDisagree,
+        ConcernKind::AxisFarFromDefault => proto::CalibrationConcernKind::AxisFarFromDefault,
+        ConcernKind::RangeBeyondLimits => proto::CalibrationConcernKind::RangeBeyondLimits,
     }
 }
 
@@ -401,7 +451,7 @@ fn axis_array(v: &Unit<Vector3<f64>>) -> [f64; 3] {
 }
 
 /// What a calibration version keeps of its identification (all but the trajectory).
-fn calibration_record(name: &RecordingName, joint: JointId, e: &AxisEstimate) -> CalibrationRecord {
+fn calibration_record(name: &RecordingName, joint: JointId, e: &AxisEstimate, accepted: Accepted) -> CalibrationRecord {
     CalibrationRecord {
         recording: name.name(),
         joint,
@@ -422,7 +472,25 @@ fn calibration_record(name: &RecordingName, joint: JointId, e: &AxisEstimate) ->
             residual_rms_rad_s: g.residual_rms_rad_s,
             agreement_rad: g.agreement_rad,
             proximal_via_orientation: g.proximal_via_orientation,
+            sigma_rad: g.sigma_rad,
+            starts: g.starts as u32,
         }),
+        axis_uncertainty_95_rad: e.axis_uncertainty_95_rad,
+        spread_noise_95_rad: e.spread_noise_95_rad,
+        concerns: e
+            .concerns
+            .iter()
+            .map(|c| ConcernRecord {
+                kind: match c.kind {
+                    ConcernKind::EstimatorsDisagree => ConcernKindRecord::EstimatorsDisagree,
+                    ConcernKind::AxisFarFromDefault => ConcernKindRecord::AxisFarFromDefault,
+                    ConcernKind::RangeBeyondLimits => ConcernKindRecord::RangeBeyondLimits,
+                },
+                message: c.message.clone(),
+            })
+            .collect(),
+        accepted_poor: accepted.poor,
+        accepted_implausible: accepted.implausible,
     }
 }
 
@@ -449,14 +517,34 @@ fn estimate_of(r: &CalibrationRecord) -> AxisEstimate {
             residual_rms_rad_s: g.residual_rms_rad_s,
             agreement_rad: g.agreement_rad,
             proximal_via_orientation: g.proximal_via_orientation,
+            sigma_rad: g.sigma_rad,
+            starts: g.starts as usize,
         }),
+        axis_uncertainty_95_rad: r.axis_uncertainty_95_rad,
+        spread_noise_95_rad: r.spread_noise_95_rad,
+        concerns: r
+            .concerns
+            .iter()
+            .map(|c| Concern {
+                kind: match c.kind {
+                    ConcernKindRecord::EstimatorsDisagree => ConcernKind::EstimatorsDisagree,
+                    ConcernKindRecord::AxisFarFromDefault => ConcernKind::AxisFarFromDefault,
+                    ConcernKindRecord::RangeBeyondLimits => ConcernKind::RangeBeyondLimits,
+                },
+                message: c.message.clone(),
+            })
+            .collect(),
     }
 }
 
 /// The identification a calibration version keeps, as IdentifyAxis answered it but without the
 /// trajectory (`Provenance.calibration`, and the answer of a replayed ApplyCalibration).
 pub(super) fn kept_identification(r: &CalibrationRecord) -> proto::AxisIdentification {
-    identification_to_proto(r.recording.clone(), r.joint, &estimate_of(r), false)
+    let accepted = Accepted {
+        poor: r.accepted_poor,
+        implausible: r.accepted_implausible,
+    };
+    identification_to_proto(r.recording.clone(), r.joint, &estimate_of(r), false, accepted)
 }
 
 /// The answer of the ApplyCalibration that `request_id` made from `recording`, if it made one:
@@ -503,6 +591,40 @@ fn check_replay_is_of(
         Some(c) if c.recording != recording.name() => Err(StoreError::RequestIdReused(request_id).into()),
         _ => Ok(()),
     }
+}
+
+/// Whether ApplyCalibration may apply `e`: a POOR verdict needs `accept_poor`, an implausibility
+/// concern `accept_implausible`. Returns which of them the application needed.
+fn check_applicable(e: &AxisEstimate, accept_poor: bool, accept_implausible: bool) -> ApiResult<Accepted> {
+    let poor = e.quality == Quality::Poor;
+    if poor && !accept_poor {
+        return Err(ApiError::Precondition {
+            field: "accept_poor".to_owned(),
+            code: "CALIBRATION_POOR",
+            reason: format!(
+                "the identification is POOR (95 % axis uncertainty {:.1} deg, more than {:.0} deg); record again, or set accept_poor to apply it anyway",
+                e.axis_uncertainty_95_rad.to_degrees(),
+                crate::calibration::quality::ACCEPTABLE_MAX_UNCERTAINTY_RAD.to_degrees()
+            ),
+        });
+    }
+    let implausible = e.concerns.iter().find(|c| c.kind.is_implausibility());
+    if let Some(c) = implausible
+        && !accept_implausible
+    {
+        return Err(ApiError::Precondition {
+            field: "accept_implausible".to_owned(),
+            code: match c.kind {
+                ConcernKind::AxisFarFromDefault => "AXIS_FAR_FROM_DEFAULT",
+                _ => "RANGE_BEYOND_LIMITS",
+            },
+            reason: format!("{}; set accept_implausible to apply it anyway", c.message),
+        });
+    }
+    Ok(Accepted {
+        poor,
+        implausible: implausible.is_some(),
+    })
 }
 
 /// A stored recording of the clinic's patient, decoded: its record, joint and samples.
@@ -607,6 +729,14 @@ impl CalibrationService for Calibration {
                 sequence += 1;
             }
             let samples = collecting.into_samples();
+            if let RecordingSamples::Raw(r) = &samples {
+                for (field, sensor) in [
+                    ("chunks[].raw[].proximal.gyro_rad_s", &r.proximal),
+                    ("chunks[].raw[].distal.gyro_rad_s", &r.distal),
+                ] {
+                    check_gyro_units(field, &r.timestamps_s, &sensor.gyro_rad_s).map_err(ApiError::RecordingUnfit)?;
+                }
+            }
             if samples.len() < 2 {
                 return Err(ApiError::field(
                     "chunks",
@@ -720,8 +850,18 @@ impl CalibrationService for Calibration {
             record_patient(&name.patient);
             let (options, trajectory) = identify_options("options", r.options.as_ref())?;
             let (_, joint, samples) = load_recording(&self.state, ctx.caller.clinic, &name).await?;
+            let options = IdentifyOptions {
+                anatomical_limits_rad: Some(anatomical_limits(joint)),
+                ..options
+            };
             let estimate = identify(samples, options).await?;
-            Ok(identification_to_proto(name.name(), joint, &estimate, trajectory))
+            Ok(identification_to_proto(
+                name.name(),
+                joint,
+                &estimate,
+                trajectory,
+                Accepted::default(),
+            ))
         })
         .await
     }
@@ -788,7 +928,12 @@ impl CalibrationService for Calibration {
                     ),
                 });
             }
+            let options = IdentifyOptions {
+                anatomical_limits_rad: Some(anatomical_limits(joint)),
+                ..options
+            };
             let estimate = identify(samples, options).await?;
+            let accepted = check_applicable(&estimate, r.accept_poor, r.accept_implausible)?;
             let (base_spec, _) = decode_record(&base)?;
             // The new spec: the base with this joint's axis replaced.
             let mut spec = base_spec;
@@ -823,7 +968,7 @@ impl CalibrationService for Calibration {
                 ),
                 created_at: now_micros(),
                 hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
-                calibration: Some(calibration_record(&name, joint, &estimate)),
+                calibration: Some(calibration_record(&name, joint, &estimate, accepted)),
             };
             let new = new_version(&spec, &provenance)?;
             let created = self
@@ -836,7 +981,13 @@ impl CalibrationService for Calibration {
             }
             Ok(proto::ApplyCalibrationResponse {
                 version: Some(version_to_proto(&created.record)?),
-                identification: Some(identification_to_proto(name.name(), joint, &estimate, trajectory)),
+                identification: Some(identification_to_proto(
+                    name.name(),
+                    joint,
+                    &estimate,
+                    trajectory,
+                    accepted,
+                )),
             })
         })
         .await

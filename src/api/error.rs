@@ -174,6 +174,10 @@ impl From<ApiError> for Status {
                 let meta = HashMap::from([("idle_timeout_ms".to_owned(), idle_timeout.as_millis().to_string())]);
                 status(Code::DeadlineExceeded, "STREAM_IDLE_TIMEOUT", message, meta, None)
             }
+            ApiError::RecordingUnfit(CalibrationError::UnitsImplausible { field, .. }) => {
+                let meta = HashMap::from([("field".to_owned(), field.to_owned())]);
+                status(Code::InvalidArgument, "UNITS_IMPLAUSIBLE", message, meta, Some(field))
+            }
             ApiError::RecordingUnfit(e) => {
                 let reason = match &e {
                     CalibrationError::TooLittleMotion { .. } => "TOO_LITTLE_MOTION",
@@ -181,6 +185,7 @@ impl From<ApiError> for Status {
                     CalibrationError::NotAHinge { .. } => "NOT_A_HINGE",
                     CalibrationError::HeadingUnobservable { .. } => "HEADING_UNOBSERVABLE",
                     CalibrationError::Input { .. } => "RECORDING_UNFIT",
+                    CalibrationError::UnitsImplausible { .. } => "UNITS_IMPLAUSIBLE",
                 };
                 status(Code::FailedPrecondition, reason, message, none(), None)
             }

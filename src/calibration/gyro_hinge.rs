@@ -13,6 +13,9 @@
 //!   entries of the symmetric `K1`, `K2`. Its least-squares solution (smallest eigenvector of the
 //!   12x12 normal matrix) is `(K1, K2)` up to scale; each axis is the eigenvector of its `K` with
 //!   the smallest eigenvalue.
+//! - Or a given start (the orientation path's axis), with further starts only when the solution
+//!   from it lands farther than a stated angle from it; the lowest cost wins
+//!   ([`fit_hinge_gyro_from`]).
 //! - Refinement: Gauss-Newton with Levenberg damping on `sum e_t^2`, the axes updated on the
 //!   sphere (two tangent parameters each, no pole singularity of spherical coordinates).
 //!   Iterated on up to 1,000 evenly spaced samples, then finished on all of them.
@@ -36,14 +39,30 @@ pub struct HingeGyroFit {
     pub j1_std_rad: f64,
     pub j2_std_rad: f64,
     pub iterations: usize,
+    /// Starting points tried (see [`fit_hinge_gyro_from`]).
+    pub starts: usize,
 }
 
 /// Fewest samples the fit accepts.
 pub const MIN_GYRO_SAMPLES: usize = 10;
 
-/// Fits the hinge constraint to paired angular rates (bias already removed). `None` when there
-/// are too few samples or no rotation at all.
+/// Fits the hinge constraint to paired angular rates (bias already removed), from the
+/// closed-form start. `None` when there are too few samples or no rotation at all.
 pub fn fit_hinge_gyro(w1: &[Vector3<f64>], w2: &[Vector3<f64>]) -> Option<HingeGyroFit> {
+    fit_hinge_gyro_from(w1, w2, None, 0.0)
+}
+
+/// Fits the hinge constraint from `start` (`(j1, j2)`, e.g. another estimator's axis), or from
+/// the closed-form start when `None`. When the solution from `start` lies farther than
+/// `restart_rad` from `start`'s `j1` (the cost led elsewhere: a wrong basin, or a right one the
+/// start missed), the fit runs again from the closed-form start and from the two mixes of both
+/// starts' axes, and keeps the lowest cost.
+pub fn fit_hinge_gyro_from(
+    w1: &[Vector3<f64>],
+    w2: &[Vector3<f64>],
+    start: Option<(Vector3<f64>, Vector3<f64>)>,
+    restart_rad: f64,
+) -> Option<HingeGyroFit> {
     let n = w1.len().min(w2.len());
     if n < MIN_GYRO_SAMPLES {
         return None;
@@ -51,12 +70,74 @@ pub fn fit_hinge_gyro(w1: &[Vector3<f64>], w2: &[Vector3<f64>]) -> Option<HingeG
     let all: Vec<Pair> = w1[..n].iter().zip(&w2[..n]).map(|(a, b)| Pair::new(a, b)).collect();
     let step = n.div_ceil(SUBSAMPLE).max(1);
     let sub: Vec<Pair> = all.iter().step_by(step).copied().collect();
-    let (mut j1, mut j2) = lifted_initial(&sub)?;
+    let arr = |v: Vector3<f64>| -> Option<V3> {
+        let n = v.norm();
+        (n.is_finite() && n > 0.0).then(|| [v.x / n, v.y / n, v.z / n])
+    };
+    let mut starts = 0usize;
+    let mut iterations = 0usize;
+    let mut best: Option<(V3, V3, f64)> = None;
+    let mut run = |j1: V3, j2: V3, best: &mut Option<(V3, V3, f64)>| {
+        starts += 1;
+        let (a, b, cost, it) = refine(&sub, &all, j1, j2);
+        iterations += it;
+        if best.is_none_or(|(_, _, c)| cost < c) {
+            *best = Some((a, b, cost));
+        }
+        (a, b)
+    };
+    let given = start.and_then(|(a, b)| Some((arr(a)?, arr(b)?)));
+    match given {
+        Some((s1, s2)) => {
+            let (a, _) = run(s1, s2, &mut best);
+            let off = cross3(&a, &s1);
+            let angle = dot3(&off, &off).sqrt().atan2(dot3(&a, &s1).abs());
+            if angle > restart_rad
+                && let Some((l1, l2)) = lifted_initial(&sub)
+            {
+                run(l1, l2, &mut best);
+                run(s1, l2, &mut best);
+                run(l1, s2, &mut best);
+            }
+        }
+        None => {
+            let (l1, l2) = lifted_initial(&sub)?;
+            run(l1, l2, &mut best);
+        }
+    }
+    let (j1, j2, _) = best?;
+    let mut h = Matrix4::zeros();
+    let mut g = Vector4::zeros();
+    let (b1, b2) = (tangent(&j1), tangent(&j2));
+    let cost = eval(&all, &j1, &j2, Some((&b1, &b2, &mut h, &mut g)));
+    let sigma2 = cost / (n as f64 - 4.0).max(1.0);
+    let (s1, s2) = match h.try_inverse() {
+        Some(inv) => (
+            (sigma2 * (inv[(0, 0)] + inv[(1, 1)])).max(0.0).sqrt(),
+            (sigma2 * (inv[(2, 2)] + inv[(3, 3)])).max(0.0).sqrt(),
+        ),
+        None => (f64::INFINITY, f64::INFINITY),
+    };
+    let unit = |v: V3| Unit::new_normalize(Vector3::new(v[0], v[1], v[2]));
+    Some(HingeGyroFit {
+        j1: unit(j1),
+        j2: unit(j2),
+        residual_rms_rad_s: (cost / n as f64).sqrt(),
+        j1_std_rad: s1,
+        j2_std_rad: s2,
+        iterations,
+        starts,
+    })
+}
+
+/// Gauss-Newton with Levenberg damping from `(j1, j2)`: converged on the subsample, then
+/// polished on all samples. Returns the axes, the cost on all samples and the iterations.
+fn refine(sub: &[Pair], all: &[Pair], mut j1: V3, mut j2: V3) -> (V3, V3, f64, usize) {
     let mut iterations = 0;
     let mut lambda = 1e-4;
-    // Converge on the subsample, then polish on everything.
-    for (data, max_iter) in [(&sub[..], 40), (&all[..], 3)] {
-        let mut cost = eval(data, &j1, &j2, None);
+    let mut cost = 0.0;
+    for (data, max_iter) in [(sub, 40), (all, 3)] {
+        cost = eval(data, &j1, &j2, None);
         for _ in 0..max_iter {
             iterations += 1;
             let mut h = Matrix4::zeros();
@@ -93,27 +174,7 @@ pub fn fit_hinge_gyro(w1: &[Vector3<f64>], w2: &[Vector3<f64>]) -> Option<HingeG
             }
         }
     }
-    let mut h = Matrix4::zeros();
-    let mut g = Vector4::zeros();
-    let (b1, b2) = (tangent(&j1), tangent(&j2));
-    let cost = eval(&all, &j1, &j2, Some((&b1, &b2, &mut h, &mut g)));
-    let sigma2 = cost / (n as f64 - 4.0).max(1.0);
-    let (s1, s2) = match h.try_inverse() {
-        Some(inv) => (
-            (sigma2 * (inv[(0, 0)] + inv[(1, 1)])).max(0.0).sqrt(),
-            (sigma2 * (inv[(2, 2)] + inv[(3, 3)])).max(0.0).sqrt(),
-        ),
-        None => (f64::INFINITY, f64::INFINITY),
-    };
-    let unit = |v: V3| Unit::new_normalize(Vector3::new(v[0], v[1], v[2]));
-    Some(HingeGyroFit {
-        j1: unit(j1),
-        j2: unit(j2),
-        residual_rms_rad_s: (cost / n as f64).sqrt(),
-        j1_std_rad: s1,
-        j2_std_rad: s2,
-        iterations,
-    })
+    (j1, j2, cost, iterations)
 }
 
 /// Samples the iterations run on (evenly spaced); the last iterations use all.

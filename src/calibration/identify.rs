@@ -37,28 +37,35 @@
 //!    off-axis ratio `rho = sqrt((l2 - l3) / (l1 - l3))` of the eigenvalues of `S` (rms rotation
 //!    about a second axis relative to the main one, isotropic noise `l3` removed) at most
 //!    [`MAX_OFF_AXIS_RATIO`] ([`CalibrationError::NotAHinge`]).
-//! 7. Spread: samples are binned by joint angle ([`SPREAD_BIN_RAD`] wide); a bin's axis (the
-//!    instantaneous axis at that joint angle) is the direction of the sum of its sign-aligned
-//!    rotation vectors (repeated passes and white noise average out). `spread_max_rad` = the
-//!    largest angle between a bin axis and the mean axis; `spread_rms_rad` = their rms, weighted
-//!    like the mean (sum of `theta^2` per bin). Only bins the recording resolves count: at least
-//!    [`SPREAD_MIN_BIN_SAMPLES`] samples and an expected axis noise of at most
-//!    [`SPREAD_MAX_BIN_NOISE_RAD`] per component (or twice the best bin's, when none is that
-//!    good), from the static stretch's scatter `s` (`s / sqrt(3)` per sample, `s / sqrt(3 m)` for
-//!    the reference): at small angles the noise would otherwise be reported as spread.
-//! 8. Quality from the range, `rho`, the axis' expected error (noise of `S` and of the reference
-//!    pose) and, for raw recordings, the gyroscope estimate's agreement: see [`Quality`].
+//! 7. Spread and uncertainty ([`crate::calibration::quality`]): the axis' migration over
+//!    non-overlapping 10 deg windows of joint angle, each window's angle to the mean axis minus
+//!    its own 95 % noise bound (floored at 0); and a 95 % bound on the mean axis' error from the
+//!    residual noise (batch variance, so correlated noise counts) and the reference pose.
+//! 8. Range: the 1st and 99th percentiles of the trajectory after a short centred moving mean
+//!    ([`RANGE_SMOOTH_TARGET_RAD`], [`RANGE_SMOOTH_MAX_S`]), so noise does not widen it.
+//! 9. Verdict from the 95 % bound ([`Quality`]); plausibility concerns
+//!    ([`crate::calibration::plausibility`]).
+//!
+//! Orientation recordings are taken to share their world frame; a linear drift of their relative
+//! heading is searched and removed first ([`shared_frame_drift`]).
 //!
 //! Raw path ([`identify_axis_raw`]): gyro bias = the mean rate over the static stretch (which must
 //! be still for the gyroscopes too); each sensor through the Madgwick filter (`ahrs` crate, the
 //! recording's gain and rate, started from the static stretch's mean accelerometer (and
-//! magnetometer) direction). With magnetometers on both sensors the filters share north; without,
-//! their headings are unrelated and drift, so the relative heading and its drift are found as the
-//! ones that make the motion most hinge-like (smallest off-axis energy `tr S - l1`, see
-//! [`relative_heading`]; refused as [`CalibrationError::HeadingUnobservable`] when the proximal
-//! segment hardly tilted). Then the orientation path. Independently, the hinge constraint
+//! magnetometer) direction). Without magnetometers the filters' headings are unrelated and drift,
+//! so the relative heading and its drift are found as the ones that make the motion most
+//! hinge-like (smallest off-axis energy `tr S - l1`, see
+//! [`relative_heading`]). When the proximal segment hardly tilted that is unobservable: with
+//! magnetometers on both sensors the filters then run with them and share north; without, it is
+//! [`CalibrationError::HeadingUnobservable`]. (Magnetometers are not used otherwise: the heading
+//! search is as accurate, and indoor fields are disturbed.) Then the orientation path. Gyroscope
+//! readings beyond [`MAX_SUSTAINED_RATE_RAD_S`] for [`SUSTAINED_RATE_S`] are refused first
+//! ([`CalibrationError::UnitsImplausible`]: deg/s). Independently, the hinge constraint
 //! `|w1 x j1| = |w2 x j2|` is fitted to the raw rates (Seel et al. 2012,
-//! [`crate::calibration::gyro_hinge`]); its proximal axis is only used when the proximal rates
+//! [`crate::calibration::gyro_hinge`]), started from the orientation path's axis (more starts
+//! only when it lands farther than [`GYRO_RESTART_RAD`] from it; the best cost kept); when the
+//! two disagree beyond their combined 95 % bound that is the concern
+//! [`ConcernKind::EstimatorsDisagree`] and the uncertainty is raised to their angle; its proximal axis is only used when the proximal rates
 //! exceed [`GYRO_MIN_EXCITATION`] times the noise and its standard error is at most
 //! [`MAX_GYRO_PROXIMAL_STD_RAD`], otherwise the distal axis is mapped through the filters'
 //! relative orientation ([`GyroEstimate::proximal_via_orientation`]).
@@ -66,7 +73,8 @@
 use ahrs::{Ahrs, Madgwick};
 use nalgebra::{Matrix3, Quaternion, SymmetricEigen, Unit, UnitQuaternion, Vector3, Vector4};
 
-use crate::calibration::gyro_hinge::{HingeGyroFit, fit_hinge_gyro};
+use crate::calibration::gyro_hinge::{HingeGyroFit, fit_hinge_gyro_from};
+use crate::calibration::{plausibility, quality};
 use crate::kinematics::so3::log_quaternion;
 
 const DEG: f64 = std::f64::consts::PI / 180.0;
@@ -89,15 +97,6 @@ pub const MAX_OFF_AXIS_RATIO: f64 = 0.35;
 pub const STATIC_MAX_RMS_RAD: f64 = 12.0 * DEG;
 /// Drift of a quarter of the static stretch from its mean that always counts as still.
 pub const STATIC_MAX_DRIFT_RAD: f64 = 2.0 * DEG;
-/// Width of the joint-angle bins of the spread.
-pub const SPREAD_BIN_RAD: f64 = 5.0 * DEG;
-/// Fewest samples of a bin that counts for the spread.
-pub const SPREAD_MIN_BIN_SAMPLES: usize = 3;
-/// Largest expected noise (per component) of a bin's axis that counts for the spread: bins the
-/// recording does not resolve this well (small angles, few samples) are left out. When no bin is
-/// resolved this well (very noisy recordings), the limit is twice the best bin's noise, and the
-/// spread then contains noise of that order.
-pub const SPREAD_MAX_BIN_NOISE_RAD: f64 = 0.5 * DEG;
 /// Largest rms deviation of a gyroscope from its mean during the static stretch (rad/s).
 pub const STATIC_MAX_GYRO_RMS_RAD_S: f64 = 0.15;
 /// Largest mean gyroscope rate (bias) during the static stretch (rad/s).
@@ -111,6 +110,20 @@ pub const MAX_GYRO_PROXIMAL_STD_RAD: f64 = 5.0 * DEG;
 /// noise variance (from the static stretch), for the rates to determine the proximal axis
 /// (25: an rms rate of 5 x the noise). Below it the gyroscope fit only sees noise there.
 pub const GYRO_MIN_EXCITATION: f64 = 25.0;
+/// Angular rate beyond which a gyroscope's reading is implausible in rad/s (about 1,150 deg/s)
+/// when it is sustained for [`SUSTAINED_RATE_S`]: a hand turning that fast for that long would
+/// turn by 5 rad (286 deg). A gyroscope sent in deg/s exceeds it whenever the hand moves.
+pub const MAX_SUSTAINED_RATE_RAD_S: f64 = 20.0;
+/// How long a rate beyond [`MAX_SUSTAINED_RATE_RAD_S`] must last to be refused, s.
+pub const SUSTAINED_RATE_S: f64 = 0.25;
+/// The gyroscope fit starts again from other points when its first solution (started from the
+/// orientation path's axis) lies farther than this from that axis.
+pub const GYRO_RESTART_RAD: f64 = 3.0 * DEG;
+
+/// Proto field of the timestamps of orientation samples (messages name proto fields).
+pub const T_S_ORIENTATIONS: &str = "chunks[].orientations[].t_s";
+/// Proto field of the timestamps of raw samples.
+pub const T_S_RAW: &str = "chunks[].raw[].t_s";
 
 /// An orientation recording of one joint: both segments' sensors, sample by sample.
 #[derive(Debug, Clone, PartialEq)]
@@ -160,6 +173,12 @@ pub struct IdentifyOptions {
     pub min_angle_rad: f64,
     /// The joint's default axis in the proximal frame (sign reference), normally +x.
     pub default_axis: Unit<Vector3<f64>>,
+    /// The reference pose's joint angle, rad, when the caller knows it (the identified angles
+    /// are relative to the reference pose; the range check then adds it). `None`: neutral.
+    pub reference_angle_rad: Option<f64>,
+    /// The joint's anatomical limits (rad); with them the identified range is checked
+    /// ([`crate::calibration::plausibility`]).
+    pub anatomical_limits_rad: Option<(f64, f64)>,
 }
 
 impl Default for IdentifyOptions {
@@ -169,26 +188,14 @@ impl Default for IdentifyOptions {
             static_s: 1.0,
             min_angle_rad: 5.0 * DEG,
             default_axis: Vector3::x_axis(),
+            reference_angle_rad: None,
+            anatomical_limits_rad: None,
         }
     }
 }
 
-/// How good a recording was for identifying a hinge axis.
-///
-/// - `Good`: range >= 30 deg, off-axis ratio `rho` <= 0.15, expected axis error <= 1 deg and (raw
-///   recordings) the gyroscope estimate within 3 deg.
-/// - `Acceptable`: range >= 15 deg, `rho` <= 0.25, expected error <= 2.5 deg, gyroscope within 6 deg.
-/// - `Poor`: anything else that still passed the checks.
-///
-/// The expected axis error is `sqrt(2 (l3 / (n sum theta^2) + e0^2 (sum theta / sum theta^2)^2))`
-/// (per-sample noise from the smallest eigenvalue `l3` of `S`, and the reference pose's error
-/// `e0 = s / sqrt(3 m)` from the static stretch's scatter `s` over `m` samples).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Quality {
-    Good,
-    Acceptable,
-    Poor,
-}
+pub use crate::calibration::plausibility::{Concern, ConcernKind};
+pub use crate::calibration::quality::Quality;
 
 /// The second, independent estimate from raw angular rates (hinge constraint, Seel et al. 2012).
 #[derive(Debug, Clone, PartialEq)]
@@ -203,6 +210,11 @@ pub struct GyroEstimate {
     /// proximal one is then that axis mapped through the filters' relative orientation, and the
     /// estimate is not independent of the main one for its proximal part.
     pub proximal_via_orientation: bool,
+    /// Per-component standard error of `axis` from the fit's residuals, rad.
+    pub sigma_rad: f64,
+    /// Starting points the fit needed: 1 when the start from the orientation path's axis
+    /// converged near it, more when it did not and others were tried (the best cost kept).
+    pub starts: usize,
 }
 
 /// The identified axis and what backs it.
@@ -210,14 +222,24 @@ pub struct GyroEstimate {
 pub struct AxisEstimate {
     /// Unit, proximal segment frame.
     pub axis: Unit<Vector3<f64>>,
-    /// Largest angle between an instantaneous axis and the mean, rad. The instantaneous axis at a
-    /// joint angle is the angle-weighted mean axis of the samples in its 5 deg bin; bins whose
-    /// axis the noise leaves uncertain by more than 0.5 deg are left out (module docs, step 7).
+    /// The axis' migration over the range: the largest noise-corrected angle between a window's
+    /// axis and the mean, rad. Windows are 10 deg of joint angle, non-overlapping; a window's
+    /// axis is the direction of its samples' sign-aligned rotation vectors summed; its angle to
+    /// the mean is reduced by its own 95 % noise bound and floored at 0
+    /// ([`crate::calibration::quality`]).
     pub spread_max_rad: f64,
-    /// RMS angle between the instantaneous (binned) axes and the mean, weighted by theta^2, rad.
+    /// RMS of the windows' noise-corrected angles, weighted by their `sum theta^2`, rad.
     pub spread_rms_rad: f64,
-    /// Joint angle about the mean axis: smallest and largest seen (1st and 99th percentile of the
-    /// samples after the static stretch, so single noise spikes do not count), rad.
+    /// The largest of the windows' 95 % noise bounds, rad: migration below it is not resolved.
+    pub spread_noise_95_rad: f64,
+    /// 95 % bound on the mean axis' error, rad, predicted from the data (residual noise,
+    /// reference pose, for raw recordings the relative heading and the estimators' disagreement).
+    /// The verdict is derived from it ([`Quality`]).
+    pub axis_uncertainty_95_rad: f64,
+    /// Joint angle range about the mean axis, relative to the reference pose, rad: the 1st and
+    /// 99th percentiles of the trajectory smoothed by a centred moving mean (long enough to bring
+    /// the static stretch's twist noise down to [`RANGE_SMOOTH_TARGET_RAD`], at most
+    /// [`RANGE_SMOOTH_MAX_S`]).
     pub angle_min_rad: f64,
     pub angle_max_rad: f64,
     pub samples_used: usize,
@@ -227,6 +249,8 @@ pub struct AxisEstimate {
     pub quality: Quality,
     /// Present when identified from a raw recording.
     pub gyro: Option<GyroEstimate>,
+    /// Doubts about the result (disagreeing estimators, an implausible axis or range).
+    pub concerns: Vec<Concern>,
 }
 
 /// Why a recording gives no axis. `Input` variants are malformed data (INVALID_ARGUMENT);
@@ -244,6 +268,9 @@ pub enum CalibrationError {
     /// Raw recordings without magnetometers: the two sensors' relative heading could not be found.
     #[error("the two sensors' relative heading cannot be found: {reason}")]
     HeadingUnobservable { reason: String },
+    /// Malformed data whose values are implausible in the field's unit (a gyroscope in deg/s).
+    #[error("{field}: {reason}")]
+    UnitsImplausible { field: &'static str, reason: String },
 }
 
 fn input(field: &'static str, reason: impl Into<String>) -> CalibrationError {
@@ -300,13 +327,13 @@ fn check_options(options: &IdentifyOptions) -> Result<(), CalibrationError> {
     let s = options.static_s;
     if !(s.is_finite() && s >= MIN_STATIC_S) {
         return Err(input(
-            "static_s",
+            "options.static_s",
             format!("{s} s; the static stretch must be at least {MIN_STATIC_S} s"),
         ));
     }
     let a = options.min_angle_rad;
     if !(a.is_finite() && (0.0..std::f64::consts::FRAC_PI_2).contains(&a)) {
-        return Err(input("min_angle_rad", format!("{a} rad; must be in [0, pi/2)")));
+        return Err(input("options.min_angle_rad", format!("{a} rad; must be in [0, pi/2)")));
     }
     let d = options.default_axis.into_inner();
     if !(d.iter().all(|c| c.is_finite()) && (d.norm() - 1.0).abs() <= UNIT_NORM_TOLERANCE) {
@@ -315,23 +342,28 @@ fn check_options(options: &IdentifyOptions) -> Result<(), CalibrationError> {
             format!("({}, {}, {}) is not a unit vector", d.x, d.y, d.z),
         ));
     }
+    if let Some(r) = options.reference_angle_rad
+        && !(r.is_finite() && r.abs() <= std::f64::consts::PI)
+    {
+        return Err(input("options.reference_angle_rad", format!("{r} rad; must be within [-pi, pi]")));
+    }
     Ok(())
 }
 
-fn check_timestamps(ts: &[f64]) -> Result<(), CalibrationError> {
+fn check_timestamps(ts: &[f64], field: &'static str) -> Result<(), CalibrationError> {
     if ts.len() < MIN_SAMPLES {
         return Err(input(
-            "timestamps_s",
+            field,
             format!("{} samples; at least {MIN_SAMPLES} are needed", ts.len()),
         ));
     }
     for (i, &t) in ts.iter().enumerate() {
         if !t.is_finite() {
-            return Err(input("timestamps_s", format!("sample {i}: {t} is not finite")));
+            return Err(input(field, format!("sample {i}: {t} is not finite")));
         }
         if i > 0 && t <= ts[i - 1] {
             return Err(input(
-                "timestamps_s",
+                field,
                 format!(
                     "sample {i}: {t} s does not follow {} s (timestamps must be strictly increasing)",
                     ts[i - 1]
@@ -428,39 +460,90 @@ fn static_end(ts: &[f64], static_s: f64) -> Result<usize, CalibrationError> {
 // ---------------------------------------------------------------------------------------------
 // Orientation path
 
-/// The mean identification needs beyond [`AxisEstimate`] (for the verdict).
+/// The mean identification and what the verdict and the checks need beyond [`AxisEstimate`].
 struct Core {
     estimate: AxisEstimate,
-    range_rad: f64,
-    off_axis: f64,
-    expected_error_rad: f64,
+    /// Per-component standard error of the mean axis (samples' noise and reference pose), rad.
+    axis_sigma_rad: f64,
+    /// Standard error of a range end, rad.
+    end_sigma_rad: f64,
 }
 
 /// The mean axis of the distal segment's motion relative to the proximal one.
+///
+/// The two streams are taken to share their world frame; a slow drift of their relative heading
+/// (6-axis orientation filters) is found and removed first ([`shared_frame_drift`]).
 pub fn identify_axis(
     recording: &OrientationRecording,
     options: &IdentifyOptions,
 ) -> Result<AxisEstimate, CalibrationError> {
     check_options(options)?;
     let ts = &recording.timestamps_s;
-    check_timestamps(ts)?;
+    check_timestamps(ts, T_S_ORIENTATIONS)?;
     let n = ts.len();
-    check_quaternions("proximal", &recording.proximal, n)?;
-    check_quaternions("distal", &recording.distal, n)?;
-    let mp = check_mounting("proximal_mounting", &recording.proximal_mounting)?;
-    let md = check_mounting("distal_mounting", &recording.distal_mounting)?;
+    check_quaternions("chunks[].orientations[].proximal", &recording.proximal, n)?;
+    check_quaternions("chunks[].orientations[].distal", &recording.distal, n)?;
+    let mp = check_mounting("header.proximal_mounting", &recording.proximal_mounting)?;
+    let md = check_mounting("header.distal_mounting", &recording.distal_mounting)?;
     let end = static_end(ts, options.static_s)?;
     let md_inv = md.inverse();
+    let drift = shared_frame_drift(ts, &recording.proximal, &recording.distal, &mp, &md, end);
     let rel: Vec<UnitQuaternion<f64>> = recording
         .proximal
         .iter()
         .zip(&recording.distal)
-        .map(|(p, d)| mp * p.inverse() * d * md_inv)
+        .zip(ts)
+        .map(|((p, d), &t)| match &drift {
+            Some(h) => mp * p.inverse() * h.rotation(t) * d * md_inv,
+            None => mp * p.inverse() * d * md_inv,
+        })
         .collect();
     let core = identify_relative(ts, &rel, end, options)?;
+    Ok(finish(core, options, 0.0, None))
+}
+
+/// The verdict and the plausibility checks of a core identification. `extra_sigma_rad`: a
+/// further per-component standard error of the axis (the raw path's relative heading);
+/// `disagreement`: the raw path's gyroscope estimate (angle to the axis, its own per-component
+/// standard error), when independent.
+fn finish(core: Core, options: &IdentifyOptions, extra_sigma_rad: f64, disagreement: Option<(f64, f64)>) -> AxisEstimate {
     let mut estimate = core.estimate;
-    estimate.quality = verdict(core.range_rad, core.off_axis, core.expected_error_rad, None);
-    Ok(estimate)
+    let sigma = core.axis_sigma_rad.hypot(extra_sigma_rad);
+    let mut uncertainty = quality::K95 * sigma;
+    let mut concerns = Vec::new();
+    if let Some((angle, gyro_sigma)) = disagreement {
+        let bound = quality::K95 * sigma.hypot(gyro_sigma);
+        if angle > bound {
+            concerns.push(Concern {
+                kind: ConcernKind::EstimatorsDisagree,
+                message: format!(
+                    "the gyroscope-only estimate lies {:.1} deg from the axis, beyond their combined 95 % bound of {:.1} deg; the axis' uncertainty is raised to that angle",
+                    angle / DEG,
+                    bound / DEG
+                ),
+            });
+            uncertainty = uncertainty.max(angle);
+        }
+    }
+    let from_default = estimate
+        .axis
+        .cross(&options.default_axis)
+        .norm()
+        .atan2(estimate.axis.dot(&options.default_axis));
+    concerns.extend(plausibility::axis_concern(from_default));
+    if let Some(limits) = options.anatomical_limits_rad {
+        concerns.extend(plausibility::range_concern(&plausibility::RangeCheck {
+            min_rad: estimate.angle_min_rad,
+            max_rad: estimate.angle_max_rad,
+            reference_rad: options.reference_angle_rad,
+            limits_rad: limits,
+            end_sigma_rad: core.end_sigma_rad,
+        }));
+    }
+    estimate.axis_uncertainty_95_rad = uncertainty;
+    estimate.quality = quality::verdict(uncertainty);
+    estimate.concerns = concerns;
+    estimate
 }
 
 /// Chordal mean of nearby unit quaternions: sign-aligned sum, normalised.
@@ -541,11 +624,44 @@ fn quantile(v: &mut [f64], p: f64) -> f64 {
     *v.select_nth_unstable_by(k, f64::total_cmp).1
 }
 
-/// Robust range of angles: 1st..99th percentile minus the noise allowance `4.65 sigma`.
-fn robust_range(angles: &mut [f64], sigma: f64) -> (f64, f64, f64) {
+/// The joint's motion beyond noise for the too-little-motion check: the 1st to 99th percentile
+/// of the angles minus the noise allowance `4.65 sigma`.
+fn motion_range(angles: &mut [f64], sigma: f64) -> f64 {
     let lo = quantile(angles, 0.01);
     let hi = quantile(angles, 0.99);
-    (lo, hi, (hi - lo - 4.65 * sigma).max(0.0))
+    (hi - lo - 4.65 * sigma).max(0.0)
+}
+
+/// Twist noise the range's smoothing aims at (per smoothed sample).
+pub const RANGE_SMOOTH_TARGET_RAD: f64 = 0.25 * DEG;
+/// Longest smoothing window of the range, s (a 1 Hz flexion keeps 90 % of its amplitude).
+pub const RANGE_SMOOTH_MAX_S: f64 = 0.25;
+
+/// Robust ends of the joint-angle range: the 1st and 99th percentiles of the trajectory after a
+/// centred moving mean over `w` samples, `w` the fewest that bring the per-sample twist noise
+/// `sigma` down to [`RANGE_SMOOTH_TARGET_RAD`], at most [`RANGE_SMOOTH_MAX_S`] of samples. The
+/// percentiles of the raw samples would add the noise's tails to the range. Returns the ends
+/// and the smoothed noise `sigma / sqrt(w)`.
+fn robust_ends(angles: &[f64], sigma: f64, rate_hz: f64) -> (f64, f64, f64) {
+    let max_w = ((RANGE_SMOOTH_MAX_S * rate_hz).round() as usize).max(1);
+    let w = ((sigma / RANGE_SMOOTH_TARGET_RAD).powi(2).ceil() as usize).clamp(1, max_w);
+    let half = w / 2;
+    let n = angles.len();
+    let mut prefix = Vec::with_capacity(n + 1);
+    prefix.push(0.0);
+    for a in angles {
+        prefix.push(prefix[prefix.len() - 1] + a);
+    }
+    let mut smoothed: Vec<f64> = (0..n)
+        .map(|i| {
+            let lo = i.saturating_sub(half);
+            let hi = (i + half + 1).min(n);
+            (prefix[hi] - prefix[lo]) / (hi - lo) as f64
+        })
+        .collect();
+    let lo = quantile(&mut smoothed, 0.01);
+    let hi = quantile(&mut smoothed, 0.99);
+    (lo, hi, sigma / (w as f64).sqrt())
 }
 
 fn identify_relative(
@@ -562,15 +678,13 @@ fn identify_relative(
     let moving = &rel[end..];
     let mut rotvecs: Vec<Vector3<f64>> = Vec::with_capacity(moving.len());
     let mut s = Matrix3::zeros();
-    let (mut used, mut sum_th, mut sum_th2) = (0usize, 0.0, 0.0);
+    let mut used = 0usize;
     for q in moving {
         let r = log_quaternion(&(q * ref_inv));
         let th = r.norm();
         if th >= options.min_angle_rad && th > 0.0 {
             s += r * r.transpose();
             used += 1;
-            sum_th += th;
-            sum_th2 += th * th;
         }
         rotvecs.push(r);
     }
@@ -604,7 +718,7 @@ fn identify_relative(
     }
 
     // Joint angles, and the twist noise of the static stretch.
-    let mut angles: Vec<f64> = rotvecs.iter().map(|r| twist(r, &axis)).collect();
+    let angles: Vec<f64> = rotvecs.iter().map(|r| twist(r, &axis)).collect();
     let trajectory: Vec<(f64, f64)> = ts[end..].iter().copied().zip(angles.iter().copied()).collect();
     let static_twist = (rel[..end]
         .iter()
@@ -612,13 +726,15 @@ fn identify_relative(
         .sum::<f64>()
         / end as f64)
         .sqrt();
-    let (angle_min, angle_max, range) = robust_range(&mut angles, static_twist);
+    let range = motion_range(&mut angles.clone(), static_twist);
     if range < MIN_RANGE_RAD {
         return Err(CalibrationError::TooLittleMotion {
             range_deg: range / DEG,
             min_deg: MIN_RANGE_RAD / DEG,
         });
     }
+    let rate = (ts.len() - 1) as f64 / (ts[ts.len() - 1] - ts[0]).max(f64::MIN_POSITIVE);
+    let (angle_min, angle_max, smoothed_noise) = robust_ends(&angles, static_twist, rate);
 
     let off_axis = ((l2 - l3).max(0.0) / (l1 - l3).max(f64::MIN_POSITIVE)).sqrt();
     if off_axis > MAX_OFF_AXIS_RATIO {
@@ -638,17 +754,32 @@ fn identify_relative(
         });
     }
 
-    let n_static = end as f64;
-    let e0 = static_rms / (3.0 * n_static).sqrt();
-    let (spread_max, spread_rms) = spread(&rotvecs, &axis, options.min_angle_rad, static_rms / 3f64.sqrt(), e0);
-
-    let expected_error = (2.0 * (l3 / (used as f64 * sum_th2) + (e0 * sum_th / sum_th2).powi(2))).sqrt();
+    // Reference pose error per component: the static scatter per component over sqrt(m).
+    let e0 = static_rms / (3.0 * end as f64).sqrt();
+    let used_mask: Vec<bool> = rotvecs
+        .iter()
+        .map(|r| {
+            let th = r.norm();
+            th >= options.min_angle_rad && th > 0.0
+        })
+        .collect();
+    let accuracy = quality::accuracy(&quality::Samples {
+        rotvecs: &rotvecs,
+        angles: &angles,
+        used: &used_mask,
+        axis,
+        reference_noise: e0,
+    });
+    // A range end: the smoothed trajectory's noise and the reference pose's twist error.
+    let end_sigma = smoothed_noise.hypot(static_twist / (end as f64).sqrt());
 
     Ok(Core {
         estimate: AxisEstimate {
             axis: Unit::new_unchecked(axis),
-            spread_max_rad: spread_max,
-            spread_rms_rad: spread_rms,
+            spread_max_rad: accuracy.spread_max_rad,
+            spread_rms_rad: accuracy.spread_rms_rad,
+            spread_noise_95_rad: accuracy.spread_noise_95_rad,
+            axis_uncertainty_95_rad: quality::K95 * accuracy.axis_sigma_rad,
             angle_min_rad: angle_min,
             angle_max_rad: angle_max,
             samples_used: used,
@@ -656,81 +787,11 @@ fn identify_relative(
             trajectory,
             quality: Quality::Poor,
             gyro: None,
+            concerns: Vec::new(),
         },
-        range_rad: range,
-        off_axis,
-        expected_error_rad: expected_error,
+        axis_sigma_rad: accuracy.axis_sigma_rad,
+        end_sigma_rad: end_sigma,
     })
-}
-
-/// Binned spread of the instantaneous axes about `axis` (see the module docs, step 7).
-/// `sample_noise` is the per-component noise of one rotation vector, `reference_noise` that of the
-/// reference pose (both rad).
-fn spread(
-    rotvecs: &[Vector3<f64>],
-    axis: &Vector3<f64>,
-    min_angle: f64,
-    sample_noise: f64,
-    reference_noise: f64,
-) -> (f64, f64) {
-    const BINS: usize = 73;
-    let mut sum = [Vector3::zeros(); BINS];
-    let mut count = [0usize; BINS];
-    let mut sum_th = [0.0f64; BINS];
-    let mut weight = [0.0f64; BINS];
-    for r in rotvecs {
-        let th = r.norm();
-        if th < min_angle || th == 0.0 {
-            continue;
-        }
-        let signed = r.dot(axis);
-        let aligned = if signed < 0.0 { -r } else { *r };
-        let phi = if signed < 0.0 { -th } else { th };
-        let b = (((phi + std::f64::consts::PI) / SPREAD_BIN_RAD).floor() as usize).min(BINS - 1);
-        sum[b] += aligned;
-        count[b] += 1;
-        sum_th[b] += th;
-        weight[b] += th * th;
-    }
-    // A bin's axis noise per component: sum of n white errors and n times the reference error,
-    // over the sum of the angles.
-    let noise = |b: usize| {
-        let n = count[b] as f64;
-        (sample_noise * sample_noise * n + (n * reference_noise).powi(2)).sqrt() / sum_th[b]
-    };
-    let min_count = if count.iter().any(|&c| c >= SPREAD_MIN_BIN_SAMPLES) {
-        SPREAD_MIN_BIN_SAMPLES
-    } else {
-        1
-    };
-    let best = (0..BINS)
-        .filter(|&b| count[b] >= min_count)
-        .map(noise)
-        .fold(f64::INFINITY, f64::min);
-    let limit = SPREAD_MAX_BIN_NOISE_RAD.max(2.0 * best);
-    let (mut max, mut wsum, mut w2) = (0.0f64, 0.0, 0.0);
-    for b in 0..BINS {
-        if count[b] < min_count || noise(b) > limit || sum[b].norm_squared() == 0.0 {
-            continue;
-        }
-        let angle = sum[b].cross(axis).norm().atan2(sum[b].dot(axis));
-        max = max.max(angle);
-        wsum += weight[b];
-        w2 += weight[b] * angle * angle;
-    }
-    let rms = if wsum > 0.0 { (w2 / wsum).sqrt() } else { 0.0 };
-    (max, rms)
-}
-
-fn verdict(range: f64, off_axis: f64, expected_error: f64, agreement: Option<f64>) -> Quality {
-    let agree = |limit: f64| agreement.is_none_or(|a| a <= limit);
-    if range >= 30.0 * DEG && off_axis <= 0.15 && expected_error <= 1.0 * DEG && agree(3.0 * DEG) {
-        Quality::Good
-    } else if range >= 15.0 * DEG && off_axis <= 0.25 && expected_error <= 2.5 * DEG && agree(6.0 * DEG) {
-        Quality::Acceptable
-    } else {
-        Quality::Poor
-    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -765,6 +826,7 @@ fn run_madgwick(
     gain: f64,
     initial: UnitQuaternion<f64>,
     use_mag: bool,
+    accel_field: &'static str,
 ) -> Result<Vec<UnitQuaternion<f64>>, CalibrationError> {
     let mut filter = Madgwick::new_with_quat(1.0 / sample_rate_hz, gain, initial);
     let n = samples.gyro_rad_s.len();
@@ -777,7 +839,7 @@ fn run_madgwick(
             Some(m) => filter.update(&g, a, &m[i]),
             None => filter.update_imu(&g, a),
         }
-        .map_err(|e| input("accel_m_s2", format!("sample {i}: Madgwick filter refused it ({e:?})")))?;
+        .map_err(|e| input(accel_field, format!("sample {i}: Madgwick filter refused it ({e:?})")))?;
         out.push(*q);
     }
     Ok(out)
@@ -819,6 +881,7 @@ pub fn madgwick_orientations(
         gain,
         initial,
         samples.mag.is_some(),
+        "accel_m_s2",
     )
 }
 
@@ -876,6 +939,160 @@ impl RelativeHeading {
 /// Blocks of the recording whose headings are found separately (drift and standard error).
 const HEADING_BLOCKS: usize = 6;
 
+/// One relative-orientation sample of the heading search: `Q_i = c A_i + s B_i` (`A_i`, `B_i`
+/// as w, x, y, z) and its time.
+type Pair = ([f64; 4], [f64; 4], f64);
+
+/// The off-axis energy of a recording as a function of the relative heading (see
+/// [`relative_heading`]): up to 240 moving samples, evenly spaced, and the sum of up to 50 static
+/// ones for the reference pose.
+struct HeadingProblem {
+    sa: [f64; 4],
+    sb: [f64; 4],
+    t_static: f64,
+    samples: Vec<Pair>,
+    /// From the static stretch's mean time to the last sample, s.
+    duration: f64,
+}
+
+impl HeadingProblem {
+    fn new(
+        timestamps_s: &[f64],
+        proximal: &[UnitQuaternion<f64>],
+        distal: &[UnitQuaternion<f64>],
+        proximal_mounting: &UnitQuaternion<f64>,
+        distal_mounting: &UnitQuaternion<f64>,
+        static_end: usize,
+    ) -> HeadingProblem {
+        let n = proximal.len().min(distal.len()).min(timestamps_s.len());
+        let k = Quaternion::new(0.0, 0.0, 0.0, 1.0);
+        let mp = *proximal_mounting.quaternion();
+        let md_inv = *distal_mounting.inverse().quaternion();
+        let pair = |i: usize| -> Pair {
+            let pi = proximal[i].inverse();
+            let d = distal[i].quaternion() * md_inv;
+            let a = mp * pi.quaternion() * d;
+            let b = mp * pi.quaternion() * k * d;
+            (wxyz(&a), wxyz(&b), timestamps_s[i])
+        };
+        let pick = |lo: usize, hi: usize, max: usize| -> Vec<Pair> {
+            let step = (hi - lo).div_ceil(max).max(1);
+            (lo..hi).step_by(step).map(pair).collect()
+        };
+        // Static pairs, sign-aligned (the same sign for A and B keeps c A + s B consistent), summed.
+        let stat = pick(0, static_end, 50);
+        let (mut sa, mut sb) = ([0.0; 4], [0.0; 4]);
+        let mut t_static = 0.0;
+        for (a, b, t) in &stat {
+            let sign = if a.iter().zip(&stat[0].0).map(|(x, y)| x * y).sum::<f64>() < 0.0 {
+                -1.0
+            } else {
+                1.0
+            };
+            for j in 0..4 {
+                sa[j] += sign * a[j];
+                sb[j] += sign * b[j];
+            }
+            t_static += t / stat.len() as f64;
+        }
+        let samples = pick(static_end, n, 240);
+        let duration = (timestamps_s[n - 1] - t_static).max(1e-9);
+        HeadingProblem {
+            sa,
+            sb,
+            t_static,
+            samples,
+            duration,
+        }
+    }
+
+    fn reference_inv(&self, delta: f64) -> [f64; 4] {
+        let (s, c) = (0.5 * delta).sin_cos();
+        let mut q0 = [0.0; 4];
+        for j in 0..4 {
+            q0[j] = c * self.sa[j] + s * self.sb[j];
+        }
+        let norm = q0.iter().map(|v| v * v).sum::<f64>().sqrt();
+        [q0[0] / norm, -q0[1] / norm, -q0[2] / norm, -q0[3] / norm]
+    }
+
+    /// Off-axis energy with the reference at heading `reference` and sample i at
+    /// `delta + drift (t_i - t_static)`.
+    fn cost(&self, reference: f64, delta: f64, drift: f64, samples: &[Pair]) -> f64 {
+        let q0_inv = self.reference_inv(reference);
+        let mut m = [0.0f64; 6];
+        for (a, b, t) in samples {
+            let (s, c) = (0.5 * (delta + drift * (t - self.t_static))).sin_cos();
+            let mut q = [0.0; 4];
+            for j in 0..4 {
+                q[j] = c * a[j] + s * b[j];
+            }
+            let r = log_wxyz(&hamilton(&q, &q0_inv));
+            m[0] += r[0] * r[0];
+            m[1] += r[1] * r[1];
+            m[2] += r[2] * r[2];
+            m[3] += r[0] * r[1];
+            m[4] += r[0] * r[2];
+            m[5] += r[1] * r[2];
+        }
+        let m = Matrix3::new(m[0], m[3], m[4], m[3], m[1], m[5], m[4], m[5], m[2]);
+        let l1 = SymmetricEigen::new(m).eigenvalues.max();
+        (m.trace() - l1).max(0.0)
+    }
+}
+
+/// Largest drift of a shared frame's relative heading over a recording that
+/// [`shared_frame_drift`] searches, rad.
+pub const MAX_SHARED_DRIFT_RAD: f64 = 20.0 * DEG;
+
+/// The drift of the relative heading of two orientation streams that share their world frame
+/// (no offset at the reference pose; 6-axis filters drift apart slowly): the linear drift
+/// `delta(t) = drift (t - t_s)` that makes the motion most hinge-like ([`HeadingProblem`]),
+/// by golden section over +-[`MAX_SHARED_DRIFT_RAD`] of total drift. Used when it is at least
+/// three times its standard error (from the cost's curvature and residual); `None` otherwise
+/// (no drift, or none that the motion reveals).
+pub fn shared_frame_drift(
+    timestamps_s: &[f64],
+    proximal: &[UnitQuaternion<f64>],
+    distal: &[UnitQuaternion<f64>],
+    proximal_mounting: &UnitQuaternion<f64>,
+    distal_mounting: &UnitQuaternion<f64>,
+    static_end: usize,
+) -> Option<RelativeHeading> {
+    let problem = HeadingProblem::new(
+        timestamps_s,
+        proximal,
+        distal,
+        proximal_mounting,
+        distal_mounting,
+        static_end,
+    );
+    if problem.samples.len() < MIN_USED_SAMPLES {
+        return None;
+    }
+    let duration = problem.duration;
+    let f = |total: f64| problem.cost(0.0, 0.0, total / duration, &problem.samples);
+    let step = 2.0 * DEG;
+    let points = (2.0 * MAX_SHARED_DRIFT_RAD / step).round() as usize + 1;
+    let total = minimise(f, -MAX_SHARED_DRIFT_RAD, points, step);
+    let h = 0.5 * DEG;
+    let c0 = f(total);
+    let curvature = (f(total + h) + f(total - h) - 2.0 * c0) / (h * h);
+    let dof = (2 * problem.samples.len()).saturating_sub(1).max(1) as f64;
+    // F = sum e^2: var = 2 sigma^2 / F'' with sigma^2 = F / dof.
+    let std = if curvature > 0.0 {
+        (2.0 * c0 / dof / curvature).sqrt()
+    } else {
+        f64::INFINITY
+    };
+    (total.abs() >= 3.0 * std).then_some(RelativeHeading {
+        delta_rad: 0.0,
+        drift_rad_s: total / duration,
+        at_s: problem.t_static,
+        std_rad: std,
+    })
+}
+
 /// The relative heading of two filters without magnetometers: the rotation `Z` about world z (up)
 /// that makes `Q_i(Z) = M_p P_i^-1 Z D_i M_d^-1` most hinge-like, i.e. minimises the off-axis
 /// energy `tr S - l1` of the rotation vectors of `Q_i Q_0^-1` (`S`, `l1` as in the module docs).
@@ -902,76 +1119,21 @@ pub fn relative_heading(
     distal_mounting: &UnitQuaternion<f64>,
     static_end: usize,
 ) -> Result<RelativeHeading, CalibrationError> {
-    type Pair = ([f64; 4], [f64; 4], f64);
-    let n = proximal.len().min(distal.len()).min(timestamps_s.len());
-    let k = Quaternion::new(0.0, 0.0, 0.0, 1.0);
-    let mp = *proximal_mounting.quaternion();
-    let md_inv = *distal_mounting.inverse().quaternion();
-    let pair = |i: usize| -> Pair {
-        let pi = proximal[i].inverse();
-        let d = distal[i].quaternion() * md_inv;
-        let a = mp * pi.quaternion() * d;
-        let b = mp * pi.quaternion() * k * d;
-        (wxyz(&a), wxyz(&b), timestamps_s[i])
-    };
-    let pick = |lo: usize, hi: usize, max: usize| -> Vec<Pair> {
-        let step = (hi - lo).div_ceil(max).max(1);
-        (lo..hi).step_by(step).map(pair).collect()
-    };
-    // Static pairs, sign-aligned (the same sign for A and B keeps c A + s B consistent), summed.
-    let stat = pick(0, static_end, 50);
-    let (mut sa, mut sb) = ([0.0; 4], [0.0; 4]);
-    let mut t_static = 0.0;
-    for (a, b, t) in &stat {
-        let sign = if a.iter().zip(&stat[0].0).map(|(x, y)| x * y).sum::<f64>() < 0.0 {
-            -1.0
-        } else {
-            1.0
-        };
-        for j in 0..4 {
-            sa[j] += sign * a[j];
-            sb[j] += sign * b[j];
-        }
-        t_static += t / stat.len() as f64;
-    }
-    let reference_inv = |delta: f64| {
-        let (s, c) = (0.5 * delta).sin_cos();
-        let mut q0 = [0.0; 4];
-        for j in 0..4 {
-            q0[j] = c * sa[j] + s * sb[j];
-        }
-        let norm = q0.iter().map(|v| v * v).sum::<f64>().sqrt();
-        [q0[0] / norm, -q0[1] / norm, -q0[2] / norm, -q0[3] / norm]
-    };
-    // Off-axis energy with the reference at heading `reference` and sample i at
-    // `delta + drift (t_i - t_static)`.
-    let cost = |reference: f64, delta: f64, drift: f64, samples: &[Pair]| -> f64 {
-        let q0_inv = reference_inv(reference);
-        let mut m = [0.0f64; 6];
-        for (a, b, t) in samples {
-            let (s, c) = (0.5 * (delta + drift * (t - t_static))).sin_cos();
-            let mut q = [0.0; 4];
-            for j in 0..4 {
-                q[j] = c * a[j] + s * b[j];
-            }
-            let r = log_wxyz(&hamilton(&q, &q0_inv));
-            m[0] += r[0] * r[0];
-            m[1] += r[1] * r[1];
-            m[2] += r[2] * r[2];
-            m[3] += r[0] * r[1];
-            m[4] += r[0] * r[2];
-            m[5] += r[1] * r[2];
-        }
-        let m = Matrix3::new(m[0], m[3], m[4], m[3], m[1], m[5], m[4], m[5], m[2]);
-        let l1 = SymmetricEigen::new(m).eigenvalues.max();
-        (m.trace() - l1).max(0.0)
-    };
-    let samples = pick(static_end, n, 240);
-    let duration = (timestamps_s[n - 1] - t_static).max(1e-9);
+    let problem = HeadingProblem::new(
+        timestamps_s,
+        proximal,
+        distal,
+        proximal_mounting,
+        distal_mounting,
+        static_end,
+    );
+    let cost = |reference: f64, delta: f64, drift: f64, samples: &[Pair]| problem.cost(reference, delta, drift, samples);
+    let samples = &problem.samples;
+    let duration = problem.duration;
     let dof = (2 * samples.len()).saturating_sub(2).max(1) as f64;
 
     // 1. Constant heading: grid over the circle, then golden section.
-    let constant = |d: f64| cost(d, d, 0.0, &samples);
+    let constant = |d: f64| cost(d, d, 0.0, samples);
     let delta = minimise(constant, -std::f64::consts::PI, 36, 10.0 * DEG);
     let h = 1.0 * DEG;
     let c0 = constant(delta);
@@ -980,7 +1142,7 @@ pub fn relative_heading(
 
     // 2. Drifting heading: Newton steps (finite differences) on (heading at the static stretch,
     //    total drift over the recording), from the constant one.
-    let f = |x: f64, y: f64| cost(x, x, y / duration, &samples);
+    let f = |x: f64, y: f64| cost(x, x, y / duration, samples);
     let (mut x, mut y) = (delta, 0.0);
     let mut fxy = c0;
     let mut hessian = nalgebra::Matrix2::zeros();
@@ -1063,7 +1225,7 @@ pub fn relative_heading(
     Ok(RelativeHeading {
         delta_rad: wrap(reference),
         drift_rad_s: drift,
-        at_s: t_static,
+        at_s: problem.t_static,
         std_rad: std,
     })
 }
@@ -1127,55 +1289,91 @@ fn log_wxyz(q: &[f64; 4]) -> [f64; 3] {
     [v[0] * f, v[1] * f, v[2] * f]
 }
 
-/// Madgwick orientations of both sensors, then [`identify_axis`]; plus the gyro-only estimate.
+/// Refuses gyroscope readings that are implausible in rad/s: a rate beyond
+/// [`MAX_SUSTAINED_RATE_RAD_S`] sustained for [`SUSTAINED_RATE_S`] (a gyroscope sent in deg/s).
+/// `field` names the proto field in the message.
+pub fn check_gyro_units(field: &'static str, timestamps_s: &[f64], gyro_rad_s: &[Vector3<f64>]) -> Result<(), CalibrationError> {
+    let mut since: Option<f64> = None;
+    for (&t, g) in timestamps_s.iter().zip(gyro_rad_s) {
+        if g.norm() > MAX_SUSTAINED_RATE_RAD_S {
+            let start = *since.get_or_insert(t);
+            if t - start >= SUSTAINED_RATE_S {
+                return Err(CalibrationError::UnitsImplausible {
+                    field,
+                    reason: format!(
+                        "the rate stays above {MAX_SUSTAINED_RATE_RAD_S} rad/s ({:.0} deg/s) for {SUSTAINED_RATE_S} s from t_s = {start} s, which no hand does; rates are in rad/s (was it sent in deg/s?)",
+                        MAX_SUSTAINED_RATE_RAD_S.to_degrees()
+                    ),
+                });
+            }
+        } else {
+            since = None;
+        }
+    }
+    Ok(())
+}
+
+/// Madgwick orientations of both sensors, then [`identify_axis`]'s core; plus the gyro-only
+/// estimate.
+///
+/// Magnetometers are used only when the relative heading is unobservable without them (the
+/// proximal segment hardly tilted): the 6-axis heading search is as accurate whenever it is
+/// observable, and magnetometers add indoor field disturbances.
 pub fn identify_axis_raw(
     recording: &RawRecording,
     options: &IdentifyOptions,
 ) -> Result<AxisEstimate, CalibrationError> {
     check_options(options)?;
     let ts = &recording.timestamps_s;
-    check_timestamps(ts)?;
+    check_timestamps(ts, T_S_RAW)?;
     let n = ts.len();
     check_raw(
-        ["proximal.gyro_rad_s", "proximal.accel_m_s2", "proximal.mag"],
+        [
+            "chunks[].raw[].proximal.gyro_rad_s",
+            "chunks[].raw[].proximal.accel_m_s2",
+            "chunks[].raw[].proximal.mag",
+        ],
         &recording.proximal,
         n,
     )?;
     check_raw(
-        ["distal.gyro_rad_s", "distal.accel_m_s2", "distal.mag"],
+        [
+            "chunks[].raw[].distal.gyro_rad_s",
+            "chunks[].raw[].distal.accel_m_s2",
+            "chunks[].raw[].distal.mag",
+        ],
         &recording.distal,
         n,
     )?;
+    check_gyro_units("chunks[].raw[].proximal.gyro_rad_s", ts, &recording.proximal.gyro_rad_s)?;
+    check_gyro_units("chunks[].raw[].distal.gyro_rad_s", ts, &recording.distal.gyro_rad_s)?;
     let rate = recording.sample_rate_hz;
     if !(rate.is_finite() && rate > 0.0) {
-        return Err(input("sample_rate_hz", format!("{rate} Hz; must be positive")));
+        return Err(input("header.raw.sample_rate_hz", format!("{rate} Hz; must be positive")));
     }
     let mean_dt = (ts[n - 1] - ts[0]) / (n - 1) as f64;
     if (mean_dt * rate - 1.0).abs() > 0.1 {
         return Err(input(
-            "sample_rate_hz",
+            "header.raw.sample_rate_hz",
             format!(
-                "{rate} Hz, but the timestamps are {mean_dt:.5} s apart on average ({:.2} Hz)",
+                "{rate} Hz, but the samples' t_s are {mean_dt:.5} s apart on average ({:.2} Hz)",
                 1.0 / mean_dt
             ),
         ));
     }
     let gain = recording.madgwick_gain;
     if !(gain.is_finite() && gain >= 0.0) {
-        return Err(input(
-            "madgwick_gain",
-            format!("{gain}; must be finite and not negative"),
-        ));
+        return Err(input("header.raw.gain", format!("{gain}; must be finite and not negative")));
     }
-    let mp = check_mounting("proximal_mounting", &recording.proximal_mounting)?;
-    let md = check_mounting("distal_mounting", &recording.distal_mounting)?;
+    let mp = check_mounting("header.proximal_mounting", &recording.proximal_mounting)?;
+    let md = check_mounting("header.distal_mounting", &recording.distal_mounting)?;
     let end = static_end(ts, options.static_s)?;
 
     let (prox, dist) = (&recording.proximal, &recording.distal);
     let (bias_p, noise_p) = static_gyro_bias("proximal", &prox.gyro_rad_s[..end], options.static_s)?;
     let (bias_d, _) = static_gyro_bias("distal", &dist.gyro_rad_s[..end], options.static_s)?;
-    let use_mag = prox.mag.is_some() && dist.mag.is_some();
-    let init = |s: &RawSamples| {
+    let has_mag = prox.mag.is_some() && dist.mag.is_some();
+    let init = |s: &RawSamples, use_mag: bool| {
         let a: Vector3<f64> = s.accel_m_s2[..end].iter().sum();
         let m: Option<Vector3<f64>> = if use_mag {
             s.mag.as_ref().map(|m| m[..end].iter().sum())
@@ -1184,12 +1382,20 @@ pub fn identify_axis_raw(
         };
         initial_orientation(&a, m.as_ref())
     };
-    let pq = run_madgwick(prox, &bias_p, rate, gain, init(prox), use_mag)?;
-    let dq = run_madgwick(dist, &bias_d, rate, gain, init(dist), use_mag)?;
-    let heading = if use_mag {
-        None
-    } else {
-        Some(relative_heading(ts, &pq, &dq, &mp, &md, end)?)
+    let filters = |use_mag: bool| -> Result<_, CalibrationError> {
+        Ok((
+            run_madgwick(prox, &bias_p, rate, gain, init(prox, use_mag), use_mag, "chunks[].raw[].proximal.accel_m_s2")?,
+            run_madgwick(dist, &bias_d, rate, gain, init(dist, use_mag), use_mag, "chunks[].raw[].distal.accel_m_s2")?,
+        ))
+    };
+    let (mut pq, mut dq) = filters(false)?;
+    let heading = match relative_heading(ts, &pq, &dq, &mp, &md, end) {
+        Ok(h) => Some(h),
+        Err(CalibrationError::HeadingUnobservable { .. }) if has_mag => {
+            (pq, dq) = filters(true)?;
+            None
+        }
+        Err(e) => return Err(e),
     };
     let md_inv = md.inverse();
     // Sensor-frame relative orientation (distal sensor -> proximal sensor) and the segments'.
@@ -1204,18 +1410,25 @@ pub fn identify_axis_raw(
         .collect();
     let rel: Vec<UnitQuaternion<f64>> = sensor_rel.iter().map(|q| mp * q * md_inv).collect();
     let core = identify_relative(ts, &rel, end, options)?;
-    let mut estimate = core.estimate;
+    let axis = core.estimate.axis;
 
-    // The independent estimate from the rates.
+    // The independent estimate from the rates, started from the orientation path's axis.
     let w1: Vec<Vector3<f64>> = prox.gyro_rad_s[end..].iter().map(|g| g - bias_p).collect();
     let w2: Vec<Vector3<f64>> = dist.gyro_rad_s[end..].iter().map(|g| g - bias_d).collect();
     // The proximal axis is only determined when the proximal sensor turned well beyond its noise.
     let energy = w1.iter().map(|w| w.norm_squared()).sum::<f64>() / w1.len().max(1) as f64;
     let excited = energy > 0.0 && energy >= GYRO_MIN_EXCITATION * noise_p * noise_p;
-    estimate.gyro =
-        fit_hinge_gyro(&w1, &w2).map(|fit| gyro_estimate(&fit, excited, &sensor_rel[end..], &mp, &estimate.axis));
-    let agreement = estimate.gyro.as_ref().map(|g| g.agreement_rad);
-    estimate.quality = verdict(core.range_rad, core.off_axis, core.expected_error_rad, agreement);
+    let j1 = mp.inverse() * axis;
+    let j2 = sensor_rel[end].inverse() * j1;
+    let gyro = fit_hinge_gyro_from(&w1, &w2, Some((j1.into_inner(), j2.into_inner())), GYRO_RESTART_RAD)
+        .map(|fit| gyro_estimate(&fit, excited, &sensor_rel[end..], &mp, &axis));
+    let heading_sigma = heading.map_or(0.0, |h| h.std_rad);
+    let disagreement = gyro
+        .as_ref()
+        .filter(|g| !g.proximal_via_orientation)
+        .map(|g| (g.agreement_rad, g.sigma_rad));
+    let mut estimate = finish(core, options, heading_sigma, disagreement);
+    estimate.gyro = gyro;
     Ok(estimate)
 }
 
@@ -1249,6 +1462,8 @@ fn gyro_estimate(
         residual_rms_rad_s: fit.residual_rms_rad_s,
         agreement_rad: agreement,
         proximal_via_orientation: via_orientation,
+        sigma_rad: fit.j1_std_rad / std::f64::consts::SQRT_2,
+        starts: fit.starts,
     }
 }
 

@@ -20,7 +20,9 @@
 //! difference) plus white noise and a constant bias of the given magnitude in a random direction;
 //! accelerometer = `R^T (0, 0, 9.81)` plus white noise (the hand's own accelerations are
 //! neglected: a few cm/s^2 against 9.81 m/s^2); optional magnetometer = `R^T m` with `m` of unit
-//! length at 60 deg inclination, plus noise. World z is up.
+//! length at 60 deg inclination (dip), plus an optional hard-iron offset (constant in the sensor
+//! frame) and noise. Orientation recordings can carry a relative heading drift (the distal
+//! stream turned about world z, linearly in time). World z is up.
 
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
@@ -58,6 +60,10 @@ pub struct SynthOptions {
     pub wander_rad: f64,
     /// A second rotation (axis in the proximal frame, amplitude rad) on top of the hinge.
     pub second_axis: Option<(Unit<Vector3<f64>>, f64)>,
+    /// Orientation recordings only: the distal stream's heading drifts relative to the proximal
+    /// one by this much over the moving time (linearly from the static start, about world z), as
+    /// two 6-axis orientation filters do, rad.
+    pub heading_drift_rad: f64,
 }
 
 impl SynthOptions {
@@ -79,6 +85,7 @@ impl SynthOptions {
             wobble_periods: 1.0,
             wander_rad: 20f64.to_radians(),
             second_axis: None,
+            heading_drift_rad: 0.0,
         }
     }
 }
@@ -96,6 +103,9 @@ pub struct RawOptions {
     pub magnetometer: bool,
     /// White magnetometer noise per axis (field of unit length).
     pub mag_noise: f64,
+    /// Hard-iron disturbance: a constant offset of this length (field of unit length) in a random
+    /// direction of each sensor's frame, as nearby ferrous parts or electronics add.
+    pub mag_hard_iron: f64,
     /// Madgwick gain written into the recording.
     pub madgwick_gain: f64,
 }
@@ -110,6 +120,7 @@ impl Default for RawOptions {
             accel_noise_m_s2: 0.05,
             magnetometer: false,
             mag_noise: 0.01,
+            mag_hard_iron: 0.0,
             madgwick_gain: 0.1,
         }
     }
@@ -282,9 +293,12 @@ pub fn orientation_recording(options: &SynthOptions) -> OrientationRecording {
         proximal_mounting: Some(options.proximal_mounting),
         distal_mounting: Some(options.distal_mounting),
     };
+    let drift_rate = options.heading_drift_rad / motion.moving_time();
     for i in 0..n {
         let t = motion.time(i);
         let (p, d) = motion.sensors(t);
+        let drift = drift_rate * (t - options.static_s).max(0.0);
+        let d = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), drift) * d;
         rec.timestamps_s.push(t);
         rec.proximal
             .push(p * UnitQuaternion::from_scaled_axis(gauss3(&mut rng, sigma)));
@@ -311,6 +325,10 @@ pub fn raw_recording(options: &SynthOptions, raw: &RawOptions) -> RawRecording {
     let h = 1e-3;
     let bias_p = gauss3(&mut rng, 1.0).normalize() * raw.gyro_bias_rad_s;
     let bias_d = gauss3(&mut rng, 1.0).normalize() * raw.gyro_bias_rad_s;
+    // Its own stream, so that recordings without it keep their noise.
+    let mut iron_rng = StdRng::seed_from_u64(options.seed ^ 0x6861_7264_5f69_726f);
+    let iron_p = gauss3(&mut iron_rng, 1.0).normalize() * raw.mag_hard_iron;
+    let iron_d = gauss3(&mut iron_rng, 1.0).normalize() * raw.mag_hard_iron;
     let incl = 60f64.to_radians();
     let field = Vector3::new(incl.cos(), 0.0, -incl.sin());
     let up = Vector3::new(0.0, 0.0, GRAVITY_M_S2);
@@ -336,16 +354,16 @@ pub fn raw_recording(options: &SynthOptions, raw: &RawOptions) -> RawRecording {
         let mid = |a: UnitQuaternion<f64>, b: UnitQuaternion<f64>| a.nlerp(&b, 0.5);
         let (p, d) = (mid(p0, p1), mid(d0, d1));
         rec.timestamps_s.push(t);
-        for (s, (a, b, now), bias) in [
-            (&mut rec.proximal, (p0, p1, p), bias_p),
-            (&mut rec.distal, (d0, d1, d), bias_d),
+        for (s, (a, b, now), bias, iron) in [
+            (&mut rec.proximal, (p0, p1, p), bias_p, iron_p),
+            (&mut rec.distal, (d0, d1, d), bias_d, iron_d),
         ] {
             let rate = (a.inverse() * b).scaled_axis() / h;
             s.gyro_rad_s.push(rate + bias + gauss3(&mut rng, raw.gyro_noise_rad_s));
             s.accel_m_s2
                 .push(now.inverse() * up + gauss3(&mut rng, raw.accel_noise_m_s2));
             if let Some(m) = &mut s.mag {
-                m.push(now.inverse() * field + gauss3(&mut rng, raw.mag_noise));
+                m.push(now.inverse() * field + iron + gauss3(&mut rng, raw.mag_noise));
             }
         }
     }

@@ -12,7 +12,7 @@ use uuid::Uuid;
 use crate::kinematics::Side;
 
 pub use spec::{
-    AxisOverride, CalibrationQuality, CalibrationRecord, CouplingOverride, GyroRecord, HAND_LENGTH_DEFINITION,
+    AxisOverride, CalibrationQuality, CalibrationRecord, ConcernKindRecord, ConcernRecord, CouplingOverride, GyroRecord, HAND_LENGTH_DEFINITION,
     ModelSpec, Provenance, ScalingMethod, SegmentLength, SegmentOverride,
 };
 pub use tenancy::{ApiKeyId, ApiKeyToken, Caller, ClinicId, Role, SecretDigest};

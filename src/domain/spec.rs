@@ -135,6 +135,36 @@ pub struct CalibrationRecord {
     pub quality: CalibrationQuality,
     /// The gyroscope estimate of a raw recording.
     pub gyro: Option<GyroRecord>,
+    /// 95 % bound on the axis' error, rad (0 for versions stored before it was reported).
+    #[serde(default)]
+    pub axis_uncertainty_95_rad: f64,
+    /// The largest 95 % noise bound of the spread's windows, rad (0 before it was reported).
+    #[serde(default)]
+    pub spread_noise_95_rad: f64,
+    /// Doubts the identification reported.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub concerns: Vec<ConcernRecord>,
+    /// Applied although POOR, because the request set accept_poor.
+    #[serde(default)]
+    pub accepted_poor: bool,
+    /// Applied despite an implausibility concern, because the request set accept_implausible.
+    #[serde(default)]
+    pub accepted_implausible: bool,
+}
+
+/// One doubt an identification reported.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ConcernRecord {
+    pub kind: ConcernKindRecord,
+    pub message: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ConcernKindRecord {
+    EstimatorsDisagree,
+    AxisFarFromDefault,
+    RangeBeyondLimits,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -151,6 +181,12 @@ pub struct GyroRecord {
     pub residual_rms_rad_s: f64,
     pub agreement_rad: f64,
     pub proximal_via_orientation: bool,
+    /// Per-component standard error of the axis, rad (0 before it was kept).
+    #[serde(default)]
+    pub sigma_rad: f64,
+    /// Starting points the fit needed (0 before it was kept).
+    #[serde(default)]
+    pub starts: u32,
 }
 
 #[cfg(test)]
@@ -191,7 +227,17 @@ mod tests {
                 residual_rms_rad_s: 0.02,
                 agreement_rad: 0.003,
                 proximal_via_orientation: true,
+                sigma_rad: 0.001,
+                starts: 1,
             }),
+            axis_uncertainty_95_rad: 0.02,
+            spread_noise_95_rad: 0.01,
+            concerns: vec![ConcernRecord {
+                kind: ConcernKindRecord::RangeBeyondLimits,
+                message: "m".to_owned(),
+            }],
+            accepted_poor: false,
+            accepted_implausible: true,
         });
         let again: Provenance = serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
         assert_eq!(again, p);

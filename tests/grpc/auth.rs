@@ -406,6 +406,8 @@ async fn invoke(c: &Client, method: &str, names: &Names, by: ModelBy) -> Result<
                 options: None,
                 request_id: Uuid::new_v4().to_string(),
                 changed_by: "auth test".to_owned(),
+                accept_poor: false,
+                accept_implausible: false,
             })
             .await
             .map(drop),

@@ -40,6 +40,7 @@ fn options(static_s: f64, min_angle_rad: f64, include_trajectory: bool) -> Optio
         static_s,
         min_angle_rad,
         include_trajectory,
+        reference_angle_rad: None,
     })
 }
 
@@ -64,6 +65,8 @@ fn apply_request(recording: &str, base_version: &str) -> proto::ApplyCalibration
         options: None,
         request_id: String::new(),
         changed_by: "calibration test".to_owned(),
+        accept_poor: false,
+        accept_implausible: false,
     }
 }
 
@@ -1687,4 +1690,165 @@ async fn an_upload_whose_client_goes_silent_ends_at_the_idle_limit_and_frees_its
         .expect("the clinic's only stream slot was released");
     assert!(stored.sample_count > 0);
     drop(tx);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Verdicts, plausibility and units
+
+/// A recording that determines the axis poorly: little motion under much noise.
+fn poor_recording() -> OrientationRecording {
+    let mut o = synth(81);
+    o.samples = 400;
+    o.range_rad = 20f64.to_radians();
+    o.orientation_noise_rad = 4f64.to_radians();
+    orientation_recording(&o)
+}
+
+#[tokio::test]
+async fn a_poor_identification_is_applied_only_with_accept_poor_which_the_provenance_records() {
+    let app = TestApp::spawn().await;
+    let patient = app.create_patient("P-1").await;
+    app.create_model(&patient.name, spec(RIGHT, 0.185)).await;
+    let stored = app
+        .upload(orientation_upload(&patient.name, INDEX_PIP, RIGHT, &poor_recording()))
+        .await
+        .unwrap();
+    let id = identify(&app, &stored.name, None).await.unwrap();
+    println!(
+        "poor recording: quality {}, uncertainty {:.2} deg",
+        id.quality,
+        id.axis_uncertainty_95_rad.to_degrees()
+    );
+    assert_eq!(id.quality, proto::CalibrationQuality::Poor as i32);
+    assert!(id.axis_uncertainty_95_rad > 5f64.to_radians());
+    let before = app.counts().await;
+    let e = apply(&app, apply_request(&stored.name, "")).await.unwrap_err();
+    println!("{}", e.message());
+    assert_error(&e, Code::FailedPrecondition, "accept_poor", "CALIBRATION_POOR");
+    assert_eq!(app.counts().await, before, "nothing stored");
+    let mut req = apply_request(&stored.name, "");
+    req.accept_poor = true;
+    let applied = apply(&app, req).await.expect("applied with accept_poor");
+    let version = get_version(&app, &applied.version.expect("version").name).await;
+    let kept = version.provenance.and_then(|p| p.calibration).expect("identification kept");
+    assert!(kept.accepted_poor && !kept.accepted_implausible, "{kept:?}");
+    assert_eq!(kept.quality, proto::CalibrationQuality::Poor as i32);
+    assert_eq!(kept.axis_uncertainty_95_rad, id.axis_uncertainty_95_rad);
+    // A GOOD one needs no override and records none.
+    let good = app
+        .upload(orientation_upload(&patient.name, INDEX_PIP, RIGHT, &hinge_recording(82)))
+        .await
+        .unwrap();
+    let applied = apply(&app, apply_request(&good.name, "")).await.expect("applied");
+    let id = applied.identification.expect("identification");
+    assert_eq!(id.quality, proto::CalibrationQuality::Good as i32);
+    assert!(!id.accepted_poor && id.concerns.is_empty(), "{id:?}");
+}
+
+#[tokio::test]
+async fn implausible_axes_and_ranges_are_applied_only_with_accept_implausible() {
+    let app = TestApp::spawn().await;
+    let patient = app.create_patient("P-1").await;
+    app.create_model(&patient.name, spec(RIGHT, 0.185)).await;
+    let tilted = nalgebra::Unit::new_normalize(Vector3::new(
+        60f64.to_radians().cos(),
+        60f64.to_radians().sin(),
+        0.0,
+    ));
+    let far = app
+        .upload(orientation_upload(
+            &patient.name,
+            INDEX_PIP,
+            RIGHT,
+            &orientation_recording(&SynthOptions::new(83, tilted)),
+        ))
+        .await
+        .unwrap();
+    let mut swapped = hinge_recording(84);
+    std::mem::swap(&mut swapped.proximal, &mut swapped.distal);
+    let swapped = app
+        .upload(orientation_upload(&patient.name, INDEX_PIP, RIGHT, &swapped))
+        .await
+        .unwrap();
+    let far_kind = proto::CalibrationConcernKind::AxisFarFromDefault as i32;
+    let range_kind = proto::CalibrationConcernKind::RangeBeyondLimits as i32;
+    for (recording, kind, reason) in [
+        (&far, far_kind, "AXIS_FAR_FROM_DEFAULT"),
+        (&swapped, range_kind, "RANGE_BEYOND_LIMITS"),
+    ] {
+        let id = identify(&app, &recording.name, None).await.unwrap();
+        let concern = id.concerns.iter().find(|c| c.kind == kind).expect("concern");
+        println!("{reason}: quality {}, {}", id.quality, concern.message);
+        let before = app.counts().await;
+        let e = apply(&app, apply_request(&recording.name, "")).await.unwrap_err();
+        assert_error(&e, Code::FailedPrecondition, "accept_implausible", reason);
+        assert_eq!(app.counts().await, before, "nothing stored");
+        let mut req = apply_request(&recording.name, "");
+        req.accept_implausible = true;
+        let applied = apply(&app, req).await.expect("applied with accept_implausible");
+        let version = get_version(&app, &applied.version.expect("version").name).await;
+        let kept = version.provenance.and_then(|p| p.calibration).expect("kept");
+        assert!(kept.accepted_implausible, "{kept:?}");
+        assert!(kept.concerns.iter().any(|c| c.kind == kind));
+    }
+    let e = identify(&app, &swapped.name, None).await.unwrap();
+    let concern = e.concerns.iter().find(|c| c.kind == range_kind).unwrap();
+    assert!(concern.message.contains("swapped"), "{}", concern.message);
+    // Relative to a reference pose flexed by 70 deg the mirrored range is plausible.
+    let mut flexed = options(1.0, 0.0, false);
+    if let Some(o) = flexed.as_mut() {
+        o.reference_angle_rad = Some(70f64.to_radians());
+    }
+    let id = identify(&app, &swapped.name, flexed).await.unwrap();
+    assert!(id.concerns.iter().all(|c| c.kind != range_kind), "{:?}", id.concerns);
+    let mut bad = options(1.0, 0.0, false);
+    if let Some(o) = bad.as_mut() {
+        o.reference_angle_rad = Some(4.0);
+    }
+    let e = identify(&app, &swapped.name, bad).await.unwrap_err();
+    assert_error(
+        &e,
+        Code::InvalidArgument,
+        "options.reference_angle_rad",
+        "REFERENCE_ANGLE_INVALID",
+    );
+}
+
+#[tokio::test]
+async fn a_gyro_in_deg_per_s_is_implausible_units_and_messages_name_proto_fields() {
+    let app = TestApp::spawn().await;
+    let patient = app.create_patient("P-1").await;
+    app.create_model(&patient.name, spec(RIGHT, 0.185)).await;
+    let mut rec = raw_recording(&synth(85), &RawOptions::default());
+    for g in &mut rec.proximal.gyro_rad_s {
+        *g = g.map(f64::to_degrees);
+    }
+    let before = app.counts().await;
+    let e = app
+        .upload(raw_upload(&patient.name, INDEX_PIP, RIGHT, &rec))
+        .await
+        .unwrap_err();
+    println!("deg/s: {}", e.message());
+    assert_error(
+        &e,
+        Code::InvalidArgument,
+        "chunks[].raw[].proximal.gyro_rad_s",
+        "UNITS_IMPLAUSIBLE",
+    );
+    assert_eq!(app.counts().await, before, "nothing stored");
+
+    // An unfit recording's message names the proto field (t_s), not an internal name.
+    let mut short = hinge_recording(86);
+    short.timestamps_s.truncate(12);
+    short.proximal.truncate(12);
+    short.distal.truncate(12);
+    let stored = app
+        .upload(orientation_upload(&patient.name, INDEX_PIP, RIGHT, &short))
+        .await
+        .unwrap();
+    let e = identify(&app, &stored.name, None).await.unwrap_err();
+    println!("short: {}", e.message());
+    assert_reason(&e, Code::FailedPrecondition, "RECORDING_UNFIT");
+    assert!(e.message().contains("chunks[].orientations[].t_s"), "{}", e.message());
+    assert!(!e.message().contains("timestamps_s"), "{}", e.message());
 }
