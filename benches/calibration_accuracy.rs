@@ -4,8 +4,8 @@
 //! `cargo bench --bench calibration_accuracy` (about a minute in the bench profile).
 
 use handmodel::calibration::accuracy::{
-    GOOD_MEMS, TYPICAL_MEMS, Trial, coverage, drifting, fixed_axis, fraction, magnetometer, migrating_spread,
-    quantile, raw_options, raw_trials,
+    GOOD_MEMS, TYPICAL_MEMS, Trial, coverage, drifting, fixed_axis, fraction, magnetometer, migrating_spread, quantile,
+    raw_options, raw_trials,
 };
 use handmodel::calibration::identify::Quality;
 
@@ -72,8 +72,14 @@ fn main() {
         format!(
             "within its noise bound in {:.0} % (spread median {:.2} deg, bound median {:.2} deg)",
             100.0 * own,
-            deg(quantile(&fixed_3.iter().map(|t| t.spread_max_rad).collect::<Vec<_>>(), 0.5)),
-            deg(quantile(&fixed_3.iter().map(|t| t.spread_noise_95_rad).collect::<Vec<_>>(), 0.5)),
+            deg(quantile(
+                &fixed_3.iter().map(|t| t.spread_max_rad).collect::<Vec<_>>(),
+                0.5
+            )),
+            deg(quantile(
+                &fixed_3.iter().map(|t| t.spread_noise_95_rad).collect::<Vec<_>>(),
+                0.5
+            )),
         ),
         ">= 95 %",
         own >= 0.95,

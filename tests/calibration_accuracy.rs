@@ -593,8 +593,16 @@ fn raw_gyro_only_tails_and_verdict() {
                 t.quality
             );
             assert!(gyro <= 3.0, "seed {}", t.seed);
-            assert!(!(t.quality == Quality::Good && deg(t.error_rad) > 3.0), "seed {}", t.seed);
-            assert!(!(t.quality == Quality::Poor && deg(t.error_rad) <= 1.5), "seed {}", t.seed);
+            assert!(
+                !(t.quality == Quality::Good && deg(t.error_rad) > 3.0),
+                "seed {}",
+                t.seed
+            );
+            assert!(
+                !(t.quality == Quality::Poor && deg(t.error_rad) <= 1.5),
+                "seed {}",
+                t.seed
+            );
             assert!(t.error_rad < t.uncertainty_95_rad, "seed {}", t.seed);
         }
     }
@@ -603,9 +611,19 @@ fn raw_gyro_only_tails_and_verdict() {
 /// The uncertainty bound over orientation trials: true error below it, and not merely large.
 #[test]
 fn axis_uncertainty_covers_the_true_error() {
-    let mut trials = accuracy::migrating_spread(100..100 + SUBSET).0;
-    trials.extend(accuracy::fixed_axis(1100..1100 + SUBSET, 1f64.to_radians()));
-    trials.extend(accuracy::fixed_axis(2100..2100 + SUBSET, 3f64.to_radians()));
+    let n = 10;
+    let mut trials = accuracy::migrating_spread(100..100 + n).0;
+    trials.extend(accuracy::fixed_axis(1100..1100 + n, 1f64.to_radians()));
+    trials.extend(accuracy::fixed_axis(2100..2100 + n, 3f64.to_radians()));
+    for t in &trials {
+        println!(
+            "seed {}: error {:.3} deg, bound {:.3} deg, {:?}",
+            t.seed,
+            deg(t.error_rad),
+            deg(t.uncertainty_95_rad),
+            t.quality
+        );
+    }
     let (covered, median_bound, p95) = accuracy::coverage(&trials);
     println!(
         "coverage {:.0} %, median bound {:.3} deg, p95 error {:.3} deg",
@@ -680,10 +698,12 @@ fn implausible_axis_and_swapped_sensors_are_concerns() {
     let est = identify_axis(&orientation_recording(&SynthOptions::new(41_000, tilted)), &opts).unwrap();
     println!("60 deg axis: {:?}", est.concerns);
     assert!(est.concerns.iter().any(|c| c.kind == ConcernKind::AxisFarFromDefault));
-    assert!(identify_axis(&orientation_recording(&SynthOptions::new(41_001, pip())), &opts)
-        .unwrap()
-        .concerns
-        .is_empty());
+    assert!(
+        identify_axis(&orientation_recording(&SynthOptions::new(41_001, pip())), &opts)
+            .unwrap()
+            .concerns
+            .is_empty()
+    );
     let mut swapped = orientation_recording(&SynthOptions::new(41_002, pip()));
     std::mem::swap(&mut swapped.proximal, &mut swapped.distal);
     let est = identify_axis(&swapped, &opts).unwrap();

@@ -20,8 +20,7 @@ use crate::calibration::scaling::{build_model, coefficients_source};
 use crate::domain::recording::{self, RecordingSamples, StoredHeader};
 use crate::domain::{
     AxisOverride, CalibrationQuality, CalibrationRecord, ClinicId, ConcernKindRecord, ConcernRecord, GyroRecord,
-    HAND_LENGTH_DEFINITION,
-    ModelVersionName, PatientId, Provenance, RecordingName, RequestId,
+    HAND_LENGTH_DEFINITION, ModelVersionName, PatientId, Provenance, RecordingName, RequestId,
 };
 use crate::kinematics::model::HandModel;
 use crate::kinematics::segment_frame::override_from_segment_axis;
@@ -323,7 +322,9 @@ fn recording_to_proto(r: &RecordingRecord) -> ApiResult<proto::Recording> {
 /// The joint's anatomical limits the range check uses: the default model's (rad).
 fn anatomical_limits(joint: JointId) -> (f64, f64) {
     static LIMITS: std::sync::OnceLock<crate::kinematics::rom::JointLimits> = std::sync::OnceLock::new();
-    LIMITS.get_or_init(|| HandModel::default_median_male().limits().clone()).anatomical[joint.index()]
+    LIMITS
+        .get_or_init(|| HandModel::default_median_male().limits().clone())
+        .anatomical[joint.index()]
 }
 
 fn identify_options(field: &str, o: Option<&proto::IdentifyOptions>) -> ApiResult<(IdentifyOptions, bool)> {

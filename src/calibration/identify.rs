@@ -120,6 +120,11 @@ pub const SUSTAINED_RATE_S: f64 = 0.25;
 /// orientation path's axis) lies farther than this from that axis.
 pub const GYRO_RESTART_RAD: f64 = 3.0 * DEG;
 
+/// Smallest angle between the gyroscope-only and the orientation-path axes that is reported as
+/// their disagreement (when it also exceeds their combined 95 % bound); smaller ones only raise
+/// the uncertainty.
+pub const DISAGREE_MIN_RAD: f64 = 3.0 * DEG;
+
 /// Proto field of the timestamps of orientation samples (messages name proto fields).
 pub const T_S_ORIENTATIONS: &str = "chunks[].orientations[].t_s";
 /// Proto field of the timestamps of raw samples.
@@ -345,7 +350,10 @@ fn check_options(options: &IdentifyOptions) -> Result<(), CalibrationError> {
     if let Some(r) = options.reference_angle_rad
         && !(r.is_finite() && r.abs() <= std::f64::consts::PI)
     {
-        return Err(input("options.reference_angle_rad", format!("{r} rad; must be within [-pi, pi]")));
+        return Err(input(
+            "options.reference_angle_rad",
+            format!("{r} rad; must be within [-pi, pi]"),
+        ));
     }
     Ok(())
 }
@@ -506,14 +514,23 @@ pub fn identify_axis(
 /// further per-component standard error of the axis (the raw path's relative heading);
 /// `disagreement`: the raw path's gyroscope estimate (angle to the axis, its own per-component
 /// standard error), when independent.
-fn finish(core: Core, options: &IdentifyOptions, extra_sigma_rad: f64, disagreement: Option<(f64, f64)>) -> AxisEstimate {
+fn finish(
+    core: Core,
+    options: &IdentifyOptions,
+    extra_sigma_rad: f64,
+    disagreement: Option<(f64, f64)>,
+) -> AxisEstimate {
     let mut estimate = core.estimate;
     let sigma = core.axis_sigma_rad.hypot(extra_sigma_rad);
     let mut uncertainty = quality::K95 * sigma;
     let mut concerns = Vec::new();
     if let Some((angle, gyro_sigma)) = disagreement {
         let bound = quality::K95 * sigma.hypot(gyro_sigma);
+        // Beyond the combined bound the truth is uncertain by at least the angle between them.
         if angle > bound {
+            uncertainty = uncertainty.max(angle);
+        }
+        if angle > bound.max(DISAGREE_MIN_RAD) {
             concerns.push(Concern {
                 kind: ConcernKind::EstimatorsDisagree,
                 message: format!(
@@ -522,7 +539,6 @@ fn finish(core: Core, options: &IdentifyOptions, extra_sigma_rad: f64, disagreem
                     bound / DEG
                 ),
             });
-            uncertainty = uncertainty.max(angle);
         }
     }
     let from_default = estimate
@@ -1049,8 +1065,9 @@ pub const MAX_SHARED_DRIFT_RAD: f64 = 20.0 * DEG;
 /// (no offset at the reference pose; 6-axis filters drift apart slowly): the linear drift
 /// `delta(t) = drift (t - t_s)` that makes the motion most hinge-like ([`HeadingProblem`]),
 /// by golden section over +-[`MAX_SHARED_DRIFT_RAD`] of total drift. Used when it is at least
-/// three times its standard error (from the cost's curvature and residual); `None` otherwise
-/// (no drift, or none that the motion reveals).
+/// three times its standard error (from the cost's curvature and residual) and lowers the cost
+/// by at least 9 residual variances (the same test where the cost is quadratic; it also holds
+/// where the cost is flat); `None` otherwise (no drift, or none that the motion reveals).
 pub fn shared_frame_drift(
     timestamps_s: &[f64],
     proximal: &[UnitQuaternion<f64>],
@@ -1085,7 +1102,10 @@ pub fn shared_frame_drift(
     } else {
         f64::INFINITY
     };
-    (total.abs() >= 3.0 * std).then_some(RelativeHeading {
+    // The correction must also lower the cost by as much (a motion without a joint rotation is
+    // as hinge-like with any drift: the drift alone is a rotation about one axis).
+    let gain = f(0.0) - c0;
+    (total.abs() >= 3.0 * std && gain > 9.0 * c0 / dof).then_some(RelativeHeading {
         delta_rad: 0.0,
         drift_rad_s: total / duration,
         at_s: problem.t_static,
@@ -1127,7 +1147,8 @@ pub fn relative_heading(
         distal_mounting,
         static_end,
     );
-    let cost = |reference: f64, delta: f64, drift: f64, samples: &[Pair]| problem.cost(reference, delta, drift, samples);
+    let cost =
+        |reference: f64, delta: f64, drift: f64, samples: &[Pair]| problem.cost(reference, delta, drift, samples);
     let samples = &problem.samples;
     let duration = problem.duration;
     let dof = (2 * samples.len()).saturating_sub(2).max(1) as f64;
@@ -1292,7 +1313,11 @@ fn log_wxyz(q: &[f64; 4]) -> [f64; 3] {
 /// Refuses gyroscope readings that are implausible in rad/s: a rate beyond
 /// [`MAX_SUSTAINED_RATE_RAD_S`] sustained for [`SUSTAINED_RATE_S`] (a gyroscope sent in deg/s).
 /// `field` names the proto field in the message.
-pub fn check_gyro_units(field: &'static str, timestamps_s: &[f64], gyro_rad_s: &[Vector3<f64>]) -> Result<(), CalibrationError> {
+pub fn check_gyro_units(
+    field: &'static str,
+    timestamps_s: &[f64],
+    gyro_rad_s: &[Vector3<f64>],
+) -> Result<(), CalibrationError> {
     let mut since: Option<f64> = None;
     for (&t, g) in timestamps_s.iter().zip(gyro_rad_s) {
         if g.norm() > MAX_SUSTAINED_RATE_RAD_S {
@@ -1349,7 +1374,10 @@ pub fn identify_axis_raw(
     check_gyro_units("chunks[].raw[].distal.gyro_rad_s", ts, &recording.distal.gyro_rad_s)?;
     let rate = recording.sample_rate_hz;
     if !(rate.is_finite() && rate > 0.0) {
-        return Err(input("header.raw.sample_rate_hz", format!("{rate} Hz; must be positive")));
+        return Err(input(
+            "header.raw.sample_rate_hz",
+            format!("{rate} Hz; must be positive"),
+        ));
     }
     let mean_dt = (ts[n - 1] - ts[0]) / (n - 1) as f64;
     if (mean_dt * rate - 1.0).abs() > 0.1 {
@@ -1363,7 +1391,10 @@ pub fn identify_axis_raw(
     }
     let gain = recording.madgwick_gain;
     if !(gain.is_finite() && gain >= 0.0) {
-        return Err(input("header.raw.gain", format!("{gain}; must be finite and not negative")));
+        return Err(input(
+            "header.raw.gain",
+            format!("{gain}; must be finite and not negative"),
+        ));
     }
     let mp = check_mounting("header.proximal_mounting", &recording.proximal_mounting)?;
     let md = check_mounting("header.distal_mounting", &recording.distal_mounting)?;
@@ -1384,8 +1415,24 @@ pub fn identify_axis_raw(
     };
     let filters = |use_mag: bool| -> Result<_, CalibrationError> {
         Ok((
-            run_madgwick(prox, &bias_p, rate, gain, init(prox, use_mag), use_mag, "chunks[].raw[].proximal.accel_m_s2")?,
-            run_madgwick(dist, &bias_d, rate, gain, init(dist, use_mag), use_mag, "chunks[].raw[].distal.accel_m_s2")?,
+            run_madgwick(
+                prox,
+                &bias_p,
+                rate,
+                gain,
+                init(prox, use_mag),
+                use_mag,
+                "chunks[].raw[].proximal.accel_m_s2",
+            )?,
+            run_madgwick(
+                dist,
+                &bias_d,
+                rate,
+                gain,
+                init(dist, use_mag),
+                use_mag,
+                "chunks[].raw[].distal.accel_m_s2",
+            )?,
         ))
     };
     let (mut pq, mut dq) = filters(false)?;

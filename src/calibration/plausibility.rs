@@ -12,7 +12,8 @@
 //!   standard error of a range end (see [`RangeCheck`]). The message hints that the proximal and
 //!   distal sensors may be swapped (that mirrors the range: 0..60 deg becomes -60..0 deg).
 //! - [`ConcernKind::EstimatorsDisagree`] (raw recordings): the gyroscope-only estimate and the
-//!   orientation-path axis differ by more than their combined 95 % bound (set by the raw path).
+//!   orientation-path axis differ by more than their combined 95 % bound and more than 3 deg (set
+//!   by the raw path).
 
 const DEG: f64 = std::f64::consts::PI / 180.0;
 

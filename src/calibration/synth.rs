@@ -325,10 +325,11 @@ pub fn raw_recording(options: &SynthOptions, raw: &RawOptions) -> RawRecording {
     let h = 1e-3;
     let bias_p = gauss3(&mut rng, 1.0).normalize() * raw.gyro_bias_rad_s;
     let bias_d = gauss3(&mut rng, 1.0).normalize() * raw.gyro_bias_rad_s;
-    // Its own stream, so that recordings without it keep their noise.
-    let mut iron_rng = StdRng::seed_from_u64(options.seed ^ 0x6861_7264_5f69_726f);
-    let iron_p = gauss3(&mut iron_rng, 1.0).normalize() * raw.mag_hard_iron;
-    let iron_d = gauss3(&mut iron_rng, 1.0).normalize() * raw.mag_hard_iron;
+    // The magnetometer's own stream: with and without it, gyroscopes and accelerometers read the
+    // same noise.
+    let mut mag_rng = StdRng::seed_from_u64(options.seed ^ 0x6861_7264_5f69_726f);
+    let iron_p = gauss3(&mut mag_rng, 1.0).normalize() * raw.mag_hard_iron;
+    let iron_d = gauss3(&mut mag_rng, 1.0).normalize() * raw.mag_hard_iron;
     let incl = 60f64.to_radians();
     let field = Vector3::new(incl.cos(), 0.0, -incl.sin());
     let up = Vector3::new(0.0, 0.0, GRAVITY_M_S2);
@@ -363,7 +364,7 @@ pub fn raw_recording(options: &SynthOptions, raw: &RawOptions) -> RawRecording {
             s.accel_m_s2
                 .push(now.inverse() * up + gauss3(&mut rng, raw.accel_noise_m_s2));
             if let Some(m) = &mut s.mag {
-                m.push(now.inverse() * field + iron + gauss3(&mut rng, raw.mag_noise));
+                m.push(now.inverse() * field + iron + gauss3(&mut mag_rng, raw.mag_noise));
             }
         }
     }

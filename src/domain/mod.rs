@@ -12,8 +12,8 @@ use uuid::Uuid;
 use crate::kinematics::Side;
 
 pub use spec::{
-    AxisOverride, CalibrationQuality, CalibrationRecord, ConcernKindRecord, ConcernRecord, CouplingOverride, GyroRecord, HAND_LENGTH_DEFINITION,
-    ModelSpec, Provenance, ScalingMethod, SegmentLength, SegmentOverride,
+    AxisOverride, CalibrationQuality, CalibrationRecord, ConcernKindRecord, ConcernRecord, CouplingOverride,
+    GyroRecord, HAND_LENGTH_DEFINITION, ModelSpec, Provenance, ScalingMethod, SegmentLength, SegmentOverride,
 };
 pub use tenancy::{ApiKeyId, ApiKeyToken, Caller, ClinicId, Role, SecretDigest};
 

@@ -1624,7 +1624,10 @@ async fn every_joint_of_both_hands_takes_the_identified_axis_of_its_segment_fram
                 .upload(orientation_upload(&patient.name, joint.index() as i32 + 1, side, &rec))
                 .await
                 .unwrap();
-            let applied = apply(&app, apply_request(&stored.name, &base.name))
+            // One 60 deg recording for every joint: beyond the CMC joints' anatomical limits.
+            let mut req = apply_request(&stored.name, &base.name);
+            req.accept_implausible = true;
+            let applied = apply(&app, req)
                 .await
                 .unwrap_or_else(|e| panic!("{joint} of side {side}: {e:?}"));
             let axis = v3(applied.identification.unwrap().axis.as_ref());
@@ -1730,13 +1733,21 @@ async fn a_poor_identification_is_applied_only_with_accept_poor_which_the_proven
     req.accept_poor = true;
     let applied = apply(&app, req).await.expect("applied with accept_poor");
     let version = get_version(&app, &applied.version.expect("version").name).await;
-    let kept = version.provenance.and_then(|p| p.calibration).expect("identification kept");
+    let kept = version
+        .provenance
+        .and_then(|p| p.calibration)
+        .expect("identification kept");
     assert!(kept.accepted_poor && !kept.accepted_implausible, "{kept:?}");
     assert_eq!(kept.quality, proto::CalibrationQuality::Poor as i32);
     assert_eq!(kept.axis_uncertainty_95_rad, id.axis_uncertainty_95_rad);
     // A GOOD one needs no override and records none.
     let good = app
-        .upload(orientation_upload(&patient.name, INDEX_PIP, RIGHT, &hinge_recording(82)))
+        .upload(orientation_upload(
+            &patient.name,
+            INDEX_PIP,
+            RIGHT,
+            &hinge_recording(82),
+        ))
         .await
         .unwrap();
     let applied = apply(&app, apply_request(&good.name, "")).await.expect("applied");
@@ -1750,11 +1761,7 @@ async fn implausible_axes_and_ranges_are_applied_only_with_accept_implausible() 
     let app = TestApp::spawn().await;
     let patient = app.create_patient("P-1").await;
     app.create_model(&patient.name, spec(RIGHT, 0.185)).await;
-    let tilted = nalgebra::Unit::new_normalize(Vector3::new(
-        60f64.to_radians().cos(),
-        60f64.to_radians().sin(),
-        0.0,
-    ));
+    let tilted = nalgebra::Unit::new_normalize(Vector3::new(60f64.to_radians().cos(), 60f64.to_radians().sin(), 0.0));
     let far = app
         .upload(orientation_upload(
             &patient.name,
