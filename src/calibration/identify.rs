@@ -742,7 +742,8 @@ fn identify_relative(
         .sum::<f64>()
         / end as f64)
         .sqrt();
-    let range = motion_range(&mut angles.clone(), static_twist);
+    let mut sorted = angles.clone();
+    let range = motion_range(&mut sorted, static_twist);
     if range < MIN_RANGE_RAD {
         return Err(CalibrationError::TooLittleMotion {
             range_deg: range / DEG,
@@ -960,8 +961,8 @@ const HEADING_BLOCKS: usize = 6;
 type Pair = ([f64; 4], [f64; 4], f64);
 
 /// The off-axis energy of a recording as a function of the relative heading (see
-/// [`relative_heading`]): up to 240 moving samples, evenly spaced, and the sum of up to 50 static
-/// ones for the reference pose.
+/// [`relative_heading`]): up to a given number of moving samples, evenly spaced, and the sum of
+/// up to 50 static ones for the reference pose.
 struct HeadingProblem {
     sa: [f64; 4],
     sb: [f64; 4],
@@ -979,6 +980,7 @@ impl HeadingProblem {
         proximal_mounting: &UnitQuaternion<f64>,
         distal_mounting: &UnitQuaternion<f64>,
         static_end: usize,
+        moving_samples: usize,
     ) -> HeadingProblem {
         let n = proximal.len().min(distal.len()).min(timestamps_s.len());
         let k = Quaternion::new(0.0, 0.0, 0.0, 1.0);
@@ -1011,7 +1013,7 @@ impl HeadingProblem {
             }
             t_static += t / stat.len() as f64;
         }
-        let samples = pick(static_end, n, 240);
+        let samples = pick(static_end, n, moving_samples);
         let duration = (timestamps_s[n - 1] - t_static).max(1e-9);
         HeadingProblem {
             sa,
@@ -1057,6 +1059,9 @@ impl HeadingProblem {
     }
 }
 
+/// Moving samples (evenly spaced) the shared-frame drift search uses.
+const SHARED_DRIFT_SAMPLES: usize = 120;
+
 /// Largest drift of a shared frame's relative heading over a recording that
 /// [`shared_frame_drift`] searches, rad.
 pub const MAX_SHARED_DRIFT_RAD: f64 = 20.0 * DEG;
@@ -1064,7 +1069,8 @@ pub const MAX_SHARED_DRIFT_RAD: f64 = 20.0 * DEG;
 /// The drift of the relative heading of two orientation streams that share their world frame
 /// (no offset at the reference pose; 6-axis filters drift apart slowly): the linear drift
 /// `delta(t) = drift (t - t_s)` that makes the motion most hinge-like ([`HeadingProblem`]),
-/// by golden section over +-[`MAX_SHARED_DRIFT_RAD`] of total drift. Used when it is at least
+/// on 120 moving samples: a 5 deg grid over +-[`MAX_SHARED_DRIFT_RAD`] of total drift, then
+/// golden section. Used when it is at least
 /// three times its standard error (from the cost's curvature and residual) and lowers the cost
 /// by at least 9 residual variances (the same test where the cost is quadratic; it also holds
 /// where the cost is flat); `None` otherwise (no drift, or none that the motion reveals).
@@ -1083,13 +1089,14 @@ pub fn shared_frame_drift(
         proximal_mounting,
         distal_mounting,
         static_end,
+        SHARED_DRIFT_SAMPLES,
     );
     if problem.samples.len() < MIN_USED_SAMPLES {
         return None;
     }
     let duration = problem.duration;
     let f = |total: f64| problem.cost(0.0, 0.0, total / duration, &problem.samples);
-    let step = 2.0 * DEG;
+    let step = 5.0 * DEG;
     let points = (2.0 * MAX_SHARED_DRIFT_RAD / step).round() as usize + 1;
     let total = minimise(f, -MAX_SHARED_DRIFT_RAD, points, step);
     let h = 0.5 * DEG;
@@ -1146,6 +1153,7 @@ pub fn relative_heading(
         proximal_mounting,
         distal_mounting,
         static_end,
+        240,
     );
     let cost =
         |reference: f64, delta: f64, drift: f64, samples: &[Pair]| problem.cost(reference, delta, drift, samples);

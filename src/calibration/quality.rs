@@ -2,6 +2,8 @@
 //! windows of joint angle (noise-corrected spread), a 95 % bound on the mean axis' error, and the
 //! verdict derived from that bound. Pure: no I/O.
 //!
+//! Windows are aligned at multiples of 10 deg from the reference pose (the joint angle's zero).
+//!
 //! Noise model. A sample's rotation vector is `r_i = phi_i a(phi_i) + n_i` (joint angle `phi_i`,
 //! instantaneous axis `a`, noise `n_i`). Its components perpendicular to the mean axis are fitted
 //! by `phi p(phi)`, `p` a cubic in `phi` (the axis' smooth migration over the range); the residuals
@@ -110,19 +112,26 @@ pub fn accuracy(s: &Samples) -> Accuracy {
         Some(ch) => (ch.solve(&bu), ch.solve(&bv)),
         None => (nalgebra::Vector4::zeros(), nalgebra::Vector4::zeros()),
     };
-    let residual = |r: &Vector3<f64>, phi: f64| {
-        let g = nalgebra::Vector4::from(basis(phi));
-        (r.dot(&u) - g.dot(&cu), r.dot(&v) - g.dot(&cv))
-    };
-
-    // The mean axis' error: white and batch estimates of var(sum phi z).
+    // One pass: residuals, the mean axis' white and batch sums, and the windows' sums.
+    #[derive(Clone, Copy, Default)]
+    struct Window {
+        sum: Vector3<f64>,
+        n: usize,
+        sum_abs: f64,
+        sum_phi2: f64,
+        white: f64,
+    }
+    // Windows cover joint angles from -pi to pi.
+    const WINDOWS: usize = 37;
+    let mut windows = [Window::default(); WINDOWS];
     let n_used = s.used.iter().filter(|u| **u).count().max(1);
     let per_batch = n_used.div_ceil(BATCHES).max(1);
     let (mut sum_phi, mut sum_phi2, mut white) = (0.0, 0.0, 0.0);
-    let mut batch = vec![(0.0f64, 0.0f64); BATCHES];
+    let mut batch = [(0.0f64, 0.0f64); BATCHES];
     let mut k = 0usize;
     for ((r, &phi), _) in s.rotvecs.iter().zip(s.angles).zip(s.used).filter(|(_, u)| **u) {
-        let (zu, zv) = residual(r, phi);
+        let g = nalgebra::Vector4::from(basis(phi));
+        let (zu, zv) = (r.dot(&u) - g.dot(&cu), r.dot(&v) - g.dot(&cv));
         sum_phi += phi.abs();
         sum_phi2 += phi * phi;
         white += phi * phi * (zu * zu + zv * zv);
@@ -130,8 +139,17 @@ pub fn accuracy(s: &Samples) -> Accuracy {
         batch[b].0 += phi * zu;
         batch[b].1 += phi * zv;
         k += 1;
+        let index = ((phi + std::f64::consts::PI) / SPREAD_WINDOW_RAD)
+            .floor()
+            .clamp(0.0, (WINDOWS - 1) as f64) as usize;
+        let w = &mut windows[index];
+        w.sum += if r.dot(&a) < 0.0 { -r } else { *r };
+        w.n += 1;
+        w.sum_abs += phi.abs();
+        w.sum_phi2 += phi * phi;
+        w.white += zu * zu + zv * zv;
     }
-    let filled = batch.len().min(n_used.div_ceil(per_batch)).max(1);
+    let filled = BATCHES.min(n_used.div_ceil(per_batch)).max(1);
     let (mu, mv) = batch[..filled]
         .iter()
         .fold((0.0, 0.0), |acc, b| (acc.0 + b.0, acc.1 + b.1));
@@ -152,28 +170,8 @@ pub fn accuracy(s: &Samples) -> Accuracy {
     let mean_ref = s.reference_noise * sum_phi / sum_phi2.max(f64::MIN_POSITIVE);
     let axis_sigma = (noise_var + mean_ref * mean_ref).sqrt();
 
-    // Windows of joint angle.
-    #[derive(Clone, Copy, Default)]
-    struct Window {
-        sum: Vector3<f64>,
-        n: usize,
-        sum_abs: f64,
-        sum_phi2: f64,
-        white: f64,
-    }
-    let mut windows: std::collections::BTreeMap<i64, Window> = std::collections::BTreeMap::new();
-    for ((r, &phi), _) in s.rotvecs.iter().zip(s.angles).zip(s.used).filter(|(_, u)| **u) {
-        let key = (phi / SPREAD_WINDOW_RAD).floor() as i64;
-        let w = windows.entry(key).or_default();
-        let (zu, zv) = residual(r, phi);
-        w.sum += if r.dot(&a) < 0.0 { -r } else { *r };
-        w.n += 1;
-        w.sum_abs += phi.abs();
-        w.sum_phi2 += phi * phi;
-        w.white += zu * zu + zv * zv;
-    }
     let (mut max, mut wsum, mut w2, mut noise_max) = (0.0f64, 0.0, 0.0, 0.0f64);
-    for w in windows.values() {
+    for w in &windows {
         if w.n < SPREAD_MIN_WINDOW_SAMPLES || w.sum.norm_squared() == 0.0 || w.sum_abs <= 0.0 {
             continue;
         }
