@@ -30,7 +30,7 @@ pub fn dip_axis() -> Unit<Vector3<f64>> {
 
 /// The standard recording of trial `seed` (module docs) at orientation noise `sigma_rad`.
 pub fn recording_options(seed: u64, sigma_rad: f64) -> SynthOptions {
-    let axis = if seed % 2 == 0 { pip_axis() } else { dip_axis() };
+    let axis = if seed.is_multiple_of(2) { pip_axis() } else { dip_axis() };
     let mut o = SynthOptions::new(seed, axis);
     o.samples = 10_000;
     o.orientation_noise_rad = sigma_rad;

@@ -1026,10 +1026,7 @@ impl HeadingProblem {
 
     fn reference_inv(&self, delta: f64) -> [f64; 4] {
         let (s, c) = (0.5 * delta).sin_cos();
-        let mut q0 = [0.0; 4];
-        for j in 0..4 {
-            q0[j] = c * self.sa[j] + s * self.sb[j];
-        }
+        let q0: [f64; 4] = std::array::from_fn(|j| c * self.sa[j] + s * self.sb[j]);
         let norm = q0.iter().map(|v| v * v).sum::<f64>().sqrt();
         [q0[0] / norm, -q0[1] / norm, -q0[2] / norm, -q0[3] / norm]
     }

@@ -128,8 +128,8 @@ pub fn accuracy(s: &Samples) -> Accuracy {
     let per_batch = n_used.div_ceil(BATCHES).max(1);
     let (mut sum_phi, mut sum_phi2, mut white) = (0.0, 0.0, 0.0);
     let mut batch = [(0.0f64, 0.0f64); BATCHES];
-    let mut k = 0usize;
-    for ((r, &phi), _) in s.rotvecs.iter().zip(s.angles).zip(s.used).filter(|(_, u)| **u) {
+    let used = s.rotvecs.iter().zip(s.angles).zip(s.used).filter(|(_, u)| **u);
+    for (k, ((r, &phi), _)) in used.enumerate() {
         let g = nalgebra::Vector4::from(basis(phi));
         let (zu, zv) = (r.dot(&u) - g.dot(&cu), r.dot(&v) - g.dot(&cv));
         sum_phi += phi.abs();
@@ -138,7 +138,6 @@ pub fn accuracy(s: &Samples) -> Accuracy {
         let b = (k / per_batch).min(BATCHES - 1);
         batch[b].0 += phi * zu;
         batch[b].1 += phi * zv;
-        k += 1;
         let index = ((phi + std::f64::consts::PI) / SPREAD_WINDOW_RAD)
             .floor()
             .clamp(0.0, (WINDOWS - 1) as f64) as usize;
