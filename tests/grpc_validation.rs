@@ -1188,6 +1188,7 @@ fn identify_options() -> BoxedStrategy<Option<proto::IdentifyOptions>> {
                 static_s,
                 min_angle_rad,
                 include_trajectory,
+                reference_angle_rad: None,
             },
         ),
     )
@@ -1256,6 +1257,8 @@ fn identify_and_apply_calibration_validate() {
                                 options,
                                 request_id,
                                 changed_by,
+                                accept_poor: false,
+                                accept_implausible: false,
                             }),
                     )
                     .await?;
