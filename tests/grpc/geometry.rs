@@ -437,6 +437,8 @@ async fn versions_stored_before_the_geometry_rules_keep_their_geometry() {
             options: None,
             request_id: String::new(),
             changed_by: "test".to_owned(),
+            accept_poor: false,
+            accept_implausible: false,
         })
         .await
         .expect("applied")
