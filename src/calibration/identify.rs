@@ -259,8 +259,10 @@ pub struct AxisEstimate {
     pub concerns: Vec<Concern>,
 }
 
-/// Why a recording gives no axis. `Input` variants are malformed data (INVALID_ARGUMENT);
-/// the others are recordings that are well-formed but unfit (FAILED_PRECONDITION).
+/// Why a recording gives no axis. The service answers `UnitsImplausible` as INVALID_ARGUMENT
+/// (values in the wrong unit) and every other variant as FAILED_PRECONDITION: the recording was
+/// accepted when it was stored, so an `Input` problem found now (RECORDING_UNFIT) is one of the
+/// stored data, not of the request.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CalibrationError {
     #[error("{field}: {reason}")]
