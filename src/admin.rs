@@ -170,7 +170,7 @@ async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, A
             label,
             out,
         } => {
-            let clinic = ClinicId(parse_id("--clinic", clinic)?);
+            let clinic = ClinicId::from_uuid(parse_id("--clinic", clinic)?);
             let token = ApiKeyToken::generate();
             let role = match role {
                 KeyRole::ReadWrite => Role::ReadWrite,
@@ -207,18 +207,18 @@ async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, A
         AdminCommand::ListKeys { clinic } => {
             let clinic = clinic
                 .as_deref()
-                .map(|c| parse_id("--clinic", c).map(ClinicId))
+                .map(|c| parse_id("--clinic", c).map(ClinicId::from_uuid))
                 .transpose()?;
             Ok(store.list_api_keys(clinic).await?.iter().map(key_line).collect())
         }
         AdminCommand::RevokeKey { key_id } => {
-            let id = ApiKeyId(parse_id("key_id", key_id)?);
+            let id = ApiKeyId::from_uuid(parse_id("key_id", key_id)?);
             Ok(key_line(&store.revoke_api_key(id).await?))
         }
         AdminCommand::Audit { clinic, after, limit } => {
             let clinic = clinic
                 .as_deref()
-                .map(|c| parse_id("--clinic", c).map(ClinicId))
+                .map(|c| parse_id("--clinic", c).map(ClinicId::from_uuid))
                 .transpose()?;
             let rows = store.list_audit(clinic, *after, *limit).await?;
             Ok(rows

@@ -271,10 +271,10 @@ async fn from_database(path: &std::path::Path, r: Ask) -> Result<String, ChartCo
     let patient = PatientId::parse_name("--patient", &parent).map_err(|e| input(e.to_string()))?;
     let result = async {
         let clinic = store
-            .clinic_of_patient(patient.0)
+            .clinic_of_patient(patient)
             .await
             .map_err(|e| ChartCommandError::Failure(e.to_string()))?
-            .ok_or_else(|| input(format!("no patient {} in this database", patient.0)))?;
+            .ok_or_else(|| input(format!("no patient {} in this database", patient)))?;
         let reader = MetricsReader {
             patients: &store,
             sessions: &store,

@@ -426,7 +426,7 @@ mod tests {
         let token = ApiKeyToken::generate();
         let key = crate::store::ApiKeyRecord {
             id: token.id,
-            clinic: ClinicId(uuid::Uuid::new_v4()),
+            clinic: ClinicId::new_random(),
             digest: token.digest(),
             role: Role::ReadWrite,
             label: String::new(),

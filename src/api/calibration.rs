@@ -8,7 +8,7 @@ use tonic::{Request, Response, Status, Streaming};
 use super::auth::{context, key_watch};
 use super::convert::{joint, joint_to_proto, side, side_to_proto, timestamp, vector_to_proto};
 use super::error::{ApiError, ApiResult};
-use super::models::{bounded_text, decode_record, new_version, now_micros, version_to_proto};
+use super::models::{bounded_text, now_micros, version_to_proto};
 use super::patients::{page_size, split_page};
 use super::streams::StreamClock;
 use super::{AppState, record_patient, rpc};
@@ -16,18 +16,20 @@ use crate::calibration::identify::{
     AxisEstimate, Concern, ConcernKind, GyroEstimate, IdentifyOptions, OrientationRecording, Quality, RawRecording,
     RawSamples, check_gyro_units, identify_axis, identify_axis_raw,
 };
+use crate::calibration::recording::{RecordingKind, RecordingSamples};
 use crate::calibration::scaling::{build_model_with_rules, coefficients_source};
-use crate::domain::recording::{self, RecordingSamples, StoredHeader};
 use crate::domain::{
     AxisOverride, CalibrationQuality, CalibrationRecord, ClinicId, ConcernKindRecord, ConcernRecord, GyroRecord,
-    HAND_LENGTH_DEFINITION, ModelVersionName, PatientId, Provenance, RecordingName, RequestId,
+    HAND_LENGTH_DEFINITION, ModelVersionName, PatientId, Provenance, RecordingId, RecordingName, RequestId,
 };
 use crate::kinematics::model::HandModel;
 use crate::kinematics::segment_frame::override_from_segment_axis;
 use crate::kinematics::{JointId, Side};
 use crate::proto;
 use crate::proto::calibration_service_server::CalibrationService;
-use crate::store::{Created, ModelVersionRecord, NewRecording, RecordingCursor, RecordingRecord, StoreError};
+use crate::store::{
+    Created, ModelVersionRecord, NewModelVersion, NewRecording, RecordingCursor, RecordingRecord, StoreError,
+};
 
 pub struct Calibration {
     pub state: Arc<AppState>,
@@ -270,12 +272,11 @@ fn side_name(side: Side) -> &'static str {
     }
 }
 
-fn kind_to_proto(kind: &str) -> i32 {
-    match kind {
-        "orientation" => proto::RecordingKind::Orientation as i32,
-        "raw" => proto::RecordingKind::Raw as i32,
-        _ => proto::RecordingKind::Unspecified as i32,
-    }
+fn kind_to_proto(kind: RecordingKind) -> i32 {
+    (match kind {
+        RecordingKind::Orientation => proto::RecordingKind::Orientation,
+        RecordingKind::Raw => proto::RecordingKind::Raw,
+    }) as i32
 }
 
 fn quaternion_to_proto(q: [f64; 4]) -> proto::Quaternion {
@@ -287,34 +288,25 @@ fn quaternion_to_proto(q: [f64; 4]) -> proto::Quaternion {
     }
 }
 
-fn stored_header(r: &RecordingRecord) -> ApiResult<StoredHeader> {
-    serde_json::from_str(&r.header_json)
-        .map_err(|e| ApiError::Store(StoreError::Corrupt(format!("recording header: {e}"))))
-}
-
 fn recording_to_proto(r: &RecordingRecord) -> ApiResult<proto::Recording> {
-    let h = stored_header(r)?;
-    let joint = JointId::ALL
-        .into_iter()
-        .find(|j| j.name() == r.joint)
-        .ok_or_else(|| StoreError::Corrupt(format!("recordings.joint: {:?}", r.joint)))?;
+    let h = &r.header;
     Ok(proto::Recording {
         name: RecordingName {
-            patient: PatientId(r.patient_id),
+            patient: r.patient_id,
             recording: r.id,
         }
         .name(),
-        joint: joint_to_proto(joint),
+        joint: joint_to_proto(r.joint),
         side: side_to_proto(Some(r.side)),
-        kind: kind_to_proto(&r.kind),
+        kind: kind_to_proto(r.kind),
         sample_count: r.sample_count,
         duration_s: r.duration_s,
         proximal_mounting: h.proximal_mounting.map(quaternion_to_proto),
         distal_mounting: h.distal_mounting.map(quaternion_to_proto),
-        raw: match (h.sample_rate_hz, h.madgwick_gain) {
-            (Some(sample_rate_hz), Some(gain)) => Some(proto::MadgwickSettings { sample_rate_hz, gain }),
-            _ => None,
-        },
+        raw: h.madgwick.map(|m| proto::MadgwickSettings {
+            sample_rate_hz: m.sample_rate_hz,
+            gain: m.gain,
+        }),
         create_time: Some(timestamp(r.created_at)),
     })
 }
@@ -559,16 +551,15 @@ async fn replayed_calibration(
 ) -> ApiResult<Option<proto::ApplyCalibrationResponse>> {
     let Some(first) = state
         .models
-        .model_version_of_request(clinic, recording.patient.0, request_id)
+        .model_version_of_request(clinic, recording.patient, request_id)
         .await?
     else {
         return Ok(None);
     };
-    let (_, provenance) = decode_record(&first)?;
-    match provenance.calibration {
+    match &first.provenance.calibration {
         Some(c) if c.recording == recording.name() => Ok(Some(proto::ApplyCalibrationResponse {
             version: Some(version_to_proto(&first)?),
-            identification: Some(kept_identification(&c)),
+            identification: Some(kept_identification(c)),
         })),
         Some(_) => Err(StoreError::RequestIdReused(request_id).into()),
         // A CreateModelVersion's version, or a calibration stored before versions kept their
@@ -587,8 +578,7 @@ fn check_replay_is_of(
     if !created.replayed {
         return Ok(());
     }
-    let (_, provenance) = decode_record(&created.record)?;
-    match provenance.calibration {
+    match &created.record.provenance.calibration {
         Some(c) if c.recording != recording.name() => Err(StoreError::RequestIdReused(request_id).into()),
         _ => Ok(()),
     }
@@ -634,17 +624,11 @@ async fn load_recording(
     clinic: ClinicId,
     name: &RecordingName,
 ) -> ApiResult<(RecordingRecord, JointId, RecordingSamples)> {
-    let (record, blob) = state
+    let (record, samples) = state
         .recordings
-        .get_recording(clinic, name.patient.0, name.recording)
+        .get_recording_samples(clinic, name.patient, name.recording)
         .await?;
-    let header = stored_header(&record)?;
-    let samples = recording::decode(&record.kind, &header, &blob)
-        .map_err(|e| StoreError::Corrupt(format!("recording {}: {e}", record.id)))?;
-    let joint = JointId::ALL
-        .into_iter()
-        .find(|j| j.name() == record.joint)
-        .ok_or_else(|| StoreError::Corrupt(format!("recordings.joint: {:?}", record.joint)))?;
+    let joint = record.joint;
     Ok((record, joint, samples))
 }
 
@@ -746,20 +730,15 @@ impl CalibrationService for Calibration {
                     format!("{} samples; at least 2", samples.len()),
                 ));
             }
-            let (stored, blob) = recording::encode(&samples);
             let new = NewRecording {
-                joint: h.joint.name().to_owned(),
+                joint: h.joint,
                 side: h.side,
-                kind: samples.kind().to_owned(),
-                sample_count: samples.len() as u32,
-                duration_s: samples.duration_s(),
-                header_json: serde_json::to_string(&stored).map_err(|e| StoreError::Corrupt(e.to_string()))?,
-                samples: blob,
+                samples,
             };
             let created = self
                 .state
                 .recordings
-                .create_recording(&ctx.caller, h.patient.0, new, h.request_id.map(|r| r.0))
+                .create_recording(&ctx.caller, h.patient, new, h.request_id.map(|r| r.0))
                 .await?;
             recording_to_proto(&created.record)
         })
@@ -774,10 +753,10 @@ impl CalibrationService for Calibration {
             let ctx = context(&req)?;
             let name = RecordingName::parse("name", &req.get_ref().name)?;
             record_patient(&name.patient);
-            let (record, _) = self
+            let record = self
                 .state
                 .recordings
-                .get_recording(ctx.caller.clinic, name.patient.0, name.recording)
+                .get_recording(ctx.caller.clinic, name.patient, name.recording)
                 .await?;
             recording_to_proto(&record)
         })
@@ -806,13 +785,13 @@ impl CalibrationService for Calibration {
                 let (t, id) = payload.split_once(':').ok_or(ApiError::BadPageToken)?;
                 Some(RecordingCursor {
                     created_at: t.parse().map_err(|_| ApiError::BadPageToken)?,
-                    id: uuid::Uuid::try_parse(id).map_err(|_| ApiError::BadPageToken)?,
+                    id: RecordingId::from_uuid(uuid::Uuid::try_parse(id).map_err(|_| ApiError::BadPageToken)?),
                 })
             };
             let rows = self
                 .state
                 .recordings
-                .list_recordings(ctx.caller.clinic, patient.0, before, limit + 1)
+                .list_recordings(ctx.caller.clinic, patient, before, limit + 1)
                 .await?;
             let (rows, next_page_token) = split_page(rows, limit, |last| {
                 self.state
@@ -834,7 +813,7 @@ impl CalibrationService for Calibration {
             record_patient(&name.patient);
             self.state
                 .recordings
-                .delete_recording(&ctx.caller, name.patient.0, name.recording)
+                .delete_recording(&ctx.caller, name.patient, name.recording)
                 .await?;
             Ok(())
         })
@@ -909,13 +888,13 @@ impl CalibrationService for Calibration {
                 Some(b) => {
                     self.state
                         .models
-                        .get_model_version(clinic, b.patient.0, b.version)
+                        .get_model_version(clinic, b.patient, b.version)
                         .await?
                 }
                 None => {
                     self.state
                         .models
-                        .latest_model_version(clinic, name.patient.0, record.side)
+                        .latest_model_version(clinic, name.patient, record.side)
                         .await?
                 }
             };
@@ -936,11 +915,10 @@ impl CalibrationService for Calibration {
             };
             let estimate = identify(samples, options).await?;
             let accepted = check_applicable(&estimate, r.accept_poor, r.accept_implausible)?;
-            let (base_spec, base_provenance) = decode_record(&base)?;
             // The new version keeps the base's geometry rules: only this joint's axis changes.
-            let rules = super::models::recorded_rules(&base_provenance)?;
+            let rules = super::models::recorded_rules(&base.provenance)?;
             // The new spec: the base with this joint's axis replaced.
-            let mut spec = base_spec;
+            let mut spec = base.spec;
             spec.axis_overrides.retain(|o| o.joint != joint);
             let mut right = spec.clone();
             right.side = Side::Right;
@@ -976,11 +954,11 @@ impl CalibrationService for Calibration {
                 calibration: Some(calibration_record(&name, joint, &estimate, accepted)),
                 geometry_rules: rules.number(),
             };
-            let new = new_version(&spec, &provenance)?;
+            let new = NewModelVersion { spec, provenance };
             let created = self
                 .state
                 .models
-                .create_model_version(&ctx.caller, name.patient.0, new, request_id.map(|r| r.0))
+                .create_model_version(&ctx.caller, name.patient, new, request_id.map(|r| r.0))
                 .await?;
             if let Some(id) = request_id {
                 check_replay_is_of(&name, id.0, &created)?;

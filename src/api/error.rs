@@ -254,7 +254,7 @@ impl From<ApiError> for Status {
                     Some("t_s[0]"),
                 ),
                 // Chunks arrived while the metrics were computed (the API retries first).
-                StoreError::SessionChanged(_) => status(Code::Aborted, "SESSION_CHANGED", message, none(), None),
+                StoreError::SessionChanged { .. } => status(Code::Aborted, "SESSION_CHANGED", message, none(), None),
                 // Not reachable through the RPCs (keys and clinics are managed by the admin CLI).
                 StoreError::ClinicNotFound(_) => status(Code::NotFound, "CLINIC_NOT_FOUND", message, none(), None),
                 StoreError::ApiKeyNotFound(_) => status(Code::NotFound, "API_KEY_NOT_FOUND", message, none(), None),
@@ -270,7 +270,10 @@ impl From<ApiError> for Status {
                     Some("request_id"),
                 ),
                 // Internal failures: log the detail, tell the caller only that it failed.
-                StoreError::Corrupt(_) | StoreError::Database(_) | StoreError::Migration(_) => {
+                StoreError::Corrupt(_)
+                | StoreError::Encode { .. }
+                | StoreError::Database(_)
+                | StoreError::Migration(_) => {
                     tracing::error!(error = %message, "store failure");
                     status(
                         Code::Internal,

@@ -6,15 +6,13 @@
 
 use std::sync::Arc;
 
-use uuid::Uuid;
-
 use super::bounded_cache::{BoundedCache, ReadAt};
-use crate::domain::PatientId;
+use crate::domain::{PatientId, SessionId};
 use crate::sessions::SessionMetrics;
 use crate::store::Micros;
 
 /// A closed session: its patient, id and close time.
-pub type MetricsKey = (PatientId, Uuid, Micros);
+pub type MetricsKey = (PatientId, SessionId, Micros);
 
 /// `M` is the parsed metrics (generic only so that the tests need no real session).
 pub struct MetricsCache<M = SessionMetrics> {
@@ -48,7 +46,7 @@ impl<M> MetricsCache<M> {
         self.entries.forget(|(p, _, _)| *p == patient);
     }
 
-    pub fn forget_session(&self, patient: PatientId, session: Uuid) {
+    pub fn forget_session(&self, patient: PatientId, session: SessionId) {
         self.entries.forget(|(p, s, _)| (*p, *s) == (patient, session));
     }
 
@@ -81,8 +79,8 @@ mod tests {
     #[test]
     fn a_query_is_served_only_when_every_session_is_cached() {
         let cache = MetricsCache::<u32>::new(10);
-        let p = PatientId(Uuid::new_v4());
-        let (a, b) = (Uuid::new_v4(), Uuid::new_v4());
+        let p = PatientId::new_random();
+        let (a, b) = (SessionId::new_random(), SessionId::new_random());
         cache.insert(cache.generation(), (p, a, 1), metrics());
         assert_eq!(cache.get_all([(p, a, 1)]).map(|v| v.len()), Some(1));
         assert!(cache.get_all([(p, a, 1), (p, b, 2)]).is_none());
@@ -93,8 +91,12 @@ mod tests {
     #[test]
     fn deleting_a_patient_drops_only_their_sessions() {
         let cache = MetricsCache::<u32>::new(10);
-        let (p, other) = (PatientId(Uuid::new_v4()), PatientId(Uuid::new_v4()));
-        let (s1, s2, s3) = (Uuid::new_v4(), Uuid::new_v4(), Uuid::new_v4());
+        let (p, other) = (PatientId::new_random(), PatientId::new_random());
+        let (s1, s2, s3) = (
+            SessionId::new_random(),
+            SessionId::new_random(),
+            SessionId::new_random(),
+        );
         cache.insert(cache.generation(), (p, s1, 1), metrics());
         cache.insert(cache.generation(), (p, s2, 1), metrics());
         cache.insert(cache.generation(), (other, s3, 1), metrics());
@@ -107,8 +109,8 @@ mod tests {
     #[test]
     fn deleting_a_session_drops_only_that_session() {
         let cache = MetricsCache::<u32>::new(10);
-        let p = PatientId(Uuid::new_v4());
-        let (s1, s2) = (Uuid::new_v4(), Uuid::new_v4());
+        let p = PatientId::new_random();
+        let (s1, s2) = (SessionId::new_random(), SessionId::new_random());
         cache.insert(cache.generation(), (p, s1, 1), metrics());
         cache.insert(cache.generation(), (p, s2, 1), metrics());
         cache.forget_session(p, s1);

@@ -12,11 +12,11 @@ use super::error::{ApiError, ApiResult};
 use super::patients::{page_size, split_page};
 use super::{AppState, record_patient, rpc};
 use crate::calibration::scaling::{build_model, build_model_with_rules, coefficients_source};
-use crate::domain::{ClinicId, HAND_LENGTH_DEFINITION, ModelSpec, ModelVersionName, PatientId, Provenance, RequestId};
+use crate::domain::{ClinicId, HAND_LENGTH_DEFINITION, ModelVersionName, PatientId, Provenance, RequestId};
 use crate::kinematics::GeometryRules;
 use crate::proto;
 use crate::proto::model_service_server::ModelService;
-use crate::store::{ModelVersionRecord, NewModelVersion, StoreError};
+use crate::store::{ModelVersionRecord, NewModelVersion};
 
 pub struct Models {
     pub state: Arc<AppState>,
@@ -25,27 +25,20 @@ pub struct Models {
 /// Free-text provenance fields are bounded (they are for "who/what changed it", not notes).
 const MAX_PROVENANCE_TEXT: usize = 200;
 
-pub(super) fn decode_record(r: &ModelVersionRecord) -> ApiResult<(ModelSpec, Provenance)> {
-    let spec: ModelSpec = serde_json::from_str(&r.spec_json).map_err(|e| StoreError::Corrupt(format!("spec: {e}")))?;
-    let prov: Provenance =
-        serde_json::from_str(&r.provenance_json).map_err(|e| StoreError::Corrupt(format!("provenance: {e}")))?;
-    Ok((spec, prov))
-}
-
 pub(super) fn version_to_proto(r: &ModelVersionRecord) -> ApiResult<proto::ModelVersion> {
-    let (spec, p) = decode_record(r)?;
+    let (spec, p) = (&r.spec, &r.provenance);
     let name = ModelVersionName {
-        patient: PatientId(r.patient_id),
+        patient: r.patient_id,
         version: r.version,
     };
     Ok(proto::ModelVersion {
         name: name.name(),
         version: r.version,
         side: side_to_proto(Some(r.side)),
-        spec: Some(model_spec_to_proto(&spec)),
+        spec: Some(model_spec_to_proto(spec)),
         provenance: Some(proto::Provenance {
             scaling_method: p.scaling_method.name().to_owned(),
-            coefficients: p.coefficients,
+            coefficients: p.coefficients.clone(),
             segments: p
                 .segments
                 .iter()
@@ -56,10 +49,10 @@ pub(super) fn version_to_proto(r: &ModelVersionRecord) -> ApiResult<proto::Model
                     source: s.source.clone(),
                 })
                 .collect(),
-            changed_by: p.changed_by,
-            reason: p.reason,
+            changed_by: p.changed_by.clone(),
+            reason: p.reason.clone(),
             create_time: Some(timestamp(p.created_at)),
-            hand_length_definition: p.hand_length_definition,
+            hand_length_definition: p.hand_length_definition.clone(),
             calibration: p.calibration.as_ref().map(super::calibration::kept_identification),
             geometry_rules: p.geometry_rules,
         }),
@@ -78,14 +71,20 @@ pub(super) fn recorded_rules(p: &Provenance) -> ApiResult<GeometryRules> {
 
 /// Builds a stored version by the geometry rules it was made with (versions are immutable, so
 /// their geometry never changes and a cached build stays right).
-fn load_record(clinic: ClinicId, r: &ModelVersionRecord) -> ApiResult<Arc<LoadedModel>> {
-    let (spec, provenance) = decode_record(r)?;
+fn load_record(clinic: ClinicId, r: ModelVersionRecord) -> ApiResult<Arc<LoadedModel>> {
+    let ModelVersionRecord {
+        patient_id,
+        version,
+        spec,
+        provenance,
+        ..
+    } = r;
     let (model, _) = build_model_with_rules(&spec, recorded_rules(&provenance)?)
         .map_err(|e| ApiError::CorruptModel(e.to_string()))?;
     Ok(Arc::new(LoadedModel {
         clinic,
-        patient: PatientId(r.patient_id),
-        version: r.version,
+        patient: patient_id,
+        version,
         spec,
         model,
     }))
@@ -102,9 +101,9 @@ pub async fn load_version(state: &AppState, clinic: ClinicId, name: ModelVersion
     let read_at = state.cache.generation();
     let record = state
         .models
-        .get_model_version(clinic, name.patient.0, name.version)
+        .get_model_version(clinic, name.patient, name.version)
         .await?;
-    let loaded = load_record(clinic, &record)?;
+    let loaded = load_record(clinic, record)?;
     state.cache.insert(read_at, loaded.clone());
     Ok(loaded)
 }
@@ -136,20 +135,13 @@ pub async fn resolve_model(
             let patient = PatientId::parse_name("model.latest.patient", &latest.patient)?;
             record_patient(&patient);
             let side = side("model.latest.side", latest.side)?;
-            let read_at = state.cache.generation();
-            let record = state.models.latest_model_version(clinic, patient.0, side).await?;
-            let name = ModelVersionName {
-                patient,
-                version: record.version,
-            };
-            // The store answered for this clinic, so the cached build of that version is its own.
-            let loaded = match state.cache.get(patient, record.version) {
+            let version = state.models.latest_model_version_number(clinic, patient, side).await?;
+            let name = ModelVersionName { patient, version };
+            // The store answered for this clinic, so the cached build of that version is its own;
+            // a cache miss reads and builds the version once (versions are immutable).
+            let loaded = match state.cache.get(patient, version) {
                 Some(m) => m,
-                None => {
-                    let m = load_record(clinic, &record)?;
-                    state.cache.insert(read_at, m.clone());
-                    m
-                }
+                None => load_version(state, clinic, name).await?,
             };
             Ok((loaded, name.name()))
         }
@@ -159,7 +151,7 @@ pub async fn resolve_model(
             Ok((
                 Arc::new(LoadedModel {
                     clinic,
-                    patient: PatientId(uuid::Uuid::nil()),
+                    patient: PatientId::from_uuid(uuid::Uuid::nil()),
                     version: 0,
                     spec,
                     model,
@@ -168,15 +160,6 @@ pub async fn resolve_model(
             ))
         }
     }
-}
-
-/// A version to store: the spec and its provenance as JSON.
-pub(super) fn new_version(spec: &ModelSpec, provenance: &Provenance) -> ApiResult<NewModelVersion> {
-    Ok(NewModelVersion {
-        side: spec.side,
-        spec_json: serde_json::to_string(spec).map_err(|e| StoreError::Corrupt(e.to_string()))?,
-        provenance_json: serde_json::to_string(provenance).map_err(|e| StoreError::Corrupt(e.to_string()))?,
-    })
 }
 
 pub(super) fn bounded_text(field: &str, s: String) -> ApiResult<String> {
@@ -230,11 +213,11 @@ impl ModelService for Models {
                 calibration: None,
                 geometry_rules: GeometryRules::CURRENT.number(),
             };
-            let new = new_version(&spec, &provenance)?;
+            let new = NewModelVersion { spec, provenance };
             let created = self
                 .state
                 .models
-                .create_model_version(&ctx.caller, patient.0, new, request_id.map(|r| r.0))
+                .create_model_version(&ctx.caller, patient, new, request_id.map(|r| r.0))
                 .await?;
             version_to_proto(&created.record)
         })
@@ -253,7 +236,7 @@ impl ModelService for Models {
                 &self
                     .state
                     .models
-                    .get_model_version(ctx.caller.clinic, name.patient.0, name.version)
+                    .get_model_version(ctx.caller.clinic, name.patient, name.version)
                     .await?,
             )
         })
@@ -273,7 +256,7 @@ impl ModelService for Models {
                 &self
                     .state
                     .models
-                    .latest_model_version(ctx.caller.clinic, patient.0, side)
+                    .latest_model_version(ctx.caller.clinic, patient, side)
                     .await?,
             )
         })
@@ -307,7 +290,7 @@ impl ModelService for Models {
             let rows = self
                 .state
                 .models
-                .list_model_versions(ctx.caller.clinic, patient.0, side, before, limit + 1)
+                .list_model_versions(ctx.caller.clinic, patient, side, before, limit + 1)
                 .await?;
             let (rows, next_page_token) = split_page(rows, limit, |last| {
                 self.state.tokens.encode(&scope, &last.version.to_string())

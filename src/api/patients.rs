@@ -20,7 +20,7 @@ pub struct Patients {
 
 pub fn patient_to_proto(r: &PatientRecord) -> proto::Patient {
     proto::Patient {
-        name: PatientId(r.id).name(),
+        name: r.id.name(),
         clinic_reference: r.clinic_reference.clone(),
         dominant_side: side_to_proto(r.dominant_side),
         affected_hands: affected_hands_to_proto(r.affected_hands),
@@ -94,7 +94,7 @@ impl PatientService for Patients {
                     request_id.map(|r| r.0),
                 )
                 .await?;
-            record_patient(&PatientId(created.record.id));
+            record_patient(&created.record.id);
             Ok(patient_to_proto(&created.record))
         })
         .await
@@ -106,7 +106,7 @@ impl PatientService for Patients {
             let id = PatientId::parse_name("name", &req.get_ref().name)?;
             record_patient(&id);
             Ok(patient_to_proto(
-                &self.state.patients.get_patient(ctx.caller.clinic, id.0).await?,
+                &self.state.patients.get_patient(ctx.caller.clinic, id).await?,
             ))
         })
         .await
@@ -132,7 +132,7 @@ impl PatientService for Patients {
                 let (t, id) = payload.split_once(':').ok_or(ApiError::BadPageToken)?;
                 Some(PatientCursor {
                     created_at: t.parse().map_err(|_| ApiError::BadPageToken)?,
-                    id: uuid::Uuid::try_parse(id).map_err(|_| ApiError::BadPageToken)?,
+                    id: PatientId::from_uuid(uuid::Uuid::try_parse(id).map_err(|_| ApiError::BadPageToken)?),
                 })
             };
             // One extra row tells whether another page follows.
@@ -200,7 +200,7 @@ impl PatientService for Patients {
                 &self
                     .state
                     .patients
-                    .update_patient(&ctx.caller, id.0, revision, patch)
+                    .update_patient(&ctx.caller, id, revision, patch)
                     .await?,
             ))
         })
@@ -218,7 +218,7 @@ impl PatientService for Patients {
             } else {
                 Some(parse_etag("etag", &etag)?)
             };
-            self.state.patients.delete_patient(&ctx.caller, id.0, expected).await?;
+            self.state.patients.delete_patient(&ctx.caller, id, expected).await?;
             self.state.cache.forget_patient(id);
             self.state.metrics.forget_patient(id);
             Ok(())

@@ -3,15 +3,13 @@
 
 use std::sync::Arc;
 
-use uuid::Uuid;
-
 use super::convert::{finger, finger_to_proto, joint, joint_to_proto, modality, side, timestamp};
 use super::error::{ApiError, ApiResult};
 use super::models::bounded_text;
-use super::sessions::{stored_metrics, time_filter};
+use super::sessions::time_filter;
 use super::tam_normal::{MetricsReader, TamNormals};
-use crate::domain::{ClinicId, PatientId, SessionName};
-use crate::kinematics::Side;
+use crate::domain::{ClinicId, PatientId, SessionId, SessionName};
+use crate::kinematics::{Modality, Side};
 use crate::progress::chart::{DEFAULT_WIDTH, Rendered, check_size};
 use crate::progress::figures::{self, DefaultContext, TamNormalInUse, default_chart, default_selectors, series_chart};
 use crate::progress::report::{
@@ -112,7 +110,7 @@ fn query(prefix: &'static str, r: &proto::GetProgressRequest) -> ApiResult<Query
     })?;
     filter.side = Some(side);
     if r.modality != 0 {
-        filter.modality = Some(modality(&f("modality"), r.modality)?.name().to_owned());
+        filter.modality = Some(modality(&f("modality"), r.modality)?);
     }
     if !r.exercise.is_empty() {
         filter.exercise = Some(bounded_text(&f("exercise"), r.exercise.clone())?);
@@ -142,9 +140,9 @@ fn query(prefix: &'static str, r: &proto::GetProgressRequest) -> ApiResult<Query
 
 /// One closed session of a query with its stored metrics.
 struct Found {
-    id: Uuid,
+    id: SessionId,
     start_time: Micros,
-    modality: String,
+    modality: Modality,
     exercise: String,
     metrics: Arc<SessionMetrics>,
 }
@@ -166,7 +164,7 @@ async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query)
     };
     let keys = reader
         .sessions
-        .closed_session_keys(clinic, q.patient.0, &q.filter, max.saturating_add(1))
+        .closed_session_keys(clinic, q.patient, &q.filter, max.saturating_add(1))
         .await?;
     within_limit(keys.len())?;
     // A closed session always has a close time; one without is read from the store.
@@ -187,14 +185,14 @@ async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query)
     let read_at = reader.cache.generation();
     let records = reader
         .sessions
-        .closed_sessions(clinic, q.patient.0, &q.filter, max.saturating_add(1))
+        .closed_sessions(clinic, q.patient, &q.filter, max.saturating_add(1))
         .await?;
     // Checked again: a session may have closed since the keys were read.
     within_limit(records.len())?;
     let mut out = Vec::with_capacity(records.len());
     for r in records {
         let metrics = Arc::new(
-            stored_metrics(&r)?
+            r.metrics
                 .ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", r.id)))?,
         );
         if let Some(at) = r.closed_at {
@@ -224,7 +222,7 @@ async fn load(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiResu
         session_metrics(reader, clinic, q)
     )?;
     for f in &mut found {
-        if let Some(m) = normals.regraded(q.side, &f.modality, &f.exercise, &f.metrics) {
+        if let Some(m) = normals.regraded(q.side, f.modality, &f.exercise, &f.metrics) {
             f.metrics = Arc::new(m);
         }
     }
@@ -336,7 +334,7 @@ async fn chart_of(
         async {
             reader
                 .patients
-                .get_patient(clinic, q.patient.0)
+                .get_patient(clinic, q.patient)
                 .await
                 .map_err(ApiError::from)
         },
@@ -354,7 +352,7 @@ async fn chart_of(
             other_hand: loaded
                 .found
                 .last()
-                .and_then(|f| loaded.normals.other_hand_ranges(q.side, &f.modality, &f.exercise))
+                .and_then(|f| loaded.normals.other_hand_ranges(q.side, f.modality, &f.exercise))
                 .copied(),
             tam_normal: tam_normal_in_use(&loaded.found),
         };

@@ -18,7 +18,7 @@ use super::patients::{page_size, split_page};
 use super::streams::{Outbound, StreamClock, answers};
 use super::tam_normal::TamNormals;
 use super::{AppState, record_patient, rpc};
-use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, RequestId, SessionName};
+use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, RequestId, SessionId, SessionName};
 use crate::kinematics::{Finger, Modality};
 use crate::proto;
 use crate::proto::session_service_server::SessionService;
@@ -166,28 +166,9 @@ fn sample_error(e: SampleError, layout: &SampleLayout, width: usize) -> ApiError
     ApiError::field(field, code, e.to_string())
 }
 
-fn stored_layout(r: &SessionRecord) -> ApiResult<SampleLayout> {
-    serde_json::from_str(&r.layout_json)
-        .map_err(|e| ApiError::Store(StoreError::Corrupt(format!("sessions.layout_json: {e}"))))
-}
-
-pub(super) fn stored_metrics(r: &SessionRecord) -> ApiResult<Option<SessionMetrics>> {
-    r.metrics_json
-        .as_deref()
-        .map(serde_json::from_str)
-        .transpose()
-        .map_err(|e| ApiError::Store(StoreError::Corrupt(format!("sessions.metrics_json: {e}"))))
-}
-
-fn stored_modality(r: &SessionRecord) -> ApiResult<Modality> {
-    r.modality
-        .parse()
-        .map_err(|_| ApiError::Store(StoreError::Corrupt(format!("sessions.modality: {:?}", r.modality))))
-}
-
 fn session_name(r: &SessionRecord) -> SessionName {
     SessionName {
-        patient: PatientId(r.patient_id),
+        patient: r.patient_id,
         session: r.id,
     }
 }
@@ -280,18 +261,21 @@ fn metrics_to_proto(m: &SessionMetrics) -> proto::SessionMetrics {
 
 /// The session with its metrics graded against `normals`.
 fn session_to_proto(r: &SessionRecord, normals: &TamNormals) -> ApiResult<proto::Session> {
-    let layout = stored_layout(r)?;
-    let modality = stored_modality(r)?;
-    let metrics = stored_metrics(r)?.map(|m| normals.regraded(r.side, &r.modality, &r.exercise, &m).unwrap_or(m));
+    let layout = &r.layout;
+    let metrics = r.metrics.as_ref().map(|m| {
+        normals
+            .regraded(r.side, r.modality, &r.exercise, m)
+            .unwrap_or_else(|| m.clone())
+    });
     Ok(proto::Session {
         name: session_name(r).name(),
         model_version: ModelVersionName {
-            patient: PatientId(r.patient_id),
+            patient: r.patient_id,
             version: r.model_version,
         }
         .name(),
         side: side_to_proto(Some(r.side)),
-        modality: modality_to_proto(modality),
+        modality: modality_to_proto(r.modality),
         exercise: r.exercise.clone(),
         start_time: Some(timestamp(r.start_time)),
         sample_kind: sample_kind_to_proto(layout.kind),
@@ -336,7 +320,7 @@ struct OpenSession {
 async fn open_session(state: &AppState, clinic: ClinicId, field: &str, text: &str) -> ApiResult<OpenSession> {
     let name = SessionName::parse(field, text)?;
     record_patient(&name.patient);
-    let record = state.sessions.get_session(clinic, name.patient.0, name.session).await?;
+    let record = state.sessions.get_session(clinic, name.patient, name.session).await?;
     let loaded = load_version(
         state,
         clinic,
@@ -346,8 +330,8 @@ async fn open_session(state: &AppState, clinic: ClinicId, field: &str, text: &st
         },
     )
     .await?;
-    let modality = stored_modality(&record)?;
-    let layout = stored_layout(&record)?;
+    let modality = record.modality;
+    let layout = record.layout.clone();
     Ok(OpenSession {
         name,
         record,
@@ -541,7 +525,7 @@ impl Ingest {
             out.push(Err(ApiError::field("session", "FIELD_REQUIRED", "no session")));
             return false;
         };
-        let (patient, session) = (open.name.patient.0, open.name.session);
+        let (patient, session) = (open.name.patient, open.name.session);
         if batch.len() > 1 {
             let chunks: Vec<NewChunk> = batch.iter().map(|p| p.new.clone()).collect();
             match self
@@ -602,7 +586,7 @@ impl Ingest {
         }
         let width = open.record.sample_width as usize;
         check_chunk_shape(&c, width, self.state.limits.max_samples_per_chunk)?;
-        let (patient, session) = (open.name.patient.0, open.name.session);
+        let (patient, session) = (open.name.patient, open.name.session);
         if c.seq > open.record.next_seq {
             // Another stream of the session (the client's previous connection, still finishing)
             // may have stored chunks since this one read the session.
@@ -693,7 +677,7 @@ impl Ingest {
         let Some((open, _)) = self.session.as_mut() else {
             return Err(ApiError::field("session", "FIELD_REQUIRED", "no session"));
         };
-        let (patient, session) = (open.name.patient.0, open.name.session);
+        let (patient, session) = (open.name.patient, open.name.session);
         let Prepared {
             seq,
             last_t_s,
@@ -766,7 +750,7 @@ fn replay(stored: &[u8], c: &proto::SessionChunk, session_sample_count: u64) -> 
 
 /// Reads every chunk of a session and joins them into one series (decoded straight into it).
 async fn read_all(state: &AppState, clinic: ClinicId, open: &OpenSession) -> ApiResult<JoinedSamples> {
-    let (patient, session) = (open.name.patient.0, open.name.session);
+    let (patient, session) = (open.name.patient, open.name.session);
     let capacity = usize::try_from(open.record.sample_count).unwrap_or(0);
     let mut joined = JoinedSamples::with_capacity(capacity, open.layout.kind == SampleKind::Fingertips);
     let mut from = 0;
@@ -789,7 +773,7 @@ async fn read_all(state: &AppState, clinic: ClinicId, open: &OpenSession) -> Api
 /// One session as the API answers it: a closed session's TAM graded against the normal that
 /// applies now (src/api/tam_normal.rs).
 async fn graded_session(state: &AppState, clinic: ClinicId, r: &SessionRecord) -> ApiResult<proto::Session> {
-    let patient = PatientId(r.patient_id);
+    let patient = r.patient_id;
     let normals = TamNormals::load(state.metrics_reader(), clinic, patient, |s| r.closed && s == r.side).await?;
     session_to_proto(r, &normals)
 }
@@ -892,7 +876,7 @@ impl SessionService for Sessions {
                 })?;
                 self.state
                     .models
-                    .latest_model_version(ctx.caller.clinic, patient.0, side)
+                    .latest_model_version(ctx.caller.clinic, patient, side)
                     .await?
                     .version
             } else {
@@ -919,16 +903,16 @@ impl SessionService for Sessions {
             let new = NewSession {
                 model_version: version,
                 side: model_side,
-                modality: modality.name().to_owned(),
+                modality,
                 exercise,
-                layout_json: serde_json::to_string(&layout).map_err(|e| StoreError::Corrupt(e.to_string()))?,
+                layout,
                 sample_width: converter.width() as u32,
                 start_time,
             };
             let created = self
                 .state
                 .sessions
-                .start_session(&ctx.caller, patient.0, new, request_id.map(|r| r.0))
+                .start_session(&ctx.caller, patient, new, request_id.map(|r| r.0))
                 .await?;
             // A replayed start may return a session closed since.
             graded_session(&self.state, ctx.caller.clinic, &created.record).await
@@ -993,25 +977,26 @@ impl SessionService for Sessions {
                     tokio::task::spawn_blocking(move || session_metrics(&loaded.model, modality, measured, &chunks))
                         .await
                         .map_err(|e| StoreError::Corrupt(format!("metrics task: {e}")))??;
-                let json = serde_json::to_string(&metrics).map_err(|e| StoreError::Corrupt(e.to_string()))?;
                 match self
                     .state
                     .sessions
                     .close_session(
                         &ctx.caller,
-                        open.name.patient.0,
+                        open.name.patient,
                         open.name.session,
                         open.record.next_seq,
-                        json,
+                        &metrics,
                     )
                     .await
                 {
                     Ok(record) => return graded_session(&self.state, ctx.caller.clinic, &record).await,
-                    Err(StoreError::SessionChanged(_)) => continue,
+                    Err(StoreError::SessionChanged { .. }) => continue,
                     Err(e) => return Err(e.into()),
                 }
             }
-            Err(ApiError::Store(StoreError::SessionChanged(uuid::Uuid::nil())))
+            // Every attempt lost the race: the name parsed in each of them.
+            let session = SessionName::parse("name", &r.name)?.session;
+            Err(ApiError::Store(StoreError::SessionChanged { session }))
         })
         .await
     }
@@ -1024,7 +1009,7 @@ impl SessionService for Sessions {
             let record = self
                 .state
                 .sessions
-                .get_session(ctx.caller.clinic, name.patient.0, name.session)
+                .get_session(ctx.caller.clinic, name.patient, name.session)
                 .await?;
             graded_session(&self.state, ctx.caller.clinic, &record).await
         })
@@ -1044,8 +1029,8 @@ impl SessionService for Sessions {
             let filter = time_filter(r.start_after.as_ref(), r.start_before.as_ref())?;
             let scope = format!(
                 "sessions:{}:{}:{}:{}",
-                ctx.caller.clinic.0,
-                patient.0,
+                ctx.caller.clinic,
+                patient,
                 filter.start_after.map_or(String::new(), |t| t.to_string()),
                 filter.start_before.map_or(String::new(), |t| t.to_string())
             );
@@ -1056,13 +1041,13 @@ impl SessionService for Sessions {
                 let (t, id) = payload.split_once(',').ok_or(ApiError::BadPageToken)?;
                 Some(SessionCursor {
                     start_time: t.parse().map_err(|_| ApiError::BadPageToken)?,
-                    id: uuid::Uuid::try_parse(id).map_err(|_| ApiError::BadPageToken)?,
+                    id: SessionId::from_uuid(uuid::Uuid::try_parse(id).map_err(|_| ApiError::BadPageToken)?),
                 })
             };
             let rows = self
                 .state
                 .sessions
-                .list_sessions(ctx.caller.clinic, patient.0, &filter, before, limit + 1)
+                .list_sessions(ctx.caller.clinic, patient, &filter, before, limit + 1)
                 .await?;
             let (rows, next_page_token) = split_page(rows, limit, |last| {
                 self.state
@@ -1099,7 +1084,7 @@ impl SessionService for Sessions {
             // Checks the session exists before the stream starts (NOT_FOUND as the call's status).
             self.state
                 .sessions
-                .get_session(clinic, name.patient.0, name.session)
+                .get_session(clinic, name.patient, name.session)
                 .await?;
             let state = self.state.clone();
             let clock = StreamClock {
@@ -1162,7 +1147,7 @@ impl SessionService for Sessions {
             record_patient(&name.patient);
             self.state
                 .sessions
-                .delete_session(&ctx.caller, name.patient.0, name.session)
+                .delete_session(&ctx.caller, name.patient, name.session)
                 .await?;
             self.state.metrics.forget_session(name.patient, name.session);
             Ok(())
@@ -1184,7 +1169,7 @@ async fn send_samples(
         out.check_deadline()?;
         let page = state
             .sessions
-            .read_chunks(clinic, name.patient.0, name.session, from, CHUNKS_PER_READ)
+            .read_chunks(clinic, name.patient, name.session, from, CHUNKS_PER_READ)
             .await?;
         let done = page.len() < CHUNKS_PER_READ as usize;
         for (seq, blob) in page {

@@ -314,7 +314,7 @@ mod tests {
     #[test]
     fn slots_are_per_clinic_and_freed_on_drop() {
         let slots = StreamSlots::new(2);
-        let (a, b) = (ClinicId(uuid::Uuid::new_v4()), ClinicId(uuid::Uuid::new_v4()));
+        let (a, b) = (ClinicId::new_random(), ClinicId::new_random());
         let first = slots.acquire(a).expect("1 of 2");
         let _second = slots.acquire(a).expect("2 of 2");
         assert!(matches!(slots.acquire(a), Err(ApiError::TooManyStreams { max: 2 })));
@@ -329,7 +329,7 @@ mod tests {
         use std::time::Duration;
         let slots = StreamSlots::new(4);
         slots.all_closed().await;
-        let (a, b) = (ClinicId(uuid::Uuid::new_v4()), ClinicId(uuid::Uuid::new_v4()));
+        let (a, b) = (ClinicId::new_random(), ClinicId::new_random());
         let first = slots.acquire(a).expect("a");
         let second = slots.acquire(b).expect("b");
         let pending = Duration::from_millis(50);
@@ -458,7 +458,7 @@ mod tests {
     #[tokio::test]
     async fn an_answer_ends_with_the_workers_error_after_its_messages() {
         let slots = StreamSlots::new(1);
-        let clinic = ClinicId(uuid::Uuid::new_v4());
+        let clinic = ClinicId::new_random();
         let unlimited = StreamClock {
             deadline: None,
             idle: None,

@@ -19,9 +19,8 @@ use std::collections::HashMap;
 
 use super::error::ApiResult;
 use super::metrics_cache::MetricsCache;
-use super::sessions::stored_metrics;
 use crate::domain::{AffectedHands, ClinicId, PatientId};
-use crate::kinematics::{JOINT_COUNT, Side};
+use crate::kinematics::{JOINT_COUNT, Modality, Side};
 use crate::sessions::SessionMetrics;
 use crate::sessions::metrics::graded_tam;
 use crate::store::{ClosedSessionKey, PatientRepository, SessionFilter, SessionRepository, StoreError};
@@ -51,7 +50,7 @@ struct OtherHand {
 }
 
 /// The latest session of one hand per (modality, exercise).
-type TamsByExercise = HashMap<(String, String), OtherHand>;
+type TamsByExercise = HashMap<(Modality, String), OtherHand>;
 
 /// The normals of one patient's sessions.
 #[derive(Debug, Default)]
@@ -77,7 +76,7 @@ impl TamNormals {
         if !graded(Side::Right) && !graded(Side::Left) {
             return Ok(TamNormals::population());
         }
-        let affected = reader.patients.get_patient(clinic, patient.0).await?.affected_hands;
+        let affected = reader.patients.get_patient(clinic, patient).await?.affected_hands;
         let found = [Side::Right, Side::Left]
             .into_iter()
             .filter(|&s| graded(s))
@@ -91,9 +90,15 @@ impl TamNormals {
         })
     }
 
-    /// `m` graded for a session of `side`, `modality` (`Modality::name()`) and `exercise`, or
+    /// `m` graded for a session of `side`, `modality` and `exercise`, or
     /// `None` when the stored grading is the right one already.
-    pub fn regraded(&self, side: Side, modality: &str, exercise: &str, m: &SessionMetrics) -> Option<SessionMetrics> {
+    pub fn regraded(
+        &self,
+        side: Side,
+        modality: Modality,
+        exercise: &str,
+        m: &SessionMetrics,
+    ) -> Option<SessionMetrics> {
         let tams = self.other_hand_tams(side, modality, exercise);
         let fingers: Vec<_> = m
             .fingers
@@ -107,22 +112,22 @@ impl TamNormals {
         })
     }
 
-    fn other_hand_tams(&self, side: Side, modality: &str, exercise: &str) -> Option<&FingerTams> {
+    fn other_hand_tams(&self, side: Side, modality: Modality, exercise: &str) -> Option<&FingerTams> {
         let (graded, tams) = self.other_hand.as_ref()?;
         if *graded != side {
             return None;
         }
-        tams.get(&(modality.to_owned(), exercise.to_owned())).map(|o| &o.tams)
+        tams.get(&(modality, exercise.to_owned())).map(|o| &o.tams)
     }
 
     /// The unaffected hand's joint ranges for sessions of `side`, `modality` and `exercise`
     /// (its latest closed session of them), when `side` is graded against the other hand.
-    pub fn other_hand_ranges(&self, side: Side, modality: &str, exercise: &str) -> Option<&JointRanges> {
+    pub fn other_hand_ranges(&self, side: Side, modality: Modality, exercise: &str) -> Option<&JointRanges> {
         let (graded, tams) = self.other_hand.as_ref()?;
         if *graded != side {
             return None;
         }
-        tams.get(&(modality.to_owned(), exercise.to_owned())).map(|o| &o.ranges)
+        tams.get(&(modality, exercise.to_owned())).map(|o| &o.ranges)
     }
 }
 
@@ -139,12 +144,12 @@ async fn latest_tams(
     };
     let keys = reader
         .sessions
-        .closed_session_keys(clinic, patient.0, &filter, u32::MAX)
+        .closed_session_keys(clinic, patient, &filter, u32::MAX)
         .await?;
     // In start order: a later session of the same exercise replaces an earlier one.
     let mut latest = HashMap::new();
     for key in keys {
-        latest.insert((key.modality.clone(), key.exercise.clone()), key);
+        latest.insert((key.modality, key.exercise.clone()), key);
     }
     let mut out = HashMap::with_capacity(latest.len());
     for (exercise, key) in latest {
@@ -179,9 +184,10 @@ async fn closed_metrics(
         return Ok(found);
     }
     let read_at = reader.cache.generation();
-    let record = reader.sessions.get_session(clinic, patient.0, key.id).await?;
+    let record = reader.sessions.get_session(clinic, patient, key.id).await?;
     let m = std::sync::Arc::new(
-        stored_metrics(&record)?
+        record
+            .metrics
             .ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", key.id)))?,
     );
     if let Some(k) = cache_key {
@@ -239,7 +245,7 @@ mod tests {
     fn right_affected() -> TamNormals {
         let mut tams = HashMap::new();
         tams.insert(
-            ("circular".to_owned(), "fist".to_owned()),
+            (Modality::Circular, "fist".to_owned()),
             OtherHand {
                 tams: [Some(200.0), Some(0.0), None, None, None],
                 ranges: [None; JOINT_COUNT],
@@ -258,7 +264,7 @@ mod tests {
             finger(Finger::Ring, 130.0),
         ]);
         let m = right_affected()
-            .regraded(Side::Right, "circular", "fist", &stored)
+            .regraded(Side::Right, Modality::Circular, "fist", &stored)
             .expect("graded against the left hand");
         let index = &m.fingers[0];
         assert!(index.normal_from_other_hand);
@@ -279,11 +285,17 @@ mod tests {
     fn other_sides_other_exercises_and_population_grading_keep_the_stored_grades() {
         let stored = metrics(vec![finger(Finger::Index, 150.0)]);
         let normals = right_affected();
-        assert_eq!(normals.regraded(Side::Left, "circular", "fist", &stored), None);
-        assert_eq!(normals.regraded(Side::Right, "circular", "pinch", &stored), None);
-        assert_eq!(normals.regraded(Side::Right, "prismatic", "fist", &stored), None);
+        assert_eq!(normals.regraded(Side::Left, Modality::Circular, "fist", &stored), None);
         assert_eq!(
-            TamNormals::population().regraded(Side::Right, "circular", "fist", &stored),
+            normals.regraded(Side::Right, Modality::Circular, "pinch", &stored),
+            None
+        );
+        assert_eq!(
+            normals.regraded(Side::Right, Modality::Prismatic, "fist", &stored),
+            None
+        );
+        assert_eq!(
+            TamNormals::population().regraded(Side::Right, Modality::Circular, "fist", &stored),
             None
         );
     }
@@ -292,7 +304,7 @@ mod tests {
     fn a_session_stored_with_the_other_hand_as_normal_is_graded_against_260_again() {
         let stored = metrics(vec![graded_tam(&finger(Finger::Index, 150.0), Some(200.0))]);
         let m = TamNormals::population()
-            .regraded(Side::Right, "circular", "fist", &stored)
+            .regraded(Side::Right, Modality::Circular, "fist", &stored)
             .expect("regraded");
         assert!(!m.fingers[0].normal_from_other_hand);
         assert_eq!(m.fingers[0].tam_normal_deg, 260.0);

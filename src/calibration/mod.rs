@@ -6,5 +6,6 @@ pub mod gyro_hinge;
 pub mod identify;
 pub mod plausibility;
 pub mod quality;
+pub mod recording;
 pub mod scaling;
 pub mod synth;

@@ -1,21 +1,20 @@
 //! Validated domain types: built only by parsing, so the layers below never see bad input.
 //! Every error names the field and the reason.
 
-pub mod recording;
+pub mod ids;
 pub mod spec;
 pub mod tenancy;
-
-use std::fmt;
 
 use uuid::Uuid;
 
 use crate::kinematics::Side;
 
+pub use ids::{ApiKeyId, ClinicId, PatientId, RecordingId, SessionId};
 pub use spec::{
     AxisOverride, CalibrationQuality, CalibrationRecord, ConcernKindRecord, ConcernRecord, CouplingOverride,
     GyroRecord, HAND_LENGTH_DEFINITION, ModelSpec, Provenance, ScalingMethod, SegmentLength, SegmentOverride,
 };
-pub use tenancy::{ApiKeyId, ApiKeyToken, Caller, ClinicId, Role, SecretDigest};
+pub use tenancy::{ApiKeyToken, Caller, Role, SecretDigest};
 
 /// A request field that failed validation: which field, and why.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -44,9 +43,6 @@ impl FieldError {
 }
 
 /// `patients/{uuid}`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub struct PatientId(pub Uuid);
-
 impl PatientId {
     pub fn parse_name(field: &str, name: &str) -> Result<PatientId, FieldError> {
         let id = name.strip_prefix("patients/").ok_or_else(|| {
@@ -56,17 +52,11 @@ impl PatientId {
                 format!("{name:?} is not a patient name (patients/{{id}})"),
             )
         })?;
-        parse_uuid(field, id).map(PatientId)
+        parse_uuid(field, id).map(PatientId::from_uuid)
     }
 
     pub fn name(&self) -> String {
-        format!("patients/{}", self.0)
-    }
-}
-
-impl fmt::Display for PatientId {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        self.0.fmt(f)
+        format!("patients/{self}")
     }
 }
 
@@ -96,7 +86,7 @@ impl ModelVersionName {
     }
 
     pub fn name(&self) -> String {
-        format!("patients/{}/models/{}", self.patient.0, self.version)
+        format!("patients/{}/models/{}", self.patient, self.version)
     }
 }
 
@@ -104,7 +94,7 @@ impl ModelVersionName {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct RecordingName {
     pub patient: PatientId,
-    pub recording: Uuid,
+    pub recording: RecordingId,
 }
 
 impl RecordingName {
@@ -118,12 +108,12 @@ impl RecordingName {
         })?;
         Ok(RecordingName {
             patient: PatientId::parse_name(field, patient)?,
-            recording: parse_uuid(field, recording)?,
+            recording: RecordingId::from_uuid(parse_uuid(field, recording)?),
         })
     }
 
     pub fn name(&self) -> String {
-        format!("patients/{}/recordings/{}", self.patient.0, self.recording)
+        format!("patients/{}/recordings/{}", self.patient, self.recording)
     }
 }
 
@@ -131,7 +121,7 @@ impl RecordingName {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct SessionName {
     pub patient: PatientId,
-    pub session: Uuid,
+    pub session: SessionId,
 }
 
 impl SessionName {
@@ -145,12 +135,12 @@ impl SessionName {
         })?;
         Ok(SessionName {
             patient: PatientId::parse_name(field, patient)?,
-            session: parse_uuid(field, session)?,
+            session: SessionId::from_uuid(parse_uuid(field, session)?),
         })
     }
 
     pub fn name(&self) -> String {
-        format!("patients/{}/sessions/{}", self.patient.0, self.session)
+        format!("patients/{}/sessions/{}", self.patient, self.session)
     }
 }
 

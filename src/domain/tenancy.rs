@@ -14,25 +14,7 @@ use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 use uuid::Uuid;
 
-/// A clinic: the tenant that owns patients.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub struct ClinicId(pub Uuid);
-
-impl fmt::Display for ClinicId {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        self.0.fmt(f)
-    }
-}
-
-/// The public id of an API key.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub struct ApiKeyId(pub Uuid);
-
-impl fmt::Display for ApiKeyId {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        self.0.fmt(f)
-    }
-}
+pub use super::ids::{ApiKeyId, ClinicId};
 
 /// What a key may do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -87,7 +69,7 @@ impl ApiKeyToken {
         let mut secret = [0u8; SECRET_BYTES];
         rand::rng().fill_bytes(&mut secret);
         ApiKeyToken {
-            id: ApiKeyId(Uuid::new_v4()),
+            id: ApiKeyId::new_random(),
             secret,
         }
     }
@@ -103,7 +85,7 @@ impl ApiKeyToken {
         let bytes = URL_SAFE_NO_PAD.decode(secret).ok()?;
         let secret: [u8; SECRET_BYTES] = bytes.try_into().ok()?;
         Some(ApiKeyToken {
-            id: ApiKeyId(id),
+            id: ApiKeyId::from_uuid(id),
             secret,
         })
     }
@@ -112,7 +94,7 @@ impl ApiKeyToken {
     pub fn reveal(&self) -> String {
         format!(
             "{TOKEN_PREFIX}.{}.{}",
-            self.id.0.simple(),
+            self.id.as_uuid().simple(),
             URL_SAFE_NO_PAD.encode(self.secret)
         )
     }

@@ -3,45 +3,56 @@
 //! the same traits can follow; SQLite (embedded, bundled) is the default.
 
 pub mod backup;
+pub mod codec;
 pub mod sqlite;
 
 use async_trait::async_trait;
 use uuid::Uuid;
 
-use crate::domain::{AffectedHands, ApiKeyId, Caller, ClinicId, Role, SecretDigest};
-use crate::kinematics::Side;
+use crate::calibration::recording::{RecordingHeader, RecordingKind, RecordingSamples};
+use crate::domain::{
+    AffectedHands, ApiKeyId, Caller, ClinicId, ModelSpec, PatientId, Provenance, RecordingId, Role, SecretDigest,
+    SessionId,
+};
+use crate::kinematics::{JointId, Modality, Side};
+use crate::sessions::SessionMetrics;
+use crate::sessions::samples::SampleLayout;
 
 /// Errors of the store. The API layer maps each variant to a gRPC status in one table.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
     #[error("patient {0} not found")]
-    PatientNotFound(Uuid),
+    PatientNotFound(PatientId),
     #[error("model version {version} of patient {patient} not found")]
-    ModelVersionNotFound { patient: Uuid, version: u32 },
+    ModelVersionNotFound { patient: PatientId, version: u32 },
     #[error("patient {patient} has no {side:?} hand model")]
-    NoModelForSide { patient: Uuid, side: Side },
+    NoModelForSide { patient: PatientId, side: Side },
     #[error("etag mismatch: the resource is at etag {current}")]
     EtagMismatch { current: String },
     #[error("request_id {0} was already used for a different kind of request")]
     RequestIdReused(Uuid),
     #[error("recording {recording} of patient {patient} not found")]
-    RecordingNotFound { patient: Uuid, recording: Uuid },
+    RecordingNotFound { patient: PatientId, recording: RecordingId },
     #[error("session {session} of patient {patient} not found")]
-    SessionNotFound { patient: Uuid, session: Uuid },
+    SessionNotFound { patient: PatientId, session: SessionId },
     #[error("session {0} is closed")]
-    SessionClosed(Uuid),
+    SessionClosed(SessionId),
     #[error("seq {got} does not follow the last stored chunk: the next seq is {expected}")]
     SeqGap { expected: u64, got: u64 },
     #[error("t_s[0]: the chunk's first time {first_t_s} s does not follow the session's last sample at {last_t_s} s")]
     SampleTimeNotIncreasing { last_t_s: f64, first_t_s: f64 },
-    #[error("session {0} changed while it was being closed")]
-    SessionChanged(Uuid),
+    #[error("session {session} changed while it was being closed")]
+    SessionChanged { session: SessionId },
     #[error("clinic {0} not found")]
-    ClinicNotFound(Uuid),
+    ClinicNotFound(ClinicId),
     #[error("API key {0} not found")]
-    ApiKeyNotFound(Uuid),
+    ApiKeyNotFound(ApiKeyId),
+    /// Data read from the database that does not decode (the message names the column).
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
+    /// A value the store could not encode for its column (nothing was written).
+    #[error("{column}: the value cannot be encoded: {reason}")]
+    Encode { column: &'static str, reason: String },
     #[error("database error: {0}")]
     Database(#[from] sqlx::Error),
     #[error("migration error: {0}")]
@@ -53,7 +64,7 @@ pub type Micros = i64;
 
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PatientRecord {
-    pub id: Uuid,
+    pub id: PatientId,
     pub clinic_reference: String,
     pub dominant_side: Option<Side>,
     /// `None`: not recorded.
@@ -83,26 +94,25 @@ pub struct PatientPatch {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PatientCursor {
     pub created_at: Micros,
-    pub id: Uuid,
+    pub id: PatientId,
 }
 
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ModelVersionRecord {
-    pub patient_id: Uuid,
+    pub patient_id: PatientId,
     pub version: u32,
+    /// `spec.side`.
     pub side: Side,
-    /// The validated `domain::ModelSpec` as JSON.
-    pub spec_json: String,
-    /// The `domain::Provenance` as JSON.
-    pub provenance_json: String,
+    pub spec: ModelSpec,
+    pub provenance: Provenance,
     pub created_at: Micros,
 }
 
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// A version to store; its side is `spec.side`.
+#[derive(Debug, Clone, PartialEq)]
 pub struct NewModelVersion {
-    pub side: Side,
-    pub spec_json: String,
-    pub provenance_json: String,
+    pub spec: ModelSpec,
+    pub provenance: Provenance,
 }
 
 /// A create that may have been answered before (idempotent retry with the same request_id).
@@ -125,7 +135,7 @@ pub trait PatientRepository: Send + Sync {
         new: NewPatient,
         request_id: Option<Uuid>,
     ) -> Result<Created<PatientRecord>, StoreError>;
-    async fn get_patient(&self, clinic: ClinicId, id: Uuid) -> Result<PatientRecord, StoreError>;
+    async fn get_patient(&self, clinic: ClinicId, id: PatientId) -> Result<PatientRecord, StoreError>;
     /// The clinic's patients after `after` in (created_at, id) order, at most `limit`.
     async fn list_patients(
         &self,
@@ -137,14 +147,18 @@ pub trait PatientRepository: Send + Sync {
     async fn update_patient(
         &self,
         caller: &Caller,
-        id: Uuid,
+        id: PatientId,
         expected_revision: u64,
         patch: PatientPatch,
     ) -> Result<PatientRecord, StoreError>;
     /// Deletes the patient and everything that belongs to them (model versions, idempotency
     /// records); with `expected_revision`, only when it matches.
-    async fn delete_patient(&self, caller: &Caller, id: Uuid, expected_revision: Option<u64>)
-    -> Result<(), StoreError>;
+    async fn delete_patient(
+        &self,
+        caller: &Caller,
+        id: PatientId,
+        expected_revision: Option<u64>,
+    ) -> Result<(), StoreError>;
 }
 
 #[async_trait]
@@ -153,7 +167,7 @@ pub trait ModelRepository: Send + Sync {
     async fn create_model_version(
         &self,
         caller: &Caller,
-        patient: Uuid,
+        patient: PatientId,
         new: NewModelVersion,
         request_id: Option<Uuid>,
     ) -> Result<Created<ModelVersionRecord>, StoreError>;
@@ -163,13 +177,13 @@ pub trait ModelRepository: Send + Sync {
     async fn model_version_of_request(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         request_id: Uuid,
     ) -> Result<Option<ModelVersionRecord>, StoreError>;
     async fn get_model_version(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         version: u32,
     ) -> Result<ModelVersionRecord, StoreError>;
     /// The highest version of one side (`NoModelForSide` when there is none; `PatientNotFound`
@@ -177,14 +191,22 @@ pub trait ModelRepository: Send + Sync {
     async fn latest_model_version(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         side: Side,
     ) -> Result<ModelVersionRecord, StoreError>;
+    /// The number of [`ModelRepository::latest_model_version`], without reading the version
+    /// (for a caller that has the immutable versions cached).
+    async fn latest_model_version_number(
+        &self,
+        clinic: ClinicId,
+        patient: PatientId,
+        side: Side,
+    ) -> Result<u32, StoreError>;
     /// Versions below `before` (newest first), optionally of one side, at most `limit`.
     async fn list_model_versions(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         side: Option<Side>,
         before: Option<u32>,
         limit: u32,
@@ -264,39 +286,35 @@ pub trait TenancyRepository: Send + Sync {
     ) -> Result<Vec<AuditRecord>, StoreError>;
 }
 
+/// A stored recording's metadata (its samples are read with
+/// [`RecordingRepository::get_recording_samples`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct RecordingRecord {
-    pub id: Uuid,
-    pub patient_id: Uuid,
-    /// `JointId::name()`.
-    pub joint: String,
+    pub id: RecordingId,
+    pub patient_id: PatientId,
+    pub joint: JointId,
     pub side: Side,
-    /// "orientation" or "raw".
-    pub kind: String,
+    pub kind: RecordingKind,
     pub sample_count: u32,
     pub duration_s: f64,
-    /// `domain::recording::StoredHeader` as JSON.
-    pub header_json: String,
+    pub header: RecordingHeader,
     pub created_at: Micros,
 }
 
+/// A recording to store: the store derives its kind, header, count and duration from the samples
+/// and encodes them (`codec`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct NewRecording {
-    pub joint: String,
+    pub joint: JointId,
     pub side: Side,
-    pub kind: String,
-    pub sample_count: u32,
-    pub duration_s: f64,
-    pub header_json: String,
-    /// The compact sample blob (`domain::recording::encode`).
-    pub samples: Vec<u8>,
+    pub samples: RecordingSamples,
 }
 
 /// Keyset cursor of a patient's recordings, newest first: creation time, then id.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RecordingCursor {
     pub created_at: Micros,
-    pub id: Uuid,
+    pub id: RecordingId,
 }
 
 /// Calibration recordings of a clinic's patients (scoped like the patients themselves).
@@ -306,39 +324,44 @@ pub trait RecordingRepository: Send + Sync {
     async fn create_recording(
         &self,
         caller: &Caller,
-        patient: Uuid,
+        patient: PatientId,
         new: NewRecording,
         request_id: Option<Uuid>,
     ) -> Result<Created<RecordingRecord>, StoreError>;
-    /// The recording's metadata and its sample blob.
+    /// The recording's metadata (its samples are not read).
     async fn get_recording(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
-        id: Uuid,
-    ) -> Result<(RecordingRecord, Vec<u8>), StoreError>;
+        patient: PatientId,
+        id: RecordingId,
+    ) -> Result<RecordingRecord, StoreError>;
+    /// The recording's metadata and its samples, decoded.
+    async fn get_recording_samples(
+        &self,
+        clinic: ClinicId,
+        patient: PatientId,
+        id: RecordingId,
+    ) -> Result<(RecordingRecord, RecordingSamples), StoreError>;
     /// Metadata of the patient's recordings before `before`, newest first, at most `limit`.
     async fn list_recordings(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         before: Option<RecordingCursor>,
         limit: u32,
     ) -> Result<Vec<RecordingRecord>, StoreError>;
-    async fn delete_recording(&self, caller: &Caller, patient: Uuid, id: Uuid) -> Result<(), StoreError>;
+    async fn delete_recording(&self, caller: &Caller, patient: PatientId, id: RecordingId) -> Result<(), StoreError>;
 }
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionRecord {
-    pub id: Uuid,
-    pub patient_id: Uuid,
+    pub id: SessionId,
+    pub patient_id: PatientId,
     pub model_version: u32,
     pub side: Side,
-    /// `Modality::name()`.
-    pub modality: String,
+    pub modality: Modality,
     pub exercise: String,
-    /// `sessions::samples::SampleLayout` as JSON.
-    pub layout_json: String,
+    pub layout: SampleLayout,
     pub sample_width: u32,
     pub start_time: Micros,
     pub closed: bool,
@@ -347,17 +370,17 @@ pub struct SessionRecord {
     pub last_t_s: Option<f64>,
     pub created_at: Micros,
     pub closed_at: Option<Micros>,
-    /// `sessions::SessionMetrics` as JSON, once closed.
-    pub metrics_json: Option<String>,
+    /// Once closed.
+    pub metrics: Option<SessionMetrics>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct NewSession {
     pub model_version: u32,
     pub side: Side,
-    pub modality: String,
+    pub modality: Modality,
     pub exercise: String,
-    pub layout_json: String,
+    pub layout: SampleLayout,
     pub sample_width: u32,
     pub start_time: Micros,
 }
@@ -385,11 +408,10 @@ pub enum AppendOutcome {
 /// A closed session as [`SessionRepository::closed_session_keys`] lists it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ClosedSessionKey {
-    pub id: Uuid,
+    pub id: SessionId,
     pub start_time: Micros,
     pub closed_at: Option<Micros>,
-    /// `Modality::name()`.
-    pub modality: String,
+    pub modality: Modality,
     pub exercise: String,
 }
 
@@ -397,7 +419,7 @@ pub struct ClosedSessionKey {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SessionCursor {
     pub start_time: Micros,
-    pub id: Uuid,
+    pub id: SessionId,
 }
 
 /// Which sessions a list or progress query covers.
@@ -408,7 +430,7 @@ pub struct SessionFilter {
     /// `start_time < start_before`.
     pub start_before: Option<Micros>,
     pub side: Option<Side>,
-    pub modality: Option<String>,
+    pub modality: Option<Modality>,
     pub exercise: Option<String>,
     pub closed_only: bool,
 }
@@ -420,16 +442,21 @@ pub trait SessionRepository: Send + Sync {
     async fn start_session(
         &self,
         caller: &Caller,
-        patient: Uuid,
+        patient: PatientId,
         new: NewSession,
         request_id: Option<Uuid>,
     ) -> Result<Created<SessionRecord>, StoreError>;
-    async fn get_session(&self, clinic: ClinicId, patient: Uuid, id: Uuid) -> Result<SessionRecord, StoreError>;
+    async fn get_session(
+        &self,
+        clinic: ClinicId,
+        patient: PatientId,
+        id: SessionId,
+    ) -> Result<SessionRecord, StoreError>;
     /// Sessions matching `filter` before `before`, newest start first, at most `limit`.
     async fn list_sessions(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         filter: &SessionFilter,
         before: Option<SessionCursor>,
         limit: u32,
@@ -438,7 +465,7 @@ pub trait SessionRepository: Send + Sync {
     async fn closed_sessions(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         filter: &SessionFilter,
         limit: u32,
     ) -> Result<Vec<SessionRecord>, StoreError>;
@@ -447,7 +474,7 @@ pub trait SessionRepository: Send + Sync {
     async fn closed_session_keys(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         filter: &SessionFilter,
         limit: u32,
     ) -> Result<Vec<ClosedSessionKey>, StoreError>;
@@ -456,8 +483,8 @@ pub trait SessionRepository: Send + Sync {
     async fn append_chunk(
         &self,
         caller: &Caller,
-        patient: Uuid,
-        session: Uuid,
+        patient: PatientId,
+        session: SessionId,
         chunk: NewChunk,
     ) -> Result<AppendOutcome, StoreError> {
         self.append_chunks(caller, patient, session, vec![chunk]).await
@@ -470,24 +497,24 @@ pub trait SessionRepository: Send + Sync {
     async fn append_chunks(
         &self,
         caller: &Caller,
-        patient: Uuid,
-        session: Uuid,
+        patient: PatientId,
+        session: SessionId,
         chunks: Vec<NewChunk>,
     ) -> Result<AppendOutcome, StoreError>;
     /// The stored chunk `seq`, if any.
     async fn get_chunk(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
-        session: Uuid,
+        patient: PatientId,
+        session: SessionId,
         seq: u64,
     ) -> Result<Option<Vec<u8>>, StoreError>;
     /// Chunks from `from_seq` in order, at most `limit`: (seq, blob).
     async fn read_chunks(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
-        session: Uuid,
+        patient: PatientId,
+        session: SessionId,
         from_seq: u64,
         limit: u32,
     ) -> Result<Vec<(u64, Vec<u8>)>, StoreError>;
@@ -496,12 +523,12 @@ pub trait SessionRepository: Send + Sync {
     async fn close_session(
         &self,
         caller: &Caller,
-        patient: Uuid,
-        session: Uuid,
+        patient: PatientId,
+        session: SessionId,
         expected_next_seq: u64,
-        metrics_json: String,
+        metrics: &SessionMetrics,
     ) -> Result<SessionRecord, StoreError>;
     /// Deletes a session (open or closed) with its chunks and metrics, and audits it; the freed
     /// pages are overwritten before it returns (as for a recording).
-    async fn delete_session(&self, caller: &Caller, patient: Uuid, session: Uuid) -> Result<(), StoreError>;
+    async fn delete_session(&self, caller: &Caller, patient: PatientId, session: SessionId) -> Result<(), StoreError>;
 }

@@ -1368,7 +1368,7 @@ async fn admin_cli_manages_clinics_and_keys_of_a_running_server() {
 
     let out = app.admin(&["create-clinic", "Clinic North"]).await;
     assert_success(&out);
-    let clinic = ClinicId(Uuid::try_parse(stdout(&out).trim()).expect("prints the clinic id"));
+    let clinic = ClinicId::from_uuid(Uuid::try_parse(stdout(&out).trim()).expect("prints the clinic id"));
     let out = app.admin(&["list-clinics"]).await;
     assert_success(&out);
     assert!(stdout(&out).contains(&clinic.to_string()), "{}", stdout(&out));

@@ -1,15 +1,15 @@
 //! SQLite implementation of [`RecordingRepository`].
 
 use async_trait::async_trait;
-use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
 use uuid::Uuid;
 
 use super::{
     BEGIN_IMMEDIATE, IdempotentResult, SqliteStore, begin_create_under_patient, insert_audit, insert_idempotency_key,
     now_micros, parse_side, parse_uuid, patient_exists, side_text, uuid_text,
 };
-use crate::domain::{Caller, ClinicId, PatientId};
+use crate::calibration::recording::RecordingSamples;
+use crate::domain::{Caller, ClinicId, PatientId, RecordingId};
+use crate::store::codec;
 use crate::store::{Created, NewRecording, RecordingCursor, RecordingRecord, RecordingRepository, StoreError};
 
 /// Recordings read through their patient (`p`), so that the clinic filter applies. A macro so
@@ -27,52 +27,106 @@ macro_rules! select_recordings {
     };
 }
 
-fn recording_from_row(row: &SqliteRow) -> Result<RecordingRecord, StoreError> {
-    let id: String = row.try_get("id")?;
-    let patient: String = row.try_get("patient_id")?;
-    let side: String = row.try_get("side")?;
-    let count: i64 = row.try_get("sample_count")?;
-    Ok(RecordingRecord {
-        id: parse_uuid(&id, "recordings.id")?,
-        patient_id: parse_uuid(&patient, "recordings.patient_id")?,
-        joint: row.try_get("joint")?,
-        side: parse_side(&side, "recordings.side")?,
-        kind: row.try_get("kind")?,
-        sample_count: u32::try_from(count)
-            .map_err(|_| StoreError::Corrupt(format!("recordings.sample_count: {count}")))?,
-        duration_s: row.try_get("duration_s")?,
-        header_json: row.try_get("header_json")?,
-        created_at: row.try_get("created_at")?,
-    })
+/// The columns of `select_recordings!`, as stored.
+#[derive(sqlx::FromRow)]
+struct RecordingRow {
+    id: String,
+    patient_id: String,
+    joint: String,
+    side: String,
+    kind: String,
+    sample_count: i64,
+    duration_s: f64,
+    header_json: String,
+    created_at: i64,
+}
+
+/// A recording's row with its sample blob.
+#[derive(sqlx::FromRow)]
+struct RecordingWithSamplesRow {
+    #[sqlx(flatten)]
+    record: RecordingRow,
+    samples: Vec<u8>,
+}
+
+impl TryFrom<RecordingRow> for RecordingRecord {
+    type Error = StoreError;
+
+    fn try_from(row: RecordingRow) -> Result<RecordingRecord, StoreError> {
+        let count = row.sample_count;
+        Ok(RecordingRecord {
+            id: RecordingId::from_uuid(parse_uuid(&row.id, "recordings.id")?),
+            patient_id: PatientId::from_uuid(parse_uuid(&row.patient_id, "recordings.patient_id")?),
+            joint: codec::decode_joint(&row.joint)?,
+            side: parse_side(&row.side, "recordings.side")?,
+            kind: codec::decode_kind(&row.kind)?,
+            sample_count: u32::try_from(count)
+                .map_err(|_| StoreError::Corrupt(format!("recordings.sample_count: {count}")))?,
+            duration_s: row.duration_s,
+            header: codec::decode_header(&row.header_json)?,
+            created_at: row.created_at,
+        })
+    }
 }
 
 async fn fetch_recording<'e>(
     executor: impl sqlx::SqliteExecutor<'e>,
     clinic: ClinicId,
-    patient: Uuid,
-    id: Uuid,
-) -> Result<Option<(RecordingRecord, Vec<u8>)>, StoreError> {
-    let row = sqlx::query(select_recordings!(
+    patient: PatientId,
+    id: RecordingId,
+) -> Result<Option<RecordingRecord>, StoreError> {
+    let row: Option<RecordingRow> = sqlx::query_as(select_recordings!(
+        "",
+        "WHERE r.id = ? AND r.patient_id = ? AND p.clinic_id = ?"
+    ))
+    .bind(uuid_text(id))
+    .bind(uuid_text(patient))
+    .bind(uuid_text(clinic))
+    .fetch_optional(executor)
+    .await?;
+    row.map(RecordingRecord::try_from).transpose()
+}
+
+async fn fetch_recording_samples<'e>(
+    executor: impl sqlx::SqliteExecutor<'e>,
+    clinic: ClinicId,
+    patient: PatientId,
+    id: RecordingId,
+) -> Result<Option<(RecordingRecord, RecordingSamples)>, StoreError> {
+    let row: Option<RecordingWithSamplesRow> = sqlx::query_as(select_recordings!(
         ", r.samples AS samples",
         "WHERE r.id = ? AND r.patient_id = ? AND p.clinic_id = ?"
     ))
     .bind(uuid_text(id))
     .bind(uuid_text(patient))
-    .bind(uuid_text(clinic.0))
+    .bind(uuid_text(clinic))
     .fetch_optional(executor)
     .await?;
-    match row {
-        None => Ok(None),
-        Some(row) => {
-            let samples: Vec<u8> = row.try_get("samples")?;
-            Ok(Some((recording_from_row(&row)?, samples)))
-        }
+    let Some(row) = row else {
+        return Ok(None);
+    };
+    let record = RecordingRecord::try_from(row.record)?;
+    let samples = codec::decode_samples(record.kind, &record.header, &row.samples)?;
+    Ok(Some((record, samples)))
+}
+
+/// `RecordingNotFound`, or `PatientNotFound` when the clinic has no such patient.
+async fn missing_recording(
+    pool: &sqlx::SqlitePool,
+    clinic: ClinicId,
+    patient: PatientId,
+    recording: RecordingId,
+) -> StoreError {
+    match patient_exists(pool, clinic, patient).await {
+        Ok(true) => StoreError::RecordingNotFound { patient, recording },
+        Ok(false) => StoreError::PatientNotFound(patient),
+        Err(e) => e,
     }
 }
 
 /// `patients/{p}/recordings/{r}` (the audit trail's resource name).
-pub fn recording_resource(patient: Uuid, id: Uuid) -> String {
-    format!("{}/recordings/{id}", PatientId(patient).name())
+pub fn recording_resource(patient: PatientId, id: RecordingId) -> String {
+    format!("{}/recordings/{id}", patient.name())
 }
 
 #[async_trait]
@@ -80,7 +134,7 @@ impl RecordingRepository for SqliteStore {
     async fn create_recording(
         &self,
         caller: &Caller,
-        patient: Uuid,
+        patient: PatientId,
         new: NewRecording,
         request_id: Option<Uuid>,
     ) -> Result<Created<RecordingRecord>, StoreError> {
@@ -91,7 +145,7 @@ impl RecordingRepository for SqliteStore {
         })
         .await?;
         if let Some(recording) = replay {
-            let (record, _) = fetch_recording(&mut *tx, clinic, patient, recording)
+            let record = fetch_recording(&mut *tx, clinic, patient, recording)
                 .await?
                 .ok_or_else(|| {
                     StoreError::Corrupt(format!("an idempotency key names missing recording {recording}"))
@@ -100,15 +154,22 @@ impl RecordingRepository for SqliteStore {
             return Ok(Created { record, replayed: true });
         }
         let now = now_micros();
+        let samples = &new.samples;
+        let header = samples.header();
+        let header_json = codec::encode_header(&header)?;
+        let blob = codec::encode_samples(samples);
         let record = RecordingRecord {
-            id: Uuid::new_v4(),
+            id: RecordingId::new_random(),
             patient_id: patient,
             joint: new.joint,
             side: new.side,
-            kind: new.kind,
-            sample_count: new.sample_count,
-            duration_s: new.duration_s,
-            header_json: new.header_json,
+            kind: samples.kind(),
+            sample_count: u32::try_from(samples.len()).map_err(|_| StoreError::Encode {
+                column: "recordings.sample_count",
+                reason: format!("{} samples", samples.len()),
+            })?,
+            duration_s: samples.duration_s(),
+            header,
             created_at: now,
         };
         sqlx::query(
@@ -117,13 +178,13 @@ impl RecordingRepository for SqliteStore {
         )
         .bind(uuid_text(record.id))
         .bind(uuid_text(patient))
-        .bind(record.joint.as_str())
+        .bind(codec::joint_text(record.joint))
         .bind(side_text(record.side))
-        .bind(record.kind.as_str())
+        .bind(codec::kind_text(record.kind))
         .bind(i64::from(record.sample_count))
         .bind(record.duration_s)
-        .bind(record.header_json.as_str())
-        .bind(new.samples.as_slice())
+        .bind(header_json.as_str())
+        .bind(blob.as_slice())
         .bind(now)
         .execute(&mut *tx)
         .await?;
@@ -152,47 +213,55 @@ impl RecordingRepository for SqliteStore {
     async fn get_recording(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
-        id: Uuid,
-    ) -> Result<(RecordingRecord, Vec<u8>), StoreError> {
-        if let Some(found) = fetch_recording(&self.pool, clinic, patient, id).await? {
-            return Ok(found);
+        patient: PatientId,
+        id: RecordingId,
+    ) -> Result<RecordingRecord, StoreError> {
+        match fetch_recording(&self.pool, clinic, patient, id).await? {
+            Some(found) => Ok(found),
+            None => Err(missing_recording(&self.pool, clinic, patient, id).await),
         }
-        if patient_exists(&self.pool, clinic, patient).await? {
-            Err(StoreError::RecordingNotFound { patient, recording: id })
-        } else {
-            Err(StoreError::PatientNotFound(patient))
+    }
+
+    async fn get_recording_samples(
+        &self,
+        clinic: ClinicId,
+        patient: PatientId,
+        id: RecordingId,
+    ) -> Result<(RecordingRecord, RecordingSamples), StoreError> {
+        match fetch_recording_samples(&self.pool, clinic, patient, id).await? {
+            Some(found) => Ok(found),
+            None => Err(missing_recording(&self.pool, clinic, patient, id).await),
         }
     }
 
     async fn list_recordings(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         before: Option<RecordingCursor>,
         limit: u32,
     ) -> Result<Vec<RecordingRecord>, StoreError> {
-        let rows = match before {
+        let rows: Vec<RecordingRow> = match before {
             None => {
-                sqlx::query(select_recordings!(
+                sqlx::query_as(select_recordings!(
                     "",
                     "WHERE r.patient_id = ? AND p.clinic_id = ? ORDER BY r.created_at DESC, r.id DESC LIMIT ?"
                 ))
                 .bind(uuid_text(patient))
-                .bind(uuid_text(clinic.0))
+                .bind(uuid_text(clinic))
                 .bind(i64::from(limit))
                 .fetch_all(&self.pool)
                 .await?
             }
             Some(cursor) => {
-                sqlx::query(select_recordings!(
+                sqlx::query_as(select_recordings!(
                     "",
                     "WHERE r.patient_id = ? AND p.clinic_id = ? AND r.created_at <= ? \
                      AND (r.created_at < ? OR (r.created_at = ? AND r.id < ?)) \
                      ORDER BY r.created_at DESC, r.id DESC LIMIT ?"
                 ))
                 .bind(uuid_text(patient))
-                .bind(uuid_text(clinic.0))
+                .bind(uuid_text(clinic))
                 .bind(cursor.created_at)
                 .bind(cursor.created_at)
                 .bind(cursor.created_at)
@@ -205,10 +274,10 @@ impl RecordingRepository for SqliteStore {
         if rows.is_empty() && !patient_exists(&self.pool, clinic, patient).await? {
             return Err(StoreError::PatientNotFound(patient));
         }
-        rows.iter().map(recording_from_row).collect()
+        rows.into_iter().map(RecordingRecord::try_from).collect()
     }
 
-    async fn delete_recording(&self, caller: &Caller, patient: Uuid, id: Uuid) -> Result<(), StoreError> {
+    async fn delete_recording(&self, caller: &Caller, patient: PatientId, id: RecordingId) -> Result<(), StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         if !patient_exists(&mut *tx, caller.clinic, patient).await? {
             return Err(StoreError::PatientNotFound(patient));

@@ -9,7 +9,9 @@ use super::{
     BEGIN_IMMEDIATE, IdempotentResult, SqliteStore, begin_create_under_patient, insert_audit, insert_idempotency_key,
     now_micros, parse_side, parse_uuid, patient_exists, side_text, uuid_text, version_from_db,
 };
-use crate::domain::{Caller, ClinicId, PatientId};
+use crate::domain::{Caller, ClinicId, PatientId, SessionId};
+use crate::sessions::SessionMetrics;
+use crate::store::codec;
 use crate::store::{
     AppendOutcome, ClosedSessionKey, Created, NewChunk, NewSession, SessionCursor, SessionFilter, SessionRecord,
     SessionRepository, StoreError,
@@ -38,60 +40,133 @@ fn to_db(value: u64) -> Result<i64, StoreError> {
     i64::try_from(value).map_err(|_| StoreError::Corrupt(format!("counter {value} exceeds the database range")))
 }
 
-fn session_from_row(row: &SqliteRow) -> Result<SessionRecord, StoreError> {
-    let id: String = row.try_get("id")?;
-    let patient: String = row.try_get("patient_id")?;
-    let side: String = row.try_get("side")?;
-    let state: String = row.try_get("state")?;
-    let width: i64 = row.try_get("sample_width")?;
-    Ok(SessionRecord {
-        id: parse_uuid(&id, "sessions.id")?,
-        patient_id: parse_uuid(&patient, "sessions.patient_id")?,
-        model_version: version_from_db(row.try_get("model_version")?, "sessions.model_version")?,
-        side: parse_side(&side, "sessions.side")?,
-        modality: row.try_get("modality")?,
-        exercise: row.try_get("exercise")?,
-        layout_json: row.try_get("layout_json")?,
-        sample_width: u32::try_from(width)
-            .map_err(|_| StoreError::Corrupt(format!("sessions.sample_width: {width}")))?,
-        start_time: row.try_get("start_time")?,
-        closed: match state.as_str() {
-            "open" => false,
-            "closed" => true,
-            other => return Err(StoreError::Corrupt(format!("sessions.state: {other:?}"))),
-        },
-        next_seq: non_negative(row.try_get("next_seq")?, "sessions.next_seq")?,
-        sample_count: non_negative(row.try_get("sample_count")?, "sessions.sample_count")?,
-        last_t_s: row.try_get("last_t_s")?,
-        created_at: row.try_get("created_at")?,
-        closed_at: row.try_get("closed_at")?,
-        metrics_json: row.try_get("metrics_json")?,
-    })
+fn parse_state(state: &str) -> Result<bool, StoreError> {
+    match state {
+        "open" => Ok(false),
+        "closed" => Ok(true),
+        other => Err(StoreError::Corrupt(format!("sessions.state: {other:?}"))),
+    }
+}
+
+fn session_id(text: &str, column: &str) -> Result<SessionId, StoreError> {
+    parse_uuid(text, column).map(SessionId::from_uuid)
+}
+
+/// The columns of `select_sessions!`, as stored.
+#[derive(sqlx::FromRow)]
+struct SessionRow {
+    id: String,
+    patient_id: String,
+    model_version: i64,
+    side: String,
+    modality: String,
+    exercise: String,
+    layout_json: String,
+    sample_width: i64,
+    start_time: i64,
+    state: String,
+    next_seq: i64,
+    sample_count: i64,
+    last_t_s: Option<f64>,
+    created_at: i64,
+    closed_at: Option<i64>,
+    metrics_json: Option<String>,
+}
+
+impl TryFrom<SessionRow> for SessionRecord {
+    type Error = StoreError;
+
+    fn try_from(row: SessionRow) -> Result<SessionRecord, StoreError> {
+        let width = row.sample_width;
+        Ok(SessionRecord {
+            id: session_id(&row.id, "sessions.id")?,
+            patient_id: PatientId::from_uuid(parse_uuid(&row.patient_id, "sessions.patient_id")?),
+            model_version: version_from_db(row.model_version, "sessions.model_version")?,
+            side: parse_side(&row.side, "sessions.side")?,
+            modality: codec::decode_modality(&row.modality)?,
+            exercise: row.exercise,
+            layout: codec::decode_layout(&row.layout_json)?,
+            sample_width: u32::try_from(width)
+                .map_err(|_| StoreError::Corrupt(format!("sessions.sample_width: {width}")))?,
+            start_time: row.start_time,
+            closed: parse_state(&row.state)?,
+            next_seq: non_negative(row.next_seq, "sessions.next_seq")?,
+            sample_count: non_negative(row.sample_count, "sessions.sample_count")?,
+            last_t_s: row.last_t_s,
+            created_at: row.created_at,
+            closed_at: row.closed_at,
+            metrics: row.metrics_json.as_deref().map(codec::decode_metrics).transpose()?,
+        })
+    }
 }
 
 async fn fetch_session<'e>(
     executor: impl sqlx::SqliteExecutor<'e>,
     clinic: ClinicId,
-    patient: Uuid,
-    id: Uuid,
+    patient: PatientId,
+    id: SessionId,
 ) -> Result<Option<SessionRecord>, StoreError> {
-    let row = sqlx::query(select_sessions!(
+    let row: Option<SessionRow> = sqlx::query_as(select_sessions!(
         "WHERE s.id = ? AND s.patient_id = ? AND p.clinic_id = ?"
     ))
     .bind(uuid_text(id))
     .bind(uuid_text(patient))
-    .bind(uuid_text(clinic.0))
+    .bind(uuid_text(clinic))
     .fetch_optional(executor)
     .await?;
-    row.as_ref().map(session_from_row).transpose()
+    row.map(SessionRecord::try_from).transpose()
+}
+
+/// What appending to a session reads and updates of it (no JSON column: appending is the ingest
+/// hot path).
+#[derive(sqlx::FromRow)]
+struct SessionProgressRow {
+    state: String,
+    next_seq: i64,
+    sample_count: i64,
+    last_t_s: Option<f64>,
+}
+
+struct SessionProgress {
+    closed: bool,
+    next_seq: u64,
+    sample_count: u64,
+    last_t_s: Option<f64>,
+}
+
+async fn fetch_progress<'e>(
+    executor: impl sqlx::SqliteExecutor<'e>,
+    clinic: ClinicId,
+    patient: PatientId,
+    id: SessionId,
+) -> Result<Option<SessionProgress>, StoreError> {
+    let row: Option<SessionProgressRow> = sqlx::query_as(
+        "SELECT s.state AS state, s.next_seq AS next_seq, s.sample_count AS sample_count, s.last_t_s AS last_t_s \
+         FROM sessions s JOIN patients p ON p.id = s.patient_id \
+         WHERE s.id = ? AND s.patient_id = ? AND p.clinic_id = ?",
+    )
+    .bind(uuid_text(id))
+    .bind(uuid_text(patient))
+    .bind(uuid_text(clinic))
+    .fetch_optional(executor)
+    .await?;
+    row.map(|row| {
+        Ok(SessionProgress {
+            closed: parse_state(&row.state)?,
+            next_seq: non_negative(row.next_seq, "sessions.next_seq")?,
+            sample_count: non_negative(row.sample_count, "sessions.sample_count")?,
+            last_t_s: row.last_t_s,
+        })
+    })
+    .transpose()
 }
 
 /// `SessionNotFound` or, when the patient is not the clinic's either, `PatientNotFound`.
 async fn missing_session<'e>(
     executor: impl sqlx::SqliteExecutor<'e>,
     clinic: ClinicId,
-    patient: Uuid,
-    session: Uuid,
+    patient: PatientId,
+    session: SessionId,
 ) -> StoreError {
     match patient_exists(executor, clinic, patient).await {
         Ok(true) => StoreError::SessionNotFound { patient, session },
@@ -101,8 +176,8 @@ async fn missing_session<'e>(
 }
 
 /// `patients/{p}/sessions/{s}` (the audit trail's resource name).
-pub fn session_resource(patient: Uuid, id: Uuid) -> String {
-    format!("{}/sessions/{id}", PatientId(patient).name())
+pub fn session_resource(patient: PatientId, id: SessionId) -> String {
+    format!("{}/sessions/{id}", patient.name())
 }
 
 /// The dynamic part of a session query: filter conditions appended to a static prefix, each
@@ -140,7 +215,7 @@ impl FilterSql {
 /// `closed_session_keys` read, each with its own columns.
 struct ClosedSessionsQuery<'a> {
     clinic: ClinicId,
-    patient: Uuid,
+    patient: PatientId,
     filter: &'a SessionFilter,
     limit: u32,
 }
@@ -148,7 +223,10 @@ struct ClosedSessionsQuery<'a> {
 impl ClosedSessionsQuery<'_> {
     /// The rows of `select` (a `SELECT ... FROM sessions s JOIN patients p ...` head);
     /// `PatientNotFound` when there are none because the clinic has no such patient.
-    async fn rows(&self, pool: &sqlx::SqlitePool, select: &str) -> Result<Vec<SqliteRow>, StoreError> {
+    async fn rows<R>(&self, pool: &sqlx::SqlitePool, select: &str) -> Result<Vec<R>, StoreError>
+    where
+        R: for<'r> sqlx::FromRow<'r, SqliteRow> + Send + Unpin,
+    {
         let filter = SessionFilter {
             closed_only: true,
             ..self.filter.clone()
@@ -157,10 +235,10 @@ impl ClosedSessionsQuery<'_> {
         let sql = format!(
             "{select}WHERE s.patient_id = ? AND p.clinic_id = ?{conditions} ORDER BY s.start_time, s.id LIMIT ?"
         );
-        let query = sqlx::query(sqlx::AssertSqlSafe(sql))
+        let query = sqlx::query_as(sqlx::AssertSqlSafe(sql))
             .bind(uuid_text(self.patient))
-            .bind(uuid_text(self.clinic.0));
-        let rows = bind_filter(query, &filter)
+            .bind(uuid_text(self.clinic));
+        let rows: Vec<R> = bind_filter(query, &filter)
             .bind(i64::from(self.limit))
             .fetch_all(pool)
             .await?;
@@ -171,26 +249,61 @@ impl ClosedSessionsQuery<'_> {
     }
 }
 
-fn bind_filter<'q>(
-    mut query: sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
-    filter: &'q SessionFilter,
-) -> sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
+/// The columns `closed_session_keys` reads.
+#[derive(sqlx::FromRow)]
+struct ClosedSessionKeyRow {
+    id: String,
+    start_time: i64,
+    closed_at: Option<i64>,
+    modality: String,
+    exercise: String,
+}
+
+/// Binds the values of the conditions [`FilterSql`] wrote, in order (to a `query` or a
+/// `query_as`).
+fn bind_filter<'q, Q: BindFilter<'q>>(mut query: Q, filter: &'q SessionFilter) -> Q {
     if let Some(t) = filter.start_after {
-        query = query.bind(t);
+        query = query.bind_i64(t);
     }
     if let Some(t) = filter.start_before {
-        query = query.bind(t);
+        query = query.bind_i64(t);
     }
     if let Some(side) = filter.side {
-        query = query.bind(side_text(side));
+        query = query.bind_str(side_text(side));
     }
-    if let Some(m) = &filter.modality {
-        query = query.bind(m.as_str());
+    if let Some(m) = filter.modality {
+        query = query.bind_str(codec::modality_text(m));
     }
     if let Some(e) = &filter.exercise {
-        query = query.bind(e.as_str());
+        query = query.bind_str(e.as_str());
     }
     query
+}
+
+/// The two kinds of query a filter is bound to.
+trait BindFilter<'q>: Sized {
+    fn bind_i64(self, value: i64) -> Self;
+    fn bind_str(self, value: &'q str) -> Self;
+}
+
+impl<'q> BindFilter<'q> for sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
+    fn bind_i64(self, value: i64) -> Self {
+        self.bind(value)
+    }
+
+    fn bind_str(self, value: &'q str) -> Self {
+        self.bind(value)
+    }
+}
+
+impl<'q, R> BindFilter<'q> for sqlx::query::QueryAs<'q, sqlx::Sqlite, R, sqlx::sqlite::SqliteArguments> {
+    fn bind_i64(self, value: i64) -> Self {
+        self.bind(value)
+    }
+
+    fn bind_str(self, value: &'q str) -> Self {
+        self.bind(value)
+    }
 }
 
 #[async_trait]
@@ -198,7 +311,7 @@ impl SessionRepository for SqliteStore {
     async fn start_session(
         &self,
         caller: &Caller,
-        patient: Uuid,
+        patient: PatientId,
         new: NewSession,
         request_id: Option<Uuid>,
     ) -> Result<Created<SessionRecord>, StoreError> {
@@ -216,14 +329,15 @@ impl SessionRepository for SqliteStore {
             return Ok(Created { record, replayed: true });
         }
         let now = now_micros();
+        let layout_json = codec::encode_layout(&new.layout)?;
         let record = SessionRecord {
-            id: Uuid::new_v4(),
+            id: SessionId::new_random(),
             patient_id: patient,
             model_version: new.model_version,
             side: new.side,
             modality: new.modality,
             exercise: new.exercise,
-            layout_json: new.layout_json,
+            layout: new.layout,
             sample_width: new.sample_width,
             start_time: new.start_time,
             closed: false,
@@ -232,7 +346,7 @@ impl SessionRepository for SqliteStore {
             last_t_s: None,
             created_at: now,
             closed_at: None,
-            metrics_json: None,
+            metrics: None,
         };
         sqlx::query(
             "INSERT INTO sessions (id, patient_id, model_version, side, modality, exercise, layout_json, \
@@ -243,9 +357,9 @@ impl SessionRepository for SqliteStore {
         .bind(uuid_text(patient))
         .bind(i64::from(record.model_version))
         .bind(side_text(record.side))
-        .bind(record.modality.as_str())
+        .bind(codec::modality_text(record.modality))
         .bind(record.exercise.as_str())
-        .bind(record.layout_json.as_str())
+        .bind(layout_json.as_str())
         .bind(i64::from(record.sample_width))
         .bind(record.start_time)
         .bind(now)
@@ -266,7 +380,12 @@ impl SessionRepository for SqliteStore {
         })
     }
 
-    async fn get_session(&self, clinic: ClinicId, patient: Uuid, id: Uuid) -> Result<SessionRecord, StoreError> {
+    async fn get_session(
+        &self,
+        clinic: ClinicId,
+        patient: PatientId,
+        id: SessionId,
+    ) -> Result<SessionRecord, StoreError> {
         match fetch_session(&self.pool, clinic, patient, id).await? {
             Some(found) => Ok(found),
             None => Err(missing_session(&self.pool, clinic, patient, id).await),
@@ -276,7 +395,7 @@ impl SessionRepository for SqliteStore {
     async fn list_sessions(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         filter: &SessionFilter,
         before: Option<SessionCursor>,
         limit: u32,
@@ -292,9 +411,9 @@ impl SessionRepository for SqliteStore {
              ORDER BY s.start_time DESC, s.id DESC LIMIT ?",
             select_sessions!("")
         );
-        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql))
+        let mut query = sqlx::query_as(sqlx::AssertSqlSafe(sql))
             .bind(uuid_text(patient))
-            .bind(uuid_text(clinic.0));
+            .bind(uuid_text(clinic));
         query = bind_filter(query, filter);
         if let Some(c) = before {
             query = query
@@ -303,17 +422,17 @@ impl SessionRepository for SqliteStore {
                 .bind(c.start_time)
                 .bind(uuid_text(c.id));
         }
-        let rows = query.bind(i64::from(limit)).fetch_all(&self.pool).await?;
+        let rows: Vec<SessionRow> = query.bind(i64::from(limit)).fetch_all(&self.pool).await?;
         if rows.is_empty() && !patient_exists(&self.pool, clinic, patient).await? {
             return Err(StoreError::PatientNotFound(patient));
         }
-        rows.iter().map(session_from_row).collect()
+        rows.into_iter().map(SessionRecord::try_from).collect()
     }
 
     async fn closed_sessions(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         filter: &SessionFilter,
         limit: u32,
     ) -> Result<Vec<SessionRecord>, StoreError> {
@@ -323,14 +442,14 @@ impl SessionRepository for SqliteStore {
             filter,
             limit,
         };
-        let rows = query.rows(&self.pool, select_sessions!("")).await?;
-        rows.iter().map(session_from_row).collect()
+        let rows: Vec<SessionRow> = query.rows(&self.pool, select_sessions!("")).await?;
+        rows.into_iter().map(SessionRecord::try_from).collect()
     }
 
     async fn closed_session_keys(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
+        patient: PatientId,
         filter: &SessionFilter,
         limit: u32,
     ) -> Result<Vec<ClosedSessionKey>, StoreError> {
@@ -343,16 +462,15 @@ impl SessionRepository for SqliteStore {
         let select = "SELECT s.id AS id, s.start_time AS start_time, s.closed_at AS closed_at, \
                       s.modality AS modality, s.exercise AS exercise \
                       FROM sessions s JOIN patients p ON p.id = s.patient_id ";
-        let rows = query.rows(&self.pool, select).await?;
-        rows.iter()
+        let rows: Vec<ClosedSessionKeyRow> = query.rows(&self.pool, select).await?;
+        rows.into_iter()
             .map(|row| {
-                let id: String = row.try_get("id")?;
                 Ok(ClosedSessionKey {
-                    id: parse_uuid(&id, "sessions.id")?,
-                    start_time: row.try_get("start_time")?,
-                    closed_at: row.try_get("closed_at")?,
-                    modality: row.try_get("modality")?,
-                    exercise: row.try_get("exercise")?,
+                    id: session_id(&row.id, "sessions.id")?,
+                    start_time: row.start_time,
+                    closed_at: row.closed_at,
+                    modality: codec::decode_modality(&row.modality)?,
+                    exercise: row.exercise,
                 })
             })
             .collect()
@@ -361,12 +479,12 @@ impl SessionRepository for SqliteStore {
     async fn append_chunks(
         &self,
         caller: &Caller,
-        patient: Uuid,
-        session: Uuid,
+        patient: PatientId,
+        session: SessionId,
         chunks: Vec<NewChunk>,
     ) -> Result<AppendOutcome, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        let Some(current) = fetch_session(&mut *tx, caller.clinic, patient, session).await? else {
+        let Some(current) = fetch_progress(&mut *tx, caller.clinic, patient, session).await? else {
             return Err(missing_session(&mut *tx, caller.clinic, patient, session).await);
         };
         let Some(first) = chunks.first() else {
@@ -436,8 +554,8 @@ impl SessionRepository for SqliteStore {
     async fn get_chunk(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
-        session: Uuid,
+        patient: PatientId,
+        session: SessionId,
         seq: u64,
     ) -> Result<Option<Vec<u8>>, StoreError> {
         let mut chunks = self.read_chunks(clinic, patient, session, seq, 1).await?;
@@ -450,8 +568,8 @@ impl SessionRepository for SqliteStore {
     async fn read_chunks(
         &self,
         clinic: ClinicId,
-        patient: Uuid,
-        session: Uuid,
+        patient: PatientId,
+        session: SessionId,
         from_seq: u64,
         limit: u32,
     ) -> Result<Vec<(u64, Vec<u8>)>, StoreError> {
@@ -462,14 +580,14 @@ impl SessionRepository for SqliteStore {
         )
         .bind(uuid_text(session))
         .bind(uuid_text(patient))
-        .bind(uuid_text(clinic.0))
+        .bind(uuid_text(clinic))
         // A start past i64 (the stored seqs' range) is past every chunk, as i64::MAX is: no seq
         // gets there (appending refuses one that does not fit). Not a store error.
         .bind(i64::try_from(from_seq).unwrap_or(i64::MAX))
         .bind(i64::from(limit))
         .fetch_all(&self.pool)
         .await?;
-        if rows.is_empty() && fetch_session(&self.pool, clinic, patient, session).await?.is_none() {
+        if rows.is_empty() && fetch_progress(&self.pool, clinic, patient, session).await?.is_none() {
             return Err(missing_session(&self.pool, clinic, patient, session).await);
         }
         rows.iter()
@@ -485,10 +603,10 @@ impl SessionRepository for SqliteStore {
     async fn close_session(
         &self,
         caller: &Caller,
-        patient: Uuid,
-        session: Uuid,
+        patient: PatientId,
+        session: SessionId,
         expected_next_seq: u64,
-        metrics_json: String,
+        metrics: &SessionMetrics,
     ) -> Result<SessionRecord, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let Some(mut current) = fetch_session(&mut *tx, caller.clinic, patient, session).await? else {
@@ -498,8 +616,9 @@ impl SessionRepository for SqliteStore {
             return Ok(current);
         }
         if current.next_seq != expected_next_seq {
-            return Err(StoreError::SessionChanged(session));
+            return Err(StoreError::SessionChanged { session });
         }
+        let metrics_json = codec::encode_metrics(metrics)?;
         let now = now_micros();
         sqlx::query("UPDATE sessions SET state = 'closed', closed_at = ?, metrics_json = ? WHERE id = ?")
             .bind(now)
@@ -511,13 +630,13 @@ impl SessionRepository for SqliteStore {
         tx.commit().await?;
         current.closed = true;
         current.closed_at = Some(now);
-        current.metrics_json = Some(metrics_json);
+        current.metrics = Some(metrics.clone());
         Ok(current)
     }
 
-    async fn delete_session(&self, caller: &Caller, patient: Uuid, session: Uuid) -> Result<(), StoreError> {
+    async fn delete_session(&self, caller: &Caller, patient: PatientId, session: SessionId) -> Result<(), StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
-        if fetch_session(&mut *tx, caller.clinic, patient, session)
+        if fetch_progress(&mut *tx, caller.clinic, patient, session)
             .await?
             .is_none()
         {

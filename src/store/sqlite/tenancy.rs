@@ -3,7 +3,6 @@
 use async_trait::async_trait;
 use sqlx::Row;
 use sqlx::sqlite::SqliteRow;
-use uuid::Uuid;
 
 use super::{BEGIN_IMMEDIATE, SqliteStore, now_micros, parse_uuid, uuid_text};
 use crate::domain::{ApiKeyId, ClinicId, Role, SecretDigest};
@@ -14,7 +13,7 @@ const KEY_COLUMNS: &str = "SELECT id, clinic_id, digest, role, label, created_at
 fn clinic_from_row(row: &SqliteRow) -> Result<ClinicRecord, StoreError> {
     let id: String = row.try_get("id")?;
     Ok(ClinicRecord {
-        id: ClinicId(parse_uuid(&id, "clinics.id")?),
+        id: ClinicId::from_uuid(parse_uuid(&id, "clinics.id")?),
         name: row.try_get("name")?,
         created_at: row.try_get("created_at")?,
     })
@@ -29,8 +28,8 @@ fn key_from_row(row: &SqliteRow) -> Result<ApiKeyRecord, StoreError> {
         .map_err(|d: Vec<u8>| StoreError::Corrupt(format!("api_keys.digest: {} bytes, not 32", d.len())))?;
     let role: String = row.try_get("role")?;
     Ok(ApiKeyRecord {
-        id: ApiKeyId(parse_uuid(&id, "api_keys.id")?),
-        clinic: ClinicId(parse_uuid(&clinic, "api_keys.clinic_id")?),
+        id: ApiKeyId::from_uuid(parse_uuid(&id, "api_keys.id")?),
+        clinic: ClinicId::from_uuid(parse_uuid(&clinic, "api_keys.clinic_id")?),
         digest,
         role: Role::parse(&role).ok_or_else(|| StoreError::Corrupt(format!("api_keys.role: {role:?}")))?,
         label: row.try_get("label")?,
@@ -46,8 +45,8 @@ fn audit_from_row(row: &SqliteRow) -> Result<AuditRecord, StoreError> {
     Ok(AuditRecord {
         seq: row.try_get("seq")?,
         at: row.try_get("at")?,
-        clinic: ClinicId(parse_uuid(&clinic, "audit_log.clinic_id")?),
-        key: ApiKeyId(parse_uuid(&key, "audit_log.key_id")?),
+        clinic: ClinicId::from_uuid(parse_uuid(&clinic, "audit_log.clinic_id")?),
+        key: ApiKeyId::from_uuid(parse_uuid(&key, "audit_log.key_id")?),
         method: row.try_get("method")?,
         resource: row.try_get("resource")?,
         request_id: request_id.map(|r| parse_uuid(&r, "audit_log.request_id")).transpose()?,
@@ -72,8 +71,8 @@ async fn insert_key<'e>(
         "INSERT INTO api_keys (id, clinic_id, digest, role, label, created_at, revoked_at) \
          VALUES (?, ?, ?, ?, ?, ?, NULL)",
     )
-    .bind(uuid_text(record.id.0))
-    .bind(uuid_text(clinic.0))
+    .bind(uuid_text(record.id))
+    .bind(uuid_text(clinic))
     .bind(record.digest.as_slice())
     .bind(record.role.name())
     .bind(record.label.as_str())
@@ -85,12 +84,12 @@ async fn insert_key<'e>(
 
 async fn insert_clinic<'e>(executor: impl sqlx::SqliteExecutor<'e>, name: &str) -> Result<ClinicRecord, StoreError> {
     let record = ClinicRecord {
-        id: ClinicId(Uuid::new_v4()),
+        id: ClinicId::new_random(),
         name: name.to_owned(),
         created_at: now_micros(),
     };
     sqlx::query("INSERT INTO clinics (id, name, created_at) VALUES (?, ?, ?)")
-        .bind(uuid_text(record.id.0))
+        .bind(uuid_text(record.id))
         .bind(name)
         .bind(record.created_at)
         .execute(executor)
@@ -114,11 +113,11 @@ impl TenancyRepository for SqliteStore {
     async fn create_api_key(&self, clinic: ClinicId, key: NewApiKey) -> Result<ApiKeyRecord, StoreError> {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         let exists: Option<i64> = sqlx::query_scalar("SELECT 1 FROM clinics WHERE id = ?")
-            .bind(uuid_text(clinic.0))
+            .bind(uuid_text(clinic))
             .fetch_optional(&mut *tx)
             .await?;
         if exists.is_none() {
-            return Err(StoreError::ClinicNotFound(clinic.0));
+            return Err(StoreError::ClinicNotFound(clinic));
         }
         let record = insert_key(&mut *tx, clinic, key).await?;
         tx.commit().await?;
@@ -127,7 +126,7 @@ impl TenancyRepository for SqliteStore {
 
     async fn find_api_key(&self, id: ApiKeyId) -> Result<Option<ApiKeyRecord>, StoreError> {
         let row = sqlx::query(sqlx::AssertSqlSafe(format!("{KEY_COLUMNS} WHERE id = ?")))
-            .bind(uuid_text(id.0))
+            .bind(uuid_text(id))
             .fetch_optional(&self.pool)
             .await?;
         row.as_ref().map(key_from_row).transpose()
@@ -139,7 +138,7 @@ impl TenancyRepository for SqliteStore {
                 sqlx::query(sqlx::AssertSqlSafe(format!(
                     "{KEY_COLUMNS} WHERE clinic_id = ? ORDER BY created_at, id"
                 )))
-                .bind(uuid_text(clinic.0))
+                .bind(uuid_text(clinic))
                 .fetch_all(&self.pool)
                 .await?
             }
@@ -156,18 +155,18 @@ impl TenancyRepository for SqliteStore {
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         sqlx::query("UPDATE api_keys SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
             .bind(now_micros())
-            .bind(uuid_text(id.0))
+            .bind(uuid_text(id))
             .execute(&mut *tx)
             .await?;
         let row = sqlx::query(sqlx::AssertSqlSafe(format!("{KEY_COLUMNS} WHERE id = ?")))
-            .bind(uuid_text(id.0))
+            .bind(uuid_text(id))
             .fetch_optional(&mut *tx)
             .await?;
         let record = row
             .as_ref()
             .map(key_from_row)
             .transpose()?
-            .ok_or(StoreError::ApiKeyNotFound(id.0))?;
+            .ok_or(StoreError::ApiKeyNotFound(id))?;
         tx.commit().await?;
         Ok(record)
     }
@@ -204,7 +203,7 @@ impl TenancyRepository for SqliteStore {
                 sqlx::query(sqlx::AssertSqlSafe(format!(
                     "{COLUMNS} WHERE clinic_id = ? AND seq > ? ORDER BY seq LIMIT ?"
                 )))
-                .bind(uuid_text(clinic.0))
+                .bind(uuid_text(clinic))
                 .bind(after_seq)
                 .bind(i64::from(limit))
                 .fetch_all(&self.pool)
@@ -270,12 +269,12 @@ mod tests {
         let again = store.revoke_api_key(token.id).await.expect("idempotent");
         assert_eq!(again.revoked_at, Some(at));
         assert!(matches!(
-            store.revoke_api_key(ApiKeyId(Uuid::new_v4())).await,
+            store.revoke_api_key(ApiKeyId::new_random()).await,
             Err(StoreError::ApiKeyNotFound(_))
         ));
         assert!(matches!(
             store
-                .create_api_key(ClinicId(Uuid::new_v4()), new_key(Role::ReadWrite).1)
+                .create_api_key(ClinicId::new_random(), new_key(Role::ReadWrite).1)
                 .await,
             Err(StoreError::ClinicNotFound(_))
         ));
