@@ -37,7 +37,10 @@ fn revision_from_db(value: i64) -> Result<u64, StoreError> {
 }
 
 fn revision_to_db(revision: u64) -> Result<i64, StoreError> {
-    i64::try_from(revision).map_err(|_| StoreError::Corrupt(format!("patients.revision: {revision} overflows")))
+    i64::try_from(revision).map_err(|_| StoreError::Encode {
+        column: "patients.revision",
+        reason: format!("{revision} overflows"),
+    })
 }
 
 /// The columns of `select_patients!`, as stored.

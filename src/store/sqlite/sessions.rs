@@ -36,8 +36,12 @@ fn non_negative(value: i64, column: &str) -> Result<u64, StoreError> {
     u64::try_from(value).map_err(|_| StoreError::Corrupt(format!("{column}: {value}")))
 }
 
-fn to_db(value: u64) -> Result<i64, StoreError> {
-    i64::try_from(value).map_err(|_| StoreError::Corrupt(format!("counter {value} exceeds the database range")))
+/// A counter to write to `column`.
+fn to_db(value: u64, column: &'static str) -> Result<i64, StoreError> {
+    i64::try_from(value).map_err(|_| StoreError::Encode {
+        column,
+        reason: format!("{value} exceeds the database range"),
+    })
 }
 
 fn parse_state(state: &str) -> Result<bool, StoreError> {
@@ -318,7 +322,9 @@ impl SessionRepository for SqliteStore {
         let clinic = caller.clinic;
         let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
             IdempotentResult::Session { patient, session } => Some((patient, session)),
-            _ => None,
+            IdempotentResult::Patient(_)
+            | IdempotentResult::ModelVersion { .. }
+            | IdempotentResult::Recording { .. } => None,
         })
         .await?;
         if let Some(session) = replay {
@@ -495,7 +501,7 @@ impl SessionRepository for SqliteStore {
         if first.seq < current.next_seq {
             let data: Vec<u8> = sqlx::query_scalar("SELECT data FROM session_chunks WHERE session_id = ? AND seq = ?")
                 .bind(uuid_text(session))
-                .bind(to_db(first.seq)?)
+                .bind(to_db(first.seq, "session_chunks.seq")?)
                 .fetch_optional(&mut *tx)
                 .await?
                 .ok_or_else(|| StoreError::Corrupt(format!("session {session} lacks chunk {}", first.seq)))?;
@@ -527,7 +533,7 @@ impl SessionRepository for SqliteStore {
             }
             sqlx::query("INSERT INTO session_chunks (session_id, seq, sample_count, data) VALUES (?, ?, ?, ?)")
                 .bind(session_id.as_str())
-                .bind(to_db(chunk.seq)?)
+                .bind(to_db(chunk.seq, "session_chunks.seq")?)
                 .bind(i64::from(chunk.sample_count))
                 .bind(chunk.data.as_slice())
                 .execute(&mut *tx)
@@ -539,8 +545,8 @@ impl SessionRepository for SqliteStore {
             last_t_s = Some(chunk.last_t_s);
         }
         sqlx::query("UPDATE sessions SET next_seq = ?, sample_count = ?, last_t_s = ? WHERE id = ?")
-            .bind(to_db(next_seq)?)
-            .bind(to_db(sample_count)?)
+            .bind(to_db(next_seq, "sessions.next_seq")?)
+            .bind(to_db(sample_count, "sessions.sample_count")?)
             .bind(last_t_s)
             .bind(session_id.as_str())
             .execute(&mut *tx)
