@@ -3,6 +3,12 @@
 //! raw samples, with the parts timed separately. `cargo bench --bench calibration`.
 //! Targets: identification <= 2 ms, the Madgwick path <= 5 ms (medians).
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "bench code: a panic is the failed run with its message"
+)]
+
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group};

@@ -3,6 +3,12 @@
 //! calibration accuracy rows and exits non-zero when a target is missed.
 //! `cargo bench --bench calibration_accuracy` (about a minute in the bench profile).
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "bench code: a panic is the failed run with its message"
+)]
+
 use handmodel::calibration::accuracy::{
     GOOD_MEMS, TYPICAL_MEMS, Trial, coverage, drifting, fixed_axis, fraction, magnetometer, migrating_spread, quantile,
     raw_options, raw_trials,

@@ -2,6 +2,12 @@
 //! the same run. `cargo bench --bench kinematics`; the IK grid and whole-hand sections print
 //! their counts and latency percentiles.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "bench code: a panic is the failed run with its message"
+)]
+
 use std::hint::black_box;
 use std::time::Instant;
 

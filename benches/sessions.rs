@@ -3,6 +3,12 @@
 //! over 100 sessions. `cargo bench --bench sessions`. The end-to-end figures over gRPC (ingest,
 //! close, progress) come from `scripts/sessionload.sh`.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "bench code: a panic is the failed run with its message"
+)]
+
 use std::f64::consts::PI;
 use std::hint::black_box;
 

@@ -92,7 +92,20 @@ impl From<StoreError> for AdminError {
     fn from(e: StoreError) -> AdminError {
         match e {
             StoreError::ClinicNotFound(_) | StoreError::ApiKeyNotFound(_) => AdminError::Input(e.to_string()),
-            other => AdminError::Failure(other.to_string()),
+            other @ (StoreError::PatientNotFound(_)
+            | StoreError::ModelVersionNotFound { .. }
+            | StoreError::NoModelForSide { .. }
+            | StoreError::EtagMismatch { .. }
+            | StoreError::RequestIdReused(_)
+            | StoreError::RecordingNotFound { .. }
+            | StoreError::SessionNotFound { .. }
+            | StoreError::SessionClosed(_)
+            | StoreError::SeqGap { .. }
+            | StoreError::SampleTimeNotIncreasing { .. }
+            | StoreError::SessionChanged(_)
+            | StoreError::Corrupt(_)
+            | StoreError::Database(_)
+            | StoreError::Migration(_)) => AdminError::Failure(other.to_string()),
         }
     }
 }
@@ -246,7 +259,24 @@ async fn backup(database: &Path, out_path: &Path) -> Result<String, AdminError> 
         .await
         .map_err(|e| match e {
             StoreError::Database(sqlx::Error::InvalidArgument(msg)) => AdminError::Input(msg),
-            other => AdminError::Failure(format!("backup of {} failed: {other}", database.display())),
+            other @ (StoreError::PatientNotFound(_)
+            | StoreError::ModelVersionNotFound { .. }
+            | StoreError::NoModelForSide { .. }
+            | StoreError::EtagMismatch { .. }
+            | StoreError::RequestIdReused(_)
+            | StoreError::RecordingNotFound { .. }
+            | StoreError::SessionNotFound { .. }
+            | StoreError::SessionClosed(_)
+            | StoreError::SeqGap { .. }
+            | StoreError::SampleTimeNotIncreasing { .. }
+            | StoreError::SessionChanged(_)
+            | StoreError::ClinicNotFound(_)
+            | StoreError::ApiKeyNotFound(_)
+            | StoreError::Corrupt(_)
+            | StoreError::Database(_)
+            | StoreError::Migration(_)) => {
+                AdminError::Failure(format!("backup of {} failed: {other}", database.display()))
+            }
         })?;
     Ok(format!(
         "backup of {} written to {}: {} bytes in {:.3} s\n",

@@ -3,6 +3,16 @@
 //! Every accuracy test runs 50 seeded trials per axis and prints the median and 95th percentile
 //! of the axis error (`cargo test --test calibration_accuracy -- --nocapture`).
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 use handmodel::calibration::accuracy::{self, Trial};
 use handmodel::calibration::identify::{
     AxisEstimate, CalibrationError, ConcernKind, IdentifyOptions, MIN_RANGE_RAD, Quality, T_S_ORIENTATIONS,

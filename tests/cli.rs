@@ -1,5 +1,15 @@
 //! The `handmodel` binary, run as a user would.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 use std::process::{Command, Output};
 
 use handmodel::kinematics::{Finger, HandModel, JointAngles, JointId, Modality};

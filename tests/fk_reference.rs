@@ -1,5 +1,15 @@
 //! Forward kinematics against the reference tables (shared/reference, copied into the tests).
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 use handmodel::kinematics::dh::{chain_from_dh, table5_links};
 use handmodel::kinematics::{Finger, Frame, HandModel, JointAngles, JointId, Modality, Side};
 use nalgebra::{Point3, Rotation3, Translation3, Vector3};

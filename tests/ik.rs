@@ -1,6 +1,16 @@
 //! Inverse kinematics on the paper's validation grid (a deterministic 1-in-64 subsample; the
 //! benchmark runs all 64,000), whole-hand IK and unreachable targets.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 use handmodel::kinematics::grid::{PAPER_GRID_LEN, paper_grid_q};
 use handmodel::kinematics::{Finger, HandModel, IkError, IkOptions, IkStatus, IkTarget, JointAngles, Modality};
 use nalgebra::Vector3;

@@ -6,6 +6,16 @@
 //! per (model, modality), q uniform inside the modality's effective bounds, every finger, right
 //! and left hands, with and without identified (tilted) axes on every joint.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 use handmodel::kinematics::model::default_local_axis;
 use handmodel::kinematics::so3::log_rotation;
 use handmodel::kinematics::{

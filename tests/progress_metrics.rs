@@ -1,5 +1,15 @@
 //! Progress metrics (src/progress): smoothness reference vectors, TAM/Strickland, trends.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 use handmodel::progress::{
     JointArc, SECONDS_PER_WEEK, SparcParams, StricklandGrade, TamGrade, dimensionless_jerk, joint_range, ldlj,
     movement_smoothness, resample_uniform, sparc, strickland, tam, tam_deg, tam_grade, weekly_trend,

@@ -7,6 +7,16 @@
 //! PIP/DIP are K = 2/3 and 1/3 (printed 0.6 / 0.3 with bounds -6.6 / -3.3, i.e. -20/3 and -10/3
 //! truncated).
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use handmodel::kinematics::model::default_local_axis;

@@ -5,6 +5,16 @@
 //! `GetSession.next_seq`. At the end the stored samples are exactly the sent ones, with no
 //! duplicate and no gap, and `PRAGMA integrity_check` is ok after every kill.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

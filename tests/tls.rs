@@ -1,6 +1,16 @@
 //! TLS and mutual TLS: the real server with certificates generated at test time (rcgen), called
 //! through tonic's TLS client (rustls with ring).
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 

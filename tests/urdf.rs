@@ -1,6 +1,16 @@
 //! The URDF export, parsed back with `urdf-rs` and evaluated with URDF semantics (our own FK over
 //! the parsed origins, axes and mimics), against `HandModel::forward`.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 mod common;
 
 use std::collections::HashMap;

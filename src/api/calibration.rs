@@ -617,7 +617,8 @@ fn check_applicable(e: &AxisEstimate, accept_poor: bool, accept_implausible: boo
             field: "accept_implausible".to_owned(),
             code: match c.kind {
                 ConcernKind::AxisFarFromDefault => "AXIS_FAR_FROM_DEFAULT",
-                _ => "RANGE_BEYOND_LIMITS",
+                // Only implausibilities get here; the estimators' disagreement is not one.
+                ConcernKind::RangeBeyondLimits | ConcernKind::EstimatorsDisagree => "RANGE_BEYOND_LIMITS",
             },
             reason: format!("{}; set accept_implausible to apply it anyway", c.message),
         });

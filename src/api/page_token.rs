@@ -4,6 +4,7 @@
 
 use base64::Engine;
 use base64::engine::general_purpose::URL_SAFE_NO_PAD;
+use hmac::digest::{Key, KeyInit};
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
 
@@ -21,8 +22,16 @@ impl PageTokens {
         PageTokens { key }
     }
 
+    /// The keyed MAC. HMAC pads a key shorter than the hash's block with zeros, so the 32-byte key
+    /// padded to the 64-byte block here gives the same MAC through the constructor that cannot fail.
+    fn mac(&self) -> Hmac<Sha256> {
+        let mut block = Key::<Hmac<Sha256>>::default();
+        block[..self.key.len()].copy_from_slice(&self.key);
+        <Hmac<Sha256> as KeyInit>::new(&block)
+    }
+
     fn tag(&self, scope: &str, payload: &[u8]) -> [u8; TAG_BYTES] {
-        let mut mac = <Hmac<Sha256> as Mac>::new_from_slice(&self.key).expect("HMAC takes keys of any length");
+        let mut mac = self.mac();
         mac.update(scope.as_bytes());
         mac.update(&[0]);
         mac.update(payload);
@@ -45,7 +54,7 @@ impl PageTokens {
         if tag.len() != TAG_BYTES {
             return Err(ApiError::BadPageToken);
         }
-        let mut mac = <Hmac<Sha256> as Mac>::new_from_slice(&self.key).expect("HMAC takes keys of any length");
+        let mut mac = self.mac();
         mac.update(scope.as_bytes());
         mac.update(&[0]);
         mac.update(&payload);
@@ -58,6 +67,17 @@ impl PageTokens {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_padded_key_gives_the_mac_of_the_key_itself() {
+        for key in [[0u8; 32], [7; 32], std::array::from_fn(|i| i as u8 * 9 + 1)] {
+            let mut from_slice = <Hmac<Sha256> as Mac>::new_from_slice(&key).unwrap();
+            let mut padded = PageTokens::new(key).mac();
+            from_slice.update(b"patients\x00123:abc");
+            padded.update(b"patients\x00123:abc");
+            assert_eq!(from_slice.finalize().into_bytes(), padded.finalize().into_bytes());
+        }
+    }
 
     #[test]
     fn tokens_round_trip_and_refuse_forgeries() {

@@ -108,7 +108,22 @@ fn query(prefix: &'static str, r: &proto::GetProgressRequest) -> ApiResult<Query
     let side = side(&f("side"), r.side)?;
     let mut filter = time_filter(r.start_after.as_ref(), r.start_before.as_ref()).map_err(|e| match e {
         ApiError::Field(fe) => ApiError::Field(fe.within(prefix)),
-        other => other,
+        other @ (ApiError::OutOfRom { .. }
+        | ApiError::FrozenOutsideSafe { .. }
+        | ApiError::Limit { .. }
+        | ApiError::BadPageToken
+        | ApiError::Store(_)
+        | ApiError::Unauthenticated(_)
+        | ApiError::PermissionDenied { .. }
+        | ApiError::RateLimited { .. }
+        | ApiError::TooManyStreams { .. }
+        | ApiError::DeadlineExceeded
+        | ApiError::RecordingUnfit(_)
+        | ApiError::Precondition { .. }
+        | ApiError::Conflict { .. }
+        | ApiError::StreamIdle { .. }
+        | ApiError::Stream(_)
+        | ApiError::CorruptModel(_)) => other,
     })?;
     filter.side = Some(side);
     if r.modality != 0 {
@@ -464,7 +479,16 @@ pub async fn report(
             better: match s.metric.kind {
                 MetricKind::Sparc => "closer to 0 (smoother)",
                 MetricKind::Repetitions => "as prescribed",
-                _ => "higher",
+                MetricKind::JointRange
+                | MetricKind::JointMin
+                | MetricKind::JointMax
+                | MetricKind::JointPeakSpeed
+                | MetricKind::Tam
+                | MetricKind::TamPercent
+                | MetricKind::StricklandPercent
+                | MetricKind::Ldlj
+                | MetricKind::SamplesOutsideSafe
+                | MetricKind::CouplingRatio => "higher",
             },
         })
         .collect();

@@ -291,7 +291,7 @@ impl<T> Stream for Answers<T> {
         let this = &mut *self;
         match this.messages.poll_recv(cx) {
             Poll::Ready(None) => {}
-            other => return other,
+            other @ (Poll::Ready(Some(_)) | Poll::Pending) => return other,
         }
         // Every message is out and the worker has finished: its error, if it sent one, is last.
         let Some(ending) = this.ending.as_mut() else {

@@ -78,14 +78,16 @@ pub fn build_model_with_rules(
                 ScalingMethod::Buchholz1992 => {
                     let ratio = match f {
                         Finger::Thumb => BUCHHOLZ_THUMB[s],
-                        _ => BUCHHOLZ_LONG[f.index()].1[s],
+                        Finger::Index | Finger::Middle | Finger::Ring | Finger::Little => BUCHHOLZ_LONG[f.index()].1[s],
                     };
                     (ratio * hl, format!("buchholz_1992: {ratio} x hand length"))
                 }
                 ScalingMethod::Uniform => {
                     let base = match f {
                         Finger::Thumb => reference.thumb_segment_lengths()[s],
-                        _ => reference.finger_geometry(f).map(|g| g.lengths[s]).unwrap_or(0.0),
+                        Finger::Index | Finger::Middle | Finger::Ring | Finger::Little => {
+                            reference.finger_geometry(f).map(|g| g.lengths[s]).unwrap_or(0.0)
+                        }
                     };
                     (base * scale, format!("uniform: {:.5} m x {hl} m / 0.174 m", base))
                 }
@@ -178,7 +180,16 @@ pub fn build_model_with_rules(
     }
     let model = b.build().map_err(|e| match e {
         ModelError::ThumbMetacarpalTooShort { .. } => model_error(&thumb_metacarpal_field, e),
-        e => model_error("", e),
+        e @ (ModelError::BadLength { .. }
+        | ModelError::BadAngle { .. }
+        | ModelError::BadScale { .. }
+        | ModelError::AxisNotFinite { .. }
+        | ModelError::NonUnitAxis { .. }
+        | ModelError::AxisAgainstDefault { .. }
+        | ModelError::BadLimits { .. }
+        | ModelError::NotALongFinger(_)
+        | ModelError::Coupling { .. }
+        | ModelError::Rom { .. }) => model_error("", e),
     })?;
 
     let mut segments = Vec::new();
@@ -332,7 +343,8 @@ mod tests {
     }
 
     fn urdf_offset(name: &str) -> nalgebra::Vector3<f64> {
-        nalgebra::Vector3::from(crate::kinematics::defaults::urdf_joint(name).origin_xyz)
+        let joint: crate::kinematics::JointId = name.parse().unwrap();
+        nalgebra::Vector3::from(crate::kinematics::defaults::urdf_joint(joint).origin_xyz)
     }
 
     /// DESIGN.md section 3: the thumb metacarpal length runs from TMC_FE to the MCP, the

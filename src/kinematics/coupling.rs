@@ -119,7 +119,9 @@ impl CouplingSet {
         };
         let base: &[CouplingRow] = match modality {
             Modality::Prismatic => &defaults::PRISMATIC,
-            _ => &defaults::CIRCULAR,
+            Modality::Circular | Modality::IndexExercise | Modality::MiddleExercise | Modality::RingExercise => {
+                &defaults::CIRCULAR
+            }
         };
         // An exercise row replaces a circular row of the same child.
         let mut couplings: Vec<Coupling> = base

@@ -245,12 +245,48 @@ pub const SEED_URDF_JOINTS: [UrdfJointRow; 25] = [
     ),
 ];
 
-pub fn urdf_joint(name: &str) -> &'static UrdfJointRow {
-    SEED_URDF_JOINTS
-        .iter()
-        .find(|r| r.name == name)
-        .expect("the compiled URDF table names every joint of the seed model")
+/// The row of the trapezium's fixed joint in [`SEED_URDF_JOINTS`]: the long fingers' joints come
+/// before it and the thumb's after it, each in [`JointId`] order (checked at compile time below).
+const TRAPEZIUM_ROW: usize = 20;
+
+/// The trapezium's fixed joint (wrist -> thumb base).
+pub const URDF_TRAPEZIUM: &UrdfJointRow = &SEED_URDF_JOINTS[TRAPEZIUM_ROW];
+
+const fn urdf_row(joint: JointId) -> usize {
+    let i = joint.index();
+    if i < TRAPEZIUM_ROW { i } else { i + 1 }
 }
+
+pub fn urdf_joint(joint: JointId) -> &'static UrdfJointRow {
+    let rows: &'static [UrdfJointRow; 25] = &SEED_URDF_JOINTS;
+    &rows[urdf_row(joint)]
+}
+
+const fn same_name(a: &str, b: &str) -> bool {
+    let (a, b) = (a.as_bytes(), b.as_bytes());
+    if a.len() != b.len() {
+        return false;
+    }
+    let mut i = 0;
+    while i < a.len() {
+        if a[i] != b[i] {
+            return false;
+        }
+        i += 1;
+    }
+    true
+}
+
+// Every joint finds its own row, and the trapezium is where `URDF_TRAPEZIUM` takes it from.
+const _: () = {
+    let mut k = 0;
+    while k < JointId::ALL.len() {
+        let joint = JointId::ALL[k];
+        assert!(same_name(SEED_URDF_JOINTS[urdf_row(joint)].name, joint.name()));
+        k += 1;
+    }
+    assert!(same_name(URDF_TRAPEZIUM.name, "trapezium"));
+};
 
 /// Thumb tip beyond the IP joint along the MCP->IP direction (DESIGN.md section 3).
 pub const THUMB_DISTAL_CM: f64 = 2.51;
@@ -570,7 +606,7 @@ mod tests {
     #[test]
     fn every_joint_has_a_urdf_row() {
         for j in JointId::ALL {
-            assert_eq!(urdf_joint(j.name()).name, j.name());
+            assert_eq!(urdf_joint(j).name, j.name());
         }
     }
 }

@@ -47,7 +47,7 @@ impl Finger {
     pub const fn joint_count(self) -> usize {
         match self {
             Finger::Thumb => 4,
-            _ => 5,
+            Finger::Index | Finger::Middle | Finger::Ring | Finger::Little => 5,
         }
     }
 

@@ -253,6 +253,10 @@ pub struct HandModel {
 
 impl HandModel {
     /// The seed's median male right hand with the paper's presets.
+    #[expect(
+        clippy::expect_used,
+        reason = "the default tables are compiled in, and the tests build the model from them"
+    )]
     pub fn default_median_male() -> HandModel {
         HandModelBuilder::median_male()
             .build()
@@ -374,9 +378,13 @@ impl HandModelBuilder {
             lengths: row.l_cm.map(|l| l / 100.0),
             betas: row.beta_deg.map(f64::to_radians),
         });
-        let offset = |name| Vector3::from(defaults::urdf_joint(name).origin_xyz);
+        let offset = |joint| Vector3::from(defaults::urdf_joint(joint).origin_xyz);
         let thumb = ThumbGeometry {
-            offsets: [offset("ThumbTMC_AA"), offset("ThumbMCP"), offset("ThumbIP")],
+            offsets: [
+                offset(JointId::ThumbTMC_AA),
+                offset(JointId::ThumbMCP),
+                offset(JointId::ThumbIP),
+            ],
             distal: defaults::THUMB_DISTAL_CM / 100.0,
         };
         let anatomical =
@@ -422,7 +430,7 @@ impl HandModelBuilder {
     fn long_finger(&mut self, finger: Finger) -> Result<&mut FingerGeometry, ModelError> {
         match finger {
             Finger::Thumb => Err(ModelError::NotALongFinger(finger)),
-            f => Ok(&mut self.fingers[f.index()]),
+            f @ (Finger::Index | Finger::Middle | Finger::Ring | Finger::Little) => Ok(&mut self.fingers[f.index()]),
         }
     }
 
@@ -531,23 +539,31 @@ impl HandModelBuilder {
             anatomical: self.anatomical,
             safe: self.safe,
         };
-        let mut modalities = Vec::with_capacity(5);
-        for (modality, set) in Modality::ALL.into_iter().zip(self.couplings) {
+        let modality_model = |modality: Modality, set: CouplingSet| -> Result<ModalityModel, ModelError> {
             let resolved = set
                 .resolve()
                 .map_err(|source| ModelError::Coupling { modality, source })?;
             let bounds =
                 effective_bounds(&resolved, &set, &limits).map_err(|source| ModelError::Rom { modality, source })?;
             let frozen_outside_safe = frozen_outside_safe(&resolved, &limits);
-            modalities.push(ModalityModel {
+            Ok(ModalityModel {
                 modality,
                 set,
                 resolved,
                 bounds,
                 frozen_outside_safe,
-            });
-        }
-        let modalities: [ModalityModel; 5] = modalities.try_into().expect("one entry per modality was pushed");
+            })
+        };
+        // One per modality, in `Modality::ALL` order; the first error stops the build.
+        let [m0, m1, m2, m3, m4] = Modality::ALL;
+        let [s0, s1, s2, s3, s4] = self.couplings;
+        let modalities = [
+            modality_model(m0, s0)?,
+            modality_model(m1, s1)?,
+            modality_model(m2, s2)?,
+            modality_model(m3, s3)?,
+            modality_model(m4, s4)?,
+        ];
         Ok(HandModel {
             rules: self.rules,
             side: self.side,
@@ -580,7 +596,7 @@ fn resolve_thumb(
         GeometryRules::V2 => {
             // |o + t u| = metacarpal for the scaled offset o and the leg's URDF direction u:
             // t = -(o.u) + sqrt((o.u)^2 - |o|^2 + metacarpal^2), positive iff metacarpal > |o|.
-            let o = Vector3::from(defaults::urdf_joint("ThumbTMC_AA").origin_xyz) * palm_scale;
+            let o = Vector3::from(defaults::urdf_joint(JointId::ThumbTMC_AA).origin_xyz) * palm_scale;
             // The setter checked that `metacarpal` is finite and positive.
             if metacarpal <= o.norm() {
                 return Err(ModelError::ThumbMetacarpalTooShort {
@@ -640,13 +656,12 @@ fn validate_axis(joint: JointId, axis: Vector3<f64>, default: Vector3<f64>) -> R
 /// thumb (whose joint frames keep the trapezium orientation).
 pub fn default_local_axis(joint: JointId) -> Vector3<f64> {
     match joint.finger() {
-        Finger::Thumb => Vector3::from(defaults::urdf_joint(joint.name()).axis).normalize(),
-        _ => Vector3::z(),
+        Finger::Thumb => Vector3::from(defaults::urdf_joint(joint).axis).normalize(),
+        Finger::Index | Finger::Middle | Finger::Ring | Finger::Little => Vector3::z(),
     }
 }
 
-fn urdf_origin(name: &str, palm_scale: f64) -> Frame {
-    let row = defaults::urdf_joint(name);
+fn urdf_origin(row: &defaults::UrdfJointRow, palm_scale: f64) -> Frame {
     let [r, p, y] = row.origin_rpy;
     Frame::from_parts(
         Translation3::from(Vector3::from(row.origin_xyz) * palm_scale),
@@ -660,12 +675,11 @@ fn urdf_origin(name: &str, palm_scale: f64) -> Frame {
 /// base at -beta1 (Table 5), so with `base_beta1` = the default beta1 a model's own beta1 turns
 /// it by (default beta1 - beta1) from the URDF's MCP direction ([`GeometryRules::V2`]).
 pub fn finger_base(finger: Finger, base_beta1: f64, palm_scale: f64) -> Frame {
-    let cmc_name = finger.joints()[0].name();
-    let mcp_name = finger.joints()[1].name();
-    let cmc = urdf_origin(cmc_name, palm_scale);
-    let axis = cmc.rotation * Vector3::from(defaults::urdf_joint(cmc_name).axis).normalize();
-    let mcp_centre =
-        cmc * nalgebra::Point3::from(Vector3::from(defaults::urdf_joint(mcp_name).origin_xyz) * palm_scale);
+    let cmc_row = defaults::urdf_joint(finger.joints()[0]);
+    let mcp_row = defaults::urdf_joint(finger.joints()[1]);
+    let cmc = urdf_origin(cmc_row, palm_scale);
+    let axis = cmc.rotation * Vector3::from(cmc_row.axis).normalize();
+    let mcp_centre = cmc * nalgebra::Point3::from(Vector3::from(mcp_row.origin_xyz) * palm_scale);
     let p_cmc = cmc.translation.vector;
     let origin = p_cmc + axis * axis.dot(&(mcp_centre.coords - p_cmc));
     let x0 = (mcp_centre.coords - origin).normalize();
@@ -691,7 +705,7 @@ fn default_chain(
 ) -> Chain {
     match finger {
         Finger::Thumb => thumb_chain(thumb, palm_scale),
-        f => {
+        f @ (Finger::Index | Finger::Middle | Finger::Ring | Finger::Little) => {
             let g = &fingers[f.index()];
             let (links, tip) = table5_links(g.lengths, g.betas);
             let base_beta1 = match rules {
@@ -705,7 +719,7 @@ fn default_chain(
 
 /// The thumb from the seed URDF: trapezium frame, joint origins along the offsets, tip beyond IP.
 fn thumb_chain(thumb: &ThumbGeometry, palm_scale: f64) -> Chain {
-    let trapezium = urdf_origin("trapezium", palm_scale);
+    let trapezium = urdf_origin(defaults::URDF_TRAPEZIUM, palm_scale);
     let rot = trapezium.rotation;
     let mut neutral = [trapezium; 4];
     let mut at = trapezium.translation.vector;

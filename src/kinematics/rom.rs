@@ -166,21 +166,21 @@ pub struct RomViolation {
 
 impl fmt::Display for RomViolation {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self.side {
-            BoundSide::NotFinite => write!(f, "{} = {} is not a finite angle", self.joint, self.value),
-            side => write!(
-                f,
-                "{} = {:.6} rad ({:.3} deg) is {} its {} bound {:.6} rad ({:.3} deg), set by the {}",
-                self.joint,
-                self.value,
-                self.value.to_degrees(),
-                if side == BoundSide::Lower { "below" } else { "above" },
-                if side == BoundSide::Lower { "lower" } else { "upper" },
-                self.limit.value,
-                self.limit.value.to_degrees(),
-                self.limit.source
-            ),
-        }
+        let (relation, bound) = match self.side {
+            BoundSide::NotFinite => return write!(f, "{} = {} is not a finite angle", self.joint, self.value),
+            BoundSide::Lower => ("below", "lower"),
+            BoundSide::Upper => ("above", "upper"),
+        };
+        write!(
+            f,
+            "{} = {:.6} rad ({:.3} deg) is {relation} its {bound} bound {:.6} rad ({:.3} deg), set by the {}",
+            self.joint,
+            self.value,
+            self.value.to_degrees(),
+            self.limit.value,
+            self.limit.value.to_degrees(),
+            self.limit.source
+        )
     }
 }
 

@@ -133,8 +133,11 @@ pub fn export_urdf(model: &HandModel, modality: Modality, robot_name: &str) -> S
             parent = j.name();
             previous = Some(neutral);
         }
-        let last = previous.expect("every chain has at least one joint");
-        let tip = last.inverse() * chain.neutral_tip();
+        // Relative to the last joint, as every origin above (to the wrist for a chain without one).
+        let tip = match previous {
+            None => chain.neutral_tip(),
+            Some(last) => last.inverse() * chain.neutral_tip(),
+        };
         let _ = writeln!(out, "  <joint name=\"{}_joint\" type=\"fixed\">", tip_link(finger));
         let _ = writeln!(out, "    <parent link=\"{parent}\"/>");
         let _ = writeln!(out, "    <child link=\"{}\"/>", tip_link(finger));

@@ -327,8 +327,23 @@ pub fn series_chart(title: String, series: &[MetricSeries]) -> Chart {
                 y_include: match key {
                     // Room above 100 % so the "excellent" band shows.
                     MetricKind::TamPercent => vec![0.0, 110.0],
-                    _ if unit == "%" => vec![0.0, 100.0],
-                    _ => Vec::new(),
+                    MetricKind::JointRange
+                    | MetricKind::JointMin
+                    | MetricKind::JointMax
+                    | MetricKind::JointPeakSpeed
+                    | MetricKind::Tam
+                    | MetricKind::StricklandPercent
+                    | MetricKind::Sparc
+                    | MetricKind::Ldlj
+                    | MetricKind::Repetitions
+                    | MetricKind::SamplesOutsideSafe
+                    | MetricKind::CouplingRatio => {
+                        if unit == "%" {
+                            vec![0.0, 100.0]
+                        } else {
+                            Vec::new()
+                        }
+                    }
                 },
                 full_width: true,
             });

@@ -69,7 +69,8 @@ fn aaos_joint(j: JointId) -> Option<&'static str> {
         IndexDIP | MiddleDIP | RingDIP | LittleDIP => "finger DIP",
         ThumbMCP => "thumb MCP",
         ThumbIP => "thumb IP",
-        _ => return None,
+        IndexCMC | IndexMCP_AA | MiddleCMC | MiddleMCP_AA | RingCMC | RingMCP_AA | LittleCMC | LittleMCP_AA
+        | ThumbTMC_FE | ThumbTMC_AA => return None,
     })
 }
 

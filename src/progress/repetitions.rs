@@ -43,7 +43,7 @@ pub fn rising_swings(signal: impl IntoIterator<Item = f64>, hysteresis: f64) -> 
                 swing = Swing::Falling;
                 lo = x;
             }
-            _ => {}
+            Swing::Undecided | Swing::Rising | Swing::Falling => {}
         }
         // The running extremes of the swing in progress (both while undecided).
         match swing {

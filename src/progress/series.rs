@@ -509,7 +509,17 @@ fn series_of(sessions: &[Indexed], metric: MetricSelector) -> MetricSeries {
         MetricKind::Tam => last_tam_normal
             .filter(|n| n.is_finite() && *n > 0.0)
             .map(|n| (n * TAM_GOOD_PERCENT / 100.0, n)),
-        _ => normal_band(&metric),
+        MetricKind::JointRange
+        | MetricKind::JointMin
+        | MetricKind::JointMax
+        | MetricKind::JointPeakSpeed
+        | MetricKind::TamPercent
+        | MetricKind::StricklandPercent
+        | MetricKind::Sparc
+        | MetricKind::Ldlj
+        | MetricKind::Repetitions
+        | MetricKind::SamplesOutsideSafe
+        | MetricKind::CouplingRatio => normal_band(&metric),
     };
     MetricSeries {
         metric,
@@ -532,7 +542,7 @@ pub fn normal_band(metric: &MetricSelector) -> Option<(f64, f64)> {
         MetricKind::Tam => {
             let normal = match metric.finger? {
                 Finger::Thumb => THUMB_TAM_NORMAL_DEG,
-                _ => super::TAM_NORMAL_DEG,
+                Finger::Index | Finger::Middle | Finger::Ring | Finger::Little => super::TAM_NORMAL_DEG,
             };
             Some((normal * TAM_GOOD_PERCENT / 100.0, normal))
         }

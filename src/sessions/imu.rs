@@ -181,31 +181,23 @@ impl Segment {
 
     /// The next segment towards the hand; `None` for the hand itself.
     pub fn parent(self) -> Option<Segment> {
-        match self {
-            Segment::Hand => None,
-            s if s.level() == 1 => Some(Segment::Hand),
-            s => Segment::from_number(s.number() - 1),
+        // Only the hand has no finger.
+        self.finger()?;
+        if self.level() == 1 {
+            Some(Segment::Hand)
+        } else {
+            Segment::from_number(self.number() - 1)
         }
     }
 
     /// The joints between this segment and its parent, proximal first (empty for the hand):
     /// one hinge, or a two-axis joint (MCP_FE, MCP_AA or TMC_FE, TMC_AA).
     pub fn joints(self) -> &'static [JointId] {
-        let Some(parent) = self.parent() else {
+        // Only the hand has neither.
+        let (Some(finger), Some(parent)) = (self.finger(), self.parent()) else {
             return &[];
         };
-        let finger = self
-            .finger()
-            .expect("only the hand has no finger, and it has no parent");
         &finger.joints()[parent.chain_joints_proximal()..self.chain_joints_proximal()]
-    }
-
-    /// The segment distal of a joint's group (the one the joint moves relative to its parent).
-    pub fn distal_of(joint: JointId) -> Segment {
-        Segment::ALL
-            .into_iter()
-            .find(|s| s.joints().contains(&joint))
-            .expect("every joint lies in exactly one segment's group")
     }
 }
 
@@ -571,7 +563,7 @@ mod tests {
         for f in Finger::ALL {
             let (j1, j2) = match f {
                 Finger::Thumb => (JointId::ThumbTMC_FE, JointId::ThumbTMC_AA),
-                _ => (f.joints()[1], f.joints()[2]),
+                Finger::Index | Finger::Middle | Finger::Ring | Finger::Little => (f.joints()[1], f.joints()[2]),
             };
             let chain = plain.chain(f);
             let (i1, i2) = (j1.position_in_chain(), j2.position_in_chain());
@@ -616,7 +608,8 @@ mod tests {
         assert_eq!(Segment::MiddleDistal.parent(), Some(Segment::MiddleMiddle));
         // Every joint in exactly one group, and the groups follow the chain.
         for j in JointId::ALL {
-            let s = Segment::distal_of(j);
+            // The segment distal of the joint's group (the one the joint moves).
+            let s = Segment::ALL.into_iter().find(|s| s.joints().contains(&j)).unwrap();
             assert_eq!(s.finger(), Some(j.finger()));
             assert_eq!(Segment::ALL.iter().filter(|s| s.joints().contains(&j)).count(), 1);
         }

@@ -297,7 +297,9 @@ impl SampleConverter {
         }
         let mut joints = match self.conversion {
             Conversion::JointAngles => None,
-            _ => Some(Vec::with_capacity(n * JOINT_COUNT)),
+            Conversion::Coordinates | Conversion::Fingertips { .. } | Conversion::Imu { .. } => {
+                Some(Vec::with_capacity(n * JOINT_COUNT))
+            }
         };
         let mut residuals = matches!(self.conversion, Conversion::Fingertips { .. }).then(|| Vec::with_capacity(n));
         let mut outside_anatomical = Vec::with_capacity(n);

@@ -777,7 +777,9 @@ impl ModelRepository for SqliteStore {
         let clinic = caller.clinic;
         let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
             IdempotentResult::ModelVersion { patient, version } => Some((patient, version)),
-            _ => None,
+            IdempotentResult::Patient(_) | IdempotentResult::Recording { .. } | IdempotentResult::Session { .. } => {
+                None
+            }
         })
         .await?;
         if let Some(version) = replay {

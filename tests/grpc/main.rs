@@ -1,6 +1,16 @@
 //! Integration tests: the real server on port 0 with a fresh SQLite file, called through the
 //! generated client.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+#![allow(
+    clippy::wildcard_enum_match_arm,
+    reason = "test code: a match that expects one variant fails the test on any other"
+)]
+
 mod auth;
 mod calibration;
 mod geometry;

@@ -87,7 +87,9 @@ impl RecordingRepository for SqliteStore {
         let clinic = caller.clinic;
         let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
             IdempotentResult::Recording { patient, recording } => Some((patient, recording)),
-            _ => None,
+            IdempotentResult::Patient(_) | IdempotentResult::ModelVersion { .. } | IdempotentResult::Session { .. } => {
+                None
+            }
         })
         .await?;
         if let Some(recording) = replay {

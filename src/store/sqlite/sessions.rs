@@ -205,7 +205,9 @@ impl SessionRepository for SqliteStore {
         let clinic = caller.clinic;
         let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
             IdempotentResult::Session { patient, session } => Some((patient, session)),
-            _ => None,
+            IdempotentResult::Patient(_)
+            | IdempotentResult::ModelVersion { .. }
+            | IdempotentResult::Recording { .. } => None,
         })
         .await?;
         if let Some(session) = replay {

@@ -669,18 +669,20 @@ async fn batch_ik(channel: Channel, auth: BearerAuth) -> Result<BatchStats, BoxE
     let m = model.modality(Modality::Circular);
     let problems: Vec<proto::IkProblem> = (0..PAPER_GRID_LEN)
         .map(|i| {
-            let theta = m.joint_angles(&paper_grid_q(&model, i)).expect("grid q is in range");
+            let theta = m
+                .joint_angles(&paper_grid_q(&model, i))
+                .map_err(|e| format!("paper grid point {i} is outside the range of motion: {e}"))?;
             let p = model.tip_position(Finger::Index, &theta);
-            proto::IkProblem {
+            Ok(proto::IkProblem {
                 targets: vec![proto::IkTarget {
                     finger: finger_to_proto(Finger::Index),
                     position: Some(proto::Vector3 { x: p.x, y: p.y, z: p.z }),
                     orientation: None,
                 }],
                 seed: Vec::new(),
-            }
+            })
         })
-        .collect();
+        .collect::<Result<_, String>>()?;
     let request = proto::BatchInverseKinematicsRequest {
         model: Some(proto::ModelRef {
             source: Some(proto::model_ref::Source::InlineSpec(proto::ModelSpec {

@@ -48,7 +48,7 @@ use std::future::Future;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use clap::Parser;
@@ -64,6 +64,18 @@ use serde_json::json;
 use tonic::transport::Endpoint;
 use tonic::{Code, Status};
 use tonic_types::StatusExt;
+
+/// Locking the shared bookkeeping. A poisoned lock only says that another task panicked while it
+/// held it; the lists and counters inside are still the run's record, so they are used as they are.
+trait Locked<T> {
+    fn locked(&self) -> MutexGuard<'_, T>;
+}
+
+impl<T> Locked<T> for Mutex<T> {
+    fn locked(&self) -> MutexGuard<'_, T> {
+        self.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+}
 
 #[derive(Debug, Parser)]
 #[command(
@@ -358,7 +370,7 @@ impl Shared {
         if matches!(kind, Kind::Error) && n >= self.max_errors {
             self.stop.store(true, Ordering::Relaxed);
         }
-        let mut p = self.problems.lock().unwrap();
+        let mut p = self.problems.locked();
         if p.shown.len() < SHOWN_PROBLEMS {
             let line = format!("{label} (clinic {clinic}): {msg}");
             eprintln!("soak: {line}");
@@ -368,7 +380,7 @@ impl Shared {
 
     /// Which clinic created this patient, if any did.
     fn owner_of(&self, name: &str) -> Option<usize> {
-        self.clinics.iter().position(|c| c.lock().unwrap().known.contains(name))
+        self.clinics.iter().position(|c| c.locked().known.contains(name))
     }
 
     fn reference_prefix(&self, clinic: usize) -> String {
@@ -657,7 +669,7 @@ impl Worker {
             if other == clinic {
                 continue;
             }
-            let c = shared.clinics[other].lock().unwrap();
+            let c = shared.clinics[other].locked();
             let list = if versions { &c.versions } else { &c.patients };
             if list.is_empty() {
                 continue;
@@ -677,7 +689,7 @@ impl Worker {
             if other == clinic {
                 continue;
             }
-            let mut c = self.shared().clinics[other].lock().unwrap();
+            let mut c = self.shared().clinics[other].locked();
             let c = &mut *c;
             let (ids, taken) = if versions {
                 (&c.version_request_ids, &mut c.version_ids_taken)
@@ -754,7 +766,15 @@ impl Worker {
             | Op::CrossUpdatePatient
             | Op::CrossDeletePatient
             | Op::CrossCreateModelVersion => self.cross(op).await,
-            _ => {}
+            // Not in MIX: the calls the steps above make as their second or final part.
+            Op::CreatePatientReplay
+            | Op::UpdatePatientStaleEtag
+            | Op::GetDeletedPatient
+            | Op::FanOutGetPatient
+            | Op::CreateModelVersionReplay
+            | Op::FinalListPatients
+            | Op::FinalListModelVersions
+            | Op::FinalGetDeleted => {}
         }
     }
 
@@ -823,7 +843,7 @@ impl Worker {
                 .error(format!("{}: a new patient has a known name {}", op.name(), p.name));
         }
         {
-            let mut c = self.shared().clinics[self.caller.clinic].lock().unwrap();
+            let mut c = self.shared().clinics[self.caller.clinic].locked();
             c.known.insert(p.name.clone());
             c.patients.push(p.name.clone());
             if foreign.is_none() {
@@ -1155,7 +1175,7 @@ impl Worker {
                             p.clinic_reference
                         ));
                     } else {
-                        self.shared().pending.lock().unwrap().push((clinic, p.name.clone()));
+                        self.shared().pending.locked().push((clinic, p.name.clone()));
                     }
                 }
             }
@@ -1223,7 +1243,7 @@ impl Worker {
         }
         self.patients[i].versions.push(own.clone());
         {
-            let mut c = self.shared().clinics[self.caller.clinic].lock().unwrap();
+            let mut c = self.shared().clinics[self.caller.clinic].locked();
             c.versions.push(v.name.clone());
             if foreign.is_none() {
                 c.version_request_ids.push(request_id.clone());
@@ -1281,13 +1301,15 @@ impl Worker {
         let patient = self.patients[i].clone();
         let (op, version, source) = if latest {
             let n = self.caller.rng.random_range(0..patient.versions.len());
-            let side = patient.versions[n].side;
+            let drawn = &patient.versions[n];
+            let side = drawn.side;
+            // The drawn version is of this side, so the search finds it or a newer one.
             let newest = patient
                 .versions
                 .iter()
                 .rev()
                 .find(|v| v.side == side)
-                .expect("a version of this side exists")
+                .unwrap_or(drawn)
                 .clone();
             (
                 Op::ForwardKinematicsLatest,
@@ -1467,7 +1489,26 @@ impl Worker {
                     .await;
                 self.caller.expect_not_found(op, &what, r);
             }
-            _ => {}
+            // Only the cross-clinic operations come here.
+            Op::CreatePatient
+            | Op::CreatePatientReplay
+            | Op::CreatePatientForeignRequestId
+            | Op::UpdatePatient
+            | Op::UpdatePatientStaleEtag
+            | Op::DeletePatient
+            | Op::GetDeletedPatient
+            | Op::GetPatient
+            | Op::FanOutGetPatient
+            | Op::ListPatients
+            | Op::CreateModelVersion
+            | Op::CreateModelVersionReplay
+            | Op::CreateModelVersionForeignRequestId
+            | Op::GetModelVersion
+            | Op::ForwardKinematics
+            | Op::ForwardKinematicsLatest
+            | Op::FinalListPatients
+            | Op::FinalListModelVersions
+            | Op::FinalGetDeleted => {}
         }
     }
 }
@@ -1827,11 +1868,7 @@ async fn run(args: Args, keys: Vec<(String, String)>) -> Result<bool, BoxError> 
                 return Err(format!("two clinics list the same patient {n} (are two keys of one clinic?)").into());
             }
         }
-        shared.clinics[clinic]
-            .lock()
-            .unwrap()
-            .known
-            .extend(names.iter().cloned());
+        shared.clinics[clinic].locked().known.extend(names.iter().cloned());
         preexisting.push(names);
     }
     // The setup listing is not part of the measured mix.
@@ -1913,7 +1950,7 @@ async fn run(args: Args, keys: Vec<(String, String)>) -> Result<bool, BoxError> 
     // Final check, the clinics in parallel.
     let t_final = Instant::now();
     let mut pending_by_clinic: Vec<Vec<String>> = vec![Vec::new(); n_clinics];
-    for (clinic, name) in std::mem::take(&mut *shared.pending.lock().unwrap()) {
+    for (clinic, name) in std::mem::take(&mut *shared.pending.locked()) {
         pending_by_clinic[clinic].push(name);
     }
     let mut checks = Vec::new();
@@ -2018,7 +2055,7 @@ async fn run(args: Args, keys: Vec<(String, String)>) -> Result<bool, BoxError> 
             "; no call was rate limited (--require-rate-limited)"
         }
     );
-    let shown = shared.problems.lock().unwrap().shown.clone();
+    let shown = shared.problems.locked().shown.clone();
     if !shown.is_empty() {
         println!("first problems:");
         for p in &shown {
