@@ -70,7 +70,7 @@ mod tests {
 
     #[test]
     fn the_padded_key_gives_the_mac_of_the_key_itself() {
-        for key in [[0u8; 32], [7; 32], std::array::from_fn(|i| i as u8 * 9 + 1)] {
+        for key in [[0u8; 32], [7; 32], std::array::from_fn(|i| (i * 7 + 1) as u8)] {
             let mut from_slice = <Hmac<Sha256> as Mac>::new_from_slice(&key).unwrap();
             let mut padded = PageTokens::new(key).mac();
             from_slice.update(b"patients\x00123:abc");
