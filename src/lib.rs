@@ -13,6 +13,7 @@ pub mod domain;
 pub mod kinematics;
 pub mod net;
 pub mod progress;
+pub mod service;
 pub mod sessions;
 pub mod startup;
 pub mod store;

@@ -10,6 +10,7 @@ use tonic_types::{ErrorDetails, StatusExt};
 use crate::calibration::identify::CalibrationError;
 use crate::domain::FieldError;
 use crate::kinematics::{BoundSide, Modality, RomViolation};
+use crate::service::ServiceError;
 use crate::store::StoreError;
 
 /// `ErrorInfo.domain` of every error this service produces.
@@ -95,6 +96,32 @@ pub enum ApiError {
     /// A stored model that no longer builds (a bug or corruption, never the caller's fault).
     #[error("stored model cannot be built: {0}")]
     CorruptModel(String),
+    /// A failure of the service itself, neither the caller's nor the store's.
+    #[error("internal error: {what}: {detail}")]
+    Internal { what: &'static str, detail: String },
+}
+
+/// Every use-case error by its own variant, so the status table below stays the one table.
+impl From<ServiceError> for ApiError {
+    fn from(e: ServiceError) -> ApiError {
+        match e {
+            ServiceError::Field(f) => ApiError::Field(f),
+            ServiceError::OutOfRom { field, violation } => ApiError::OutOfRom { field, violation },
+            ServiceError::FrozenOutsideSafe { modality, violation } => {
+                ApiError::FrozenOutsideSafe { modality, violation }
+            }
+            ServiceError::Limit { field, reason } => ApiError::Limit { field, reason },
+            ServiceError::Store(s) => ApiError::Store(s),
+            ServiceError::RecordingUnfit(c) => ApiError::RecordingUnfit(c),
+            ServiceError::Precondition { field, code, reason } => ApiError::Precondition { field, code, reason },
+            ServiceError::Conflict { field, code, reason } => ApiError::Conflict { field, code, reason },
+            ServiceError::CorruptModel(m) => ApiError::CorruptModel(m),
+            ServiceError::Internal { what, source } => ApiError::Internal {
+                what,
+                detail: source.to_string(),
+            },
+        }
+    }
 }
 
 impl ApiError {
@@ -288,6 +315,18 @@ impl From<ApiError> for Status {
                     "MODEL_CORRUPT",
                     "internal error: stored model".to_owned(),
                     none(),
+                    None,
+                )
+            }
+            // The detail goes to the log; the caller learns what failed, not how.
+            ApiError::Internal { what, .. } => {
+                tracing::error!(error = %message, "internal failure");
+                let meta = HashMap::from([("what".to_owned(), what.to_owned())]);
+                status(
+                    Code::Internal,
+                    "INTERNAL_ERROR",
+                    format!("internal error: {what}"),
+                    meta,
                     None,
                 )
             }

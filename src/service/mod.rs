@@ -1,0 +1,7 @@
+//! The use cases, transport-free (DESIGN.md section 1): what the api handlers, the CLI and the
+//! tools call. Takes and returns domain types; imports the core and the store, never tonic,
+//! prost or the generated proto types.
+
+pub mod error;
+
+pub use error::{ServiceError, ServiceResult};
