@@ -8,11 +8,13 @@ file's first `#[cfg(test)]` is left out: tests may reach across. Fails on
   - a cycle between files, and
   - an import of a module of a higher layer (the table below; ARCHITECTURE.md explains it).
 
-`python3 scripts/ci/layers.py` checks; `--print` also prints the module graph.
+`python3 scripts/ci/layers.py` checks; `--print` also prints the module graph; `--selftest`
+runs the check on scratch trees.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import sys
 from pathlib import Path
@@ -35,7 +37,36 @@ LAYERS: list[tuple[str, list[str]]] = [
 ]
 
 ROOT = Path(__file__).resolve().parents[2]
-SRC = ROOT / "src"
+SRC = Path(os.environ.get("LAYERS_SRC", ROOT / "src"))
+
+
+def selftest() -> int:
+    """The check on scratch trees: a clean one passes, a cycle and an import up a layer fail."""
+    import subprocess
+    import tempfile
+
+    cases = {
+        "clean": ({"lib.rs": "pub mod kinematics; pub mod store;", "kinematics/mod.rs": "pub mod a;\npub use a::X;",
+                   "kinematics/a.rs": "pub struct X;", "store/mod.rs": "use crate::kinematics::X;"}, 0),
+        "file cycle": ({"lib.rs": "", "kinematics/mod.rs": "", "kinematics/a.rs": "use super::b::Y;",
+                        "kinematics/b.rs": "use crate::kinematics::a::X;"}, 1),
+        "up a layer": ({"lib.rs": "", "kinematics/mod.rs": "use crate::store::Repo;", "store/mod.rs": ""}, 1),
+        "test code may reach up": ({"lib.rs": "", "store/mod.rs": "",
+                                    "kinematics/mod.rs": "#[cfg(test)]\nmod tests { use crate::store::Repo; }"}, 0),
+    }
+    failed = 0
+    for label, (files, want) in cases.items():
+        with tempfile.TemporaryDirectory() as tmp:
+            for rel, text in files.items():
+                path = Path(tmp) / rel
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(text + "\n")
+            (Path(tmp) / "main.rs").write_text("fn main() {}\n")
+            got = subprocess.run([sys.executable, __file__], env={"LAYERS_SRC": tmp}, capture_output=True).returncode
+        ok = got == want
+        failed += not ok
+        print(f"layers self-test {label}: exit {got}, expected {want}: {'ok' if ok else 'WRONG'}")
+    return 1 if failed else 0
 
 
 def module_of(path: Path) -> tuple[str, ...]:
@@ -220,6 +251,8 @@ def name(module: tuple[str, ...]) -> str:
 
 
 def main() -> int:
+    if "--selftest" in sys.argv:
+        return selftest()
     tree = Tree()
     graph = {m: tree.imports(m, f) for m, f in tree.files.items()}
     graph[("main",)] = tree.imports(("main",), tree.main)
