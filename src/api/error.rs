@@ -81,14 +81,14 @@ pub enum ApiError {
     #[error(
         "{} for {} s; the call is closed (what was acknowledged is kept)",
         match side {
-            super::streams::IdleSide::Request => "the client's request stream sent no message",
-            super::streams::IdleSide::Answer => "the client read none of the streamed answer",
+            IdleSide::Request => "the client's request stream sent no message",
+            IdleSide::Answer => "the client read none of the streamed answer",
         },
         idle_timeout.as_secs_f64()
     )]
     StreamIdle {
         idle_timeout: std::time::Duration,
-        side: super::streams::IdleSide,
+        side: IdleSide,
     },
     /// A client stream failed to deliver a message (transport error, oversized message).
     #[error("request stream: {}", .0.message())]
@@ -122,6 +122,21 @@ impl From<ServiceError> for ApiError {
             },
         }
     }
+}
+
+/// Which side of a stream was idle when the idle limit ended it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IdleSide {
+    /// The client sent no message on its request stream.
+    Request,
+    /// The client read nothing of the streamed answer.
+    Answer,
+}
+
+/// tonic's answer to a request over the message-size limit (OUT_OF_RANGE, which the oversize
+/// layer and this table turn into RESOURCE_EXHAUSTED).
+pub fn is_oversize(s: &Status) -> bool {
+    s.code() == Code::OutOfRange && s.message().contains("message length too large")
 }
 
 impl ApiError {
@@ -207,8 +222,8 @@ impl From<ApiError> for Status {
             // deadline, and the reason tells the two apart. Clients retry both by resuming.
             ApiError::StreamIdle { idle_timeout, side } => {
                 let side = match side {
-                    super::streams::IdleSide::Request => "request",
-                    super::streams::IdleSide::Answer => "answer",
+                    IdleSide::Request => "request",
+                    IdleSide::Answer => "answer",
                 };
                 let meta = HashMap::from([
                     ("idle_timeout_ms".to_owned(), idle_timeout.as_millis().to_string()),
@@ -240,7 +255,7 @@ impl From<ApiError> for Status {
                 status(Code::Aborted, code, message, meta, Some(&field))
             }
             ApiError::Stream(s) => {
-                let (code, reason) = if crate::api::oversize::is_oversize(&s) {
+                let (code, reason) = if is_oversize(&s) {
                     (Code::ResourceExhausted, "MESSAGE_TOO_LARGE")
                 } else {
                     (s.code(), "STREAM_ERROR")

@@ -10,7 +10,7 @@ use std::task::{Context, Poll};
 use tonic::{Code, Status};
 use tonic_types::{ErrorDetails, StatusExt};
 
-use super::error::ERROR_DOMAIN;
+use super::error::{ERROR_DOMAIN, is_oversize};
 
 #[derive(Debug, Clone, Copy, Default)]
 pub struct OversizeLayer;
@@ -25,10 +25,6 @@ impl<S> tower::Layer<S> for OversizeLayer {
 #[derive(Debug, Clone)]
 pub struct Oversize<S> {
     inner: S,
-}
-
-pub fn is_oversize(s: &Status) -> bool {
-    s.code() == Code::OutOfRange && s.message().contains("message length too large")
 }
 
 impl<S, Req, B> tower::Service<Req> for Oversize<S>

@@ -19,7 +19,7 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::Status;
 
 use super::auth::KeyWatch;
-use super::error::{ApiError, ApiResult};
+use super::error::{ApiError, ApiResult, IdleSide};
 use crate::domain::ClinicId;
 
 pub struct StreamSlots {
@@ -111,15 +111,6 @@ pub enum Cutoff {
         after: Duration,
         side: IdleSide,
     },
-}
-
-/// Which side of a stream was idle when the idle limit ended it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum IdleSide {
-    /// The client sent no message on its request stream.
-    Request,
-    /// The client read nothing of the streamed answer.
-    Answer,
 }
 
 impl Cutoff {
