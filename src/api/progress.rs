@@ -123,7 +123,8 @@ fn query(prefix: &'static str, r: &proto::GetProgressRequest) -> ApiResult<Query
         | ApiError::Conflict { .. }
         | ApiError::StreamIdle { .. }
         | ApiError::Stream(_)
-        | ApiError::CorruptModel(_)) => other,
+        | ApiError::CorruptModel(_)
+        | ApiError::Internal { .. }) => other,
     })?;
     filter.side = Some(side);
     if r.modality != 0 {
