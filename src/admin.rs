@@ -102,8 +102,9 @@ impl From<StoreError> for AdminError {
             | StoreError::SessionClosed(_)
             | StoreError::SeqGap { .. }
             | StoreError::SampleTimeNotIncreasing { .. }
-            | StoreError::SessionChanged(_)
+            | StoreError::SessionChanged { .. }
             | StoreError::Corrupt(_)
+            | StoreError::Encode { .. }
             | StoreError::Database(_)
             | StoreError::Migration(_)) => AdminError::Failure(other.to_string()),
         }
@@ -269,10 +270,11 @@ async fn backup(database: &Path, out_path: &Path) -> Result<String, AdminError> 
             | StoreError::SessionClosed(_)
             | StoreError::SeqGap { .. }
             | StoreError::SampleTimeNotIncreasing { .. }
-            | StoreError::SessionChanged(_)
+            | StoreError::SessionChanged { .. }
             | StoreError::ClinicNotFound(_)
             | StoreError::ApiKeyNotFound(_)
             | StoreError::Corrupt(_)
+            | StoreError::Encode { .. }
             | StoreError::Database(_)
             | StoreError::Migration(_)) => {
                 AdminError::Failure(format!("backup of {} failed: {other}", database.display()))
