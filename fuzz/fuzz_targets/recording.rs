@@ -1,11 +1,12 @@
-//! Arbitrary stored recordings and sample streams -> `domain::recording::decode` and the axis
+//! Arbitrary stored recordings and sample streams -> `store::codec::decode_samples` and the axis
 //! identification: never panic; a decoded blob re-encodes to the same bytes; identification
 //! answers an axis of unit length or an error.
 #![no_main]
 
 use arbitrary::Arbitrary;
 use handmodel::calibration::identify::{IdentifyOptions, OrientationRecording, identify_axis};
-use handmodel::domain::recording::{StoredHeader, decode, encode};
+use handmodel::calibration::recording::{MadgwickSettings, RecordingHeader, RecordingKind};
+use handmodel::store::codec::{decode_samples, encode_samples};
 use libfuzzer_sys::fuzz_target;
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
 
@@ -32,20 +33,22 @@ fn q(v: [i8; 4]) -> UnitQuaternion<f64> {
 }
 
 fuzz_target!(|input: Input| {
-    let header = StoredHeader {
+    let header = RecordingHeader {
         proximal_mounting: None,
         distal_mounting: None,
-        sample_rate_hz: input.raw.then_some(input.rate),
-        madgwick_gain: input.raw.then_some(input.gain),
+        madgwick: input.raw.then_some(MadgwickSettings {
+            sample_rate_hz: input.rate,
+            gain: input.gain,
+        }),
         proximal_mag: input.proximal_mag,
         distal_mag: input.distal_mag,
     };
-    let kind = if input.raw { "raw" } else { "orientation" };
-    if let Ok(samples) = decode(kind, &header, input.blob)
+    let kind = if input.raw { RecordingKind::Raw } else { RecordingKind::Orientation };
+    if let Ok(samples) = decode_samples(kind, &header, input.blob)
         && input.raw
     {
         // Raw values are stored as given: the blob round-trips bit for bit.
-        assert_eq!(encode(&samples).1, input.blob);
+        assert_eq!(encode_samples(&samples), input.blob);
     }
 
     let mut t = 0.0;
