@@ -8,8 +8,7 @@ use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group};
 use handmodel::kinematics::{Finger, HandModel, JOINT_COUNT, JointId, Modality};
-use handmodel::progress::{MetricSelector, SessionPoint, build_series};
-use handmodel::sessions::SessionMetrics;
+use handmodel::progress::{MetricSelector, SessionMetrics, SessionPoint, build_series};
 use handmodel::sessions::imu::{ImuLayout, Segment};
 use handmodel::sessions::metrics::{MetricsContext, SessionSamples, compute_metrics};
 use nalgebra::UnitQuaternion;

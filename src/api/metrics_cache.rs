@@ -10,7 +10,7 @@ use uuid::Uuid;
 
 use super::bounded_cache::{BoundedCache, ReadAt};
 use crate::domain::PatientId;
-use crate::sessions::SessionMetrics;
+use crate::progress::SessionMetrics;
 use crate::store::Micros;
 
 /// A closed session: its patient, id and close time.

@@ -12,6 +12,7 @@ use super::sessions::{stored_metrics, time_filter};
 use super::tam_normal::{MetricsReader, TamNormals};
 use crate::domain::{ClinicId, PatientId, SessionName};
 use crate::kinematics::Side;
+use crate::progress::SessionMetrics;
 use crate::progress::chart::{DEFAULT_WIDTH, Rendered, check_size};
 use crate::progress::figures::{self, DefaultContext, TamNormalInUse, default_chart, default_selectors, series_chart};
 use crate::progress::report::{
@@ -19,7 +20,6 @@ use crate::progress::report::{
 };
 use crate::progress::{ChartError, MetricKind, MetricSelector, MetricSeries, SessionPoint, build_series, render};
 use crate::proto;
-use crate::sessions::SessionMetrics;
 use crate::store::{Micros, StoreError};
 
 /// Selectors one query may name.

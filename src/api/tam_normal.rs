@@ -22,8 +22,7 @@ use super::metrics_cache::MetricsCache;
 use super::sessions::stored_metrics;
 use crate::domain::{AffectedHands, ClinicId, PatientId};
 use crate::kinematics::{JOINT_COUNT, Side};
-use crate::sessions::SessionMetrics;
-use crate::sessions::metrics::graded_tam;
+use crate::progress::{SessionMetrics, graded_tam};
 use crate::store::{ClosedSessionKey, PatientRepository, SessionFilter, SessionRepository, StoreError};
 
 /// Where stored metrics and what grades them are read from (the server's store, or a database
@@ -194,8 +193,7 @@ async fn closed_metrics(
 mod tests {
     use super::*;
     use crate::kinematics::Finger;
-    use crate::progress::TamGrade;
-    use crate::sessions::metrics::{FingerMetrics, Smoothness};
+    use crate::progress::{FingerMetrics, Smoothness, TamGrade};
 
     fn finger(finger: Finger, tam_deg: f64) -> FingerMetrics {
         graded_tam(

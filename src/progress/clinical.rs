@@ -1,6 +1,6 @@
 //! Clinical range of motion scores: per joint active range, TAM with the ASSH grade, Strickland.
 
-use super::{MetricsError, check_series};
+use super::input::{MetricsError, check_series};
 
 /// Normal total active motion of a finger (MCP 85 + PIP 110 + DIP 65 degrees), the ASSH reference.
 pub const TAM_NORMAL_DEG: f64 = 260.0;

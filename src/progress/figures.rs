@@ -345,7 +345,13 @@ mod tests {
     use crate::progress::series::tests::{hundred_sessions, session_metrics};
     use crate::progress::series::{SessionPoint, build_series};
 
-    fn sessions(n: usize) -> (Vec<String>, Vec<f64>, Vec<crate::sessions::SessionMetrics>) {
+    fn sessions(
+        n: usize,
+    ) -> (
+        Vec<String>,
+        Vec<f64>,
+        Vec<crate::progress::session_metrics::SessionMetrics>,
+    ) {
         let names = (0..n).map(|k| format!("patients/p/sessions/s{k}")).collect();
         let times = (0..n).map(|k| 1_735_689_600.0 + k as f64 * 7.0 * 86_400.0).collect();
         let metrics = (0..n)
@@ -357,7 +363,7 @@ mod tests {
     fn points<'a>(
         names: &'a [String],
         times: &[f64],
-        metrics: &'a [crate::sessions::SessionMetrics],
+        metrics: &'a [crate::progress::session_metrics::SessionMetrics],
     ) -> Vec<SessionPoint<'a>> {
         (0..names.len())
             .map(|k| SessionPoint {

@@ -12,8 +12,8 @@ use std::fmt::Write;
 
 use crate::kinematics::Finger;
 
-use super::TamGrade;
 use super::chart::iso_date;
+use super::clinical::{TamGrade, tam_grade};
 use super::svg::{FONT_FAMILY, escape};
 
 /// Sessions the table lists one by one; more are summarised by week.
@@ -111,7 +111,7 @@ fn week_row(sessions: &[&ReportSession]) -> Row {
         let n = values.len() as f64;
         let tam = values.iter().map(|v| v.tam_deg).sum::<f64>() / n;
         let pct = values.iter().map(|v| v.percent_of_normal).sum::<f64>() / n;
-        fingers[f.index()] = Some((tam, pct, super::tam_grade(pct)));
+        fingers[f.index()] = Some((tam, pct, tam_grade(pct)));
     }
     let mut exercises: Vec<&str> = sessions.iter().map(|s| s.exercise.as_str()).collect();
     exercises.sort_unstable();

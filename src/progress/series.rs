@@ -31,10 +31,11 @@
 //! personalised model.
 
 use crate::kinematics::{Finger, JOINT_COUNT, JointId};
-use crate::sessions::SessionMetrics;
-use crate::sessions::metrics::{CouplingFidelity, FingerMetrics, JointMetrics};
 
-use super::{MetricsError, weekly_trend};
+use super::input::MetricsError;
+use super::reference::aaos_arc_deg;
+use super::session_metrics::{CouplingFidelity, FingerMetrics, JointMetrics, SessionMetrics, population_tam_normal};
+use super::trend::{SECONDS_PER_WEEK, weekly_trend};
 
 /// TAM "good or better" lower bound, percent of normal (ASSH good >= 75 %).
 pub const TAM_GOOD_PERCENT: f64 = 75.0;
@@ -530,14 +531,11 @@ pub fn normal_band(metric: &MetricSelector) -> Option<(f64, f64)> {
         MetricKind::TamPercent => Some((TAM_GOOD_PERCENT, 100.0)),
         MetricKind::StricklandPercent => Some((STRICKLAND_GOOD_PERCENT, 100.0)),
         MetricKind::Tam => {
-            let normal = match metric.finger? {
-                Finger::Thumb => THUMB_TAM_NORMAL_DEG,
-                _ => super::TAM_NORMAL_DEG,
-            };
+            let normal = population_tam_normal(metric.finger?);
             Some((normal * TAM_GOOD_PERCENT / 100.0, normal))
         }
         MetricKind::JointRange => {
-            let (lo, hi) = super::reference::aaos_arc_deg(metric.joint?)?;
+            let (lo, hi) = aaos_arc_deg(metric.joint?)?;
             let arc = (hi - lo).to_radians();
             Some((arc * JOINT_GOOD_FRACTION, arc))
         }
@@ -551,9 +549,6 @@ pub fn normal_band(metric: &MetricSelector) -> Option<(f64, f64)> {
         | MetricKind::CouplingRatio => None,
     }
 }
-
-/// Normal thumb TAM (MCP 60 + IP 80 degrees), as stored by the session metrics.
-const THUMB_TAM_NORMAL_DEG: f64 = 140.0;
 
 /// A joint range band's lower bound as a fraction of the normal arc (the TAM rule).
 pub const JOINT_GOOD_FRACTION: f64 = 0.75;
@@ -589,7 +584,7 @@ fn trend_of(points: &[SeriesPoint]) -> WeeklyTrend {
 /// is the same.
 fn ols_allowing_ties(t: &[f64], v: &[f64]) -> (f64, f64) {
     let n = t.len() as f64;
-    let weeks: Vec<f64> = t.iter().map(|x| x / super::SECONDS_PER_WEEK).collect();
+    let weeks: Vec<f64> = t.iter().map(|x| x / SECONDS_PER_WEEK).collect();
     let mean_x = weeks.iter().sum::<f64>() / n;
     let mean_y = v.iter().sum::<f64>() / n;
     let sxx: f64 = weeks.iter().map(|x| (x - mean_x).powi(2)).sum();
@@ -613,8 +608,8 @@ fn ols_allowing_ties(t: &[f64], v: &[f64]) -> (f64, f64) {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::progress::{SECONDS_PER_WEEK, StricklandGrade, TamGrade};
-    use crate::sessions::metrics::{Movement, Smoothness};
+    use crate::progress::clinical::{StricklandGrade, TamGrade};
+    use crate::progress::session_metrics::{Movement, Smoothness};
 
     const T0: f64 = 1_735_689_600.0; // 2025-01-01T00:00:00Z
 

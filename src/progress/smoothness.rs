@@ -14,7 +14,7 @@ use std::cell::RefCell;
 use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
 
-use super::{MetricsError, check_series};
+use super::input::{MetricsError, check_series};
 
 /// The uniform rate speed profiles are resampled to before SPARC and LDLJ (DESIGN.md section 6).
 pub const LDLJ_RESAMPLE_HZ: f64 = 100.0;

@@ -1,6 +1,6 @@
 //! Trend of a metric over time.
 
-use super::{MetricsError, check_series};
+use super::input::{MetricsError, check_series};
 
 /// Seconds in a week, the unit of [`Trend::slope_per_week`].
 pub const SECONDS_PER_WEEK: f64 = 7.0 * 24.0 * 3600.0;

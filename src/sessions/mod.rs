@@ -11,5 +11,3 @@ pub mod chunk;
 pub mod imu;
 pub mod metrics;
 pub mod samples;
-
-pub use metrics::SessionMetrics;
