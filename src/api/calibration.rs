@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
+use nalgebra::{Unit, UnitQuaternion, Vector3};
 use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::{context, key_watch};
@@ -20,7 +20,7 @@ use crate::calibration::scaling::{build_model_with_rules, coefficients_source};
 use crate::domain::recording::{self, RecordingSamples, StoredHeader};
 use crate::domain::{
     AxisOverride, CalibrationQuality, CalibrationRecord, ClinicId, ConcernKindRecord, ConcernRecord, GyroRecord,
-    HAND_LENGTH_DEFINITION, ModelVersionName, PatientId, Provenance, RecordingName, RequestId,
+    HAND_LENGTH_DEFINITION, ModelVersionName, PatientId, Provenance, RecordingName, RequestId, UnitQuat,
 };
 use crate::kinematics::model::HandModel;
 use crate::kinematics::segment_frame::override_from_segment_axis;
@@ -37,26 +37,13 @@ const DEFAULT_STATIC_S: f64 = 1.0;
 const DEFAULT_MIN_ANGLE_RAD: f64 = 5.0 * std::f64::consts::PI / 180.0;
 const DEFAULT_MADGWICK_GAIN: f64 = 0.1;
 
-/// A unit quaternion from the wire: finite, within 1e-3 of unit norm (then normalised).
+/// A unit quaternion from the wire ([`UnitQuat`]: finite, within 1e-3 of unit norm, then
+/// normalised); the field's name is only built for an error.
 fn unit_quaternion(field: impl Fn() -> String, q: Option<&proto::Quaternion>) -> ApiResult<UnitQuaternion<f64>> {
     let q = q.ok_or_else(|| ApiError::field(field(), "FIELD_REQUIRED", "is required"))?;
-    let raw = Quaternion::new(q.w, q.x, q.y, q.z);
-    if !raw.coords.iter().all(|v| v.is_finite()) {
-        return Err(ApiError::field(
-            field(),
-            "VALUE_NOT_FINITE",
-            "has a component that is not finite",
-        ));
-    }
-    let norm = raw.norm();
-    if (norm - 1.0).abs() > 1e-3 {
-        return Err(ApiError::field(
-            field(),
-            "QUATERNION_NOT_UNIT",
-            format!("norm {norm} is not within 1e-3 of 1"),
-        ));
-    }
-    Ok(UnitQuaternion::from_quaternion(raw))
+    UnitQuat::new(q.w, q.x, q.y, q.z)
+        .map(UnitQuat::get)
+        .map_err(|e| e.at(field()).into())
 }
 
 fn finite_vector(field: impl Fn() -> String, v: Option<&proto::Vector3>) -> ApiResult<Vector3<f64>> {
@@ -260,13 +247,6 @@ impl Collecting {
             Collecting::Orientation(r) => RecordingSamples::Orientation(r),
             Collecting::Raw(r) => RecordingSamples::Raw(r),
         }
-    }
-}
-
-fn side_name(side: Side) -> &'static str {
-    match side {
-        Side::Right => "right",
-        Side::Left => "left",
     }
 }
 
@@ -925,8 +905,8 @@ impl CalibrationService for Calibration {
                     code: "SIDE_MISMATCH",
                     reason: format!(
                         "the recording is of the {} hand, the version of the {}",
-                        side_name(record.side),
-                        side_name(base.side)
+                        record.side.as_str(),
+                        base.side.as_str()
                     ),
                 });
             }

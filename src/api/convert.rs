@@ -1,11 +1,12 @@
 //! Conversions between proto messages and domain/core types. Each conversion names every
 //! field it reads, so a new proto field shows up here as something to handle.
 
-use nalgebra::{Quaternion, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 
 use super::error::{ApiError, ApiResult};
 use crate::domain::{
-    AffectedHands, AxisOverride, CouplingOverride, FieldError, ModelSpec, ScalingMethod, SegmentOverride,
+    AffectedHands, AxisOverride, CouplingOverride, FieldError, HandLength, ModelSpec, QuaternionError, ScalingMethod,
+    SegmentOverride, UnitQuat,
 };
 use crate::kinematics::{Finger, Frame, JointId, Modality, Side};
 use crate::proto;
@@ -107,12 +108,12 @@ pub fn finite(field: &str, v: f64) -> ApiResult<f64> {
     if v.is_finite() {
         Ok(v)
     } else {
-        Err(ApiError::field(
-            field,
-            "VALUE_NOT_FINITE",
-            format!("{v} is not a finite number"),
-        ))
+        Err(not_finite(field, v))
     }
+}
+
+fn not_finite(field: &str, v: f64) -> ApiError {
+    ApiError::field(field, "VALUE_NOT_FINITE", format!("{v} is not a finite number"))
 }
 
 pub fn vector(field: &str, v: Option<&proto::Vector3>) -> ApiResult<Vector3<f64>> {
@@ -128,24 +129,17 @@ pub fn vector_to_proto(v: &Vector3<f64>) -> proto::Vector3 {
     proto::Vector3 { x: v.x, y: v.y, z: v.z }
 }
 
-/// A quaternion within 1e-3 of unit norm, normalised (DESIGN.md section 2).
+/// A quaternion within 1e-3 of unit norm, normalised (DESIGN.md section 2): [`UnitQuat`], a
+/// non-finite component named by its own field (`{field}.w` ...).
 pub fn quaternion(field: &str, q: &proto::Quaternion) -> ApiResult<Rotation3<f64>> {
-    let (w, x, y, z) = (
-        finite(&format!("{field}.w"), q.w)?,
-        finite(&format!("{field}.x"), q.x)?,
-        finite(&format!("{field}.y"), q.y)?,
-        finite(&format!("{field}.z"), q.z)?,
-    );
-    let raw = Quaternion::new(w, x, y, z);
-    let norm = raw.norm();
-    if (norm - 1.0).abs() > 1e-3 {
-        return Err(ApiError::field(
-            field,
-            "QUATERNION_NOT_UNIT",
-            format!("norm {norm} is not within 1e-3 of 1"),
-        ));
+    let proto::Quaternion { w, x, y, z } = *q;
+    match UnitQuat::new(w, x, y, z) {
+        Ok(u) => Ok(u.get().to_rotation_matrix()),
+        Err(QuaternionError::NotFinite { component, value }) => {
+            Err(not_finite(&format!("{field}.{}", component.as_str()), value))
+        }
+        Err(e @ QuaternionError::NotUnit { .. }) => Err(e.at(field).into()),
     }
-    Ok(UnitQuaternion::from_quaternion(raw).to_rotation_matrix())
 }
 
 pub fn pose_to_proto(f: &Frame) -> proto::Pose {
@@ -266,7 +260,8 @@ pub fn model_spec(field: &str, s: Option<&proto::ModelSpec>) -> ApiResult<ModelS
         .collect::<ApiResult<Vec<_>>>()?;
     Ok(ModelSpec {
         side: side(&f("side"), *side_value)?,
-        hand_length_m: *hand_length_m,
+        // Checked last, as the scaling did before the type did it.
+        hand_length_m: HandLength::parse(&f("hand_length_m"), *hand_length_m)?,
         hand_breadth_m: *hand_breadth_m,
         scaling_method,
         segment_overrides,
@@ -280,7 +275,7 @@ pub fn model_spec(field: &str, s: Option<&proto::ModelSpec>) -> ApiResult<ModelS
 pub fn model_spec_to_proto(s: &ModelSpec) -> proto::ModelSpec {
     proto::ModelSpec {
         side: side_to_proto(Some(s.side)),
-        hand_length_m: s.hand_length_m,
+        hand_length_m: s.hand_length_m.metres(),
         hand_breadth_m: s.hand_breadth_m,
         scaling_method: match s.scaling_method {
             ScalingMethod::Buchholz1992 => 1,

@@ -342,10 +342,7 @@ async fn chart_of(
         },
         load(reader, clinic, q)
     )?;
-    let side = match q.side {
-        Side::Left => "left",
-        Side::Right => "right",
-    };
+    let side = q.side.as_str();
     let default = q.selectors.is_empty() && q.finger.is_none() && q.joint.is_none();
     let (chart, count) = if default {
         let series = series_of(q, &loaded.found, Some(&default_selectors()));

@@ -3,7 +3,6 @@
 
 use std::sync::Arc;
 
-use nalgebra::{Quaternion, UnitQuaternion};
 use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::{context, key_watch};
@@ -18,7 +17,7 @@ use super::patients::{page_size, split_page};
 use super::streams::{Outbound, StreamClock, answers};
 use super::tam_normal::TamNormals;
 use super::{AppState, record_patient, rpc};
-use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, RequestId, SessionName};
+use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, RequestId, SessionName, UnitQuat};
 use crate::kinematics::{Finger, Modality};
 use crate::progress::SessionMetrics;
 use crate::proto;
@@ -108,24 +107,7 @@ fn mounting(field: &str, q: Option<&proto::Quaternion>) -> ApiResult<[f64; 4]> {
     let Some(q) = q else {
         return Ok([1.0, 0.0, 0.0, 0.0]);
     };
-    let raw = [q.w, q.x, q.y, q.z];
-    if !raw.iter().all(|v| v.is_finite()) {
-        return Err(ApiError::field(
-            field,
-            "VALUE_NOT_FINITE",
-            "has a component that is not finite",
-        ));
-    }
-    let norm = Quaternion::new(q.w, q.x, q.y, q.z).norm();
-    if (norm - 1.0).abs() > 1e-3 {
-        return Err(ApiError::field(
-            field,
-            "QUATERNION_NOT_UNIT",
-            format!("norm {norm} is not within 1e-3 of 1"),
-        ));
-    }
-    let u = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
-    Ok([u.w, u.i, u.j, u.k])
+    Ok(UnitQuat::parse(field, q.w, q.x, q.y, q.z)?.wxyz())
 }
 
 fn layout_error(e: LayoutError) -> ApiError {

@@ -76,12 +76,14 @@ use nalgebra::{Matrix3, Quaternion, SymmetricEigen, Unit, UnitQuaternion, Vector
 
 use crate::calibration::gyro_hinge::{HingeGyroFit, fit_hinge_gyro_from};
 use crate::calibration::{plausibility, quality};
+use crate::domain::quaternion::{self, QuaternionError, UnitQuat};
 use crate::kinematics::so3::log_quaternion;
 
 const DEG: f64 = std::f64::consts::PI / 180.0;
 
-/// Quaternions and axes whose norm is within this of 1 are normalised; others are rejected.
-pub const UNIT_NORM_TOLERANCE: f64 = 1e-3;
+/// Quaternions and axes whose norm is within this of 1 are normalised; others are rejected
+/// (the quaternion rule's own, [`UnitQuat`]).
+pub const UNIT_NORM_TOLERANCE: f64 = quaternion::UNIT_NORM_TOLERANCE;
 /// Fewest samples a recording may have.
 pub const MIN_SAMPLES: usize = 20;
 /// Shortest static stretch at the start (s).
@@ -288,8 +290,8 @@ fn input(field: &'static str, reason: impl Into<String>) -> CalibrationError {
     }
 }
 
-/// A unit quaternion from wire components (w, x, y, z): normalised when its norm is within
-/// [`UNIT_NORM_TOLERANCE`] of 1, refused when further off or not finite.
+/// A unit quaternion from wire components (w, x, y, z) by the rule of [`UnitQuat`]: normalised
+/// when its norm is within [`UNIT_NORM_TOLERANCE`] of 1, refused when further off or not finite.
 pub fn unit_quaternion(
     field: &'static str,
     w: f64,
@@ -297,18 +299,13 @@ pub fn unit_quaternion(
     y: f64,
     z: f64,
 ) -> Result<UnitQuaternion<f64>, CalibrationError> {
-    if !(w.is_finite() && x.is_finite() && y.is_finite() && z.is_finite()) {
-        return Err(input(field, format!("quaternion ({w}, {x}, {y}, {z}) is not finite")));
-    }
-    let q = Quaternion::new(w, x, y, z);
-    let n = q.norm();
-    if (n - 1.0).abs() > UNIT_NORM_TOLERANCE {
-        return Err(input(
+    UnitQuat::new(w, x, y, z).map(UnitQuat::get).map_err(|e| match e {
+        QuaternionError::NotFinite { .. } => input(field, format!("quaternion ({w}, {x}, {y}, {z}) is not finite")),
+        QuaternionError::NotUnit { norm } => input(
             field,
-            format!("quaternion ({w}, {x}, {y}, {z}) has norm {n:.6}, not within {UNIT_NORM_TOLERANCE} of 1"),
-        ));
-    }
-    Ok(UnitQuaternion::new_normalize(q))
+            format!("quaternion ({w}, {x}, {y}, {z}) has norm {norm:.6}, not within {UNIT_NORM_TOLERANCE} of 1"),
+        ),
+    })
 }
 
 /// A unit axis from wire components: normalised when its norm is within [`UNIT_NORM_TOLERANCE`]
@@ -390,18 +387,15 @@ fn check_quaternions(field: &'static str, qs: &[UnitQuaternion<f64>], n: usize) 
         return Err(input(field, format!("{} orientations for {n} timestamps", qs.len())));
     }
     for (i, q) in qs.iter().enumerate() {
-        let c = q.coords;
-        if !c.iter().all(|v| v.is_finite()) {
-            return Err(input(field, format!("sample {i} is not finite")));
-        }
-        if (c.norm() - 1.0).abs() > UNIT_NORM_TOLERANCE {
-            return Err(input(
-                field,
-                format!(
-                    "sample {i} has norm {:.6}, not within {UNIT_NORM_TOLERANCE} of 1",
-                    c.norm()
-                ),
-            ));
+        match UnitQuat::check(q) {
+            Ok(_) => {}
+            Err(QuaternionError::NotFinite { .. }) => return Err(input(field, format!("sample {i} is not finite"))),
+            Err(QuaternionError::NotUnit { norm }) => {
+                return Err(input(
+                    field,
+                    format!("sample {i} has norm {norm:.6}, not within {UNIT_NORM_TOLERANCE} of 1"),
+                ));
+            }
         }
     }
     Ok(())
@@ -413,13 +407,9 @@ fn check_mounting(
 ) -> Result<UnitQuaternion<f64>, CalibrationError> {
     match m {
         None => Ok(UnitQuaternion::identity()),
-        Some(q) => {
-            let c = q.coords;
-            if !(c.iter().all(|v| v.is_finite()) && (c.norm() - 1.0).abs() <= UNIT_NORM_TOLERANCE) {
-                return Err(input(field, "not a finite unit quaternion"));
-            }
-            Ok(UnitQuaternion::new_normalize(*q.quaternion()))
-        }
+        Some(q) => UnitQuat::check(q)
+            .map(UnitQuat::get)
+            .map_err(|_| input(field, "not a finite unit quaternion")),
     }
 }
 

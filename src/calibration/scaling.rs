@@ -7,8 +7,6 @@ use crate::kinematics::{
     CouplingSet, Finger, GeometryRules, HandModel, HandModelBuilder, JOINT_COUNT, JointId, Modality, ModelError,
 };
 
-/// Hand lengths outside this range (m) are rejected as implausible.
-pub const HAND_LENGTH_RANGE_M: (f64, f64) = (0.100, 0.300);
 /// Hand breadths outside this range (m) are rejected as implausible.
 pub const HAND_BREADTH_RANGE_M: (f64, f64) = (0.050, 0.150);
 /// The hand length of the reference model for uniform scaling (DESIGN.md section 4).
@@ -40,17 +38,8 @@ pub fn build_model_with_rules(
     spec: &ModelSpec,
     rules: GeometryRules,
 ) -> Result<(HandModel, Vec<SegmentLength>), FieldError> {
-    let hl = spec.hand_length_m;
-    if !(hl.is_finite() && hl >= HAND_LENGTH_RANGE_M.0 && hl <= HAND_LENGTH_RANGE_M.1) {
-        return Err(FieldError::new(
-            "hand_length_m",
-            "HAND_LENGTH_IMPLAUSIBLE",
-            format!(
-                "{hl} m is outside the plausible range {}-{} m",
-                HAND_LENGTH_RANGE_M.0, HAND_LENGTH_RANGE_M.1
-            ),
-        ));
-    }
+    // Plausible by its type (`HandLength`).
+    let hl = spec.hand_length_m.metres();
     if let Some(hb) = spec.hand_breadth_m
         && !(hb.is_finite() && hb >= HAND_BREADTH_RANGE_M.0 && hb <= HAND_BREADTH_RANGE_M.1)
     {
@@ -254,13 +243,18 @@ fn model_error(context: &str, e: ModelError) -> FieldError {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::domain::HandLength;
     use crate::domain::SegmentOverride;
     use crate::kinematics::Side;
+
+    fn spec_of(side: Side, hand_length_m: f64) -> ModelSpec {
+        ModelSpec::from_hand_length(side, HandLength::parse("hand_length_m", hand_length_m).unwrap())
+    }
 
     #[test]
     fn buchholz_reproduces_the_worked_example() {
         // Reference README: hand length 185 mm -> index 69.2 / 45.3 / 26.5 / 17.9 mm.
-        let (model, segments) = build_model(&ModelSpec::from_hand_length(Side::Right, 0.185)).unwrap();
+        let (model, segments) = build_model(&spec_of(Side::Right, 0.185)).unwrap();
         let l = model.finger_geometry(Finger::Index).unwrap().lengths;
         for (got, mm) in l.iter().zip([69.2, 45.3, 26.5, 17.9]) {
             assert!((got * 1000.0 - mm).abs() < 0.05, "{got} vs {mm} mm");
@@ -271,7 +265,7 @@ mod tests {
 
     #[test]
     fn uniform_scaling_at_174_mm_is_the_reference() {
-        let mut spec = ModelSpec::from_hand_length(Side::Right, 0.174);
+        let mut spec = spec_of(Side::Right, 0.174);
         spec.scaling_method = ScalingMethod::Uniform;
         let (model, _) = build_model(&spec).unwrap();
         let reference = HandModel::default_median_male();
@@ -289,11 +283,8 @@ mod tests {
 
     #[test]
     fn implausible_input_names_the_field() {
-        for hl in [f64::NAN, f64::INFINITY, 0.05, 0.35, -0.18] {
-            let e = build_model(&ModelSpec::from_hand_length(Side::Left, hl)).unwrap_err();
-            assert_eq!(e.field, "hand_length_m");
-        }
-        let mut spec = ModelSpec::from_hand_length(Side::Right, 0.18);
+        // Implausible hand lengths cannot reach the scaling: `HandLength` refuses them.
+        let mut spec = spec_of(Side::Right, 0.18);
         spec.segment_overrides.push(SegmentOverride {
             finger: Finger::Index,
             segment: 2,
@@ -310,7 +301,7 @@ mod tests {
 
     #[test]
     fn measured_overrides_win_and_are_recorded() {
-        let mut spec = ModelSpec::from_hand_length(Side::Right, 0.18);
+        let mut spec = spec_of(Side::Right, 0.18);
         spec.segment_overrides.push(SegmentOverride {
             finger: Finger::Middle,
             segment: 3,
@@ -339,7 +330,7 @@ mod tests {
     /// TMC_FE -> TMC_AA offset scales with the hand, the TMC_AA -> MCP leg keeps its direction.
     #[test]
     fn the_thumb_metacarpal_runs_from_tmc_fe_to_the_mcp() {
-        let mut spec = ModelSpec::from_hand_length(Side::Right, 0.185);
+        let mut spec = spec_of(Side::Right, 0.185);
         let measured = 0.045;
         for overridden in [false, true] {
             if overridden {
@@ -369,7 +360,7 @@ mod tests {
 
     #[test]
     fn uniform_scaling_at_174_mm_keeps_the_urdf_thumb() {
-        let mut spec = ModelSpec::from_hand_length(Side::Right, 0.174);
+        let mut spec = spec_of(Side::Right, 0.174);
         spec.scaling_method = ScalingMethod::Uniform;
         let (model, segments) = build_model(&spec).unwrap();
         let stored = segments
@@ -392,7 +383,7 @@ mod tests {
     fn a_thumb_metacarpal_not_longer_than_the_tmc_offset_is_refused() {
         let offset = urdf_offset("ThumbTMC_AA").norm() * (0.2 / 0.174);
         for length in [offset, offset * 0.5] {
-            let mut spec = ModelSpec::from_hand_length(Side::Left, 0.2);
+            let mut spec = spec_of(Side::Left, 0.2);
             spec.segment_overrides.push(SegmentOverride {
                 finger: Finger::Index,
                 segment: 1,
@@ -408,7 +399,7 @@ mod tests {
             assert_eq!(e.code, "THUMB_METACARPAL_TOO_SHORT");
             assert!(e.reason.contains("TMC_FE"), "{}", e.reason);
         }
-        let mut spec = ModelSpec::from_hand_length(Side::Left, 0.2);
+        let mut spec = spec_of(Side::Left, 0.2);
         spec.segment_overrides.push(SegmentOverride {
             finger: Finger::Thumb,
             segment: 1,
@@ -423,7 +414,7 @@ mod tests {
     /// TMC_AA, the offset scaled with it, and beta1 moved nothing.
     #[test]
     fn the_first_rules_rebuild_what_they_built() {
-        let mut spec = ModelSpec::from_hand_length(Side::Right, 0.185);
+        let mut spec = spec_of(Side::Right, 0.185);
         let (model, _) = build_model_with_rules(&spec, GeometryRules::V1).unwrap();
         let [fe, aa, mcp] = thumb_centres(&model);
         let stored = 0.251 * 0.185;

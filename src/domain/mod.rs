@@ -1,6 +1,9 @@
 //! Validated domain types: built only by parsing, so the layers below never see bad input.
 //! Every error names the field and the reason.
 
+pub mod error;
+pub mod hand_length;
+pub mod quaternion;
 pub mod recording;
 pub mod spec;
 pub mod tenancy;
@@ -11,37 +14,14 @@ use uuid::Uuid;
 
 use crate::kinematics::Side;
 
+pub use error::FieldError;
+pub use hand_length::{HAND_LENGTH_RANGE_M, HandLength};
+pub use quaternion::{QuaternionError, UNIT_NORM_TOLERANCE, UnitQuat};
 pub use spec::{
     AxisOverride, CalibrationQuality, CalibrationRecord, ConcernKindRecord, ConcernRecord, CouplingOverride,
     GyroRecord, HAND_LENGTH_DEFINITION, ModelSpec, Provenance, ScalingMethod, SegmentLength, SegmentOverride,
 };
 pub use tenancy::{ApiKeyId, ApiKeyToken, Caller, ClinicId, Role, SecretDigest};
-
-/// A request field that failed validation: which field, and why.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{field}: {reason}")]
-pub struct FieldError {
-    pub field: String,
-    pub reason: String,
-    /// Machine-readable reason for `google.rpc.ErrorInfo`.
-    pub code: &'static str,
-}
-
-impl FieldError {
-    pub fn new(field: impl Into<String>, code: &'static str, reason: impl Into<String>) -> FieldError {
-        FieldError {
-            field: field.into(),
-            reason: reason.into(),
-            code,
-        }
-    }
-
-    /// The same error under a longer path, e.g. `spec.` + `hand_length_m`.
-    pub fn within(mut self, prefix: &str) -> FieldError {
-        self.field = format!("{prefix}{}", self.field);
-        self
-    }
-}
 
 /// `patients/{uuid}`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]

@@ -5,6 +5,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::kinematics::{Finger, JointId, Modality, Side};
 
+use super::hand_length::HandLength;
+
 /// How segment lengths follow from the hand length (DESIGN.md section 4).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -50,7 +52,7 @@ pub struct AxisOverride {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelSpec {
     pub side: Side,
-    pub hand_length_m: f64,
+    pub hand_length_m: HandLength,
     pub hand_breadth_m: Option<f64>,
     pub scaling_method: ScalingMethod,
     pub segment_overrides: Vec<SegmentOverride>,
@@ -64,10 +66,10 @@ pub struct ModelSpec {
 
 impl ModelSpec {
     /// A spec from a hand length alone, everything else default.
-    pub fn from_hand_length(side: Side, hand_length_m: f64) -> ModelSpec {
+    pub fn from_hand_length(side: Side, hand_length: HandLength) -> ModelSpec {
         ModelSpec {
             side,
-            hand_length_m,
+            hand_length_m: hand_length,
             hand_breadth_m: None,
             scaling_method: ScalingMethod::Buchholz1992,
             segment_overrides: Vec::new(),

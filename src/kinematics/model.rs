@@ -1,13 +1,16 @@
 //! The personalised hand model: geometry of five chains in the hand (Wrist) frame, limits and
 //! the resolved couplings of every modality. Immutable once built; share it by reference or `Arc`.
 
+use std::fmt;
+use std::str::FromStr;
+
 use nalgebra::{Rotation3, Translation3, Vector3};
 
 use super::chain::{Chain, Frame, MAX_CHAIN};
 use super::coupling::{CouplingError, CouplingSet, Modality, ResolvedCoupling};
 use super::defaults;
 use super::dh::{chain_from_dh, table5_links};
-use super::joint::{Finger, JOINT_COUNT, JointAngles, JointId};
+use super::joint::{Finger, JOINT_COUNT, JointAngles, JointId, UnknownName};
 use super::rom::{
     CoordinateBounds, JointLimits, RomError, RomViolation, check_coordinates, effective_bounds, frozen_outside_safe,
 };
@@ -19,6 +22,35 @@ use super::rom::{
 pub enum Side {
     Right,
     Left,
+}
+
+impl Side {
+    pub const ALL: [Side; 2] = [Side::Right, Side::Left];
+
+    /// `"right"` or `"left"`: the name in stored JSON, the store's columns, URDF and reports.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Side::Right => "right",
+            Side::Left => "left",
+        }
+    }
+}
+
+impl fmt::Display for Side {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The inverse of [`Side::as_str`], exactly (`"right"` or `"left"`, nothing else).
+impl FromStr for Side {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Side, UnknownName> {
+        Side::ALL
+            .into_iter()
+            .find(|side| side.as_str() == s)
+            .ok_or_else(|| UnknownName(s.to_owned()))
+    }
 }
 
 /// Normal of the mirror plane between a right and a left hand, in the hand frame.
@@ -720,4 +752,23 @@ fn thumb_chain(thumb: &ThumbGeometry, palm_scale: f64) -> Chain {
         *slot = a;
     }
     Chain::from_neutral(&neutral, &local, Frame::from_parts(Translation3::from(tip), rot))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn side_names_round_trip_and_are_the_serde_names() {
+        for side in Side::ALL {
+            assert_eq!(side.as_str().parse::<Side>(), Ok(side));
+            assert_eq!(side.to_string(), side.as_str());
+            assert_eq!(serde_json::to_string(&side).unwrap(), format!("\"{}\"", side.as_str()));
+        }
+        assert_eq!(Side::Right.as_str(), "right");
+        assert_eq!(Side::Left.as_str(), "left");
+        for bad in ["", "Right", "LEFT", "both", " left"] {
+            assert_eq!(bad.parse::<Side>(), Err(UnknownName(bad.to_owned())));
+        }
+    }
 }

@@ -24,7 +24,7 @@ use nalgebra::{Matrix3, Vector3};
 use super::chain::Frame;
 use super::coupling::{Dependency, Modality};
 use super::joint::{Finger, JointId};
-use super::model::{HandModel, Side};
+use super::model::HandModel;
 
 /// The URDF of `model` with the couplings and ranges of `modality`, as a complete document.
 ///
@@ -45,10 +45,7 @@ pub fn export_urdf(model: &HandModel, modality: Modality, robot_name: &str) -> S
     let mut out = String::with_capacity(16 * 1024);
 
     out.push_str("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n");
-    let side = match model.side() {
-        Side::Right => "right",
-        Side::Left => "left",
-    };
+    let side = model.side().as_str();
     // Neither the side nor the modality name can contain "--", so the comment is well-formed.
     let _ = writeln!(
         out,

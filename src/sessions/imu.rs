@@ -44,6 +44,7 @@ use std::fmt;
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
+use crate::domain::{QuaternionError, UNIT_NORM_TOLERANCE, UnitQuat};
 use crate::kinematics::{Finger, HandModel, JOINT_COUNT, JointId};
 
 /// Most sensors a layout can have: one per segment.
@@ -53,8 +54,8 @@ pub const MAX_SENSORS: usize = 20;
 pub const MIN_AXIS_SEPARATION_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 
 /// How far a mounting quaternion's norm may be from 1 (DESIGN.md section 2); within it, it is
-/// normalised.
-pub const MOUNTING_NORM_TOLERANCE: f64 = 1e-3;
+/// normalised (the quaternion rule's own, [`UnitQuat`]).
+pub const MOUNTING_NORM_TOLERANCE: f64 = UNIT_NORM_TOLERANCE;
 
 /// The segment a sensor sits on, numbered as the proto enum `Segment` (`SEGMENT_UNSPECIFIED = 0`
 /// has no counterpart here).
@@ -301,12 +302,14 @@ impl ImuLayout {
                 });
             }
             *slot = Some(index);
-            let q = mounting.quaternion();
-            let norm = q.norm();
-            if !(norm.is_finite() && (norm - 1.0).abs() <= MOUNTING_NORM_TOLERANCE) {
-                return Err(ImuError::BadMounting { index, norm });
-            }
-            mounting_inv.push(UnitQuaternion::new_normalize(*q).inverse());
+            let unit = UnitQuat::check(mounting).map_err(|e| ImuError::BadMounting {
+                index,
+                norm: match e {
+                    QuaternionError::NotUnit { norm } => norm,
+                    QuaternionError::NotFinite { .. } => mounting.quaternion().norm(),
+                },
+            })?;
+            mounting_inv.push(unit.get().inverse());
         }
 
         let mut groups = Vec::new();

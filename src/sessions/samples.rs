@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::chunk::ChunkData;
 use super::imu::{ImuError, ImuLayout, Segment};
+use crate::domain::{QuaternionError, UnitQuat};
 use crate::kinematics::{Coupling, Finger, HandModel, IkOptions, IkTarget, JOINT_COUNT, JointId, Modality};
 
 /// What one sample holds (proto `SampleKind`).
@@ -378,12 +379,20 @@ impl SampleConverter {
                     derived,
                 } => {
                     for (sensor, (q, slot)) in row.chunks_exact(4).zip(orientations.iter_mut()).enumerate() {
-                        let raw = Quaternion::new(q[0], q[1], q[2], q[3]);
-                        let norm = raw.norm();
-                        if (norm - 1.0).abs() > 1e-3 {
-                            return Err(SampleError::NotUnit { sample, sensor, norm });
-                        }
-                        *slot = UnitQuaternion::from_quaternion(raw);
+                        *slot = match UnitQuat::new(q[0], q[1], q[2], q[3]) {
+                            Ok(u) => u.get(),
+                            Err(QuaternionError::NotUnit { norm }) => {
+                                return Err(SampleError::NotUnit { sample, sensor, norm });
+                            }
+                            // The values were all checked finite above; named as that check does.
+                            Err(QuaternionError::NotFinite { component, value }) => {
+                                return Err(SampleError::NotFinite {
+                                    sample,
+                                    column: 4 * sensor + component.index(),
+                                    value,
+                                });
+                            }
+                        };
                     }
                     theta = [0.0; JOINT_COUNT];
                     layout
