@@ -510,7 +510,17 @@ fn series_of(sessions: &[Indexed], metric: MetricSelector) -> MetricSeries {
         MetricKind::Tam => last_tam_normal
             .filter(|n| n.is_finite() && *n > 0.0)
             .map(|n| (n * TAM_GOOD_PERCENT / 100.0, n)),
-        _ => normal_band(&metric),
+        MetricKind::JointRange
+        | MetricKind::JointMin
+        | MetricKind::JointMax
+        | MetricKind::JointPeakSpeed
+        | MetricKind::TamPercent
+        | MetricKind::StricklandPercent
+        | MetricKind::Sparc
+        | MetricKind::Ldlj
+        | MetricKind::Repetitions
+        | MetricKind::SamplesOutsideSafe
+        | MetricKind::CouplingRatio => normal_band(&metric),
     };
     MetricSeries {
         metric,
