@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use super::bounded_cache::{BoundedCache, ReadAt};
 use crate::domain::{PatientId, SessionId};
-use crate::sessions::SessionMetrics;
+use crate::progress::SessionMetrics;
 use crate::store::Micros;
 
 /// A closed session: its patient, id and close time.

@@ -10,6 +10,7 @@ use super::sessions::time_filter;
 use super::tam_normal::{MetricsReader, TamNormals};
 use crate::domain::{ClinicId, PatientId, SessionId, SessionName};
 use crate::kinematics::{Modality, Side};
+use crate::progress::SessionMetrics;
 use crate::progress::chart::{DEFAULT_WIDTH, Rendered, check_size};
 use crate::progress::figures::{self, DefaultContext, TamNormalInUse, default_chart, default_selectors, series_chart};
 use crate::progress::report::{
@@ -17,7 +18,6 @@ use crate::progress::report::{
 };
 use crate::progress::{ChartError, MetricKind, MetricSelector, MetricSeries, SessionPoint, build_series, render};
 use crate::proto;
-use crate::sessions::SessionMetrics;
 use crate::store::{Micros, StoreError};
 
 /// Selectors one query may name.
@@ -356,10 +356,7 @@ async fn chart_of(
         },
         load(reader, clinic, q)
     )?;
-    let side = match q.side {
-        Side::Left => "left",
-        Side::Right => "right",
-    };
+    let side = q.side.as_str();
     let default = q.selectors.is_empty() && q.finger.is_none() && q.joint.is_none();
     let (chart, count) = if default {
         let series = series_of(q, &loaded.found, Some(&default_selectors()));

@@ -23,7 +23,7 @@ use crate::calibration::identify::{OrientationRecording, RawRecording, RawSample
 use crate::calibration::recording::{MadgwickSettings, RecordingHeader, RecordingKind, RecordingSamples};
 use crate::domain::{ModelSpec, Provenance};
 use crate::kinematics::{JointId, Modality};
-use crate::sessions::SessionMetrics;
+use crate::progress::SessionMetrics;
 use crate::sessions::samples::SampleLayout;
 
 pub const SPEC_COLUMN: &str = "model_versions.spec_json";
@@ -295,8 +295,8 @@ pub(crate) mod tests {
     use crate::domain::ScalingMethod;
     use crate::kinematics::{Finger, Side};
     use crate::progress::TamGrade;
+    use crate::progress::session_metrics::{CouplingFidelity, FingerMetrics, JointMetrics, Movement, Smoothness};
     use crate::sessions::imu::Segment;
-    use crate::sessions::metrics::{CouplingFidelity, FingerMetrics, JointMetrics, Movement, Smoothness};
     use crate::sessions::samples::{SampleKind, SensorSpec};
 
     /// Metrics with every kind of field filled in.
@@ -396,7 +396,10 @@ pub(crate) mod tests {
 
     #[test]
     fn specs_and_provenance_round_trip() {
-        let mut spec = ModelSpec::from_hand_length(Side::Left, 0.183);
+        let mut spec = ModelSpec::from_hand_length(
+            Side::Left,
+            crate::domain::HandLength::parse("hand_length_m", 0.183).unwrap(),
+        );
         spec.scaling_method = ScalingMethod::Uniform;
         assert_eq!(decode_spec(&encode_spec(&spec).unwrap()).unwrap(), spec);
         let provenance = Provenance {

@@ -15,7 +15,7 @@ use crate::domain::{
     SessionId,
 };
 use crate::kinematics::{JointId, Modality, Side};
-use crate::sessions::SessionMetrics;
+use crate::progress::SessionMetrics;
 use crate::sessions::samples::SampleLayout;
 
 /// Errors of the store. The API layer maps each variant to a gRPC status in one table.

@@ -10,7 +10,7 @@ use super::{
     now_micros, parse_side, parse_uuid, patient_exists, side_text, uuid_text, version_from_db,
 };
 use crate::domain::{Caller, ClinicId, PatientId, SessionId};
-use crate::sessions::SessionMetrics;
+use crate::progress::SessionMetrics;
 use crate::store::codec;
 use crate::store::{
     AppendOutcome, ClosedSessionKey, Created, NewChunk, NewSession, SessionCursor, SessionFilter, SessionRecord,

@@ -74,7 +74,10 @@ fn new_patient(reference: &str) -> NewPatient {
 /// A model version of `side` (`tag` is its provenance's reason).
 fn new_model(side: Side, tag: &str) -> NewModelVersion {
     NewModelVersion {
-        spec: crate::domain::ModelSpec::from_hand_length(side, 0.18),
+        spec: crate::domain::ModelSpec::from_hand_length(
+            side,
+            crate::domain::HandLength::parse("hand_length_m", 0.18).unwrap(),
+        ),
         provenance: provenance(tag),
     }
 }
@@ -697,7 +700,10 @@ async fn upgrade_from_the_first_schema_keeps_the_data() {
         ] {
             sqlx::query(sql).execute(&pool).await.unwrap();
         }
-        let spec = crate::domain::ModelSpec::from_hand_length(Side::Left, 0.18);
+        let spec = crate::domain::ModelSpec::from_hand_length(
+            Side::Left,
+            crate::domain::HandLength::parse("hand_length_m", 0.18).unwrap(),
+        );
         sqlx::query("INSERT INTO model_versions VALUES ('11111111-1111-4111-8111-111111111111', 1, 'left', ?, ?, 6)")
             .bind(codec::encode_spec(&spec).unwrap())
             .bind(codec::encode_provenance(&provenance("old")).unwrap())
