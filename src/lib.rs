@@ -1,12 +1,12 @@
 //! handmodel: personalised kinematic hand models served over gRPC.
 //!
 //! Layers (DESIGN.md section 1): `kinematics`, `calibration` and `domain` are pure; `store`
-//! persists; `api` is the tonic surface; `config`, `telemetry` and `startup` wire the server.
+//! persists; `api` is the tonic surface and `cli` the command line; `config`, `telemetry` and
+//! `startup` wire the server.
 
-pub mod admin;
 pub mod api;
 pub mod calibration;
-pub mod chart_command;
+pub mod cli;
 pub mod client;
 pub mod config;
 pub mod domain;

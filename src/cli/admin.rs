@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use clap::{Subcommand, ValueEnum};
 use uuid::Uuid;
 
+use super::CliError;
 use crate::domain::{ApiKeyId, ApiKeyToken, ClinicId, Role};
 use crate::store::sqlite::SqliteStore;
 use crate::store::{ApiKeyRecord, NewApiKey, StoreError, TenancyRepository};
@@ -79,26 +80,18 @@ pub enum AdminCommand {
     },
 }
 
-/// Why an admin command failed: the operator's input, or something else.
-#[derive(Debug, thiserror::Error)]
-pub enum AdminError {
-    #[error("{0}")]
-    Input(String),
-    #[error("{0}")]
-    Failure(String),
-}
-
-impl From<StoreError> for AdminError {
-    fn from(e: StoreError) -> AdminError {
+/// The store's errors: an unknown clinic or key is the operator's input, the rest a failure.
+impl From<StoreError> for CliError {
+    fn from(e: StoreError) -> CliError {
         match e {
-            StoreError::ClinicNotFound(_) | StoreError::ApiKeyNotFound(_) => AdminError::Input(e.to_string()),
-            other => AdminError::Failure(other.to_string()),
+            StoreError::ClinicNotFound(_) | StoreError::ApiKeyNotFound(_) => CliError::Input(e.to_string()),
+            other => CliError::Failure(other.to_string()),
         }
     }
 }
 
-fn parse_id(what: &str, text: &str) -> Result<Uuid, AdminError> {
-    Uuid::try_parse(text).map_err(|_| AdminError::Input(format!("{what}: {text:?} is not a UUID")))
+fn parse_id(what: &str, text: &str) -> Result<Uuid, CliError> {
+    Uuid::try_parse(text).map_err(|_| CliError::Input(format!("{what}: {text:?} is not a UUID")))
 }
 
 fn time(micros: i64) -> String {
@@ -136,23 +129,23 @@ fn write_new_secret_file(path: &Path, text: &str) -> std::io::Result<()> {
 }
 
 /// Runs one admin command; the text to print on success.
-pub async fn run(args: &AdminArgs) -> Result<String, AdminError> {
+pub async fn run(args: &AdminArgs) -> Result<String, CliError> {
     if let AdminCommand::Backup { out_path } = &args.command {
         return backup(&args.database, out_path).await;
     }
     let store = SqliteStore::open(&args.database)
         .await
-        .map_err(|e| AdminError::Failure(format!("cannot open {}: {e}", args.database.display())))?;
+        .map_err(|e| CliError::Failure(format!("cannot open {}: {e}", args.database.display())))?;
     let out = run_on(&store, &args.command).await;
     store.close().await;
     out
 }
 
-async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, AdminError> {
+async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, CliError> {
     match command {
         AdminCommand::CreateClinic { name } => {
             if name.trim().is_empty() || name.len() > 200 {
-                return Err(AdminError::Input("name: 1-200 bytes, not blank".to_owned()));
+                return Err(CliError::Input("name: 1-200 bytes, not blank".to_owned()));
             }
             let clinic = store.create_clinic(name).await?;
             Ok(format!("{}\n", clinic.id))
@@ -185,7 +178,7 @@ async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, A
             // The file first (when asked for), so a stored key is never one nobody has.
             if let Some(path) = out {
                 write_new_secret_file(path, &format!("{}\n", token.reveal()))
-                    .map_err(|e| AdminError::Input(format!("--out {}: {e}", path.display())))?;
+                    .map_err(|e| CliError::Input(format!("--out {}: {e}", path.display())))?;
             }
             let stored = store.create_api_key(clinic, key).await;
             if stored.is_err()
@@ -237,16 +230,16 @@ async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, A
                 })
                 .collect())
         }
-        AdminCommand::Backup { .. } => Err(AdminError::Failure("backup is run by `run`".to_owned())),
+        AdminCommand::Backup { .. } => Err(CliError::Failure("backup is run by `run`".to_owned())),
     }
 }
 
-async fn backup(database: &Path, out_path: &Path) -> Result<String, AdminError> {
+async fn backup(database: &Path, out_path: &Path) -> Result<String, CliError> {
     let report = crate::store::backup::backup_file(database, out_path)
         .await
         .map_err(|e| match e {
-            StoreError::Database(sqlx::Error::InvalidArgument(msg)) => AdminError::Input(msg),
-            other => AdminError::Failure(format!("backup of {} failed: {other}", database.display())),
+            StoreError::Database(sqlx::Error::InvalidArgument(msg)) => CliError::Input(msg),
+            other => CliError::Failure(format!("backup of {} failed: {other}", database.display())),
         })?;
     Ok(format!(
         "backup of {} written to {}: {} bytes in {:.3} s\n",

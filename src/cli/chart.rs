@@ -5,6 +5,8 @@
 use std::path::PathBuf;
 use std::str::FromStr;
 
+use super::CliError;
+use super::args::parse_side;
 use crate::api::metrics_cache::MetricsCache;
 use crate::api::tam_normal::MetricsReader;
 use crate::client::{BearerAuth, Clients};
@@ -87,18 +89,8 @@ pub struct ReportArgs {
     pub source: SourceArgs,
 }
 
-#[derive(Debug, thiserror::Error)]
-pub enum ChartCommandError {
-    /// The arguments are wrong (exit 2).
-    #[error("{0}")]
-    Input(String),
-    /// The server, the database or the file failed (exit 1).
-    #[error("{0}")]
-    Failure(String),
-}
-
-fn input(msg: impl ToString) -> ChartCommandError {
-    ChartCommandError::Input(msg.to_string())
+fn input(msg: impl ToString) -> CliError {
+    CliError::input(msg)
 }
 
 const KINDS: [(&str, proto::MetricKind); 12] = [
@@ -116,19 +108,19 @@ const KINDS: [(&str, proto::MetricKind); 12] = [
     ("coupling_ratio", proto::MetricKind::CouplingRatio),
 ];
 
-fn joint_number(name: &str) -> Result<i32, ChartCommandError> {
+fn joint_number(name: &str) -> Result<i32, CliError> {
     JointId::from_str(name)
         .map(crate::api::convert::joint_to_proto)
         .map_err(|_| input(format!("{name:?} is not a joint (e.g. IndexPIP)")))
 }
 
-fn finger_number(name: &str) -> Result<i32, ChartCommandError> {
+fn finger_number(name: &str) -> Result<i32, CliError> {
     Finger::from_str(name)
         .map(crate::api::convert::finger_to_proto)
         .map_err(|_| input(format!("{name:?} is not a finger (index, middle, ring, little, thumb)")))
 }
 
-fn metric(spec: &str) -> Result<proto::MetricSelector, ChartCommandError> {
+fn metric(spec: &str) -> Result<proto::MetricSelector, CliError> {
     let (kind, target) = match spec.split_once(':') {
         Some((k, t)) => (k, Some(t)),
         None => (spec, None),
@@ -162,10 +154,10 @@ fn days_from_civil(y: i64, m: i64, d: i64) -> i64 {
     era * 146_097 + doe - 719_468
 }
 
-fn day(flag: &str, text: &str) -> Result<prost_types::Timestamp, ChartCommandError> {
+fn day(flag: &str, text: &str) -> Result<prost_types::Timestamp, CliError> {
     let bad = || input(format!("{flag} {text:?}: expected YYYY-MM-DD"));
     let mut parts = text.splitn(3, '-');
-    let mut next = |lo: i64, hi: i64| -> Result<i64, ChartCommandError> {
+    let mut next = |lo: i64, hi: i64| -> Result<i64, CliError> {
         let v: i64 = parts.next().ok_or_else(bad)?.parse().map_err(|_| bad())?;
         if (lo..=hi).contains(&v) { Ok(v) } else { Err(bad()) }
     };
@@ -177,13 +169,10 @@ fn day(flag: &str, text: &str) -> Result<prost_types::Timestamp, ChartCommandErr
 }
 
 /// The progress query the arguments describe.
-pub fn query(a: &QueryArgs) -> Result<proto::GetProgressRequest, ChartCommandError> {
+pub fn query(a: &QueryArgs) -> Result<proto::GetProgressRequest, CliError> {
     let patient = PatientId::parse_name("--patient", &a.patient).map_err(|e| input(e.to_string()))?;
-    let side = match a.side.to_ascii_lowercase().as_str() {
-        "right" => proto::Side::Right,
-        "left" => proto::Side::Left,
-        other => return Err(input(format!("--side {other:?}: right or left"))),
-    };
+    let side = parse_side(&a.side)
+        .ok_or_else(|| input(format!("--side {:?}: right or left", a.side.to_ascii_lowercase())))?;
     let modality = match &a.modality {
         None => 0,
         Some(m) => Modality::from_str(m)
@@ -192,7 +181,7 @@ pub fn query(a: &QueryArgs) -> Result<proto::GetProgressRequest, ChartCommandErr
     };
     Ok(proto::GetProgressRequest {
         parent: patient.name(),
-        side: side as i32,
+        side: crate::api::convert::side_to_proto(Some(side)),
         start_after: a.after.as_deref().map(|t| day("--after", t)).transpose()?,
         start_before: a.before.as_deref().map(|t| day("--before", t)).transpose()?,
         modality,
@@ -204,7 +193,7 @@ pub fn query(a: &QueryArgs) -> Result<proto::GetProgressRequest, ChartCommandErr
 }
 
 /// The RenderProgressChart request the arguments describe.
-pub fn request(a: &ChartArgs) -> Result<proto::RenderProgressChartRequest, ChartCommandError> {
+pub fn request(a: &ChartArgs) -> Result<proto::RenderProgressChartRequest, CliError> {
     Ok(proto::RenderProgressChartRequest {
         query: Some(query(&a.query)?),
         width: a.width,
@@ -229,15 +218,15 @@ impl Ask {
     }
 }
 
-async fn from_server(addr: &str, key: &str, r: Ask) -> Result<String, ChartCommandError> {
+async fn from_server(addr: &str, key: &str, r: Ask) -> Result<String, CliError> {
     let auth = BearerAuth::new(key).ok_or_else(|| input("the API key holds characters a header cannot carry"))?;
     let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
         .map_err(|e| input(format!("--addr: {e}")))?
         .connect()
         .await
-        .map_err(|e| ChartCommandError::Failure(format!("cannot connect to {addr}: {e}")))?;
+        .map_err(|e| CliError::Failure(format!("cannot connect to {addr}: {e}")))?;
     let mut clients = Clients::new(channel, auth, 64 * 1024 * 1024);
-    let failure = |s: tonic::Status| ChartCommandError::Failure(format!("{:?}: {}", s.code(), s.message()));
+    let failure = |s: tonic::Status| CliError::Failure(format!("{:?}: {}", s.code(), s.message()));
     Ok(match r {
         Ask::Chart(r) => {
             clients
@@ -260,20 +249,20 @@ async fn from_server(addr: &str, key: &str, r: Ask) -> Result<String, ChartComma
     })
 }
 
-async fn from_database(path: &std::path::Path, r: Ask) -> Result<String, ChartCommandError> {
+async fn from_database(path: &std::path::Path, r: Ask) -> Result<String, CliError> {
     if !path.exists() {
         return Err(input(format!("--database {}: no such file", path.display())));
     }
     let store = SqliteStore::open(path)
         .await
-        .map_err(|e| ChartCommandError::Failure(format!("cannot open {}: {e}", path.display())))?;
+        .map_err(|e| CliError::Failure(format!("cannot open {}: {e}", path.display())))?;
     let parent = r.parent();
     let patient = PatientId::parse_name("--patient", &parent).map_err(|e| input(e.to_string()))?;
     let result = async {
         let clinic = store
             .clinic_of_patient(patient.0)
             .await
-            .map_err(|e| ChartCommandError::Failure(e.to_string()))?
+            .map_err(|e| CliError::Failure(e.to_string()))?
             .ok_or_else(|| input(format!("no patient {} in this database", patient.0)))?;
         let reader = MetricsReader {
             patients: &store,
@@ -293,19 +282,19 @@ async fn from_database(path: &std::path::Path, r: Ask) -> Result<String, ChartCo
 }
 
 /// Runs `chart` and returns the SVG (or writes it to --out and returns a line saying so).
-pub async fn run(a: &ChartArgs) -> Result<String, ChartCommandError> {
+pub async fn run(a: &ChartArgs) -> Result<String, CliError> {
     fetch(&a.source, Ask::Chart(request(a)?)).await
 }
 
 /// Runs `report` and returns the HTML (or writes it to --out and returns a line saying so).
-pub async fn run_report(a: &ReportArgs) -> Result<String, ChartCommandError> {
+pub async fn run_report(a: &ReportArgs) -> Result<String, CliError> {
     let r = proto::RenderProgressReportRequest {
         query: Some(query(&a.query)?),
     };
     fetch(&a.source, Ask::Report(r)).await
 }
 
-async fn fetch(a: &SourceArgs, r: Ask) -> Result<String, ChartCommandError> {
+async fn fetch(a: &SourceArgs, r: Ask) -> Result<String, CliError> {
     let svg = match (&a.database, &a.addr) {
         (Some(db), _) => from_database(db, r).await?,
         (None, Some(addr)) => {
@@ -320,7 +309,7 @@ async fn fetch(a: &SourceArgs, r: Ask) -> Result<String, ChartCommandError> {
         None => Ok(svg),
         Some(path) => {
             std::fs::write(path, &svg)
-                .map_err(|e| ChartCommandError::Failure(format!("cannot write {}: {e}", path.display())))?;
+                .map_err(|e| CliError::Failure(format!("cannot write {}: {e}", path.display())))?;
             Ok(format!("wrote {} ({} bytes)\n", path.display(), svg.len()))
         }
     }
