@@ -81,6 +81,79 @@ fn fk_of_a_modality_uses_the_coordinates_and_the_centre() {
     }
 }
 
+/// `fk --json` is one JSON object per line: the pose, how it was given, what `--clamp` moved.
+#[test]
+fn fk_json_names_the_modality_the_clamped_values_and_every_joint_once() {
+    let out = run(&[
+        "fk",
+        "--modality",
+        "circular",
+        "--q",
+        "IndexMCP_FE=100",
+        "--clamp",
+        "--json",
+    ]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert_eq!(text.lines().count(), 1, "{text}");
+    let json: serde_json::Value = serde_json::from_str(&text).expect("JSON");
+    assert_eq!(json["side"], "right");
+    assert_eq!(json["modality"], "circular");
+    assert_eq!(json["clamped"][0]["joint"], "IndexMCP_FE");
+    assert_eq!(json["clamped"][0]["given_rad"].as_f64(), Some(100f64.to_radians()));
+    assert_eq!(json["clamped"][0]["used_rad"].as_f64(), Some(90f64.to_radians()));
+    assert_eq!(json["q_rad"]["IndexMCP_FE"].as_f64(), Some(90f64.to_radians()));
+    assert_eq!(json["theta_rad"].as_object().map(|m| m.len()), Some(24));
+    assert_eq!(json["tips"].as_object().map(|m| m.len()), Some(5));
+    assert!(json.get("joints").is_none());
+
+    let out = run(&["fk", "--side", "left", "--joint", "IndexPIP=10", "--json"]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let json: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("JSON");
+    assert_eq!(json["side"], "left");
+    assert!(json["modality"].is_null() && json.get("q_rad").is_none());
+    assert_eq!(json["clamped"].as_array().map(Vec::len), Some(0));
+    assert_eq!(json["theta_rad"]["IndexPIP"].as_f64(), Some(10f64.to_radians()));
+}
+
+/// `synth-recording` prints proto3 JSON messages, one a line: the header, then the chunks.
+#[test]
+fn synth_recording_prints_a_header_and_numbered_chunks() {
+    let out = run(&[
+        "synth-recording",
+        "--parent",
+        "patients/p",
+        "--joint",
+        "ThumbMCP",
+        "--side",
+        "left",
+        "--samples",
+        "300",
+        "--chunk",
+        "100",
+    ]);
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    let messages: Vec<serde_json::Value> = stdout(&out)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("one JSON message a line"))
+        .collect();
+    assert_eq!(messages.len(), 4);
+    assert_eq!(
+        messages[0],
+        serde_json::json!({"header": {"parent": "patients/p", "joint": "JOINT_ID_THUMB_MCP", "side": "SIDE_LEFT"}})
+    );
+    for (k, m) in messages[1..].iter().enumerate() {
+        assert_eq!(m["chunk"]["sequence"], k);
+        let samples = m["chunk"]["orientations"].as_array().expect("orientations");
+        assert_eq!(samples.len(), 100);
+        assert!(samples[0]["tS"].is_f64() && samples[0]["distal"]["w"].is_f64());
+    }
+
+    let out = run(&["synth-recording", "--axis", "0", "0", "0"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("zero axis"), "{}", stderr(&out));
+}
+
 #[test]
 fn out_of_range_input_exits_with_2_and_names_the_joint() {
     let out = run(&["fk", "--modality", "circular", "--q", "IndexMCP_FE=100"]);

@@ -84,8 +84,21 @@ pub enum AdminCommand {
 impl From<StoreError> for CliError {
     fn from(e: StoreError) -> CliError {
         match e {
-            StoreError::ClinicNotFound(_) | StoreError::ApiKeyNotFound(_) => CliError::Input(e.to_string()),
-            other => CliError::Failure(other.to_string()),
+            StoreError::ClinicNotFound { .. } | StoreError::ApiKeyNotFound { .. } => CliError::Input(e.to_string()),
+            StoreError::PatientNotFound { .. }
+            | StoreError::ModelVersionNotFound { .. }
+            | StoreError::NoModelForSide { .. }
+            | StoreError::EtagMismatch { .. }
+            | StoreError::RequestIdReused { .. }
+            | StoreError::RecordingNotFound { .. }
+            | StoreError::SessionNotFound { .. }
+            | StoreError::SessionClosed { .. }
+            | StoreError::SeqGap { .. }
+            | StoreError::SampleTimeNotIncreasing { .. }
+            | StoreError::SessionChanged { .. }
+            | StoreError::Corrupt { .. }
+            | StoreError::Database { .. }
+            | StoreError::Migration { .. } => CliError::Failure(e.to_string()),
         }
     }
 }
@@ -237,9 +250,12 @@ async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, C
 async fn backup(database: &Path, out_path: &Path) -> Result<String, CliError> {
     let report = crate::store::backup::backup_file(database, out_path)
         .await
-        .map_err(|e| match e {
-            StoreError::Database(sqlx::Error::InvalidArgument(msg)) => CliError::Input(msg),
-            other => CliError::Failure(format!("backup of {} failed: {other}", database.display())),
+        .map_err(|e| {
+            // The backup's refusal of OUT_PATH is the operator's input; anything else a failure.
+            if let StoreError::Database(sqlx::Error::InvalidArgument(msg)) = e {
+                return CliError::Input(msg);
+            }
+            CliError::Failure(format!("backup of {} failed: {e}", database.display()))
         })?;
     Ok(format!(
         "backup of {} written to {}: {} bytes in {:.3} s\n",

@@ -171,8 +171,8 @@ fn day(flag: &str, text: &str) -> Result<prost_types::Timestamp, CliError> {
 /// The progress query the arguments describe.
 pub fn query(a: &QueryArgs) -> Result<proto::GetProgressRequest, CliError> {
     let patient = PatientId::parse_name("--patient", &a.patient).map_err(|e| input(e.to_string()))?;
-    let side = parse_side(&a.side)
-        .ok_or_else(|| input(format!("--side {:?}: right or left", a.side.to_ascii_lowercase())))?;
+    let side =
+        parse_side(&a.side).ok_or_else(|| input(format!("--side {:?}: right or left", a.side.to_ascii_lowercase())))?;
     let modality = match &a.modality {
         None => 0,
         Some(m) => Modality::from_str(m)

@@ -354,8 +354,7 @@ fn fk_json(model: &HandModel, fk: &FkInput, pose: &HandPose, frames: bool) -> Re
             )
         }),
     };
-    let mut out =
-        serde_json::to_string(&json).map_err(|e| CliError::Failure(format!("cannot write the JSON: {e}")))?;
+    let mut out = serde_json::to_string(&json).map_err(|e| CliError::Failure(format!("cannot write the JSON: {e}")))?;
     out.push('\n');
     Ok(out)
 }

@@ -178,7 +178,10 @@ mod tests {
         for side in [Side::Left, Side::Right] {
             let number = crate::api::convert::side_to_proto(Some(side));
             let proto = crate::proto::Side::try_from(number).map(|p| p.as_str_name());
-            assert_eq!(proto, Ok(format!("SIDE_{}", side_name(side).to_ascii_uppercase()).as_str()));
+            assert_eq!(
+                proto,
+                Ok(format!("SIDE_{}", side_name(side).to_ascii_uppercase()).as_str())
+            );
         }
     }
 }
