@@ -10,6 +10,7 @@ use tonic_types::{ErrorDetails, StatusExt};
 use crate::calibration::identify::CalibrationError;
 use crate::domain::FieldError;
 use crate::kinematics::{BoundSide, Modality, RomViolation};
+use crate::service::ServiceError;
 use crate::store::StoreError;
 
 /// `ErrorInfo.domain` of every error this service produces.
@@ -80,14 +81,14 @@ pub enum ApiError {
     #[error(
         "{} for {} s; the call is closed (what was acknowledged is kept)",
         match side {
-            super::streams::IdleSide::Request => "the client's request stream sent no message",
-            super::streams::IdleSide::Answer => "the client read none of the streamed answer",
+            IdleSide::Request => "the client's request stream sent no message",
+            IdleSide::Answer => "the client read none of the streamed answer",
         },
         idle_timeout.as_secs_f64()
     )]
     StreamIdle {
         idle_timeout: std::time::Duration,
-        side: super::streams::IdleSide,
+        side: IdleSide,
     },
     /// A client stream failed to deliver a message (transport error, oversized message).
     #[error("request stream: {}", .0.message())]
@@ -95,6 +96,47 @@ pub enum ApiError {
     /// A stored model that no longer builds (a bug or corruption, never the caller's fault).
     #[error("stored model cannot be built: {0}")]
     CorruptModel(String),
+    /// A failure of the service itself, neither the caller's nor the store's.
+    #[error("internal error: {what}: {detail}")]
+    Internal { what: &'static str, detail: String },
+}
+
+/// Every use-case error by its own variant, so the status table below stays the one table.
+impl From<ServiceError> for ApiError {
+    fn from(e: ServiceError) -> ApiError {
+        match e {
+            ServiceError::Field(f) => ApiError::Field(f),
+            ServiceError::OutOfRom { field, violation } => ApiError::OutOfRom { field, violation },
+            ServiceError::FrozenOutsideSafe { modality, violation } => {
+                ApiError::FrozenOutsideSafe { modality, violation }
+            }
+            ServiceError::Limit { field, reason } => ApiError::Limit { field, reason },
+            ServiceError::Store(s) => ApiError::Store(s),
+            ServiceError::RecordingUnfit(c) => ApiError::RecordingUnfit(c),
+            ServiceError::Precondition { field, code, reason } => ApiError::Precondition { field, code, reason },
+            ServiceError::Conflict { field, code, reason } => ApiError::Conflict { field, code, reason },
+            ServiceError::CorruptModel(m) => ApiError::CorruptModel(m),
+            ServiceError::Internal { what, source } => ApiError::Internal {
+                what,
+                detail: source.to_string(),
+            },
+        }
+    }
+}
+
+/// Which side of a stream was idle when the idle limit ended it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IdleSide {
+    /// The client sent no message on its request stream.
+    Request,
+    /// The client read nothing of the streamed answer.
+    Answer,
+}
+
+/// tonic's answer to a request over the message-size limit (OUT_OF_RANGE, which the oversize
+/// layer and this table turn into RESOURCE_EXHAUSTED).
+pub fn is_oversize(s: &Status) -> bool {
+    s.code() == Code::OutOfRange && s.message().contains("message length too large")
 }
 
 impl ApiError {
@@ -180,8 +222,8 @@ impl From<ApiError> for Status {
             // deadline, and the reason tells the two apart. Clients retry both by resuming.
             ApiError::StreamIdle { idle_timeout, side } => {
                 let side = match side {
-                    super::streams::IdleSide::Request => "request",
-                    super::streams::IdleSide::Answer => "answer",
+                    IdleSide::Request => "request",
+                    IdleSide::Answer => "answer",
                 };
                 let meta = HashMap::from([
                     ("idle_timeout_ms".to_owned(), idle_timeout.as_millis().to_string()),
@@ -213,7 +255,7 @@ impl From<ApiError> for Status {
                 status(Code::Aborted, code, message, meta, Some(&field))
             }
             ApiError::Stream(s) => {
-                let (code, reason) = if crate::api::oversize::is_oversize(&s) {
+                let (code, reason) = if is_oversize(&s) {
                     (Code::ResourceExhausted, "MESSAGE_TOO_LARGE")
                 } else {
                     (s.code(), "STREAM_ERROR")
@@ -288,6 +330,18 @@ impl From<ApiError> for Status {
                     "MODEL_CORRUPT",
                     "internal error: stored model".to_owned(),
                     none(),
+                    None,
+                )
+            }
+            // The detail goes to the log; the caller learns what failed, not how.
+            ApiError::Internal { what, .. } => {
+                tracing::error!(error = %message, "internal failure");
+                let meta = HashMap::from([("what".to_owned(), what.to_owned())]);
+                status(
+                    Code::Internal,
+                    "INTERNAL_ERROR",
+                    format!("internal error: {what}"),
+                    meta,
                     None,
                 )
             }
