@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use clap::{Subcommand, ValueEnum};
 use uuid::Uuid;
 
-use super::CliError;
+use super::error::CliError;
 use crate::domain::{ApiKeyId, ApiKeyToken, ClinicId, Role};
 use crate::store::sqlite::SqliteStore;
 use crate::store::{ApiKeyRecord, NewApiKey, StoreError, TenancyRepository};

@@ -5,8 +5,8 @@
 use std::path::PathBuf;
 use std::str::FromStr;
 
-use super::CliError;
 use super::args::parse_side;
+use super::error::CliError;
 use crate::api::metrics_cache::MetricsCache;
 use crate::api::tam_normal::MetricsReader;
 use crate::client::{BearerAuth, Clients};

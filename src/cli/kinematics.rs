@@ -9,8 +9,8 @@ use clap::Args;
 use nalgebra::Vector3;
 use serde::Serialize;
 
-use super::CliError;
 use super::args::{joint_list, parse_assignment, parse_finger, parse_point, parse_vec3, side_name};
+use super::error::CliError;
 use crate::kinematics::{
     Dependency, Finger, HandModel, HandPose, IkOptions, IkStatus, IkTarget, JointAngles, JointId, Modality,
     ModalityModel, SampledWorkspace, Side, WorkspaceOptions, WorkspacePoint, sample_workspace,

@@ -9,6 +9,7 @@
 pub mod admin;
 pub mod args;
 pub mod chart;
+pub mod error;
 pub mod kinematics;
 pub mod serve;
 pub mod synth;
@@ -17,6 +18,8 @@ use std::io::Write as _;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+
+pub use error::CliError;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -52,30 +55,6 @@ pub enum Command {
     /// A patient's progress report (one self-contained HTML page for A4: chart, weekly trends,
     /// session table) from a running server or a database file.
     Report(chart::ReportArgs),
-}
-
-/// Why a command failed; each kind has its exit code.
-#[derive(Debug, thiserror::Error)]
-pub enum CliError {
-    /// Bad input: exit code 2.
-    #[error("{0}")]
-    Input(String),
-    /// An internal, I/O, database or server failure: exit code 1.
-    #[error("{0}")]
-    Failure(String),
-}
-
-impl CliError {
-    pub fn input(msg: impl ToString) -> CliError {
-        CliError::Input(msg.to_string())
-    }
-
-    pub fn exit_code(&self) -> ExitCode {
-        match self {
-            CliError::Input(_) => ExitCode::from(2),
-            CliError::Failure(_) => ExitCode::from(1),
-        }
-    }
 }
 
 /// The single-threaded runtime of the commands that talk to a database or a server.

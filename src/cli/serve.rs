@@ -78,10 +78,10 @@ fn health_tls(args: &HealthArgs) -> Result<Option<ClientTlsConfig>, String> {
 
 /// One grpc.health.v1 Check: exit 0 and `SERVING`, or exit 1.
 pub fn health(args: &HealthArgs) -> ExitCode {
-    let runtime = match super::runtime() {
+    let runtime = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
         Ok(r) => r,
         Err(e) => {
-            eprintln!("error: {e}");
+            eprintln!("error: cannot start the runtime: {e}");
             return ExitCode::from(1);
         }
     };

@@ -7,8 +7,8 @@ use std::fmt::Write as _;
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 use serde::Serialize;
 
-use super::CliError;
 use super::args::{parse_joint, parse_number, side_name};
+use super::error::CliError;
 use crate::calibration::synth::{SynthOptions, orientation_recording};
 use crate::kinematics::{JointId, Side};
 
