@@ -250,12 +250,27 @@ async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, C
 async fn backup(database: &Path, out_path: &Path) -> Result<String, CliError> {
     let report = crate::store::backup::backup_file(database, out_path)
         .await
-        .map_err(|e| {
+        .map_err(|e| match e {
             // The backup's refusal of OUT_PATH is the operator's input; anything else a failure.
-            if let StoreError::Database(sqlx::Error::InvalidArgument(msg)) = e {
-                return CliError::Input(msg);
+            StoreError::Database(sqlx::Error::InvalidArgument(msg)) => CliError::Input(msg),
+            other @ (StoreError::PatientNotFound { .. }
+            | StoreError::ModelVersionNotFound { .. }
+            | StoreError::NoModelForSide { .. }
+            | StoreError::EtagMismatch { .. }
+            | StoreError::RequestIdReused { .. }
+            | StoreError::RecordingNotFound { .. }
+            | StoreError::SessionNotFound { .. }
+            | StoreError::SessionClosed { .. }
+            | StoreError::SeqGap { .. }
+            | StoreError::SampleTimeNotIncreasing { .. }
+            | StoreError::SessionChanged { .. }
+            | StoreError::ClinicNotFound { .. }
+            | StoreError::ApiKeyNotFound { .. }
+            | StoreError::Corrupt { .. }
+            | StoreError::Database { .. }
+            | StoreError::Migration { .. }) => {
+                CliError::Failure(format!("backup of {} failed: {other}", database.display()))
             }
-            CliError::Failure(format!("backup of {} failed: {e}", database.display()))
         })?;
     Ok(format!(
         "backup of {} written to {}: {} bytes in {:.3} s\n",
