@@ -11,7 +11,6 @@ use tokio::net::TcpListener;
 use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
 
 use crate::api::auth::{AuthLayer, AuthSettings, Authenticator};
-use crate::api::cache::ModelCache;
 use crate::api::calibration::Calibration;
 use crate::api::clinic::Clinics;
 use crate::api::kinematics::Kinematics;
@@ -31,6 +30,7 @@ use crate::proto::kinematics_service_server::KinematicsServiceServer;
 use crate::proto::model_service_server::ModelServiceServer;
 use crate::proto::patient_service_server::PatientServiceServer;
 use crate::proto::session_service_server::SessionServiceServer;
+use crate::service::models::ModelService;
 use crate::store::sqlite::SqliteStore;
 use crate::store::{NewApiKey, SecretRepository, StoreError, TenancyRepository};
 
@@ -152,10 +152,9 @@ impl Application {
         ));
         let state = Arc::new(AppState {
             patients: store_arc.clone(),
-            models: store_arc.clone(),
             recordings: store_arc.clone(),
-            sessions: store_arc,
-            cache: ModelCache::new(config.model_cache),
+            sessions: store_arc.clone(),
+            model_service: ModelService::new(store_arc, config.model_cache),
             metrics: MetricsCache::default(),
             tokens: PageTokens::new(key),
             limits: Limits {

@@ -6,15 +6,15 @@ use nalgebra::{Unit, UnitQuaternion, Vector3};
 use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::{context, key_watch};
-use super::convert::{joint, joint_to_proto, side, side_to_proto, timestamp, vector_to_proto};
+use super::convert::{bounded_text, joint, joint_to_proto, side, side_to_proto, timestamp};
 use super::error::{ApiError, ApiResult};
-use super::models::{bounded_text, now_micros, version_to_proto};
-use super::patients::{page_size, split_page};
+use super::model_convert::{Accepted, identification_to_proto, kept_identification, version_to_proto};
+use super::paging::{page_size, split_page};
 use super::streams::StreamClock;
 use super::{AppState, record_patient, rpc};
 use crate::calibration::identify::{
-    AxisEstimate, Concern, ConcernKind, GyroEstimate, IdentifyOptions, OrientationRecording, Quality, RawRecording,
-    RawSamples, check_gyro_units, identify_axis, identify_axis_raw,
+    AxisEstimate, ConcernKind, IdentifyOptions, OrientationRecording, Quality, RawRecording, RawSamples,
+    check_gyro_units, identify_axis, identify_axis_raw,
 };
 use crate::calibration::recording::{RecordingKind, RecordingSamples};
 use crate::calibration::scaling::{build_model_with_rules, coefficients_source};
@@ -27,6 +27,8 @@ use crate::kinematics::segment_frame::override_from_segment_axis;
 use crate::kinematics::{JointId, Side};
 use crate::proto;
 use crate::proto::calibration_service_server::CalibrationService;
+use crate::service::clock::now_micros;
+use crate::service::models::recorded_rules;
 use crate::store::{
     Created, ModelVersionRecord, NewModelVersion, NewRecording, RecordingCursor, RecordingRecord, StoreError,
 };
@@ -347,78 +349,6 @@ fn identify_options(field: &str, o: Option<&proto::IdentifyOptions>) -> ApiResul
     ))
 }
 
-fn quality_to_proto(q: Quality) -> i32 {
-    match q {
-        Quality::Good => proto::CalibrationQuality::Good as i32,
-        Quality::Acceptable => proto::CalibrationQuality::Acceptable as i32,
-        Quality::Poor => proto::CalibrationQuality::Poor as i32,
-    }
-}
-
-fn identification_to_proto(
-    recording: String,
-    joint: JointId,
-    e: &AxisEstimate,
-    include_trajectory: bool,
-    accepted: Accepted,
-) -> proto::AxisIdentification {
-    proto::AxisIdentification {
-        recording,
-        joint: joint_to_proto(joint),
-        axis: Some(vector_to_proto(&e.axis)),
-        spread_max_rad: e.spread_max_rad,
-        spread_rms_rad: e.spread_rms_rad,
-        angle_min_rad: e.angle_min_rad,
-        angle_max_rad: e.angle_max_rad,
-        samples_used: e.samples_used as u32,
-        samples_dropped: e.samples_dropped as u32,
-        quality: quality_to_proto(e.quality),
-        gyro: e.gyro.as_ref().map(|g| proto::GyroAxisEstimate {
-            axis: Some(vector_to_proto(&g.axis)),
-            residual_rms_rad_s: g.residual_rms_rad_s,
-            agreement_rad: g.agreement_rad,
-            proximal_via_orientation: g.proximal_via_orientation,
-            starts: g.starts as u32,
-        }),
-        trajectory: if include_trajectory {
-            e.trajectory
-                .iter()
-                .map(|&(t_s, angle_rad)| proto::TrajectoryPoint { t_s, angle_rad })
-                .collect()
-        } else {
-            Vec::new()
-        },
-        angle_to_default_rad: e.axis.x.clamp(-1.0, 1.0).acos(),
-        axis_uncertainty_95_rad: e.axis_uncertainty_95_rad,
-        spread_noise_95_rad: e.spread_noise_95_rad,
-        concerns: e
-            .concerns
-            .iter()
-            .map(|c| proto::CalibrationConcern {
-                kind: concern_kind_to_proto(c.kind) as i32,
-                message: c.message.clone(),
-            })
-            .collect(),
-        accepted_poor: accepted.poor,
-        accepted_implausible: accepted.implausible,
-    }
-}
-
-/// What ApplyCalibration's request overrode (in a version's provenance only).
-#[derive(Debug, Clone, Copy, Default)]
-struct Accepted {
-    poor: bool,
-    implausible: bool,
-}
-
-fn concern_kind_to_proto(k: ConcernKind) -> proto::CalibrationConcernKind {
-    match k {
-        ConcernKind::EstimatorsDisagree => proto::CalibrationConcernKind::EstimatorsDisagree,
-        ConcernKind::AxisFarFromDefault => proto::CalibrationConcernKind::AxisFarFromDefault,
-        ConcernKind::RangeBeyondLimits => proto::CalibrationConcernKind::RangeBeyondLimits,
-    }
-}
-
 fn axis_array(v: &Unit<Vector3<f64>>) -> [f64; 3] {
     [v.x, v.y, v.z]
 }
@@ -467,59 +397,6 @@ fn calibration_record(name: &RecordingName, joint: JointId, e: &AxisEstimate, ac
     }
 }
 
-/// The estimate a calibration record holds, without a trajectory.
-fn estimate_of(r: &CalibrationRecord) -> AxisEstimate {
-    // Stored from a unit axis: kept bit for bit, so a replay answers exactly the first answer.
-    let axis = |a: [f64; 3]| Unit::new_unchecked(Vector3::from(a));
-    AxisEstimate {
-        axis: axis(r.axis),
-        spread_max_rad: r.spread_max_rad,
-        spread_rms_rad: r.spread_rms_rad,
-        angle_min_rad: r.angle_min_rad,
-        angle_max_rad: r.angle_max_rad,
-        samples_used: r.samples_used as usize,
-        samples_dropped: r.samples_dropped as usize,
-        trajectory: Vec::new(),
-        quality: match r.quality {
-            CalibrationQuality::Good => Quality::Good,
-            CalibrationQuality::Acceptable => Quality::Acceptable,
-            CalibrationQuality::Poor => Quality::Poor,
-        },
-        gyro: r.gyro.as_ref().map(|g| GyroEstimate {
-            axis: axis(g.axis),
-            residual_rms_rad_s: g.residual_rms_rad_s,
-            agreement_rad: g.agreement_rad,
-            proximal_via_orientation: g.proximal_via_orientation,
-            sigma_rad: g.sigma_rad,
-            starts: g.starts as usize,
-        }),
-        axis_uncertainty_95_rad: r.axis_uncertainty_95_rad,
-        spread_noise_95_rad: r.spread_noise_95_rad,
-        concerns: r
-            .concerns
-            .iter()
-            .map(|c| Concern {
-                kind: match c.kind {
-                    ConcernKindRecord::EstimatorsDisagree => ConcernKind::EstimatorsDisagree,
-                    ConcernKindRecord::AxisFarFromDefault => ConcernKind::AxisFarFromDefault,
-                    ConcernKindRecord::RangeBeyondLimits => ConcernKind::RangeBeyondLimits,
-                },
-                message: c.message.clone(),
-            })
-            .collect(),
-    }
-}
-
-/// The identification a calibration version keeps, as IdentifyAxis answered it but without the
-/// trajectory (`Provenance.calibration`, and the answer of a replayed ApplyCalibration).
-pub(super) fn kept_identification(r: &CalibrationRecord) -> proto::AxisIdentification {
-    let accepted = Accepted {
-        poor: r.accepted_poor,
-        implausible: r.accepted_implausible,
-    };
-    identification_to_proto(r.recording.clone(), r.joint, &estimate_of(r), false, accepted)
-}
-
 /// The answer of the ApplyCalibration that `request_id` made from `recording`, if it made one:
 /// its version and the identification kept with it (no trajectory: the samples may be gone). A
 /// request_id that made something else is REQUEST_ID_REUSED.
@@ -530,15 +407,15 @@ async fn replayed_calibration(
     request_id: uuid::Uuid,
 ) -> ApiResult<Option<proto::ApplyCalibrationResponse>> {
     let Some(first) = state
-        .models
-        .model_version_of_request(clinic, recording.patient, request_id)
+        .model_service
+        .version_of_request(clinic, recording.patient, RequestId(request_id))
         .await?
     else {
         return Ok(None);
     };
     match &first.provenance.calibration {
         Some(c) if c.recording == recording.name() => Ok(Some(proto::ApplyCalibrationResponse {
-            version: Some(version_to_proto(&first)?),
+            version: Some(version_to_proto(&first)),
             identification: Some(kept_identification(c)),
         })),
         Some(_) => Err(StoreError::RequestIdReused(request_id).into()),
@@ -866,16 +743,11 @@ impl CalibrationService for Calibration {
                 (Err(e), _) => return Err(e),
             };
             let base = match base_name {
-                Some(b) => {
-                    self.state
-                        .models
-                        .get_model_version(clinic, b.patient, b.version)
-                        .await?
-                }
+                Some(b) => self.state.model_service.get(clinic, b).await?,
                 None => {
                     self.state
-                        .models
-                        .latest_model_version(clinic, name.patient, record.side)
+                        .model_service
+                        .latest(clinic, name.patient, record.side)
                         .await?
                 }
             };
@@ -897,7 +769,7 @@ impl CalibrationService for Calibration {
             let estimate = identify(samples, options).await?;
             let accepted = check_applicable(&estimate, r.accept_poor, r.accept_implausible)?;
             // The new version keeps the base's geometry rules: only this joint's axis changes.
-            let rules = super::models::recorded_rules(&base.provenance)?;
+            let rules = recorded_rules(&base.provenance)?;
             // The new spec: the base with this joint's axis replaced.
             let mut spec = base.spec;
             spec.axis_overrides.retain(|o| o.joint != joint);
@@ -938,14 +810,14 @@ impl CalibrationService for Calibration {
             let new = NewModelVersion { spec, provenance };
             let created = self
                 .state
-                .models
-                .create_model_version(&ctx.caller, name.patient, new, request_id.map(|r| r.0))
+                .model_service
+                .create_version(&ctx.caller, name.patient, new, request_id)
                 .await?;
             if let Some(id) = request_id {
                 check_replay_is_of(&name, id.0, &created)?;
             }
             Ok(proto::ApplyCalibrationResponse {
-                version: Some(version_to_proto(&created.record)?),
+                version: Some(version_to_proto(&created.record)),
                 identification: Some(identification_to_proto(
                     name.name(),
                     joint,

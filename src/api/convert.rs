@@ -347,6 +347,22 @@ pub fn timestamp(micros: i64) -> prost_types::Timestamp {
     }
 }
 
+/// Free-text fields (provenance, exercise names) are bounded: they are for "who/what changed
+/// it", not notes.
+const MAX_FREE_TEXT: usize = 200;
+
+/// A free-text wire string, refused when longer than [`MAX_FREE_TEXT`] bytes.
+pub fn bounded_text(field: &str, s: String) -> ApiResult<String> {
+    if s.len() > MAX_FREE_TEXT {
+        return Err(ApiError::field(
+            field,
+            "TEXT_TOO_LONG",
+            format!("{} bytes; at most {MAX_FREE_TEXT}", s.len()),
+        ));
+    }
+    Ok(s)
+}
+
 impl From<FieldError> for tonic::Status {
     fn from(e: FieldError) -> tonic::Status {
         ApiError::Field(e).into()

@@ -8,14 +8,14 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
 use super::auth::{KeyWatch, RequestContext, context, key_watch};
-use super::cache::LoadedModel;
 use super::convert::{
-    finger, finger_to_proto, joint, joint_to_proto, modality, pose_to_proto, quaternion, vector, vector_to_proto,
+    finger, finger_to_proto, joint, joint_to_proto, modality, model_spec, pose_to_proto, quaternion, side, vector,
+    vector_to_proto,
 };
 use super::error::{ApiError, ApiResult};
-use super::models::resolve_model;
 use super::streams::{Outbound, StreamClock, StreamSlot, answers};
-use super::{AppState, rpc};
+use super::{AppState, record_patient, rpc};
+use crate::domain::{ClinicId, ModelVersionName, PatientId};
 use crate::kinematics::ik::MAX_ORIENTATION_WEIGHT;
 use crate::kinematics::workspace::{WorkspaceError, WorkspaceOptions, WorkspacePoint, sample_workspace};
 use crate::kinematics::{
@@ -24,6 +24,8 @@ use crate::kinematics::{
 };
 use crate::proto;
 use crate::proto::kinematics_service_server::KinematicsService;
+use crate::service::model_cache::LoadedModel;
+use crate::service::models::{ModelRef, inline_model};
 
 /// IK targets farther than this from the hand origin are malformed, not merely unreachable.
 pub const MAX_TARGET_DISTANCE_M: f64 = 1.0;
@@ -35,6 +37,48 @@ pub struct Kinematics {
 }
 
 pub(super) type ResultStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+/// The model a kinematics request names, and the version name to report ("" when inline).
+/// The request field is always `model`. The version name is reported for `latest` only (the
+/// caller named it otherwise).
+async fn resolve_model(
+    state: &AppState,
+    clinic: ClinicId,
+    r: Option<&proto::ModelRef>,
+) -> ApiResult<(Arc<LoadedModel>, String)> {
+    use proto::model_ref::Source;
+    let source = r.and_then(|r| r.source.as_ref()).ok_or_else(|| {
+        ApiError::field(
+            "model",
+            "FIELD_REQUIRED",
+            "a version, latest or inline_spec is required",
+        )
+    })?;
+    match source {
+        Source::Version(text) => {
+            let name = ModelVersionName::parse("model.version", text)?;
+            record_patient(&name.patient);
+            // The caller named the version: no need to send it back.
+            let (loaded, _) = state.model_service.resolve(clinic, ModelRef::Version(name)).await?;
+            Ok((loaded, String::new()))
+        }
+        Source::Latest(latest) => {
+            let patient = PatientId::parse_name("model.latest.patient", &latest.patient)?;
+            record_patient(&patient);
+            let side = side("model.latest.side", latest.side)?;
+            let (loaded, name) = state
+                .model_service
+                .resolve(clinic, ModelRef::Latest { patient, side })
+                .await?;
+            Ok((loaded, name.name()))
+        }
+        Source::InlineSpec(spec) => {
+            let spec = model_spec("model.inline_spec", Some(spec))?;
+            let loaded = inline_model(clinic, spec).map_err(|e| e.within("model.inline_spec."))?;
+            Ok((loaded, String::new()))
+        }
+    }
+}
 
 /// A validated FK input: full joint angles plus what to echo back.
 struct FkInput {

@@ -2,8 +2,6 @@
 //! stay in this layer.
 
 pub mod auth;
-pub mod bounded_cache;
-pub mod cache;
 pub mod calibration;
 pub mod clinic;
 pub mod convert;
@@ -11,14 +9,19 @@ pub mod error;
 pub mod kinematics;
 pub mod methods;
 pub mod metrics_cache;
+pub mod model_convert;
 pub mod models;
 pub mod oversize;
 pub mod page_token;
+pub mod paging;
 pub mod patients;
 pub mod progress;
 pub mod sessions;
 pub mod streams;
 pub mod tam_normal;
+
+/// `metrics_cache` names it here until the progress use cases move into the service.
+pub use crate::service::bounded_cache;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -28,8 +31,8 @@ use tonic::{Response, Status};
 use tracing::Instrument;
 
 use crate::domain::PatientId;
-use crate::store::{ModelRepository, PatientRepository, RecordingRepository, SessionRepository};
-use cache::ModelCache;
+use crate::service::models::ModelService;
+use crate::store::{PatientRepository, RecordingRepository, SessionRepository};
 use error::{ApiError, ApiResult};
 use metrics_cache::MetricsCache;
 use page_token::PageTokens;
@@ -95,10 +98,10 @@ pub(crate) fn check_answer_size(field: &str, answer: &impl prost::Message, max: 
 /// What every service shares.
 pub struct AppState {
     pub patients: Arc<dyn PatientRepository>,
-    pub models: Arc<dyn ModelRepository>,
     pub recordings: Arc<dyn RecordingRepository>,
     pub sessions: Arc<dyn SessionRepository>,
-    pub cache: ModelCache,
+    /// The model use cases and the cache of built versions.
+    pub model_service: ModelService,
     /// Parsed metrics of closed sessions (GetProgress, RenderProgressChart).
     pub metrics: MetricsCache,
     pub tokens: PageTokens,

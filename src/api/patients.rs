@@ -8,6 +8,7 @@ use tonic::{Request, Response, Status};
 use super::auth::context;
 use super::convert::{affected_hands_to_proto, optional_affected_hands, optional_side, side_to_proto, timestamp};
 use super::error::{ApiError, ApiResult};
+use super::paging::{page_size, split_page};
 use super::{AppState, record_patient, rpc};
 use crate::domain::{ClinicReference, PatientId, RequestId};
 use crate::proto;
@@ -28,31 +29,6 @@ pub fn patient_to_proto(r: &PatientRecord) -> proto::Patient {
         update_time: Some(timestamp(r.updated_at)),
         etag: r.revision.to_string(),
     }
-}
-
-/// 0 means the default; otherwise 1..=1000.
-pub fn page_size(field: &str, v: i32) -> ApiResult<u32> {
-    match v {
-        0 => Ok(100),
-        1..=1000 => Ok(v as u32),
-        _ => Err(ApiError::field(
-            field,
-            "PAGE_SIZE_INVALID",
-            format!("{v} is not within 1-1000"),
-        )),
-    }
-}
-
-/// Cuts a list fetched with `limit + 1` rows to `limit`, with the next page's token when the
-/// extra row showed that more follow.
-pub fn split_page<T>(mut rows: Vec<T>, limit: u32, token_after: impl Fn(&T) -> String) -> (Vec<T>, String) {
-    let more = rows.len() > limit as usize;
-    rows.truncate(limit as usize);
-    let next = match (more, rows.last()) {
-        (true, Some(last)) => token_after(last),
-        _ => String::new(),
-    };
-    (rows, next)
 }
 
 fn parse_etag(field: &str, etag: &str) -> ApiResult<u64> {
@@ -219,7 +195,7 @@ impl PatientService for Patients {
                 Some(parse_etag("etag", &etag)?)
             };
             self.state.patients.delete_patient(&ctx.caller, id, expected).await?;
-            self.state.cache.forget_patient(id);
+            self.state.model_service.forget_patient(id);
             self.state.metrics.forget_patient(id);
             Ok(())
         })

@@ -6,14 +6,13 @@ use std::sync::Arc;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::{context, key_watch};
-use super::cache::LoadedModel;
 use super::convert::{
-    finger, finger_to_proto, joint_to_proto, modality, modality_to_proto, optional_side, side_to_proto, timestamp,
+    bounded_text, finger, finger_to_proto, joint_to_proto, modality, modality_to_proto, optional_side, side_to_proto,
+    timestamp,
 };
 use super::error::{ApiError, ApiResult};
 use super::kinematics::ResultStream;
-use super::models::{bounded_text, load_version, now_micros};
-use super::patients::{page_size, split_page};
+use super::paging::{page_size, split_page};
 use super::streams::{Outbound, StreamClock, answers};
 use super::tam_normal::TamNormals;
 use super::{AppState, record_patient, rpc};
@@ -22,6 +21,8 @@ use crate::kinematics::{Finger, Modality};
 use crate::progress::SessionMetrics;
 use crate::proto;
 use crate::proto::session_service_server::SessionService;
+use crate::service::clock::now_micros;
+use crate::service::model_cache::LoadedModel;
 use crate::sessions::chunk::{self, ChunkData, JoinedSamples};
 use crate::sessions::imu::Segment;
 use crate::sessions::metrics::{MetricsContext, SessionSamples, compute_metrics};
@@ -303,15 +304,16 @@ async fn open_session(state: &AppState, clinic: ClinicId, field: &str, text: &st
     let name = SessionName::parse(field, text)?;
     record_patient(&name.patient);
     let record = state.sessions.get_session(clinic, name.patient, name.session).await?;
-    let loaded = load_version(
-        state,
-        clinic,
-        ModelVersionName {
-            patient: name.patient,
-            version: record.model_version,
-        },
-    )
-    .await?;
+    let loaded = state
+        .model_service
+        .load(
+            clinic,
+            ModelVersionName {
+                patient: name.patient,
+                version: record.model_version,
+            },
+        )
+        .await?;
     let modality = record.modality;
     let layout = record.layout.clone();
     Ok(OpenSession {
@@ -857,8 +859,8 @@ impl SessionService for Sessions {
                     )
                 })?;
                 self.state
-                    .models
-                    .latest_model_version(ctx.caller.clinic, patient, side)
+                    .model_service
+                    .latest(ctx.caller.clinic, patient, side)
                     .await?
                     .version
             } else {
@@ -872,7 +874,11 @@ impl SessionService for Sessions {
                 }
                 name.version
             };
-            let loaded = load_version(&self.state, ctx.caller.clinic, ModelVersionName { patient, version }).await?;
+            let loaded = self
+                .state
+                .model_service
+                .load(ctx.caller.clinic, ModelVersionName { patient, version })
+                .await?;
             let model_side = loaded.model.side();
             if side.is_some_and(|s| s != model_side) {
                 return Err(ApiError::Precondition {

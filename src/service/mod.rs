@@ -2,6 +2,10 @@
 //! tools call. Takes and returns domain types; imports the core and the store, never tonic,
 //! prost or the generated proto types.
 
+pub mod bounded_cache;
+pub mod clock;
 pub mod error;
+pub mod model_cache;
+pub mod models;
 
 pub use error::{ServiceError, ServiceResult};
