@@ -63,11 +63,29 @@ pub fn fit_hinge_gyro_from(
     start: Option<(Vector3<f64>, Vector3<f64>)>,
     restart_rad: f64,
 ) -> Option<HingeGyroFit> {
+    let zero = Vector3::zeros();
+    fit_hinge_gyro_debiased(w1, &zero, w2, &zero, start, restart_rad)
+}
+
+/// [`fit_hinge_gyro_from`] on the rates `w1 - bias1`, `w2 - bias2`, without collecting them
+/// first.
+pub fn fit_hinge_gyro_debiased(
+    w1: &[Vector3<f64>],
+    bias1: &Vector3<f64>,
+    w2: &[Vector3<f64>],
+    bias2: &Vector3<f64>,
+    start: Option<(Vector3<f64>, Vector3<f64>)>,
+    restart_rad: f64,
+) -> Option<HingeGyroFit> {
     let n = w1.len().min(w2.len());
     if n < MIN_GYRO_SAMPLES {
         return None;
     }
-    let all: Vec<Pair> = w1[..n].iter().zip(&w2[..n]).map(|(a, b)| Pair::new(a, b)).collect();
+    let all: Vec<Pair> = w1[..n]
+        .iter()
+        .zip(&w2[..n])
+        .map(|(a, b)| Pair::new(&(a - bias1), &(b - bias2)))
+        .collect();
     let step = n.div_ceil(SUBSAMPLE).max(1);
     let sub: Vec<Pair> = all.iter().step_by(step).copied().collect();
     let arr = |v: Vector3<f64>| -> Option<V3> {
@@ -76,13 +94,14 @@ pub fn fit_hinge_gyro_from(
     };
     let mut starts = 0usize;
     let mut iterations = 0usize;
-    let mut best: Option<(V3, V3, f64)> = None;
-    let mut run = |j1: V3, j2: V3, best: &mut Option<(V3, V3, f64)>| {
+    let mut best: Option<Refined> = None;
+    let mut run = |j1: V3, j2: V3, best: &mut Option<Refined>| {
         starts += 1;
-        let (a, b, cost, it) = refine(&sub, &all, j1, j2);
-        iterations += it;
-        if best.is_none_or(|(_, _, c)| cost < c) {
-            *best = Some((a, b, cost));
+        let r = refine(&sub, &all, j1, j2);
+        iterations += r.iterations;
+        let (a, b) = (r.j1, r.j2);
+        if best.as_ref().is_none_or(|c| r.cost < c.cost) {
+            *best = Some(r);
         }
         (a, b)
     };
@@ -105,11 +124,7 @@ pub fn fit_hinge_gyro_from(
             run(l1, l2, &mut best);
         }
     }
-    let (j1, j2, _) = best?;
-    let mut h = Matrix4::zeros();
-    let mut g = Vector4::zeros();
-    let (b1, b2) = (tangent(&j1), tangent(&j2));
-    let cost = eval(&all, &j1, &j2, Some((&b1, &b2, &mut h, &mut g)));
+    let Refined { j1, j2, cost, h, .. } = best?;
     let sigma2 = cost / (n as f64 - 4.0).max(1.0);
     let (s1, s2) = match h.try_inverse() {
         Some(inv) => (
@@ -130,51 +145,79 @@ pub fn fit_hinge_gyro_from(
     })
 }
 
+/// The result of [`refine`]: the axes, the cost on all samples, `J^T J` there (for the standard
+/// errors) and the iterations.
+struct Refined {
+    j1: V3,
+    j2: V3,
+    cost: f64,
+    h: Matrix4<f64>,
+    iterations: usize,
+}
+
+/// The cost and, in the tangent parameters at `(j1, j2)`, `J^T J` and `J^T e`.
+fn linearise(data: &[Pair], j1: &V3, j2: &V3) -> (f64, Matrix4<f64>, Vector4<f64>) {
+    let mut h = Matrix4::zeros();
+    let mut g = Vector4::zeros();
+    let (b1, b2) = (tangent(j1), tangent(j2));
+    let cost = eval(data, j1, j2, Some((&b1, &b2, &mut h, &mut g)));
+    (cost, h, g)
+}
+
 /// Gauss-Newton with Levenberg damping from `(j1, j2)`: converged on the subsample, then
-/// polished on all samples. Returns the axes, the cost on all samples and the iterations.
-fn refine(sub: &[Pair], all: &[Pair], mut j1: V3, mut j2: V3) -> (V3, V3, f64, usize) {
-    let mut iterations = 0;
+/// polished on all samples. Each trial point is linearised in the same pass that costs it, so an
+/// accepted step needs no second pass.
+fn refine(sub: &[Pair], all: &[Pair], j1: V3, j2: V3) -> Refined {
     let mut lambda = 1e-4;
-    let mut cost = 0.0;
-    for (data, max_iter) in [(sub, 40), (all, 3)] {
-        cost = eval(data, &j1, &j2, None);
-        for _ in 0..max_iter {
-            iterations += 1;
-            let mut h = Matrix4::zeros();
-            let mut g = Vector4::zeros();
-            let (b1, b2) = (tangent(&j1), tangent(&j2));
-            eval(data, &j1, &j2, Some((&b1, &b2, &mut h, &mut g)));
-            let mut improved = false;
-            let mut small = false;
-            for _ in 0..10 {
-                let mut a = h;
-                for k in 0..4 {
-                    a[(k, k)] += lambda * h[(k, k)].max(1e-12);
-                }
-                let Some(delta) = a.cholesky().map(|c| c.solve(&(-g))) else {
-                    lambda *= 10.0;
-                    continue;
-                };
-                let c1 = normalize3(add3(j1, b1.0, b1.1, delta[0], delta[1]));
-                let c2 = normalize3(add3(j2, b2.0, b2.1, delta[2], delta[3]));
-                let new_cost = eval(data, &c1, &c2, None);
-                small = delta.norm() < 1e-10;
-                if new_cost <= cost {
-                    j1 = c1;
-                    j2 = c2;
-                    cost = new_cost;
-                    lambda = (lambda * 0.3).max(1e-12);
-                    improved = true;
-                    break;
-                }
-                lambda *= 10.0;
+    let first = converge(sub, j1, j2, 40, &mut lambda);
+    let mut last = converge(all, first.j1, first.j2, 3, &mut lambda);
+    last.iterations += first.iterations;
+    last
+}
+
+/// Up to `max_iter` damped Gauss-Newton steps on `data`.
+fn converge(data: &[Pair], mut j1: V3, mut j2: V3, max_iter: usize, lambda: &mut f64) -> Refined {
+    let (mut cost, mut h, mut g) = linearise(data, &j1, &j2);
+    let mut iterations = 0;
+    for _ in 0..max_iter {
+        iterations += 1;
+        let (b1, b2) = (tangent(&j1), tangent(&j2));
+        let mut improved = false;
+        let mut small = false;
+        for _ in 0..10 {
+            let mut a = h;
+            for k in 0..4 {
+                a[(k, k)] += *lambda * h[(k, k)].max(1e-12);
             }
-            if !improved || small {
+            let Some(delta) = a.cholesky().map(|c| c.solve(&(-g))) else {
+                *lambda *= 10.0;
+                continue;
+            };
+            let c1 = normalize3(add3(j1, b1.0, b1.1, delta[0], delta[1]));
+            let c2 = normalize3(add3(j2, b2.0, b2.1, delta[2], delta[3]));
+            let (new_cost, new_h, new_g) = linearise(data, &c1, &c2);
+            small = delta.norm() < 1e-10;
+            if new_cost <= cost {
+                j1 = c1;
+                j2 = c2;
+                (cost, h, g) = (new_cost, new_h, new_g);
+                *lambda = (*lambda * 0.3).max(1e-12);
+                improved = true;
                 break;
             }
+            *lambda *= 10.0;
+        }
+        if !improved || small {
+            break;
         }
     }
-    (j1, j2, cost, iterations)
+    Refined {
+        j1,
+        j2,
+        cost,
+        h,
+        iterations,
+    }
 }
 
 /// Samples the iterations run on (evenly spaced); the last iterations use all.

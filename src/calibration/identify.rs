@@ -74,7 +74,7 @@
 use ahrs::{Ahrs, Madgwick};
 use nalgebra::{Matrix3, Quaternion, SymmetricEigen, Unit, UnitQuaternion, Vector3, Vector4};
 
-use crate::calibration::gyro_hinge::{HingeGyroFit, fit_hinge_gyro_from};
+use crate::calibration::gyro_hinge::{HingeGyroFit, fit_hinge_gyro_debiased};
 use crate::calibration::{plausibility, quality};
 use crate::kinematics::so3::log_quaternion;
 
@@ -499,16 +499,21 @@ pub fn identify_axis(
     let end = static_end(ts, options.static_s)?;
     let md_inv = md.inverse();
     let drift = shared_frame_drift(ts, &recording.proximal, &recording.distal, &mp, &md, end);
-    let rel: Vec<UnitQuaternion<f64>> = recording
-        .proximal
-        .iter()
-        .zip(&recording.distal)
-        .zip(ts)
-        .map(|((p, d), &t)| match &drift {
-            Some(h) => mp * p.inverse() * h.rotation(t) * d * md_inv,
-            None => mp * p.inverse() * d * md_inv,
-        })
-        .collect();
+    let rel: Vec<UnitQuaternion<f64>> = match &drift {
+        Some(h) => recording
+            .proximal
+            .iter()
+            .zip(&recording.distal)
+            .zip(h.rotations(ts))
+            .map(|((p, d), z)| mp * p.inverse() * z * d * md_inv)
+            .collect(),
+        None => recording
+            .proximal
+            .iter()
+            .zip(&recording.distal)
+            .map(|(p, d)| mp * p.inverse() * d * md_inv)
+            .collect(),
+    };
     let core = identify_relative(ts, &rel, end, options)?;
     Ok(finish(core, options, 0.0, None))
 }
@@ -637,17 +642,50 @@ fn twist(r: &Vector3<f64>, axis: &Vector3<f64>) -> f64 {
     2.0 * (s * r.dot(axis) / th).atan2(c)
 }
 
+/// Rotation vector of `q` as [`log_quaternion`], with what [`twist_from_parts`] needs: the
+/// sign-aligned `w` and `|v| / angle` (0 for no rotation).
+#[inline]
+fn log_parts(q: &UnitQuaternion<f64>) -> (Vector3<f64>, f64, f64) {
+    let (w, v) = (q.w, q.imag());
+    let (w, v) = if w < 0.0 { (-w, -v) } else { (w, v) };
+    let s = v.norm();
+    if s < 1e-300 {
+        return (Vector3::zeros(), w, 0.0);
+    }
+    let angle = 2.0 * s.atan2(w);
+    (v * (angle / s), w, s / angle)
+}
+
+/// [`twist`] of `r` from its quaternion's parts (see [`log_parts`]): `2 atan2(v . axis, w)`, with
+/// `v = r |v| / angle`; no norm and no sine needed.
+#[inline]
+fn twist_from_parts(r: &Vector3<f64>, w: f64, v_per_angle: f64, axis: &Vector3<f64>) -> f64 {
+    2.0 * (r.dot(axis) * v_per_angle).atan2(w)
+}
+
 /// The `p`-quantile (nearest rank) of `v`, reordering it.
 fn quantile(v: &mut [f64], p: f64) -> f64 {
     let k = ((v.len() - 1) as f64 * p).round() as usize;
     *v.select_nth_unstable_by(k, f64::total_cmp).1
 }
 
+/// The 1st and 99th percentiles (nearest rank) of `v`, reordering it: one selection, then the
+/// second within the part above the first.
+fn percentiles_1_99(v: &mut [f64]) -> (f64, f64) {
+    let rank = |p: f64| ((v.len() - 1) as f64 * p).round() as usize;
+    let (k_lo, k_hi) = (rank(0.01), rank(0.99));
+    let (_, &mut lo, above) = v.select_nth_unstable_by(k_lo, f64::total_cmp);
+    if k_hi <= k_lo {
+        return (lo, lo);
+    }
+    let hi = *above.select_nth_unstable_by(k_hi - k_lo - 1, f64::total_cmp).1;
+    (lo, hi)
+}
+
 /// The joint's motion beyond noise for the too-little-motion check: the 1st to 99th percentile
 /// of the angles minus the noise allowance `4.65 sigma`.
 fn motion_range(angles: &mut [f64], sigma: f64) -> f64 {
-    let lo = quantile(angles, 0.01);
-    let hi = quantile(angles, 0.99);
+    let (lo, hi) = percentiles_1_99(angles);
     (hi - lo - 4.65 * sigma).max(0.0)
 }
 
@@ -678,8 +716,7 @@ fn robust_ends(angles: &[f64], sigma: f64, rate_hz: f64) -> (f64, f64, f64) {
             (prefix[hi] - prefix[lo]) / (hi - lo) as f64
         })
         .collect();
-    let lo = quantile(&mut smoothed, 0.01);
-    let hi = quantile(&mut smoothed, 0.99);
+    let (lo, hi) = percentiles_1_99(&mut smoothed);
     (lo, hi, sigma / (w as f64).sqrt())
 }
 
@@ -696,16 +733,22 @@ fn identify_relative(
     // Pass 1: rotation vectors and the weighted scatter.
     let moving = &rel[end..];
     let mut rotvecs: Vec<Vector3<f64>> = Vec::with_capacity(moving.len());
+    // Per sample: the quaternion's sign-aligned w and |v| / angle, for the joint angle.
+    let mut parts: Vec<(f64, f64)> = Vec::with_capacity(moving.len());
+    let mut used_mask: Vec<bool> = Vec::with_capacity(moving.len());
     let mut s = Matrix3::zeros();
     let mut used = 0usize;
     for q in moving {
-        let r = log_quaternion(&(q * ref_inv));
+        let (r, w, k) = log_parts(&(q * ref_inv));
         let th = r.norm();
-        if th >= options.min_angle_rad && th > 0.0 {
+        let keep = th >= options.min_angle_rad && th > 0.0;
+        if keep {
             s += r * r.transpose();
             used += 1;
         }
         rotvecs.push(r);
+        parts.push((w, k));
+        used_mask.push(keep);
     }
     let dropped = moving.len() - used;
     if used < MIN_USED_SAMPLES {
@@ -737,7 +780,11 @@ fn identify_relative(
     }
 
     // Joint angles, and the twist noise of the static stretch.
-    let angles: Vec<f64> = rotvecs.iter().map(|r| twist(r, &axis)).collect();
+    let angles: Vec<f64> = rotvecs
+        .iter()
+        .zip(&parts)
+        .map(|(r, &(w, k))| twist_from_parts(r, w, k, &axis))
+        .collect();
     let trajectory: Vec<(f64, f64)> = ts[end..].iter().copied().zip(angles.iter().copied()).collect();
     let static_twist = (rel[..end]
         .iter()
@@ -776,13 +823,6 @@ fn identify_relative(
 
     // Reference pose error per component: the static scatter per component over sqrt(m).
     let e0 = static_rms / (3.0 * end as f64).sqrt();
-    let used_mask: Vec<bool> = rotvecs
-        .iter()
-        .map(|r| {
-            let th = r.norm();
-            th >= options.min_angle_rad && th > 0.0
-        })
-        .collect();
     let accuracy = quality::accuracy(&quality::Samples {
         rotvecs: &rotvecs,
         angles: &angles,
@@ -863,6 +903,68 @@ fn run_madgwick(
         out.push(*q);
     }
     Ok(out)
+}
+
+/// One sensor's filter input for [`run_madgwick_pair`].
+struct FilterInput<'a> {
+    samples: &'a RawSamples,
+    bias: Vector3<f64>,
+    initial: UnitQuaternion<f64>,
+    accel_field: &'static str,
+}
+
+/// [`run_madgwick`] for two sensors in one loop: the filters are independent, so the processor
+/// overlaps their dependency chains. The proximal filter's error wins, as if run first.
+fn run_madgwick_pair(
+    proximal: &FilterInput,
+    distal: &FilterInput,
+    sample_rate_hz: f64,
+    gain: f64,
+    use_mag: bool,
+) -> Result<(Vec<UnitQuaternion<f64>>, Vec<UnitQuaternion<f64>>), CalibrationError> {
+    let (sp, sd) = (proximal.samples, distal.samples);
+    let mut fp = Madgwick::new_with_quat(1.0 / sample_rate_hz, gain, proximal.initial);
+    let mut fd = Madgwick::new_with_quat(1.0 / sample_rate_hz, gain, distal.initial);
+    // Both lengths were checked against the timestamps.
+    let n = sp.gyro_rad_s.len().min(sd.gyro_rad_s.len());
+    let (mut out_p, mut out_d) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let (mag_p, mag_d) = if use_mag {
+        (sp.mag.as_deref(), sd.mag.as_deref())
+    } else {
+        (None, None)
+    };
+    let mut distal_error = None;
+    for i in 0..n {
+        let g = sp.gyro_rad_s[i] - proximal.bias;
+        let a = &sp.accel_m_s2[i];
+        let q = match mag_p {
+            Some(m) => fp.update(&g, a, &m[i]),
+            None => fp.update_imu(&g, a),
+        }
+        .map_err(|e| input(proximal.accel_field, format!("sample {i}: Madgwick filter refused it ({e:?})")))?;
+        out_p.push(*q);
+        if distal_error.is_some() {
+            continue;
+        }
+        let g = sd.gyro_rad_s[i] - distal.bias;
+        let a = &sd.accel_m_s2[i];
+        match match mag_d {
+            Some(m) => fd.update(&g, a, &m[i]),
+            None => fd.update_imu(&g, a),
+        } {
+            Ok(q) => out_d.push(*q),
+            Err(e) => {
+                distal_error = Some(input(
+                    distal.accel_field,
+                    format!("sample {i}: Madgwick filter refused it ({e:?})"),
+                ))
+            }
+        }
+    }
+    match distal_error {
+        Some(e) => Err(e),
+        None => Ok((out_p, out_d)),
+    }
 }
 
 /// Orientations (sensor -> world) of one sensor from raw samples, by the Madgwick filter.
@@ -954,6 +1056,18 @@ impl RelativeHeading {
         let delta = self.delta_rad + self.drift_rad_s * (t - self.at_s);
         UnitQuaternion::from_axis_angle(&Vector3::z_axis(), delta)
     }
+
+    /// [`Self::rotation`] at each of `timestamps_s`: without drift one rotation, computed once.
+    fn rotations<'a>(&'a self, timestamps_s: &'a [f64]) -> impl Iterator<Item = UnitQuaternion<f64>> + 'a {
+        let fixed = self.rotation(self.at_s);
+        timestamps_s.iter().map(move |&t| {
+            if self.drift_rad_s == 0.0 {
+                fixed
+            } else {
+                self.rotation(t)
+            }
+        })
+    }
 }
 
 /// Blocks of the recording whose headings are found separately (drift and standard error).
@@ -1034,13 +1148,34 @@ impl HeadingProblem {
         [q0[0] / norm, -q0[1] / norm, -q0[2] / norm, -q0[3] / norm]
     }
 
+    /// `samples` with the rotation of `drift` folded in, into `out`: `c A + s B` at the heading
+    /// `delta + drift (t - t_static)` is `cos(delta / 2) A' + sin(delta / 2) B'` with
+    /// `A' = cos(b) A + sin(b) B`, `B' = cos(b) B - sin(b) A`, `b = drift (t - t_static) / 2`; so
+    /// [`Self::cost`] of the folded samples at drift 0 needs no trigonometry per sample.
+    fn fold(&self, drift: f64, samples: &[Pair], out: &mut Vec<Pair>) {
+        out.clear();
+        out.extend(samples.iter().map(|(a, b, t)| {
+            let (s, c) = (0.5 * drift * (t - self.t_static)).sin_cos();
+            (
+                std::array::from_fn(|j| c * a[j] + s * b[j]),
+                std::array::from_fn(|j| c * b[j] - s * a[j]),
+                *t,
+            )
+        }));
+    }
+
     /// Off-axis energy with the reference at heading `reference` and sample i at
     /// `delta + drift (t_i - t_static)`.
     fn cost(&self, reference: f64, delta: f64, drift: f64, samples: &[Pair]) -> f64 {
         let q0_inv = self.reference_inv(reference);
         let mut m = [0.0f64; 6];
+        let fixed = (0.5 * delta).sin_cos();
         for (a, b, t) in samples {
-            let (s, c) = (0.5 * (delta + drift * (t - self.t_static))).sin_cos();
+            let (s, c) = if drift == 0.0 {
+                fixed
+            } else {
+                (0.5 * (delta + drift * (t - self.t_static))).sin_cos()
+            };
             let mut q = [0.0; 4];
             for j in 0..4 {
                 q[j] = c * a[j] + s * b[j];
@@ -1175,9 +1310,20 @@ pub fn relative_heading(
     let (mut x, mut y) = (delta, 0.0);
     let mut fxy = c0;
     let mut hessian = nalgebra::Matrix2::zeros();
+    // The samples folded at the drifts y, y + h and y - h (buffers reused).
+    let (mut at_y, mut at_yp, mut at_ym) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..12 {
-        let (fxp, fxm, fyp, fym) = (f(x + h, y), f(x - h, y), f(x, y + h), f(x, y - h));
-        let (fpp, fpm, fmp, fmm) = (f(x + h, y + h), f(x + h, y - h), f(x - h, y + h), f(x - h, y - h));
+        problem.fold(y / duration, samples, &mut at_y);
+        problem.fold((y + h) / duration, samples, &mut at_yp);
+        problem.fold((y - h) / duration, samples, &mut at_ym);
+        let c = |x: f64, folded: &[Pair]| cost(x, x, 0.0, folded);
+        let (fxp, fxm, fyp, fym) = (c(x + h, &at_y), c(x - h, &at_y), c(x, &at_yp), c(x, &at_ym));
+        let (fpp, fpm, fmp, fmm) = (
+            c(x + h, &at_yp),
+            c(x + h, &at_ym),
+            c(x - h, &at_yp),
+            c(x - h, &at_ym),
+        );
         let g = nalgebra::Vector2::new((fxp - fxm) / (2.0 * h), (fyp - fym) / (2.0 * h));
         hessian = nalgebra::Matrix2::new(
             (fxp - 2.0 * fxy + fxm) / (h * h),
@@ -1227,10 +1373,12 @@ pub fn relative_heading(
     //    every block to it when the heading is unobservable.)
     let len = samples.len().div_ceil(HEADING_BLOCKS).max(1);
     let wrap = |d: f64| (d + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
-    let residuals: Vec<f64> = samples
+    let mut folded = Vec::new();
+    problem.fold(drift, samples, &mut folded);
+    let residuals: Vec<f64> = folded
         .chunks(len)
         .map(|block| {
-            let d = minimise(|d| cost(d, d, drift, block), reference - 30.0 * DEG, 13, 5.0 * DEG);
+            let d = minimise(|d| cost(d, d, 0.0, block), reference - 30.0 * DEG, 13, 5.0 * DEG);
             wrap(d - reference)
         })
         .collect();
@@ -1421,27 +1569,24 @@ pub fn identify_axis_raw(
         };
         initial_orientation(&a, m.as_ref())
     };
-    let filters = |use_mag: bool| -> Result<_, CalibrationError> {
-        Ok((
-            run_madgwick(
-                prox,
-                &bias_p,
-                rate,
-                gain,
-                init(prox, use_mag),
-                use_mag,
-                "chunks[].raw[].proximal.accel_m_s2",
-            )?,
-            run_madgwick(
-                dist,
-                &bias_d,
-                rate,
-                gain,
-                init(dist, use_mag),
-                use_mag,
-                "chunks[].raw[].distal.accel_m_s2",
-            )?,
-        ))
+    let filters = |use_mag: bool| {
+        run_madgwick_pair(
+            &FilterInput {
+                samples: prox,
+                bias: bias_p,
+                initial: init(prox, use_mag),
+                accel_field: "chunks[].raw[].proximal.accel_m_s2",
+            },
+            &FilterInput {
+                samples: dist,
+                bias: bias_d,
+                initial: init(dist, use_mag),
+                accel_field: "chunks[].raw[].distal.accel_m_s2",
+            },
+            rate,
+            gain,
+            use_mag,
+        )
     };
     let (mut pq, mut dq) = filters(false)?;
     let heading = match relative_heading(ts, &pq, &dq, &mp, &md, end) {
@@ -1454,28 +1599,34 @@ pub fn identify_axis_raw(
     };
     let md_inv = md.inverse();
     // Sensor-frame relative orientation (distal sensor -> proximal sensor) and the segments'.
-    let sensor_rel: Vec<UnitQuaternion<f64>> = pq
-        .iter()
-        .zip(&dq)
-        .zip(ts)
-        .map(|((p, d), &t)| match &heading {
-            Some(h) => p.inverse() * h.rotation(t) * d,
-            None => p.inverse() * d,
-        })
-        .collect();
+    let sensor_rel: Vec<UnitQuaternion<f64>> = match &heading {
+        Some(h) => pq
+            .iter()
+            .zip(&dq)
+            .zip(h.rotations(ts))
+            .map(|((p, d), z)| p.inverse() * z * d)
+            .collect(),
+        None => pq.iter().zip(&dq).map(|(p, d)| p.inverse() * d).collect(),
+    };
     let rel: Vec<UnitQuaternion<f64>> = sensor_rel.iter().map(|q| mp * q * md_inv).collect();
     let core = identify_relative(ts, &rel, end, options)?;
     let axis = core.estimate.axis;
 
     // The independent estimate from the rates, started from the orientation path's axis.
-    let w1: Vec<Vector3<f64>> = prox.gyro_rad_s[end..].iter().map(|g| g - bias_p).collect();
-    let w2: Vec<Vector3<f64>> = dist.gyro_rad_s[end..].iter().map(|g| g - bias_d).collect();
+    let (w1, w2) = (&prox.gyro_rad_s[end..], &dist.gyro_rad_s[end..]);
     // The proximal axis is only determined when the proximal sensor turned well beyond its noise.
-    let energy = w1.iter().map(|w| w.norm_squared()).sum::<f64>() / w1.len().max(1) as f64;
+    let energy = w1.iter().map(|g| (g - bias_p).norm_squared()).sum::<f64>() / w1.len().max(1) as f64;
     let excited = energy > 0.0 && energy >= GYRO_MIN_EXCITATION * noise_p * noise_p;
     let j1 = mp.inverse() * axis;
     let j2 = sensor_rel[end].inverse() * j1;
-    let gyro = fit_hinge_gyro_from(&w1, &w2, Some((j1.into_inner(), j2.into_inner())), GYRO_RESTART_RAD)
+    let gyro = fit_hinge_gyro_debiased(
+        w1,
+        &bias_p,
+        w2,
+        &bias_d,
+        Some((j1.into_inner(), j2.into_inner())),
+        GYRO_RESTART_RAD,
+    )
         .map(|fit| gyro_estimate(&fit, excited, &sensor_rel[end..], &mp, &axis));
     let heading_sigma = heading.map_or(0.0, |h| h.std_rad);
     let disagreement = gyro
