@@ -51,9 +51,9 @@
 //! heading is searched and removed first ([`shared_frame_drift`]).
 //!
 //! Raw path ([`identify_axis_raw`]): gyro bias = the mean rate over the static stretch (which must
-//! be still for the gyroscopes too); each sensor through the Madgwick filter (`ahrs` crate, the
-//! recording's gain and rate, started from the static stretch's mean accelerometer (and
-//! magnetometer) direction). Without magnetometers the filters' headings are unrelated and drift,
+//! be still for the gyroscopes too); each sensor through the Madgwick filter (the `ahrs` crate's,
+//! its 6-axis step written out so that both filters run in one loop; the recording's gain and
+//! rate, started from the static stretch's mean accelerometer (and magnetometer) direction). Without magnetometers the filters' headings are unrelated and drift,
 //! so the relative heading and its drift are found as the ones that make the motion most
 //! hinge-like (smallest off-axis energy `tr S - l1`, see
 //! [`relative_heading`]). When the proximal segment hardly tilted that is unobservable: with
@@ -905,12 +905,52 @@ fn run_madgwick(
     Ok(out)
 }
 
+/// One sensor's orientations, sample by sample.
+type Orientations = Vec<UnitQuaternion<f64>>;
+
 /// One sensor's filter input for [`run_madgwick_pair`].
 struct FilterInput<'a> {
     samples: &'a RawSamples,
     bias: Vector3<f64>,
     initial: UnitQuaternion<f64>,
     accel_field: &'static str,
+}
+
+/// One step of the Madgwick filter without magnetometer: the formulas of
+/// `ahrs::Madgwick::update_imu` written out on plain numbers (`q` as nalgebra stores it: x, y, z,
+/// w), each normalisation one division, so that two filters' steps overlap in the processor.
+/// `false` when the accelerometer reads zero (the filter refuses the sample).
+#[inline(always)]
+fn madgwick_imu_step(q: &mut [f64; 4], g: &Vector3<f64>, a: &Vector3<f64>, beta: f64, dt: f64) -> bool {
+    let n = a.norm();
+    if n <= 0.0 {
+        return false;
+    }
+    let inv = 1.0 / n;
+    let (ax, ay, az) = (a.x * inv, a.y * inv, a.z * inv);
+    let [q0, q1, q2, q3] = *q;
+    // Gravity residual and its gradient J^T F, in the order (w, x, y, z).
+    let f0 = 2.0 * (q0 * q2 - q3 * q1) - ax;
+    let f1 = 2.0 * (q3 * q0 + q1 * q2) - ay;
+    let f2 = 2.0 * (0.5 - q0 * q0 - q1 * q1) - az;
+    let s = [
+        -2.0 * q1 * f0 + 2.0 * q0 * f1,
+        2.0 * q2 * f0 + 2.0 * q3 * f1 - 4.0 * q0 * f2,
+        -2.0 * q3 * f0 + 2.0 * q2 * f1 - 4.0 * q1 * f2,
+        2.0 * q0 * f0 + 2.0 * q1 * f1,
+    ];
+    let sn = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2] + s[3] * s[3]).sqrt();
+    // No gradient: the gyroscope alone, as the crate does.
+    let k = if sn > 0.0 { beta / sn } else { 0.0 };
+    // q * (0, g) / 2 - beta * step.
+    let dw = 0.5 * -(q0 * g.x + q1 * g.y + q2 * g.z) - k * s[0];
+    let dx = 0.5 * (q3 * g.x + (q1 * g.z - q2 * g.y)) - k * s[1];
+    let dy = 0.5 * (q3 * g.y + (q2 * g.x - q0 * g.z)) - k * s[2];
+    let dz = 0.5 * (q3 * g.z + (q0 * g.y - q1 * g.x)) - k * s[3];
+    let (x, y, z, w) = (q0 + dx * dt, q1 + dy * dt, q2 + dz * dt, q3 + dw * dt);
+    let inv = 1.0 / (x * x + y * y + z * z + w * w).sqrt();
+    *q = [x * inv, y * inv, z * inv, w * inv];
+    true
 }
 
 /// [`run_madgwick`] for two sensors in one loop: the filters are independent, so the processor
@@ -921,44 +961,57 @@ fn run_madgwick_pair(
     sample_rate_hz: f64,
     gain: f64,
     use_mag: bool,
-) -> Result<(Vec<UnitQuaternion<f64>>, Vec<UnitQuaternion<f64>>), CalibrationError> {
+) -> Result<(Orientations, Orientations), CalibrationError> {
     let (sp, sd) = (proximal.samples, distal.samples);
-    let mut fp = Madgwick::new_with_quat(1.0 / sample_rate_hz, gain, proximal.initial);
-    let mut fd = Madgwick::new_with_quat(1.0 / sample_rate_hz, gain, distal.initial);
+    if use_mag {
+        let p = run_madgwick(
+            sp,
+            &proximal.bias,
+            sample_rate_hz,
+            gain,
+            proximal.initial,
+            true,
+            proximal.accel_field,
+        )?;
+        let d = run_madgwick(
+            sd,
+            &distal.bias,
+            sample_rate_hz,
+            gain,
+            distal.initial,
+            true,
+            distal.accel_field,
+        )?;
+        return Ok((p, d));
+    }
+    let dt = 1.0 / sample_rate_hz;
+    let coords = |q: &UnitQuaternion<f64>| -> [f64; 4] { q.coords.into() };
+    let (mut qp, mut qd) = (coords(&proximal.initial), coords(&distal.initial));
+    let quaternion = |c: &[f64; 4]| UnitQuaternion::new_unchecked(Quaternion::from(Vector4::from(*c)));
     // Both lengths were checked against the timestamps.
     let n = sp.gyro_rad_s.len().min(sd.gyro_rad_s.len());
     let (mut out_p, mut out_d) = (Vec::with_capacity(n), Vec::with_capacity(n));
-    let (mag_p, mag_d) = if use_mag {
-        (sp.mag.as_deref(), sd.mag.as_deref())
-    } else {
-        (None, None)
+    let refused = |field: &'static str, i: usize| {
+        input(
+            field,
+            format!("sample {i}: Madgwick filter refused it (AccelerometerNormZero)"),
+        )
     };
     let mut distal_error = None;
     for i in 0..n {
         let g = sp.gyro_rad_s[i] - proximal.bias;
-        let a = &sp.accel_m_s2[i];
-        let q = match mag_p {
-            Some(m) => fp.update(&g, a, &m[i]),
-            None => fp.update_imu(&g, a),
+        if !madgwick_imu_step(&mut qp, &g, &sp.accel_m_s2[i], gain, dt) {
+            return Err(refused(proximal.accel_field, i));
         }
-        .map_err(|e| input(proximal.accel_field, format!("sample {i}: Madgwick filter refused it ({e:?})")))?;
-        out_p.push(*q);
+        out_p.push(quaternion(&qp));
         if distal_error.is_some() {
             continue;
         }
         let g = sd.gyro_rad_s[i] - distal.bias;
-        let a = &sd.accel_m_s2[i];
-        match match mag_d {
-            Some(m) => fd.update(&g, a, &m[i]),
-            None => fd.update_imu(&g, a),
-        } {
-            Ok(q) => out_d.push(*q),
-            Err(e) => {
-                distal_error = Some(input(
-                    distal.accel_field,
-                    format!("sample {i}: Madgwick filter refused it ({e:?})"),
-                ))
-            }
+        if madgwick_imu_step(&mut qd, &g, &sd.accel_m_s2[i], gain, dt) {
+            out_d.push(quaternion(&qd));
+        } else {
+            distal_error = Some(refused(distal.accel_field, i));
         }
     }
     match distal_error {
@@ -1318,12 +1371,7 @@ pub fn relative_heading(
         problem.fold((y - h) / duration, samples, &mut at_ym);
         let c = |x: f64, folded: &[Pair]| cost(x, x, 0.0, folded);
         let (fxp, fxm, fyp, fym) = (c(x + h, &at_y), c(x - h, &at_y), c(x, &at_yp), c(x, &at_ym));
-        let (fpp, fpm, fmp, fmm) = (
-            c(x + h, &at_yp),
-            c(x + h, &at_ym),
-            c(x - h, &at_yp),
-            c(x - h, &at_ym),
-        );
+        let (fpp, fpm, fmp, fmm) = (c(x + h, &at_yp), c(x + h, &at_ym), c(x - h, &at_yp), c(x - h, &at_ym));
         let g = nalgebra::Vector2::new((fxp - fxm) / (2.0 * h), (fyp - fym) / (2.0 * h));
         hessian = nalgebra::Matrix2::new(
             (fxp - 2.0 * fxy + fxm) / (h * h),
@@ -1407,8 +1455,9 @@ pub fn relative_heading(
     })
 }
 
-/// The minimum of `f` on the grid `start + k step`, `k < points`, refined by golden section within
-/// one step either side.
+/// The minimum of `f` on the grid `start + k step`, `k < points`, refined within one step either
+/// side by golden section with parabolic steps (Brent's method: where the cost is smooth, a few
+/// evaluations instead of twenty), to within 1e-5.
 fn minimise(f: impl Fn(f64) -> f64, start: f64, points: usize, step: f64) -> f64 {
     let (mut best, mut best_cost) = (start, f64::INFINITY);
     for k in 0..points {
@@ -1420,25 +1469,65 @@ fn minimise(f: impl Fn(f64) -> f64, start: f64, points: usize, step: f64) -> f64
         }
     }
     let (mut lo, mut hi) = (best - step, best + step);
-    let phi = 0.5 * (5f64.sqrt() - 1.0);
-    let (mut x1, mut x2) = (hi - phi * (hi - lo), lo + phi * (hi - lo));
-    let (mut f1, mut f2) = (f(x1), f(x2));
-    while hi - lo > 1e-5 {
-        if f1 < f2 {
-            hi = x2;
-            x2 = x1;
-            f2 = f1;
-            x1 = hi - phi * (hi - lo);
-            f1 = f(x1);
+    // Brent (Numerical Recipes' `brent`), absolute tolerance.
+    const GOLD: f64 = 0.381_966_011_250_105;
+    const TOL: f64 = 2.5e-6;
+    let (mut x, mut w, mut v) = (best, best, best);
+    let (mut fx, mut fw, mut fv) = (best_cost, best_cost, best_cost);
+    let (mut d, mut e) = (0.0f64, 0.0f64);
+    for _ in 0..100 {
+        let xm = 0.5 * (lo + hi);
+        if (x - xm).abs() <= 2.0 * TOL - 0.5 * (hi - lo) {
+            break;
+        }
+        let mut golden = true;
+        if e.abs() > TOL {
+            let r = (x - w) * (fx - fv);
+            let q = (x - v) * (fx - fw);
+            let mut p = (x - v) * q - (x - w) * r;
+            let mut q = 2.0 * (q - r);
+            if q > 0.0 {
+                p = -p;
+            }
+            q = q.abs();
+            let previous = e;
+            e = d;
+            if p.abs() < (0.5 * q * previous).abs() && p > q * (lo - x) && p < q * (hi - x) {
+                d = p / q;
+                let u = x + d;
+                if u - lo < 2.0 * TOL || hi - u < 2.0 * TOL {
+                    d = TOL.copysign(xm - x);
+                }
+                golden = false;
+            }
+        }
+        if golden {
+            e = if x >= xm { lo - x } else { hi - x };
+            d = GOLD * e;
+        }
+        let u = if d.abs() >= TOL { x + d } else { x + TOL.copysign(d) };
+        let fu = f(u);
+        if fu <= fx {
+            if u >= x {
+                lo = x;
+            } else {
+                hi = x;
+            }
+            (v, fv, w, fw, x, fx) = (w, fw, x, fx, u, fu);
         } else {
-            lo = x1;
-            x1 = x2;
-            f1 = f2;
-            x2 = lo + phi * (hi - lo);
-            f2 = f(x2);
+            if u < x {
+                lo = u;
+            } else {
+                hi = u;
+            }
+            if fu <= fw || w == x {
+                (v, fv, w, fw) = (w, fw, u, fu);
+            } else if fu <= fv || v == x || v == w {
+                (v, fv) = (u, fu);
+            }
         }
     }
-    0.5 * (lo + hi)
+    x
 }
 
 fn wxyz(q: &Quaternion<f64>) -> [f64; 4] {
@@ -1608,8 +1697,15 @@ pub fn identify_axis_raw(
             .collect(),
         None => pq.iter().zip(&dq).map(|(p, d)| p.inverse() * d).collect(),
     };
-    let rel: Vec<UnitQuaternion<f64>> = sensor_rel.iter().map(|q| mp * q * md_inv).collect();
-    let core = identify_relative(ts, &rel, end, options)?;
+    // Without mountings the segments' relative orientation is the sensors' (a product with the
+    // identity is exact), so no second copy is made.
+    let identity = UnitQuaternion::identity();
+    let core = if mp == identity && md == identity {
+        identify_relative(ts, &sensor_rel, end, options)?
+    } else {
+        let rel: Vec<UnitQuaternion<f64>> = sensor_rel.iter().map(|q| mp * q * md_inv).collect();
+        identify_relative(ts, &rel, end, options)?
+    };
     let axis = core.estimate.axis;
 
     // The independent estimate from the rates, started from the orientation path's axis.
@@ -1627,7 +1723,7 @@ pub fn identify_axis_raw(
         Some((j1.into_inner(), j2.into_inner())),
         GYRO_RESTART_RAD,
     )
-        .map(|fit| gyro_estimate(&fit, excited, &sensor_rel[end..], &mp, &axis));
+    .map(|fit| gyro_estimate(&fit, excited, &sensor_rel[end..], &mp, &axis));
     let heading_sigma = heading.map_or(0.0, |h| h.std_rad);
     let disagreement = gyro
         .as_ref()
