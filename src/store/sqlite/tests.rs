@@ -690,13 +690,10 @@ async fn upgrade_from_the_first_schema_keeps_the_data() {
             ..Migrator::DEFAULT
         };
         first_only.run(&pool).await.unwrap();
-        for sql in [
-            "INSERT INTO patients VALUES ('11111111-1111-4111-8111-111111111111', 'P-old', 'left', 5, 5, 2)",
-            "INSERT INTO idempotency_keys VALUES ('22222222-2222-4222-8222-222222222222', 'create_model_version', \
-             '11111111-1111-4111-8111-111111111111', 1, 6)",
-        ] {
-            sqlx::query(sql).execute(&pool).await.unwrap();
-        }
+        sqlx::query("INSERT INTO patients VALUES ('11111111-1111-4111-8111-111111111111', 'P-old', 'left', 5, 5, 2)")
+            .execute(&pool)
+            .await
+            .unwrap();
         let spec = crate::domain::ModelSpec::from_hand_length(Side::Left, 0.18);
         sqlx::query("INSERT INTO model_versions VALUES ('11111111-1111-4111-8111-111111111111', 1, 'left', ?, ?, 6)")
             .bind(codec::encode_spec(&spec).unwrap())
@@ -704,6 +701,13 @@ async fn upgrade_from_the_first_schema_keeps_the_data() {
             .execute(&pool)
             .await
             .unwrap();
+        sqlx::query(
+            "INSERT INTO idempotency_keys VALUES ('22222222-2222-4222-8222-222222222222', 'create_model_version', \
+             '11111111-1111-4111-8111-111111111111', 1, 6)",
+        )
+        .execute(&pool)
+        .await
+        .unwrap();
         pool.close().await;
     }
     let store = SqliteStore::open(&path).await.unwrap();
