@@ -620,7 +620,7 @@ async fn identify(samples: RecordingSamples, options: IdentifyOptions) -> ApiRes
         RecordingSamples::Raw(r) => identify_axis_raw(r, &options),
     })
     .await
-    .map_err(|e| ApiError::CorruptModel(format!("identification task failed: {e}")))?
+    .map_err(|e| ApiError::internal("identification task", e))?
     .map_err(ApiError::RecordingUnfit)
 }
 

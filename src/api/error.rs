@@ -140,6 +140,14 @@ pub fn is_oversize(s: &Status) -> bool {
 }
 
 impl ApiError {
+    /// A failure of the service itself (a worker task, a computation), never the store's.
+    pub fn internal(what: &'static str, source: impl std::fmt::Display) -> ApiError {
+        ApiError::Internal {
+            what,
+            detail: source.to_string(),
+        }
+    }
+
     pub fn field(field: impl Into<String>, code: &'static str, reason: impl Into<String>) -> ApiError {
         ApiError::Field(FieldError::new(field, code, reason))
     }

@@ -503,7 +503,7 @@ where
             (compute, Ok(results))
         })
         .await
-        .map_err(|e| ApiError::CorruptModel(format!("batch task failed: {e}")))?;
+        .map_err(|e| ApiError::internal("batch task", e))?;
         compute = back;
         let results = results?;
         if !out.send(wrap(offset as u32, results)).await? {
@@ -682,7 +682,7 @@ impl KinematicsService for Kinematics {
             let ws =
                 tokio::task::spawn_blocking(move || sample_workspace(&loaded.model, modality, finger, point, &options))
                     .await
-                    .map_err(|e| ApiError::CorruptModel(format!("workspace task failed: {e}")))?
+                    .map_err(|e| ApiError::internal("workspace task", e))?
                     .map_err(|e| match e {
                         WorkspaceError::BadStep { .. } => ApiError::field("step_rad", "STEP_INVALID", e.to_string()),
                         WorkspaceError::BadVoxelEdge { .. } | WorkspaceError::VoxelGridTooFine { .. } => {

@@ -633,7 +633,7 @@ impl Ingest {
                 let (t_s, values) = (c.t_s, c.values);
                 tokio::task::spawn_blocking(move || lock(&shared).convert(&loaded.model, t_s, values))
                     .await
-                    .map_err(|e| StoreError::Corrupt(format!("conversion task: {e}")))?
+                    .map_err(|e| ApiError::internal("sample conversion task", e))?
                     .map_err(|e| sample_error(e, &open.layout, width))?
             }
         };
@@ -780,7 +780,7 @@ fn session_metrics(
         outside_safe: &joined.outside_safe,
         ik_residual: joined.residuals.as_deref(),
     };
-    compute_metrics(&ctx, &samples).map_err(|e| ApiError::Store(StoreError::Corrupt(format!("stored samples: {e}"))))
+    compute_metrics(&ctx, &samples).map_err(|e| ApiError::internal("session metrics", e))
 }
 
 /// The filter and page-token scope of a list or progress request.
@@ -958,7 +958,7 @@ impl SessionService for Sessions {
                 let metrics =
                     tokio::task::spawn_blocking(move || session_metrics(&loaded.model, modality, measured, &chunks))
                         .await
-                        .map_err(|e| StoreError::Corrupt(format!("metrics task: {e}")))??;
+                        .map_err(|e| ApiError::internal("session metrics task", e))??;
                 match self
                     .state
                     .sessions
