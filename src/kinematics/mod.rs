@@ -9,6 +9,7 @@ pub mod fk;
 pub mod grid;
 pub mod ik;
 pub mod joint;
+pub mod landmarks;
 pub mod model;
 pub mod rom;
 pub mod segment_frame;
