@@ -95,19 +95,14 @@ fn random_poses(model: &HandModel, modality: Modality, layout: LandmarkLayout, c
     let mut rng = SplitMix64(12);
     (0..count)
         .map(|_| {
-            let q: Vec<f64> = bounds.iter().map(|b| rng.uniform(b.lower.value, b.upper.value)).collect();
-            let quat = nalgebra::Quaternion::new(
-                normal(&mut rng),
-                normal(&mut rng),
-                normal(&mut rng),
-                normal(&mut rng),
-            );
+            let q: Vec<f64> = bounds
+                .iter()
+                .map(|b| rng.uniform(b.lower.value, b.upper.value))
+                .collect();
+            let quat =
+                nalgebra::Quaternion::new(normal(&mut rng), normal(&mut rng), normal(&mut rng), normal(&mut rng));
             let rotation = UnitQuaternion::from_quaternion(quat).to_rotation_matrix();
-            let translation = Vector3::new(
-                rng.uniform(-0.5, 0.5),
-                rng.uniform(-0.5, 0.5),
-                rng.uniform(-0.5, 0.5),
-            );
+            let translation = Vector3::new(rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5));
             let scale = rng.uniform(0.8, 1.25);
             let landmarks = landmarks_of(model, modality, layout, &q, &rotation, &translation, scale);
             Frame { q, landmarks }

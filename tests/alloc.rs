@@ -305,3 +305,57 @@ fn single_fingertip_inverse_does_not_allocate() {
         assert!(converged > 0);
     }
 }
+
+#[test]
+fn landmark_fit_does_not_allocate() {
+    use handmodel::kinematics::landmarks::{LandmarkFitter, LandmarkLayout};
+    for (k, model) in models().iter().enumerate() {
+        for layout in LandmarkLayout::ALL {
+            let circular = model.modality(Modality::Circular);
+            let mut rng = SplitMix64(80 + k as u64);
+            // Landmarks made by FK from varied in-range q, placed in a tracker frame.
+            let frames: Vec<Vec<Vector3<f64>>> = (0..CALLS / 10)
+                .map(|_| {
+                    let q: Vec<f64> = circular
+                        .bounds()
+                        .iter()
+                        .map(|b| b.lower.value + (b.upper.value - b.lower.value) * rng.unit())
+                        .collect();
+                    let pose = model.forward(&circular.joint_angles(&q).unwrap());
+                    let offset = Vector3::new(rng.unit(), rng.unit(), rng.unit());
+                    layout.points(&pose)[..layout.count()]
+                        .iter()
+                        .map(|p| Vector3::new(-p.y, p.x, p.z) * 1.1 + offset)
+                        .collect()
+                })
+                .collect();
+            let mut bad = frames[0].clone();
+            bad[3].x = f64::NAN;
+            let mut fitter = LandmarkFitter::new(model, Modality::Circular, layout).unwrap();
+            let mut fits = Vec::with_capacity(2 * frames.len());
+            let (n, errors) = count_allocations(|| {
+                let mut prev = None;
+                for y in &frames {
+                    let cold = fitter.fit(black_box(y), None);
+                    let warm = fitter.fit(black_box(y), prev.as_ref());
+                    prev = warm.as_ref().ok().map(|f| f.start());
+                    fits.push(cold);
+                    fits.push(warm);
+                }
+                usize::from(black_box(fitter.fit(&bad, None)).is_err())
+            });
+            assert_eq!(
+                n,
+                0,
+                "model {k} {layout}: {n} allocations in {} landmark fits",
+                fits.len() + 1
+            );
+            assert_eq!(errors, 1);
+            let exact = fits
+                .iter()
+                .filter(|f| f.as_ref().is_ok_and(|f| f.rms_residual < 1e-9))
+                .count();
+            assert_eq!(exact, fits.len(), "model {k} {layout}: every fit is exact");
+        }
+    }
+}

@@ -740,12 +740,12 @@ impl LandmarkFitter {
         iterations += used;
         let (used, converged, cost) = p.descend(&mut x, &o, true, &mut self.scratch);
         iterations += used;
-        Ok(match retried {
-            Some((warm_x, warm_converged, warm_cost)) if warm_cost <= cost => {
-                p.answer(&warm_x, &mut self.scratch, iterations, warm_converged, false)
-            }
-            _ => p.answer(&x, &mut self.scratch, iterations, converged, true),
-        })
+        if let Some((warm_x, warm_converged, warm_cost)) = retried
+            && warm_cost <= cost
+        {
+            return Ok(p.answer(&warm_x, &mut self.scratch, iterations, warm_converged, false));
+        }
+        Ok(p.answer(&x, &mut self.scratch, iterations, converged, true))
     }
 
     /// The model's landmarks at a fitted pose, in the tracker's frame: `s R p_i(q) + t` (slots
@@ -1010,7 +1010,8 @@ impl Problem {
             }
             let dw = Vector3::new(step[n], step[n + 1], step[n + 2]);
             let dt = Vector3::new(step[n + 3], step[n + 4], step[n + 5]);
-            xn.rotation = UnitQuaternion::new_normalize((x.rotation * UnitQuaternion::from_scaled_axis(dw)).into_inner());
+            xn.rotation =
+                UnitQuaternion::new_normalize((x.rotation * UnitQuaternion::from_scaled_axis(dw)).into_inner());
             xn.translation = x.translation + x.rotation * dt;
             xn.log_scale = x.log_scale + step[n + 6];
             // Gain ratio of the step actually taken (after clamping) against the Gauss-Newton model.
@@ -1322,7 +1323,13 @@ mod tests {
         let mp = LandmarkLayout::MediaPipeHands.landmarks();
         assert_eq!(mp[0].point, ModelPoint::HandOrigin);
         // 1-4 thumb, then four per long finger: MCP, PIP, DIP, tip.
-        let fingers = [Finger::Thumb, Finger::Index, Finger::Middle, Finger::Ring, Finger::Little];
+        let fingers = [
+            Finger::Thumb,
+            Finger::Index,
+            Finger::Middle,
+            Finger::Ring,
+            Finger::Little,
+        ];
         for (k, f) in fingers.iter().enumerate() {
             let base = 1 + 4 * k;
             assert_eq!(mp[base + 3].point, ModelPoint::Tip(*f), "{}", mp[base + 3].name);
@@ -1407,9 +1414,17 @@ mod tests {
     fn derivatives_match_finite_differences() {
         let mut rng = Rng(2);
         for (model, modality, layout) in [
-            (HandModel::default_median_male(), Modality::Circular, LandmarkLayout::MediaPipeHands),
+            (
+                HandModel::default_median_male(),
+                Modality::Circular,
+                LandmarkLayout::MediaPipeHands,
+            ),
             (left_model(), Modality::Prismatic, LandmarkLayout::OpenXr),
-            (HandModel::default_median_male(), Modality::IndexExercise, LandmarkLayout::OpenXr),
+            (
+                HandModel::default_median_male(),
+                Modality::IndexExercise,
+                LandmarkLayout::OpenXr,
+            ),
         ] {
             let mut f = LandmarkFitter::new(&model, modality, layout).unwrap();
             let weights: Vec<f64> = (0..layout.count()).map(|i| 0.5 + (i % 3) as f64 * 0.5).collect();
@@ -1453,7 +1468,11 @@ mod tests {
                         for k in 0..n + POSE {
                             let fd = (gp[k] - other.g[k]) / (2.0 * h);
                             let tol = 1e-6 * (e.h[k][k].abs().sqrt() * e.h[v][v].abs().sqrt() + 1e-6);
-                            assert!((fd - e.h[k][v]).abs() < tol, "{layout} H[{k}][{v}]: {} vs {fd}", e.h[k][v]);
+                            assert!(
+                                (fd - e.h[k][v]).abs() < tol,
+                                "{layout} H[{k}][{v}]: {} vs {fd}",
+                                e.h[k][v]
+                            );
                         }
                     }
                 }
@@ -1461,31 +1480,458 @@ mod tests {
         }
     }
 
-    #[test]
-    fn experiment_cold_rates() {
-        let mut rng = Rng(3);
-        for (name, model) in [("right", HandModel::default_median_male()), ("left", left_model())] {
+    /// Every model/modality/layout combination tested for recovery.
+    fn cases() -> Vec<(HandModel, Modality, LandmarkLayout)> {
+        let mut out = Vec::new();
+        for model in [HandModel::default_median_male(), left_model()] {
             for modality in [Modality::Circular, Modality::Prismatic, Modality::IndexExercise] {
                 for layout in LandmarkLayout::ALL {
-                    for span in [0.6, 1.0] {
-                        let mut f = LandmarkFitter::new(&model, modality, layout).unwrap();
-                        let (mut ok, mut iters, mut worst) = (0, 0, 0.0f64);
-                        let cases = 500;
-                        for _ in 0..cases {
-                            let t = Truth::random(&model, modality, span, &mut rng);
-                            let y = t.landmarks(&model, modality, layout);
-                            let fit = f.fit(&y, None).unwrap();
-                            iters += fit.iterations;
-                            if fit.rms_residual < 1e-9 && t.q_error(&fit) < 1e-6 {
-                                ok += 1;
-                            } else {
-                                worst = worst.max(fit.rms_residual);
-                            }
-                        }
-                        println!("{name} {modality} {layout} span {span}: {ok}/{cases}, mean iters {:.1}, worst miss rms {worst:.2e}", iters as f64 / cases as f64);
-                    }
+                    out.push((model.clone(), modality, layout));
                 }
             }
+        }
+        out
+    }
+
+    fn assert_recovered(fit: &LandmarkFit, t: &Truth, what: &str) {
+        assert!(fit.converged, "{what}: not converged: {fit:?}");
+        assert!(fit.rms_residual < 1e-9, "{what}: RMS {:.3e} m", fit.rms_residual);
+        assert!(t.q_error(fit) < 1e-6, "{what}: q off by {:.3e} rad", t.q_error(fit));
+        assert!(
+            (fit.scale - t.scale).abs() < 1e-8 * t.scale,
+            "{what}: scale {}",
+            fit.scale
+        );
+        let angle = crate::kinematics::so3::log_rotation((fit.rotation.inverse() * t.rotation).matrix()).norm();
+        assert!(angle < 1e-7, "{what}: rotation off by {angle:.3e} rad");
+        assert!((fit.translation - t.translation).norm() < 1e-8, "{what}: translation");
+        assert!(
+            fit.residuals().iter().all(|r| *r < 1e-8),
+            "{what}: {:?}",
+            fit.residuals()
+        );
+    }
+
+    #[test]
+    fn warm_start_near_the_truth_recovers_it() {
+        let mut rng = Rng(4);
+        for (model, modality, layout) in cases() {
+            let mut f = LandmarkFitter::new(&model, modality, layout).unwrap();
+            for k in 0..12 {
+                let t = Truth::random(&model, modality, 1.0, &mut rng);
+                let y = t.landmarks(&model, modality, layout);
+                let start = t.start_near(&model, modality, 0.05, &mut rng);
+                let fit = f.fit(&y, Some(&start)).unwrap();
+                let what = format!("{:?} {modality} {layout} case {k}", model.side());
+                assert_recovered(&fit, &t, &what);
+                assert!(!fit.cold_start, "{what}");
+                let theta = t.theta(&model, modality);
+                let worst = (0..JOINT_COUNT)
+                    .map(|j| (fit.theta.0[j] - theta.0[j]).abs())
+                    .fold(0.0, f64::max);
+                assert!(worst < 1e-5, "{what}: a joint angle off by {worst}");
+            }
+        }
+    }
+
+    #[test]
+    fn cold_start_recovers_typical_poses() {
+        let mut rng = Rng(5);
+        for (model, modality, layout) in cases() {
+            let mut f = LandmarkFitter::new(&model, modality, layout).unwrap();
+            for k in 0..8 {
+                let t = Truth::random(&model, modality, 0.8, &mut rng);
+                let y = t.landmarks(&model, modality, layout);
+                let fit = f.fit(&y, None).unwrap();
+                let what = format!("{:?} {modality} {layout} case {k}", model.side());
+                assert_recovered(&fit, &t, &what);
+                assert!(fit.cold_start, "{what}");
+            }
+        }
+    }
+
+    /// Frame by frame along a smooth 90 Hz motion, each warm-started from the previous answer.
+    #[test]
+    fn tracking_a_smooth_motion_stays_exact_and_cheap() {
+        let model = HandModel::default_median_male();
+        let (modality, layout) = (Modality::Circular, LandmarkLayout::MediaPipeHands);
+        let bounds = model.modality(modality).bounds().to_vec();
+        let mut f = LandmarkFitter::new(&model, modality, layout).unwrap();
+        let mut prev: Option<FitStart> = None;
+        for k in 0..90 {
+            let time = k as f64 / 90.0;
+            let mut q = [0.0; N];
+            for (i, b) in bounds.iter().enumerate() {
+                let w = std::f64::consts::TAU * (0.3 + 0.1 * i as f64);
+                q[i] = b.centre() + 0.4 * (b.upper.value - b.lower.value) * (w * time + i as f64).sin();
+            }
+            let t = Truth {
+                q,
+                rotation: Rotation3::new(Vector3::new(0.3 * time, 1.0 - 0.5 * time, 0.2)),
+                translation: Vector3::new(0.05 * time, 0.3, -0.4 + 0.02 * time),
+                scale: 1.0,
+            };
+            let fit = f.fit(&t.landmarks(&model, modality, layout), prev.as_ref()).unwrap();
+            let what = format!("frame {k}");
+            assert_recovered(&fit, &t, &what);
+            if k > 0 {
+                assert!(
+                    !fit.cold_start && fit.iterations <= 6,
+                    "{what}: {} iterations",
+                    fit.iterations
+                );
+            }
+            prev = Some(fit.start());
+        }
+    }
+
+    /// Gaussian noise of 2 mm (RMS length) per landmark: the fit's RMS residual is the part of
+    /// the noise the model cannot absorb (about sqrt(1 - unknowns / equations) of it), never
+    /// above the residual at the truth.
+    #[test]
+    fn noise_of_two_millimetres_leaves_a_residual_at_the_noise_level() {
+        let mut rng = Rng(6);
+        let noise = 0.002;
+        for (modality, layout) in [
+            (Modality::Circular, LandmarkLayout::MediaPipeHands),
+            (Modality::Prismatic, LandmarkLayout::OpenXr),
+        ] {
+            let model = HandModel::default_median_male();
+            let mut f = LandmarkFitter::new(&model, modality, layout).unwrap();
+            let (mut sum, mut sum_truth, mut worst_q) = (0.0, 0.0, 0.0f64);
+            let frames = 30;
+            for k in 0..frames {
+                let t = Truth::random(&model, modality, 0.8, &mut rng);
+                let mut y = t.landmarks(&model, modality, layout);
+                for v in &mut y {
+                    *v += rng.normal3() * (noise / 3f64.sqrt());
+                }
+                let start = t.start_near(&model, modality, 0.02, &mut rng);
+                let warm = f.fit(&y, Some(&start)).unwrap();
+                let cold = f.fit(&y, None).unwrap();
+                // The residual at the truth itself.
+                let exact = t.landmarks(&model, modality, layout);
+                let at_truth =
+                    (y.iter().zip(&exact).map(|(a, b)| (a - b).norm_squared()).sum::<f64>() / y.len() as f64).sqrt();
+                for fit in [&warm, &cold] {
+                    assert!(fit.converged, "{layout} frame {k}");
+                    assert!(
+                        fit.rms_residual <= at_truth + 1e-12,
+                        "{layout} frame {k}: {} > {at_truth}",
+                        fit.rms_residual
+                    );
+                }
+                assert!(
+                    (warm.rms_residual - cold.rms_residual).abs() < 1e-9,
+                    "{layout} frame {k}: two minima"
+                );
+                sum += warm.rms_residual;
+                sum_truth += at_truth;
+                worst_q = worst_q.max(t.q_error(&warm));
+            }
+            let (mean, mean_truth) = (sum / frames as f64, sum_truth / frames as f64);
+            let unknowns = (model.modality(modality).bounds().len() + POSE) as f64;
+            let expected = noise * (1.0 - unknowns / (3 * layout.count()) as f64).sqrt();
+            assert!(
+                (mean - expected).abs() < 0.15 * expected,
+                "{layout}: mean RMS {mean:.5} m against about {expected:.5} m (at the truth {mean_truth:.5} m)"
+            );
+            assert!(worst_q < 0.25, "{layout}: a coordinate off by {worst_q} rad");
+        }
+    }
+
+    /// A left hand is the right one mirrored: landmarks reflected through the tracker's x-y plane
+    /// fit the left model at the same coordinates, and the wrong side leaves centimetres.
+    #[test]
+    fn a_mirrored_left_hand_fits_the_left_model() {
+        let mut rng = Rng(7);
+        let right = HandModel::default_median_male();
+        let left = left_model();
+        for layout in LandmarkLayout::ALL {
+            let modality = Modality::Circular;
+            let mut fl = LandmarkFitter::new(&left, modality, layout).unwrap();
+            let mut fr = LandmarkFitter::new(&right, modality, layout).unwrap();
+            for k in 0..6 {
+                let t = Truth::random(&right, modality, 0.8, &mut rng);
+                let mirror = Vector3::new(1.0, 1.0, -1.0);
+                let y: Vec<Vector3<f64>> = t
+                    .landmarks(&right, modality, layout)
+                    .iter()
+                    .map(|v| v.component_mul(&mirror))
+                    .collect();
+                let fit = fl.fit(&y, None).unwrap();
+                assert!(fit.rms_residual < 1e-9, "{layout} case {k}: {}", fit.rms_residual);
+                assert!(t.q_error(&fit) < 1e-6, "{layout} case {k}");
+                assert!((fit.scale - t.scale).abs() < 1e-8);
+                let wrong = fr.fit(&y, None).unwrap();
+                assert!(
+                    wrong.rms_residual > 2e-3,
+                    "{layout} case {k}: the right model fits a left hand"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn invalid_input_names_the_landmark() {
+        let model = HandModel::default_median_male();
+        let mut rng = Rng(8);
+        let mut f = LandmarkFitter::new(&model, Modality::Circular, LandmarkLayout::MediaPipeHands).unwrap();
+        let t = Truth::random(&model, Modality::Circular, 0.8, &mut rng);
+        let y = t.landmarks(&model, Modality::Circular, LandmarkLayout::MediaPipeHands);
+        assert_eq!(
+            f.fit(&y[..20], None),
+            Err(LandmarkError::WrongCount {
+                layout: LandmarkLayout::MediaPipeHands,
+                expected: 21,
+                got: 20
+            })
+        );
+        let mut bad = y.clone();
+        bad[7].y = f64::NAN;
+        let err = f.fit(&bad, None).unwrap_err();
+        assert_eq!(
+            err,
+            LandmarkError::NonFinite {
+                index: 7,
+                name: "INDEX_FINGER_DIP"
+            }
+        );
+        assert_eq!(err.to_string(), "landmark 7 (INDEX_FINGER_DIP): not finite");
+        bad[7] = y[7];
+        bad[20].z = f64::NEG_INFINITY;
+        assert_eq!(
+            f.fit(&bad, None),
+            Err(LandmarkError::NonFinite {
+                index: 20,
+                name: "PINKY_TIP"
+            })
+        );
+        bad[20] = Vector3::new(0.0, 2e3, 0.0);
+        assert_eq!(
+            f.fit(&bad, None),
+            Err(LandmarkError::TooFar {
+                index: 20,
+                name: "PINKY_TIP"
+            })
+        );
+        // Starts.
+        let good = f.fit(&y, None).unwrap().start();
+        let mut s = good;
+        s.len = 8;
+        assert!(matches!(
+            f.fit(&y, Some(&s)),
+            Err(LandmarkError::StartLength {
+                expected: 9,
+                got: 8,
+                ..
+            })
+        ));
+        let mut s = good;
+        s.q[3] = f64::NAN;
+        assert_eq!(f.fit(&y, Some(&s)), Err(LandmarkError::BadStart { field: "q" }));
+        let mut s = good;
+        s.scale = 0.0;
+        assert_eq!(f.fit(&y, Some(&s)), Err(LandmarkError::BadStart { field: "scale" }));
+        let mut s = good;
+        s.rotation = Rotation3::from_matrix_unchecked(Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0)));
+        assert_eq!(f.fit(&y, Some(&s)), Err(LandmarkError::BadStart { field: "rotation" }));
+        let mut s = good;
+        s.translation.x = f64::INFINITY;
+        assert_eq!(
+            f.fit(&y, Some(&s)),
+            Err(LandmarkError::BadStart { field: "translation" })
+        );
+        // Weights and options.
+        assert!(matches!(
+            f.set_weights(&[1.0; 26]),
+            Err(LandmarkError::WrongWeightCount {
+                expected: 21,
+                got: 26,
+                ..
+            })
+        ));
+        let mut w = [1.0; 21];
+        w[4] = -1.0;
+        assert_eq!(
+            f.set_weights(&w),
+            Err(LandmarkError::BadWeight {
+                index: 4,
+                name: "THUMB_TIP",
+                value: -1.0
+            })
+        );
+        let mut w = [0.0; 21];
+        w[0] = 1.0;
+        w[5] = 1.0;
+        assert_eq!(f.set_weights(&w), Err(LandmarkError::TooFewWeighted { got: 2 }));
+        assert!(matches!(
+            f.set_options(FitOptions {
+                cost_tolerance: f64::NAN,
+                ..FitOptions::default()
+            }),
+            Err(LandmarkError::BadOption {
+                field: "cost_tolerance",
+                ..
+            })
+        ));
+        assert!(matches!(
+            f.set_options(FitOptions {
+                max_iterations: 0,
+                ..FitOptions::default()
+            }),
+            Err(LandmarkError::BadOption {
+                field: "max_iterations",
+                ..
+            })
+        ));
+        // A failed call changes nothing.
+        assert_eq!(f.weights(), &[1.0; 21]);
+        assert_eq!(f.options(), &FitOptions::default());
+        // A modality frozen outside the patient's safe range has no pose to fit.
+        let contracted = HandModel::builder()
+            .safe_limits(JointId::IndexMCP_FE, Some((0.5, 1.0)))
+            .build()
+            .unwrap();
+        assert!(matches!(
+            LandmarkFitter::new(&contracted, Modality::MiddleExercise, LandmarkLayout::OpenXr),
+            Err(LandmarkError::FrozenOutsideSafe(_))
+        ));
+    }
+
+    /// A weight-0 landmark does not pull the fit; its residual is still reported.
+    #[test]
+    fn a_weightless_landmark_is_left_out() {
+        let model = HandModel::default_median_male();
+        let mut rng = Rng(9);
+        let layout = LandmarkLayout::OpenXr;
+        let mut f = LandmarkFitter::new(&model, Modality::Circular, layout).unwrap();
+        let mut w = [1.0; 26];
+        w[10] = 0.0;
+        f.set_weights(&w).unwrap();
+        let t = Truth::random(&model, Modality::Circular, 0.8, &mut rng);
+        let mut y = t.landmarks(&model, Modality::Circular, layout);
+        y[10] += Vector3::new(0.0, 0.05, 0.0);
+        let fit = f.fit(&y, None).unwrap();
+        assert!(fit.rms_residual < 1e-9, "{}", fit.rms_residual);
+        assert!((fit.residuals[10] - 0.05).abs() < 1e-9, "{}", fit.residuals[10]);
+        assert!(t.q_error(&fit) < 1e-6);
+    }
+
+    /// A warm start from a lost track (another hand pose entirely) can end in a wrong minimum;
+    /// above `restart_rms` the fit retries cold and keeps the better answer.
+    #[test]
+    fn a_lost_track_is_retried_cold() {
+        let model = HandModel::default_median_male();
+        let mut rng = Rng(10);
+        let (modality, layout) = (Modality::Circular, LandmarkLayout::MediaPipeHands);
+        let mut f = LandmarkFitter::new(&model, modality, layout).unwrap();
+        let no_retry = FitOptions {
+            restart_rms: f64::INFINITY,
+            ..FitOptions::default()
+        };
+        let mut lost = 0;
+        for _ in 0..40 {
+            let t = Truth::random(&model, modality, 1.0, &mut rng);
+            let y = t.landmarks(&model, modality, layout);
+            let elsewhere = Truth::random(&model, modality, 1.0, &mut rng).start_near(&model, modality, 0.0, &mut rng);
+            f.set_options(no_retry).unwrap();
+            let stuck = f.fit(&y, Some(&elsewhere)).unwrap();
+            assert!(!stuck.cold_start);
+            if stuck.rms_residual <= FitOptions::default().restart_rms {
+                continue;
+            }
+            lost += 1;
+            f.set_options(FitOptions::default()).unwrap();
+            let fit = f.fit(&y, Some(&elsewhere)).unwrap();
+            assert!(fit.cold_start);
+            assert!(fit.iterations > stuck.iterations);
+            assert_recovered(&fit, &t, "retried");
+        }
+        assert!(lost > 0, "no start was bad enough to test the retry");
+    }
+
+    #[test]
+    fn bounds_hold_and_are_reported() {
+        let model = HandModel::default_median_male();
+        let mut rng = Rng(11);
+        let (modality, layout) = (Modality::Circular, LandmarkLayout::MediaPipeHands);
+        let m = model.modality(modality);
+        let thumb_mcp = m.resolved().coordinate_index(JointId::ThumbMCP).unwrap();
+        let little_cmc = m.resolved().coordinate_index(JointId::LittleCMC).unwrap();
+        let mut f = LandmarkFitter::new(&model, modality, layout).unwrap();
+        let mut t = Truth::random(&model, modality, 0.8, &mut rng);
+        t.q[thumb_mcp] = m.bounds()[thumb_mcp].lower.value;
+        t.q[little_cmc] = m.bounds()[little_cmc].upper.value;
+        let fit = f.fit(&t.landmarks(&model, modality, layout), None).unwrap();
+        assert_recovered(&fit, &t, "on bounds");
+        assert_eq!(fit.at_lower, 1 << thumb_mcp);
+        assert_eq!(fit.at_upper, 1 << little_cmc);
+        // Landmarks of a pose beyond the bounds: the answer stays inside them.
+        let mut beyond = t;
+        beyond.q[thumb_mcp] -= 0.3;
+        let theta = m.resolved().joint_angles(&beyond.q[..m.bounds().len()]);
+        let pose = model.forward(&theta);
+        let y: Vec<Vector3<f64>> = layout.points(&pose)[..21]
+            .iter()
+            .map(|p| beyond.rotation * (p * beyond.scale) + beyond.translation)
+            .collect();
+        let fit = f.fit(&y, None).unwrap();
+        assert!(m.check(fit.q()).is_ok());
+        assert!(fit.rms_residual > 1e-4);
+    }
+
+    #[test]
+    fn fitted_landmarks_reproduce_the_input() {
+        let model = left_model();
+        let mut rng = Rng(12);
+        for layout in LandmarkLayout::ALL {
+            let mut f = LandmarkFitter::new(&model, Modality::Prismatic, layout).unwrap();
+            let t = Truth::random(&model, Modality::Prismatic, 0.8, &mut rng);
+            let y = t.landmarks(&model, Modality::Prismatic, layout);
+            let fit = f.fit(&y, None).unwrap();
+            let back = f.fitted_landmarks(&fit);
+            for (i, (a, b)) in back.iter().zip(&y).enumerate() {
+                assert!((a - b).norm() < 1e-9, "{layout} landmark {i}");
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+
+        /// Landmarks made by the model at any coordinates, wrist pose and scale come back from a
+        /// cold start.
+        #[test]
+        fn round_trip_from_a_cold_start(
+            fractions in proptest::collection::vec(0.1f64..0.9, 9),
+            axis in (-1.0f64..1.0, -1.0f64..1.0, -1.0f64..1.0),
+            angle in 0.0f64..std::f64::consts::PI,
+            translation in (-0.5f64..0.5, -0.5f64..0.5, -0.5f64..0.5),
+            scale in 0.8f64..1.25,
+            left in proptest::bool::ANY,
+            openxr in proptest::bool::ANY,
+        ) {
+            let a = Vector3::new(axis.0, axis.1, axis.2);
+            prop_assume!(a.norm() > 1e-3);
+            let model = if left { left_model() } else { HandModel::default_median_male() };
+            let layout = if openxr { LandmarkLayout::OpenXr } else { LandmarkLayout::MediaPipeHands };
+            let modality = Modality::Circular;
+            let mut q = [0.0; N];
+            for ((v, b), t) in q.iter_mut().zip(model.modality(modality).bounds()).zip(&fractions) {
+                *v = b.lower.value + t * (b.upper.value - b.lower.value);
+            }
+            let truth = Truth {
+                q,
+                rotation: Rotation3::new(a.normalize() * angle),
+                translation: Vector3::new(translation.0, translation.1, translation.2),
+                scale,
+            };
+            let mut f = LandmarkFitter::new(&model, modality, layout).unwrap();
+            let fit = f.fit(&truth.landmarks(&model, modality, layout), None).unwrap();
+            prop_assert!(fit.rms_residual < 1e-9, "RMS {}", fit.rms_residual);
+            prop_assert!(truth.q_error(&fit) < 1e-6, "q off by {}", truth.q_error(&fit));
+            prop_assert!((fit.scale - scale).abs() < 1e-8);
         }
     }
 }
