@@ -4,6 +4,12 @@
 //! landmarks`; the report after the criterion runs prints median and p99 per frame, frames/s on
 //! one core and how many frames were recovered. HANDMODEL_BENCH_REPORTS=0 skips the report.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "bench code: a panic is the failed run with its message"
+)]
+
 use std::f64::consts::TAU;
 use std::hint::black_box;
 use std::time::Instant;
