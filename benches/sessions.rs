@@ -3,13 +3,18 @@
 //! over 100 sessions. `cargo bench --bench sessions`. The end-to-end figures over gRPC (ingest,
 //! close, progress) come from `scripts/sessionload.sh`.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "bench code: a panic is the failed run with its message"
+)]
+
 use std::f64::consts::PI;
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group};
 use handmodel::kinematics::{Finger, HandModel, JOINT_COUNT, JointId, Modality};
-use handmodel::progress::{MetricSelector, SessionPoint, build_series};
-use handmodel::sessions::SessionMetrics;
+use handmodel::progress::{MetricSelector, SessionMetrics, SessionPoint, build_series};
 use handmodel::sessions::imu::{ImuLayout, Segment};
 use handmodel::sessions::metrics::{MetricsContext, SessionSamples, compute_metrics};
 use nalgebra::UnitQuaternion;

@@ -92,7 +92,21 @@ impl From<StoreError> for AdminError {
     fn from(e: StoreError) -> AdminError {
         match e {
             StoreError::ClinicNotFound(_) | StoreError::ApiKeyNotFound(_) => AdminError::Input(e.to_string()),
-            other => AdminError::Failure(other.to_string()),
+            other @ (StoreError::PatientNotFound(_)
+            | StoreError::ModelVersionNotFound { .. }
+            | StoreError::NoModelForSide { .. }
+            | StoreError::EtagMismatch { .. }
+            | StoreError::RequestIdReused(_)
+            | StoreError::RecordingNotFound { .. }
+            | StoreError::SessionNotFound { .. }
+            | StoreError::SessionClosed(_)
+            | StoreError::SeqGap { .. }
+            | StoreError::SampleTimeNotIncreasing { .. }
+            | StoreError::SessionChanged { .. }
+            | StoreError::Corrupt(_)
+            | StoreError::Encode { .. }
+            | StoreError::Database(_)
+            | StoreError::Migration(_)) => AdminError::Failure(other.to_string()),
         }
     }
 }
@@ -170,7 +184,7 @@ async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, A
             label,
             out,
         } => {
-            let clinic = ClinicId(parse_id("--clinic", clinic)?);
+            let clinic = ClinicId::from_uuid(parse_id("--clinic", clinic)?);
             let token = ApiKeyToken::generate();
             let role = match role {
                 KeyRole::ReadWrite => Role::ReadWrite,
@@ -207,18 +221,18 @@ async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, A
         AdminCommand::ListKeys { clinic } => {
             let clinic = clinic
                 .as_deref()
-                .map(|c| parse_id("--clinic", c).map(ClinicId))
+                .map(|c| parse_id("--clinic", c).map(ClinicId::from_uuid))
                 .transpose()?;
             Ok(store.list_api_keys(clinic).await?.iter().map(key_line).collect())
         }
         AdminCommand::RevokeKey { key_id } => {
-            let id = ApiKeyId(parse_id("key_id", key_id)?);
+            let id = ApiKeyId::from_uuid(parse_id("key_id", key_id)?);
             Ok(key_line(&store.revoke_api_key(id).await?))
         }
         AdminCommand::Audit { clinic, after, limit } => {
             let clinic = clinic
                 .as_deref()
-                .map(|c| parse_id("--clinic", c).map(ClinicId))
+                .map(|c| parse_id("--clinic", c).map(ClinicId::from_uuid))
                 .transpose()?;
             let rows = store.list_audit(clinic, *after, *limit).await?;
             Ok(rows
@@ -246,7 +260,25 @@ async fn backup(database: &Path, out_path: &Path) -> Result<String, AdminError> 
         .await
         .map_err(|e| match e {
             StoreError::Database(sqlx::Error::InvalidArgument(msg)) => AdminError::Input(msg),
-            other => AdminError::Failure(format!("backup of {} failed: {other}", database.display())),
+            other @ (StoreError::PatientNotFound(_)
+            | StoreError::ModelVersionNotFound { .. }
+            | StoreError::NoModelForSide { .. }
+            | StoreError::EtagMismatch { .. }
+            | StoreError::RequestIdReused(_)
+            | StoreError::RecordingNotFound { .. }
+            | StoreError::SessionNotFound { .. }
+            | StoreError::SessionClosed(_)
+            | StoreError::SeqGap { .. }
+            | StoreError::SampleTimeNotIncreasing { .. }
+            | StoreError::SessionChanged { .. }
+            | StoreError::ClinicNotFound(_)
+            | StoreError::ApiKeyNotFound(_)
+            | StoreError::Corrupt(_)
+            | StoreError::Encode { .. }
+            | StoreError::Database(_)
+            | StoreError::Migration(_)) => {
+                AdminError::Failure(format!("backup of {} failed: {other}", database.display()))
+            }
         })?;
     Ok(format!(
         "backup of {} written to {}: {} bytes in {:.3} s\n",

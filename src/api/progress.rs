@@ -3,15 +3,14 @@
 
 use std::sync::Arc;
 
-use uuid::Uuid;
-
 use super::convert::{finger, finger_to_proto, joint, joint_to_proto, modality, side, timestamp};
 use super::error::{ApiError, ApiResult};
 use super::models::bounded_text;
-use super::sessions::{stored_metrics, time_filter};
+use super::sessions::time_filter;
 use super::tam_normal::{MetricsReader, TamNormals};
-use crate::domain::{ClinicId, PatientId, SessionName};
-use crate::kinematics::Side;
+use crate::domain::{ClinicId, PatientId, SessionId, SessionName};
+use crate::kinematics::{Modality, Side};
+use crate::progress::SessionMetrics;
 use crate::progress::chart::{DEFAULT_WIDTH, Rendered, check_size};
 use crate::progress::figures::{self, DefaultContext, TamNormalInUse, default_chart, default_selectors, series_chart};
 use crate::progress::report::{
@@ -19,7 +18,6 @@ use crate::progress::report::{
 };
 use crate::progress::{ChartError, MetricKind, MetricSelector, MetricSeries, SessionPoint, build_series, render};
 use crate::proto;
-use crate::sessions::SessionMetrics;
 use crate::store::{Micros, StoreError};
 
 /// Selectors one query may name.
@@ -108,11 +106,27 @@ fn query(prefix: &'static str, r: &proto::GetProgressRequest) -> ApiResult<Query
     let side = side(&f("side"), r.side)?;
     let mut filter = time_filter(r.start_after.as_ref(), r.start_before.as_ref()).map_err(|e| match e {
         ApiError::Field(fe) => ApiError::Field(fe.within(prefix)),
-        other => other,
+        other @ (ApiError::OutOfRom { .. }
+        | ApiError::FrozenOutsideSafe { .. }
+        | ApiError::Limit { .. }
+        | ApiError::BadPageToken
+        | ApiError::Store(_)
+        | ApiError::Unauthenticated(_)
+        | ApiError::PermissionDenied { .. }
+        | ApiError::RateLimited { .. }
+        | ApiError::TooManyStreams { .. }
+        | ApiError::DeadlineExceeded
+        | ApiError::RecordingUnfit(_)
+        | ApiError::Precondition { .. }
+        | ApiError::Conflict { .. }
+        | ApiError::StreamIdle { .. }
+        | ApiError::Stream(_)
+        | ApiError::CorruptModel(_)
+        | ApiError::Internal { .. }) => other,
     })?;
     filter.side = Some(side);
     if r.modality != 0 {
-        filter.modality = Some(modality(&f("modality"), r.modality)?.name().to_owned());
+        filter.modality = Some(modality(&f("modality"), r.modality)?);
     }
     if !r.exercise.is_empty() {
         filter.exercise = Some(bounded_text(&f("exercise"), r.exercise.clone())?);
@@ -142,9 +156,9 @@ fn query(prefix: &'static str, r: &proto::GetProgressRequest) -> ApiResult<Query
 
 /// One closed session of a query with its stored metrics.
 struct Found {
-    id: Uuid,
+    id: SessionId,
     start_time: Micros,
-    modality: String,
+    modality: Modality,
     exercise: String,
     metrics: Arc<SessionMetrics>,
 }
@@ -166,7 +180,7 @@ async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query)
     };
     let keys = reader
         .sessions
-        .closed_session_keys(clinic, q.patient.0, &q.filter, max.saturating_add(1))
+        .closed_session_keys(clinic, q.patient, &q.filter, max.saturating_add(1))
         .await?;
     within_limit(keys.len())?;
     // A closed session always has a close time; one without is read from the store.
@@ -187,14 +201,14 @@ async fn session_metrics(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query)
     let read_at = reader.cache.generation();
     let records = reader
         .sessions
-        .closed_sessions(clinic, q.patient.0, &q.filter, max.saturating_add(1))
+        .closed_sessions(clinic, q.patient, &q.filter, max.saturating_add(1))
         .await?;
     // Checked again: a session may have closed since the keys were read.
     within_limit(records.len())?;
     let mut out = Vec::with_capacity(records.len());
     for r in records {
         let metrics = Arc::new(
-            stored_metrics(&r)?
+            r.metrics
                 .ok_or_else(|| StoreError::Corrupt(format!("closed session {} has no metrics", r.id)))?,
         );
         if let Some(at) = r.closed_at {
@@ -224,7 +238,7 @@ async fn load(reader: MetricsReader<'_>, clinic: ClinicId, q: &Query) -> ApiResu
         session_metrics(reader, clinic, q)
     )?;
     for f in &mut found {
-        if let Some(m) = normals.regraded(q.side, &f.modality, &f.exercise, &f.metrics) {
+        if let Some(m) = normals.regraded(q.side, f.modality, &f.exercise, &f.metrics) {
             f.metrics = Arc::new(m);
         }
     }
@@ -336,16 +350,13 @@ async fn chart_of(
         async {
             reader
                 .patients
-                .get_patient(clinic, q.patient.0)
+                .get_patient(clinic, q.patient)
                 .await
                 .map_err(ApiError::from)
         },
         load(reader, clinic, q)
     )?;
-    let side = match q.side {
-        Side::Left => "left",
-        Side::Right => "right",
-    };
+    let side = q.side.as_str();
     let default = q.selectors.is_empty() && q.finger.is_none() && q.joint.is_none();
     let (chart, count) = if default {
         let series = series_of(q, &loaded.found, Some(&default_selectors()));
@@ -354,7 +365,7 @@ async fn chart_of(
             other_hand: loaded
                 .found
                 .last()
-                .and_then(|f| loaded.normals.other_hand_ranges(q.side, &f.modality, &f.exercise))
+                .and_then(|f| loaded.normals.other_hand_ranges(q.side, f.modality, &f.exercise))
                 .copied(),
             tam_normal: tam_normal_in_use(&loaded.found),
         };
@@ -464,7 +475,16 @@ pub async fn report(
             better: match s.metric.kind {
                 MetricKind::Sparc => "closer to 0 (smoother)",
                 MetricKind::Repetitions => "as prescribed",
-                _ => "higher",
+                MetricKind::JointRange
+                | MetricKind::JointMin
+                | MetricKind::JointMax
+                | MetricKind::JointPeakSpeed
+                | MetricKind::Tam
+                | MetricKind::TamPercent
+                | MetricKind::StricklandPercent
+                | MetricKind::Ldlj
+                | MetricKind::SamplesOutsideSafe
+                | MetricKind::CouplingRatio => "higher",
             },
         })
         .collect();

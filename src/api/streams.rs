@@ -19,7 +19,7 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::Status;
 
 use super::auth::KeyWatch;
-use super::error::{ApiError, ApiResult};
+use super::error::{ApiError, ApiResult, IdleSide};
 use crate::domain::ClinicId;
 
 pub struct StreamSlots {
@@ -111,15 +111,6 @@ pub enum Cutoff {
         after: Duration,
         side: IdleSide,
     },
-}
-
-/// Which side of a stream was idle when the idle limit ended it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum IdleSide {
-    /// The client sent no message on its request stream.
-    Request,
-    /// The client read nothing of the streamed answer.
-    Answer,
 }
 
 impl Cutoff {
@@ -291,7 +282,7 @@ impl<T> Stream for Answers<T> {
         let this = &mut *self;
         match this.messages.poll_recv(cx) {
             Poll::Ready(None) => {}
-            other => return other,
+            other @ (Poll::Ready(Some(_)) | Poll::Pending) => return other,
         }
         // Every message is out and the worker has finished: its error, if it sent one, is last.
         let Some(ending) = this.ending.as_mut() else {
@@ -314,7 +305,7 @@ mod tests {
     #[test]
     fn slots_are_per_clinic_and_freed_on_drop() {
         let slots = StreamSlots::new(2);
-        let (a, b) = (ClinicId(uuid::Uuid::new_v4()), ClinicId(uuid::Uuid::new_v4()));
+        let (a, b) = (ClinicId::new_random(), ClinicId::new_random());
         let first = slots.acquire(a).expect("1 of 2");
         let _second = slots.acquire(a).expect("2 of 2");
         assert!(matches!(slots.acquire(a), Err(ApiError::TooManyStreams { max: 2 })));
@@ -329,7 +320,7 @@ mod tests {
         use std::time::Duration;
         let slots = StreamSlots::new(4);
         slots.all_closed().await;
-        let (a, b) = (ClinicId(uuid::Uuid::new_v4()), ClinicId(uuid::Uuid::new_v4()));
+        let (a, b) = (ClinicId::new_random(), ClinicId::new_random());
         let first = slots.acquire(a).expect("a");
         let second = slots.acquire(b).expect("b");
         let pending = Duration::from_millis(50);
@@ -458,7 +449,7 @@ mod tests {
     #[tokio::test]
     async fn an_answer_ends_with_the_workers_error_after_its_messages() {
         let slots = StreamSlots::new(1);
-        let clinic = ClinicId(uuid::Uuid::new_v4());
+        let clinic = ClinicId::new_random();
         let unlimited = StreamClock {
             deadline: None,
             idle: None,

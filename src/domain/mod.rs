@@ -1,52 +1,28 @@
 //! Validated domain types: built only by parsing, so the layers below never see bad input.
 //! Every error names the field and the reason.
 
-pub mod recording;
+pub mod error;
+pub mod hand_length;
+pub mod ids;
+pub mod quaternion;
 pub mod spec;
 pub mod tenancy;
-
-use std::fmt;
 
 use uuid::Uuid;
 
 use crate::kinematics::Side;
 
+pub use error::FieldError;
+pub use hand_length::{HAND_LENGTH_RANGE_M, HandLength};
+pub use ids::{ApiKeyId, ClinicId, PatientId, RecordingId, SessionId};
+pub use quaternion::{QuaternionError, UNIT_NORM_TOLERANCE, UnitQuat};
 pub use spec::{
     AxisOverride, CalibrationQuality, CalibrationRecord, ConcernKindRecord, ConcernRecord, CouplingOverride,
     GyroRecord, HAND_LENGTH_DEFINITION, ModelSpec, Provenance, ScalingMethod, SegmentLength, SegmentOverride,
 };
-pub use tenancy::{ApiKeyId, ApiKeyToken, Caller, ClinicId, Role, SecretDigest};
-
-/// A request field that failed validation: which field, and why.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{field}: {reason}")]
-pub struct FieldError {
-    pub field: String,
-    pub reason: String,
-    /// Machine-readable reason for `google.rpc.ErrorInfo`.
-    pub code: &'static str,
-}
-
-impl FieldError {
-    pub fn new(field: impl Into<String>, code: &'static str, reason: impl Into<String>) -> FieldError {
-        FieldError {
-            field: field.into(),
-            reason: reason.into(),
-            code,
-        }
-    }
-
-    /// The same error under a longer path, e.g. `spec.` + `hand_length_m`.
-    pub fn within(mut self, prefix: &str) -> FieldError {
-        self.field = format!("{prefix}{}", self.field);
-        self
-    }
-}
+pub use tenancy::{ApiKeyToken, Caller, Role, SecretDigest};
 
 /// `patients/{uuid}`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub struct PatientId(pub Uuid);
-
 impl PatientId {
     pub fn parse_name(field: &str, name: &str) -> Result<PatientId, FieldError> {
         let id = name.strip_prefix("patients/").ok_or_else(|| {
@@ -56,17 +32,11 @@ impl PatientId {
                 format!("{name:?} is not a patient name (patients/{{id}})"),
             )
         })?;
-        parse_uuid(field, id).map(PatientId)
+        parse_uuid(field, id).map(PatientId::from_uuid)
     }
 
     pub fn name(&self) -> String {
-        format!("patients/{}", self.0)
-    }
-}
-
-impl fmt::Display for PatientId {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        self.0.fmt(f)
+        format!("patients/{self}")
     }
 }
 
@@ -96,7 +66,7 @@ impl ModelVersionName {
     }
 
     pub fn name(&self) -> String {
-        format!("patients/{}/models/{}", self.patient.0, self.version)
+        format!("patients/{}/models/{}", self.patient, self.version)
     }
 }
 
@@ -104,7 +74,7 @@ impl ModelVersionName {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct RecordingName {
     pub patient: PatientId,
-    pub recording: Uuid,
+    pub recording: RecordingId,
 }
 
 impl RecordingName {
@@ -118,12 +88,12 @@ impl RecordingName {
         })?;
         Ok(RecordingName {
             patient: PatientId::parse_name(field, patient)?,
-            recording: parse_uuid(field, recording)?,
+            recording: RecordingId::from_uuid(parse_uuid(field, recording)?),
         })
     }
 
     pub fn name(&self) -> String {
-        format!("patients/{}/recordings/{}", self.patient.0, self.recording)
+        format!("patients/{}/recordings/{}", self.patient, self.recording)
     }
 }
 
@@ -131,7 +101,7 @@ impl RecordingName {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct SessionName {
     pub patient: PatientId,
-    pub session: Uuid,
+    pub session: SessionId,
 }
 
 impl SessionName {
@@ -145,12 +115,12 @@ impl SessionName {
         })?;
         Ok(SessionName {
             patient: PatientId::parse_name(field, patient)?,
-            session: parse_uuid(field, session)?,
+            session: SessionId::from_uuid(parse_uuid(field, session)?),
         })
     }
 
     pub fn name(&self) -> String {
-        format!("patients/{}/sessions/{}", self.patient.0, self.session)
+        format!("patients/{}/sessions/{}", self.patient, self.session)
     }
 }
 

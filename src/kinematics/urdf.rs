@@ -24,7 +24,7 @@ use nalgebra::{Matrix3, Vector3};
 use super::chain::Frame;
 use super::coupling::{Dependency, Modality};
 use super::joint::{Finger, JointId};
-use super::model::{HandModel, Side};
+use super::model::HandModel;
 
 /// The URDF of `model` with the couplings and ranges of `modality`, as a complete document.
 ///
@@ -45,10 +45,7 @@ pub fn export_urdf(model: &HandModel, modality: Modality, robot_name: &str) -> S
     let mut out = String::with_capacity(16 * 1024);
 
     out.push_str("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n");
-    let side = match model.side() {
-        Side::Right => "right",
-        Side::Left => "left",
-    };
+    let side = model.side().as_str();
     // Neither the side nor the modality name can contain "--", so the comment is well-formed.
     let _ = writeln!(
         out,
@@ -133,8 +130,11 @@ pub fn export_urdf(model: &HandModel, modality: Modality, robot_name: &str) -> S
             parent = j.name();
             previous = Some(neutral);
         }
-        let last = previous.expect("every chain has at least one joint");
-        let tip = last.inverse() * chain.neutral_tip();
+        // Relative to the last joint, as every origin above (to the wrist for a chain without one).
+        let tip = match previous {
+            None => chain.neutral_tip(),
+            Some(last) => last.inverse() * chain.neutral_tip(),
+        };
         let _ = writeln!(out, "  <joint name=\"{}_joint\" type=\"fixed\">", tip_link(finger));
         let _ = writeln!(out, "    <parent link=\"{parent}\"/>");
         let _ = writeln!(out, "    <child link=\"{}\"/>", tip_link(finger));

@@ -44,6 +44,7 @@ use std::fmt;
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
+use crate::domain::{QuaternionError, UNIT_NORM_TOLERANCE, UnitQuat};
 use crate::kinematics::{Finger, HandModel, JOINT_COUNT, JointId};
 
 /// Most sensors a layout can have: one per segment.
@@ -53,8 +54,8 @@ pub const MAX_SENSORS: usize = 20;
 pub const MIN_AXIS_SEPARATION_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 
 /// How far a mounting quaternion's norm may be from 1 (DESIGN.md section 2); within it, it is
-/// normalised.
-pub const MOUNTING_NORM_TOLERANCE: f64 = 1e-3;
+/// normalised (the quaternion rule's own, [`UnitQuat`]).
+pub const MOUNTING_NORM_TOLERANCE: f64 = UNIT_NORM_TOLERANCE;
 
 /// The segment a sensor sits on, numbered as the proto enum `Segment` (`SEGMENT_UNSPECIFIED = 0`
 /// has no counterpart here).
@@ -181,31 +182,23 @@ impl Segment {
 
     /// The next segment towards the hand; `None` for the hand itself.
     pub fn parent(self) -> Option<Segment> {
-        match self {
-            Segment::Hand => None,
-            s if s.level() == 1 => Some(Segment::Hand),
-            s => Segment::from_number(s.number() - 1),
+        // Only the hand has no finger.
+        self.finger()?;
+        if self.level() == 1 {
+            Some(Segment::Hand)
+        } else {
+            Segment::from_number(self.number() - 1)
         }
     }
 
     /// The joints between this segment and its parent, proximal first (empty for the hand):
     /// one hinge, or a two-axis joint (MCP_FE, MCP_AA or TMC_FE, TMC_AA).
     pub fn joints(self) -> &'static [JointId] {
-        let Some(parent) = self.parent() else {
+        // Only the hand has neither.
+        let (Some(finger), Some(parent)) = (self.finger(), self.parent()) else {
             return &[];
         };
-        let finger = self
-            .finger()
-            .expect("only the hand has no finger, and it has no parent");
         &finger.joints()[parent.chain_joints_proximal()..self.chain_joints_proximal()]
-    }
-
-    /// The segment distal of a joint's group (the one the joint moves relative to its parent).
-    pub fn distal_of(joint: JointId) -> Segment {
-        Segment::ALL
-            .into_iter()
-            .find(|s| s.joints().contains(&joint))
-            .expect("every joint lies in exactly one segment's group")
     }
 }
 
@@ -301,12 +294,14 @@ impl ImuLayout {
                 });
             }
             *slot = Some(index);
-            let q = mounting.quaternion();
-            let norm = q.norm();
-            if !(norm.is_finite() && (norm - 1.0).abs() <= MOUNTING_NORM_TOLERANCE) {
-                return Err(ImuError::BadMounting { index, norm });
-            }
-            mounting_inv.push(UnitQuaternion::new_normalize(*q).inverse());
+            let unit = UnitQuat::check(mounting).map_err(|e| ImuError::BadMounting {
+                index,
+                norm: match e {
+                    QuaternionError::NotUnit { norm } => norm,
+                    QuaternionError::NotFinite { .. } => mounting.quaternion().norm(),
+                },
+            })?;
+            mounting_inv.push(unit.get().inverse());
         }
 
         let mut groups = Vec::new();
@@ -571,7 +566,7 @@ mod tests {
         for f in Finger::ALL {
             let (j1, j2) = match f {
                 Finger::Thumb => (JointId::ThumbTMC_FE, JointId::ThumbTMC_AA),
-                _ => (f.joints()[1], f.joints()[2]),
+                Finger::Index | Finger::Middle | Finger::Ring | Finger::Little => (f.joints()[1], f.joints()[2]),
             };
             let chain = plain.chain(f);
             let (i1, i2) = (j1.position_in_chain(), j2.position_in_chain());
@@ -616,7 +611,8 @@ mod tests {
         assert_eq!(Segment::MiddleDistal.parent(), Some(Segment::MiddleMiddle));
         // Every joint in exactly one group, and the groups follow the chain.
         for j in JointId::ALL {
-            let s = Segment::distal_of(j);
+            // The segment distal of the joint's group (the one the joint moves).
+            let s = Segment::ALL.into_iter().find(|s| s.joints().contains(&j)).unwrap();
             assert_eq!(s.finger(), Some(j.finger()));
             assert_eq!(Segment::ALL.iter().filter(|s| s.joints().contains(&j)).count(), 1);
         }
