@@ -361,3 +361,35 @@ impl From<ApiError> for Status {
 }
 
 pub type ApiResult<T> = Result<T, ApiError>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reason(s: &Status) -> String {
+        s.get_details_error_info().map(|i| i.reason).unwrap_or_default()
+    }
+
+    #[test]
+    fn a_service_failure_is_internal_error_with_what_failed_and_no_detail() {
+        let e = ServiceError::internal("session metrics task", "task 7 panicked at secret.rs:1");
+        let s = Status::from(ApiError::from(e));
+        assert_eq!(s.code(), Code::Internal);
+        assert_eq!(reason(&s), "INTERNAL_ERROR");
+        assert_eq!(s.message(), "internal error: session metrics task");
+        let info = s.get_details_error_info().unwrap();
+        assert_eq!(
+            info.metadata.get("what").map(String::as_str),
+            Some("session metrics task")
+        );
+    }
+
+    #[test]
+    fn a_store_failure_stays_store_failure() {
+        let s = Status::from(ApiError::from(ServiceError::Store(StoreError::Corrupt(
+            "sessions.metrics_json: eof".to_owned(),
+        ))));
+        assert_eq!((s.code(), reason(&s).as_str()), (Code::Internal, "STORE_FAILURE"));
+        assert_eq!(s.message(), "internal storage error");
+    }
+}
