@@ -15,7 +15,6 @@ use crate::api::cache::ModelCache;
 use crate::api::calibration::Calibration;
 use crate::api::clinic::Clinics;
 use crate::api::kinematics::Kinematics;
-use crate::api::metrics_cache::MetricsCache;
 use crate::api::models::Models;
 use crate::api::page_token::PageTokens;
 use crate::api::patients::Patients;
@@ -31,6 +30,7 @@ use crate::proto::kinematics_service_server::KinematicsServiceServer;
 use crate::proto::model_service_server::ModelServiceServer;
 use crate::proto::patient_service_server::PatientServiceServer;
 use crate::proto::session_service_server::SessionServiceServer;
+use crate::service::progress::MetricsCache;
 use crate::store::sqlite::SqliteStore;
 use crate::store::{NewApiKey, SecretRepository, StoreError, TenancyRepository};
 

@@ -5,9 +5,9 @@
 
 use std::sync::Arc;
 
-use super::bounded_cache::{BoundedCache, ReadAt};
 use crate::domain::{ClinicId, ModelSpec, PatientId};
 use crate::kinematics::HandModel;
+use crate::service::bounded_cache::{BoundedCache, ReadAt};
 
 /// A stored version, built.
 #[derive(Debug)]

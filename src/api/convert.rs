@@ -353,6 +353,24 @@ impl From<FieldError> for tonic::Status {
     }
 }
 
+/// A wire timestamp as microseconds since the epoch (years 1900 to 3000).
+pub fn micros(field: &str, t: &prost_types::Timestamp) -> ApiResult<i64> {
+    const MIN_S: i64 = -2_208_988_800; // 1900-01-01
+    const MAX_S: i64 = 32_503_680_000; // 3000-01-01
+    if !(MIN_S..MAX_S).contains(&t.seconds) || !(0..1_000_000_000).contains(&t.nanos) {
+        return Err(ApiError::field(
+            field,
+            "TIMESTAMP_INVALID",
+            format!("{}s {}ns is not a time between 1900 and 3000", t.seconds, t.nanos),
+        ));
+    }
+    Ok(t.seconds * 1_000_000 + i64::from(t.nanos) / 1000)
+}
+
+pub fn optional_micros(field: &str, t: Option<&prost_types::Timestamp>) -> ApiResult<Option<i64>> {
+    t.map(|t| micros(field, t)).transpose()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -2,7 +2,6 @@
 //! stay in this layer.
 
 pub mod auth;
-pub mod bounded_cache;
 pub mod cache;
 pub mod calibration;
 pub mod clinic;
@@ -10,7 +9,6 @@ pub mod convert;
 pub mod error;
 pub mod kinematics;
 pub mod methods;
-pub mod metrics_cache;
 pub mod models;
 pub mod oversize;
 pub mod page_token;
@@ -18,7 +16,6 @@ pub mod patients;
 pub mod progress;
 pub mod sessions;
 pub mod streams;
-pub mod tam_normal;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -28,10 +25,10 @@ use tonic::{Response, Status};
 use tracing::Instrument;
 
 use crate::domain::PatientId;
+use crate::service::progress::{MetricsCache, MetricsReader};
 use crate::store::{ModelRepository, PatientRepository, RecordingRepository, SessionRepository};
 use cache::ModelCache;
 use error::{ApiError, ApiResult};
-use metrics_cache::MetricsCache;
 use page_token::PageTokens;
 use streams::StreamSlots;
 
@@ -108,8 +105,8 @@ pub struct AppState {
 
 impl AppState {
     /// What session metrics are read and graded from.
-    pub fn metrics_reader(&self) -> tam_normal::MetricsReader<'_> {
-        tam_normal::MetricsReader {
+    pub fn metrics_reader(&self) -> MetricsReader<'_> {
+        MetricsReader {
             patients: self.patients.as_ref(),
             sessions: self.sessions.as_ref(),
             cache: &self.metrics,

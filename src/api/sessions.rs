@@ -8,20 +8,21 @@ use tonic::{Request, Response, Status, Streaming};
 use super::auth::{context, key_watch};
 use super::cache::LoadedModel;
 use super::convert::{
-    finger, finger_to_proto, joint_to_proto, modality, modality_to_proto, optional_side, side_to_proto, timestamp,
+    finger, finger_to_proto, joint_to_proto, micros, modality, modality_to_proto, optional_micros, optional_side,
+    side_to_proto, timestamp,
 };
 use super::error::{ApiError, ApiResult};
 use super::kinematics::ResultStream;
 use super::models::{bounded_text, load_version, now_micros};
 use super::patients::{page_size, split_page};
 use super::streams::{Outbound, StreamClock, answers};
-use super::tam_normal::TamNormals;
 use super::{AppState, record_patient, rpc};
 use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, RequestId, SessionId, SessionName, UnitQuat};
 use crate::kinematics::{Finger, Modality};
 use crate::progress::SessionMetrics;
 use crate::proto;
 use crate::proto::session_service_server::SessionService;
+use crate::service::progress::TamNormals;
 use crate::sessions::chunk::{self, ChunkData, JoinedSamples};
 use crate::sessions::imu::Segment;
 use crate::sessions::metrics::{MetricsContext, SessionSamples, compute_metrics};
@@ -83,24 +84,6 @@ fn sample_kind_to_proto(k: SampleKind) -> i32 {
         SampleKind::Fingertips => proto::SampleKind::Fingertips,
         SampleKind::Imu => proto::SampleKind::Imu,
     }) as i32
-}
-
-/// A wire timestamp as microseconds since the epoch (years 1900 to 3000).
-fn micros(field: &str, t: &prost_types::Timestamp) -> ApiResult<i64> {
-    const MIN_S: i64 = -2_208_988_800; // 1900-01-01
-    const MAX_S: i64 = 32_503_680_000; // 3000-01-01
-    if !(MIN_S..MAX_S).contains(&t.seconds) || !(0..1_000_000_000).contains(&t.nanos) {
-        return Err(ApiError::field(
-            field,
-            "TIMESTAMP_INVALID",
-            format!("{}s {}ns is not a time between 1900 and 3000", t.seconds, t.nanos),
-        ));
-    }
-    Ok(t.seconds * 1_000_000 + i64::from(t.nanos) / 1000)
-}
-
-fn optional_micros(field: &str, t: Option<&prost_types::Timestamp>) -> ApiResult<Option<i64>> {
-    t.map(|t| micros(field, t)).transpose()
 }
 
 fn mounting(field: &str, q: Option<&proto::Quaternion>) -> ApiResult<[f64; 4]> {
@@ -753,7 +736,7 @@ async fn read_all(state: &AppState, clinic: ClinicId, open: &OpenSession) -> Api
 }
 
 /// One session as the API answers it: a closed session's TAM graded against the normal that
-/// applies now (src/api/tam_normal.rs).
+/// applies now (src/service/progress/tam_normal.rs).
 async fn graded_session(state: &AppState, clinic: ClinicId, r: &SessionRecord) -> ApiResult<proto::Session> {
     let patient = r.patient_id;
     let normals = TamNormals::load(state.metrics_reader(), clinic, patient, |s| r.closed && s == r.side).await?;
@@ -784,7 +767,7 @@ fn session_metrics(
 }
 
 /// The filter and page-token scope of a list or progress request.
-pub(super) fn time_filter(
+fn time_filter(
     after: Option<&prost_types::Timestamp>,
     before: Option<&prost_types::Timestamp>,
 ) -> ApiResult<SessionFilter> {

@@ -1,18 +1,21 @@
 //! `handmodel chart` and `handmodel report`: a patient's progress chart (SVG) or report (one
 //! HTML page for A4) from a running server or, for the operator, straight from a database file.
-//! Both paths answer the same RenderProgressChart / RenderProgressReport query.
+//! Both paths answer the same query: --addr sends it as a RenderProgressChart /
+//! RenderProgressReport request, --database calls `service::progress` with it.
 
 use std::path::PathBuf;
 use std::str::FromStr;
 
 use super::args::parse_side;
 use super::error::CliError;
-use crate::api::metrics_cache::MetricsCache;
-use crate::api::tam_normal::MetricsReader;
+use crate::api::convert::{finger_to_proto, joint_to_proto, modality_to_proto, side_to_proto, timestamp};
+use crate::api::progress::metric_kind_to_proto;
 use crate::client::{BearerAuth, Clients};
 use crate::domain::PatientId;
 use crate::kinematics::{Finger, JointId, Modality};
+use crate::progress::{MetricKind, MetricSelector};
 use crate::proto;
+use crate::service::progress::{MetricsCache, MetricsReader, ProgressQuery};
 use crate::store::sqlite::SqliteStore;
 
 /// Which sessions and metrics (shared by `chart` and `report`).
@@ -93,34 +96,31 @@ fn input(msg: impl ToString) -> CliError {
     CliError::input(msg)
 }
 
-const KINDS: [(&str, proto::MetricKind); 12] = [
-    ("joint_range", proto::MetricKind::JointRange),
-    ("joint_min", proto::MetricKind::JointMin),
-    ("joint_max", proto::MetricKind::JointMax),
-    ("joint_peak_speed", proto::MetricKind::JointPeakSpeed),
-    ("tam", proto::MetricKind::Tam),
-    ("tam_percent", proto::MetricKind::TamPercent),
-    ("strickland_percent", proto::MetricKind::StricklandPercent),
-    ("sparc", proto::MetricKind::Sparc),
-    ("ldlj", proto::MetricKind::Ldlj),
-    ("repetitions", proto::MetricKind::Repetitions),
-    ("samples_outside_safe", proto::MetricKind::SamplesOutsideSafe),
-    ("coupling_ratio", proto::MetricKind::CouplingRatio),
+const KINDS: [(&str, MetricKind); 12] = [
+    ("joint_range", MetricKind::JointRange),
+    ("joint_min", MetricKind::JointMin),
+    ("joint_max", MetricKind::JointMax),
+    ("joint_peak_speed", MetricKind::JointPeakSpeed),
+    ("tam", MetricKind::Tam),
+    ("tam_percent", MetricKind::TamPercent),
+    ("strickland_percent", MetricKind::StricklandPercent),
+    ("sparc", MetricKind::Sparc),
+    ("ldlj", MetricKind::Ldlj),
+    ("repetitions", MetricKind::Repetitions),
+    ("samples_outside_safe", MetricKind::SamplesOutsideSafe),
+    ("coupling_ratio", MetricKind::CouplingRatio),
 ];
 
-fn joint_number(name: &str) -> Result<i32, CliError> {
-    JointId::from_str(name)
-        .map(crate::api::convert::joint_to_proto)
-        .map_err(|_| input(format!("{name:?} is not a joint (e.g. IndexPIP)")))
+fn joint_of(name: &str) -> Result<JointId, CliError> {
+    JointId::from_str(name).map_err(|_| input(format!("{name:?} is not a joint (e.g. IndexPIP)")))
 }
 
-fn finger_number(name: &str) -> Result<i32, CliError> {
-    Finger::from_str(name)
-        .map(crate::api::convert::finger_to_proto)
-        .map_err(|_| input(format!("{name:?} is not a finger (index, middle, ring, little, thumb)")))
+fn finger_of(name: &str) -> Result<Finger, CliError> {
+    Finger::from_str(name).map_err(|_| input(format!("{name:?} is not a finger (index, middle, ring, little, thumb)")))
 }
 
-fn metric(spec: &str) -> Result<proto::MetricSelector, CliError> {
+/// A `KIND[:JOINT|FINGER]` spec (checked against its kind's needs by the service).
+fn metric(spec: &str) -> Result<MetricSelector, CliError> {
     let (kind, target) = match spec.split_once(':') {
         Some((k, t)) => (k, Some(t)),
         None => (spec, None),
@@ -130,14 +130,15 @@ fn metric(spec: &str) -> Result<proto::MetricSelector, CliError> {
         .find(|(name, _)| name.eq_ignore_ascii_case(kind))
         .map(|(_, k)| *k)
         .ok_or_else(|| input(format!("--metric {spec:?}: unknown kind {kind:?}")))?;
-    let mut selector = proto::MetricSelector {
-        kind: kind as i32,
-        ..Default::default()
+    let mut selector = MetricSelector {
+        kind,
+        joint: None,
+        finger: None,
     };
     if let Some(t) = target {
-        match joint_number(t) {
-            Ok(j) => selector.joint = j,
-            Err(_) => selector.finger = finger_number(t)?,
+        match joint_of(t) {
+            Ok(j) => selector.joint = Some(j),
+            Err(_) => selector.finger = Some(finger_of(t)?),
         }
     }
     Ok(selector)
@@ -154,7 +155,8 @@ fn days_from_civil(y: i64, m: i64, d: i64) -> i64 {
     era * 146_097 + doe - 719_468
 }
 
-fn day(flag: &str, text: &str) -> Result<prost_types::Timestamp, CliError> {
+/// The start of a day (UTC), microseconds since the epoch.
+fn day(flag: &str, text: &str) -> Result<i64, CliError> {
     let bad = || input(format!("{flag} {text:?}: expected YYYY-MM-DD"));
     let mut parts = text.splitn(3, '-');
     let mut next = |lo: i64, hi: i64| -> Result<i64, CliError> {
@@ -162,59 +164,72 @@ fn day(flag: &str, text: &str) -> Result<prost_types::Timestamp, CliError> {
         if (lo..=hi).contains(&v) { Ok(v) } else { Err(bad()) }
     };
     let (y, m, d) = (next(1900, 2999)?, next(1, 12)?, next(1, 31)?);
-    Ok(prost_types::Timestamp {
-        seconds: days_from_civil(y, m, d) * 86_400,
-        nanos: 0,
-    })
+    Ok(days_from_civil(y, m, d) * 86_400 * 1_000_000)
 }
 
-/// The progress query the arguments describe.
-pub fn query(a: &QueryArgs) -> Result<proto::GetProgressRequest, CliError> {
+/// The progress query the arguments describe (field names in its errors as in a chart or report
+/// request).
+pub fn query(a: &QueryArgs) -> Result<ProgressQuery, CliError> {
     let patient = PatientId::parse_name("--patient", &a.patient).map_err(|e| input(e.to_string()))?;
     let side =
         parse_side(&a.side).ok_or_else(|| input(format!("--side {:?}: right or left", a.side.to_ascii_lowercase())))?;
     let modality = match &a.modality {
-        None => 0,
-        Some(m) => Modality::from_str(m)
-            .map(crate::api::convert::modality_to_proto)
-            .map_err(|_| input(format!("--modality {m:?} is not a modality")))?,
+        None => None,
+        Some(m) => Some(Modality::from_str(m).map_err(|_| input(format!("--modality {m:?} is not a modality")))?),
     };
-    Ok(proto::GetProgressRequest {
-        parent: patient.name(),
-        side: crate::api::convert::side_to_proto(Some(side)),
+    Ok(ProgressQuery {
+        field_prefix: "query.",
+        patient,
+        side,
         start_after: a.after.as_deref().map(|t| day("--after", t)).transpose()?,
         start_before: a.before.as_deref().map(|t| day("--before", t)).transpose()?,
         modality,
-        exercise: a.exercise.clone().unwrap_or_default(),
+        exercise: a.exercise.clone().filter(|e| !e.is_empty()),
         metrics: a.metrics.iter().map(|m| metric(m)).collect::<Result<_, _>>()?,
-        finger: a.finger.as_deref().map(finger_number).transpose()?.unwrap_or(0),
-        joint: a.joint.as_deref().map(joint_number).transpose()?.unwrap_or(0),
+        finger: a.finger.as_deref().map(finger_of).transpose()?,
+        joint: a.joint.as_deref().map(joint_of).transpose()?,
     })
 }
 
-/// The RenderProgressChart request the arguments describe.
-pub fn request(a: &ChartArgs) -> Result<proto::RenderProgressChartRequest, CliError> {
-    Ok(proto::RenderProgressChartRequest {
-        query: Some(query(&a.query)?),
-        width: a.width,
-        height: a.height,
-    })
+/// The GetProgressRequest of a query (for --addr).
+pub fn query_to_proto(q: &ProgressQuery) -> proto::GetProgressRequest {
+    proto::GetProgressRequest {
+        parent: q.patient.name(),
+        side: side_to_proto(Some(q.side)),
+        start_after: q.start_after.map(timestamp),
+        start_before: q.start_before.map(timestamp),
+        modality: q.modality.map_or(0, modality_to_proto),
+        exercise: q.exercise.clone().unwrap_or_default(),
+        metrics: q
+            .metrics
+            .iter()
+            .map(|s| proto::MetricSelector {
+                kind: metric_kind_to_proto(s.kind),
+                joint: s.joint.map_or(0, joint_to_proto),
+                finger: s.finger.map_or(0, finger_to_proto),
+            })
+            .collect(),
+        finger: q.finger.map_or(0, finger_to_proto),
+        joint: q.joint.map_or(0, joint_to_proto),
+    }
 }
 
 /// What is asked for.
 #[derive(Debug, Clone)]
 enum Ask {
-    Chart(proto::RenderProgressChartRequest),
-    Report(proto::RenderProgressReportRequest),
+    Chart {
+        query: ProgressQuery,
+        width: u32,
+        height: u32,
+    },
+    Report(ProgressQuery),
 }
 
 impl Ask {
-    fn parent(&self) -> String {
-        let q = match self {
-            Ask::Chart(r) => r.query.as_ref(),
-            Ask::Report(r) => r.query.as_ref(),
-        };
-        q.map(|q| q.parent.clone()).unwrap_or_default()
+    fn query(&self) -> &ProgressQuery {
+        match self {
+            Ask::Chart { query, .. } | Ask::Report(query) => query,
+        }
     }
 }
 
@@ -228,7 +243,12 @@ async fn from_server(addr: &str, key: &str, r: Ask) -> Result<String, CliError> 
     let mut clients = Clients::new(channel, auth, 64 * 1024 * 1024);
     let failure = |s: tonic::Status| CliError::Failure(format!("{:?}: {}", s.code(), s.message()));
     Ok(match r {
-        Ask::Chart(r) => {
+        Ask::Chart { query, width, height } => {
+            let r = proto::RenderProgressChartRequest {
+                query: Some(query_to_proto(&query)),
+                width,
+                height,
+            };
             clients
                 .sessions
                 .render_progress_chart(r)
@@ -237,7 +257,10 @@ async fn from_server(addr: &str, key: &str, r: Ask) -> Result<String, CliError> 
                 .into_inner()
                 .svg
         }
-        Ask::Report(r) => {
+        Ask::Report(query) => {
+            let r = proto::RenderProgressReportRequest {
+                query: Some(query_to_proto(&query)),
+            };
             clients
                 .sessions
                 .render_progress_report(r)
@@ -256,8 +279,7 @@ async fn from_database(path: &std::path::Path, r: Ask) -> Result<String, CliErro
     let store = SqliteStore::open(path)
         .await
         .map_err(|e| CliError::Failure(format!("cannot open {}: {e}", path.display())))?;
-    let parent = r.parent();
-    let patient = PatientId::parse_name("--patient", &parent).map_err(|e| input(e.to_string()))?;
+    let patient = r.query().patient;
     let result = async {
         let clinic = store
             .clinic_of_patient(patient)
@@ -271,8 +293,14 @@ async fn from_database(path: &std::path::Path, r: Ask) -> Result<String, CliErro
             max_sessions: crate::api::DEFAULT_MAX_PROGRESS_SESSIONS,
         };
         match &r {
-            Ask::Chart(r) => crate::api::progress::chart(reader, clinic, r).await.map(|c| c.svg),
-            Ask::Report(r) => crate::api::progress::report(reader, clinic, r).await.map(|c| c.html),
+            Ask::Chart { query, width, height } => {
+                crate::service::progress::chart(reader, clinic, query, *width, *height)
+                    .await
+                    .map(|c| c.rendered.svg)
+            }
+            Ask::Report(query) => crate::service::progress::report(reader, clinic, query)
+                .await
+                .map(|c| c.html),
         }
         .map_err(|e| input(e.to_string()))
     }
@@ -283,15 +311,17 @@ async fn from_database(path: &std::path::Path, r: Ask) -> Result<String, CliErro
 
 /// Runs `chart` and returns the SVG (or writes it to --out and returns a line saying so).
 pub async fn run(a: &ChartArgs) -> Result<String, CliError> {
-    fetch(&a.source, Ask::Chart(request(a)?)).await
+    let ask = Ask::Chart {
+        query: query(&a.query)?,
+        width: a.width,
+        height: a.height,
+    };
+    fetch(&a.source, ask).await
 }
 
 /// Runs `report` and returns the HTML (or writes it to --out and returns a line saying so).
 pub async fn run_report(a: &ReportArgs) -> Result<String, CliError> {
-    let r = proto::RenderProgressReportRequest {
-        query: Some(query(&a.query)?),
-    };
-    fetch(&a.source, Ask::Report(r)).await
+    fetch(&a.source, Ask::Report(query(&a.query)?)).await
 }
 
 async fn fetch(a: &SourceArgs, r: Ask) -> Result<String, CliError> {
@@ -331,10 +361,32 @@ mod tests {
         let s = metric("tam_percent:index").unwrap();
         assert_eq!(
             (s.kind, s.finger, s.joint),
-            (proto::MetricKind::TamPercent as i32, 1, 0)
+            (MetricKind::TamPercent, Some(Finger::Index), None)
         );
         let s = metric("joint_range:IndexPIP").unwrap();
-        assert_eq!(s.joint, proto::JointId::IndexPip as i32);
+        assert_eq!(s.joint, Some(JointId::IndexPIP));
+        // The request sent to a server carries the same selectors.
+        let mut q = ProgressQuery {
+            field_prefix: "query.",
+            patient: PatientId::new_random(),
+            side: crate::kinematics::Side::Right,
+            start_after: Some(day("--after", "2026-12-17").unwrap()),
+            start_before: None,
+            modality: None,
+            exercise: None,
+            metrics: vec![metric("tam_percent:index").unwrap()],
+            finger: None,
+            joint: None,
+        };
+        let r = query_to_proto(&q);
+        let p = &r.metrics[0];
+        assert_eq!(
+            (p.kind, p.finger, p.joint),
+            (proto::MetricKind::TamPercent as i32, 1, 0)
+        );
+        assert_eq!(r.start_after.map(|t| t.seconds), Some(20_804 * 86_400));
+        q.metrics = vec![s];
+        assert_eq!(query_to_proto(&q).metrics[0].joint, proto::JointId::IndexPip as i32);
         assert!(metric("speed").is_err());
         assert!(metric("tam:wrist").is_err());
         assert!(day("--after", "2026-13-01").is_err());

@@ -2,6 +2,8 @@
 //! tools call. Takes and returns domain types; imports the core and the store, never tonic,
 //! prost or the generated proto types.
 
+pub mod bounded_cache;
 pub mod error;
+pub mod progress;
 
 pub use error::{ServiceError, ServiceResult};

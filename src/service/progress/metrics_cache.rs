@@ -6,9 +6,9 @@
 
 use std::sync::Arc;
 
-use super::bounded_cache::{BoundedCache, ReadAt};
 use crate::domain::{PatientId, SessionId};
 use crate::progress::SessionMetrics;
+use crate::service::bounded_cache::{BoundedCache, ReadAt};
 use crate::store::Micros;
 
 /// A closed session: its patient, id and close time.

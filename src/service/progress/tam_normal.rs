@@ -17,11 +17,11 @@
 
 use std::collections::HashMap;
 
-use super::error::ApiResult;
 use super::metrics_cache::MetricsCache;
 use crate::domain::{AffectedHands, ClinicId, PatientId};
 use crate::kinematics::{JOINT_COUNT, Modality, Side};
 use crate::progress::{SessionMetrics, graded_tam};
+use crate::service::ServiceResult;
 use crate::store::{ClosedSessionKey, PatientRepository, SessionFilter, SessionRepository, StoreError};
 
 /// Where stored metrics and what grades them are read from (the server's store, or a database
@@ -71,7 +71,7 @@ impl TamNormals {
         clinic: ClinicId,
         patient: PatientId,
         graded: impl Fn(Side) -> bool,
-    ) -> ApiResult<TamNormals> {
+    ) -> ServiceResult<TamNormals> {
         if !graded(Side::Right) && !graded(Side::Left) {
             return Ok(TamNormals::population());
         }
@@ -136,7 +136,7 @@ async fn latest_tams(
     clinic: ClinicId,
     patient: PatientId,
     side: Side,
-) -> ApiResult<TamsByExercise> {
+) -> ServiceResult<TamsByExercise> {
     let filter = SessionFilter {
         side: Some(side),
         ..SessionFilter::default()
@@ -174,7 +174,7 @@ async fn closed_metrics(
     clinic: ClinicId,
     patient: PatientId,
     key: &ClosedSessionKey,
-) -> ApiResult<std::sync::Arc<SessionMetrics>> {
+) -> ServiceResult<std::sync::Arc<SessionMetrics>> {
     let cache_key = key.closed_at.map(|at| (patient, key.id, at));
     if let Some(found) = cache_key
         .and_then(|k| reader.cache.get_all([k]))
