@@ -51,9 +51,9 @@
 //! heading is searched and removed first ([`shared_frame_drift`]).
 //!
 //! Raw path ([`identify_axis_raw`]): gyro bias = the mean rate over the static stretch (which must
-//! be still for the gyroscopes too); each sensor through the Madgwick filter (`ahrs` crate, the
-//! recording's gain and rate, started from the static stretch's mean accelerometer (and
-//! magnetometer) direction). Without magnetometers the filters' headings are unrelated and drift,
+//! be still for the gyroscopes too); each sensor through the Madgwick filter (the `ahrs` crate's,
+//! its 6-axis step written out so that both filters run in one loop; the recording's gain and
+//! rate, started from the static stretch's mean accelerometer (and magnetometer) direction). Without magnetometers the filters' headings are unrelated and drift,
 //! so the relative heading and its drift are found as the ones that make the motion most
 //! hinge-like (smallest off-axis energy `tr S - l1`, see
 //! [`relative_heading`]). When the proximal segment hardly tilted that is unobservable: with
@@ -74,7 +74,7 @@
 use ahrs::{Ahrs, Madgwick};
 use nalgebra::{Matrix3, Quaternion, SymmetricEigen, Unit, UnitQuaternion, Vector3, Vector4};
 
-use crate::calibration::gyro_hinge::{HingeGyroFit, fit_hinge_gyro_from};
+use crate::calibration::gyro_hinge::{HingeGyroFit, fit_hinge_gyro_debiased};
 use crate::calibration::{plausibility, quality};
 use crate::domain::quaternion::{self, QuaternionError, UnitQuat};
 use crate::kinematics::so3::log_quaternion;
@@ -489,16 +489,21 @@ pub fn identify_axis(
     let end = static_end(ts, options.static_s)?;
     let md_inv = md.inverse();
     let drift = shared_frame_drift(ts, &recording.proximal, &recording.distal, &mp, &md, end);
-    let rel: Vec<UnitQuaternion<f64>> = recording
-        .proximal
-        .iter()
-        .zip(&recording.distal)
-        .zip(ts)
-        .map(|((p, d), &t)| match &drift {
-            Some(h) => mp * p.inverse() * h.rotation(t) * d * md_inv,
-            None => mp * p.inverse() * d * md_inv,
-        })
-        .collect();
+    let rel: Vec<UnitQuaternion<f64>> = match &drift {
+        Some(h) => recording
+            .proximal
+            .iter()
+            .zip(&recording.distal)
+            .zip(h.rotations(ts))
+            .map(|((p, d), z)| mp * p.inverse() * z * d * md_inv)
+            .collect(),
+        None => recording
+            .proximal
+            .iter()
+            .zip(&recording.distal)
+            .map(|(p, d)| mp * p.inverse() * d * md_inv)
+            .collect(),
+    };
     let core = identify_relative(ts, &rel, end, options)?;
     Ok(finish(core, options, 0.0, None))
 }
@@ -627,17 +632,50 @@ fn twist(r: &Vector3<f64>, axis: &Vector3<f64>) -> f64 {
     2.0 * (s * r.dot(axis) / th).atan2(c)
 }
 
+/// Rotation vector of `q` as [`log_quaternion`], with what [`twist_from_parts`] needs: the
+/// sign-aligned `w` and `|v| / angle` (0 for no rotation).
+#[inline]
+fn log_parts(q: &UnitQuaternion<f64>) -> (Vector3<f64>, f64, f64) {
+    let (w, v) = (q.w, q.imag());
+    let (w, v) = if w < 0.0 { (-w, -v) } else { (w, v) };
+    let s = v.norm();
+    if s < 1e-300 {
+        return (Vector3::zeros(), w, 0.0);
+    }
+    let angle = 2.0 * s.atan2(w);
+    (v * (angle / s), w, s / angle)
+}
+
+/// [`twist`] of `r` from its quaternion's parts (see [`log_parts`]): `2 atan2(v . axis, w)`, with
+/// `v = r |v| / angle`; no norm and no sine needed.
+#[inline]
+fn twist_from_parts(r: &Vector3<f64>, w: f64, v_per_angle: f64, axis: &Vector3<f64>) -> f64 {
+    2.0 * (r.dot(axis) * v_per_angle).atan2(w)
+}
+
 /// The `p`-quantile (nearest rank) of `v`, reordering it.
 fn quantile(v: &mut [f64], p: f64) -> f64 {
     let k = ((v.len() - 1) as f64 * p).round() as usize;
     *v.select_nth_unstable_by(k, f64::total_cmp).1
 }
 
+/// The 1st and 99th percentiles (nearest rank) of `v`, reordering it: one selection, then the
+/// second within the part above the first.
+fn percentiles_1_99(v: &mut [f64]) -> (f64, f64) {
+    let rank = |p: f64| ((v.len() - 1) as f64 * p).round() as usize;
+    let (k_lo, k_hi) = (rank(0.01), rank(0.99));
+    let (_, &mut lo, above) = v.select_nth_unstable_by(k_lo, f64::total_cmp);
+    if k_hi <= k_lo {
+        return (lo, lo);
+    }
+    let hi = *above.select_nth_unstable_by(k_hi - k_lo - 1, f64::total_cmp).1;
+    (lo, hi)
+}
+
 /// The joint's motion beyond noise for the too-little-motion check: the 1st to 99th percentile
 /// of the angles minus the noise allowance `4.65 sigma`.
 fn motion_range(angles: &mut [f64], sigma: f64) -> f64 {
-    let lo = quantile(angles, 0.01);
-    let hi = quantile(angles, 0.99);
+    let (lo, hi) = percentiles_1_99(angles);
     (hi - lo - 4.65 * sigma).max(0.0)
 }
 
@@ -668,8 +706,7 @@ fn robust_ends(angles: &[f64], sigma: f64, rate_hz: f64) -> (f64, f64, f64) {
             (prefix[hi] - prefix[lo]) / (hi - lo) as f64
         })
         .collect();
-    let lo = quantile(&mut smoothed, 0.01);
-    let hi = quantile(&mut smoothed, 0.99);
+    let (lo, hi) = percentiles_1_99(&mut smoothed);
     (lo, hi, sigma / (w as f64).sqrt())
 }
 
@@ -686,16 +723,22 @@ fn identify_relative(
     // Pass 1: rotation vectors and the weighted scatter.
     let moving = &rel[end..];
     let mut rotvecs: Vec<Vector3<f64>> = Vec::with_capacity(moving.len());
+    // Per sample: the quaternion's sign-aligned w and |v| / angle, for the joint angle.
+    let mut parts: Vec<(f64, f64)> = Vec::with_capacity(moving.len());
+    let mut used_mask: Vec<bool> = Vec::with_capacity(moving.len());
     let mut s = Matrix3::zeros();
     let mut used = 0usize;
     for q in moving {
-        let r = log_quaternion(&(q * ref_inv));
+        let (r, w, k) = log_parts(&(q * ref_inv));
         let th = r.norm();
-        if th >= options.min_angle_rad && th > 0.0 {
+        let keep = th >= options.min_angle_rad && th > 0.0;
+        if keep {
             s += r * r.transpose();
             used += 1;
         }
         rotvecs.push(r);
+        parts.push((w, k));
+        used_mask.push(keep);
     }
     let dropped = moving.len() - used;
     if used < MIN_USED_SAMPLES {
@@ -727,7 +770,11 @@ fn identify_relative(
     }
 
     // Joint angles, and the twist noise of the static stretch.
-    let angles: Vec<f64> = rotvecs.iter().map(|r| twist(r, &axis)).collect();
+    let angles: Vec<f64> = rotvecs
+        .iter()
+        .zip(&parts)
+        .map(|(r, &(w, k))| twist_from_parts(r, w, k, &axis))
+        .collect();
     let trajectory: Vec<(f64, f64)> = ts[end..].iter().copied().zip(angles.iter().copied()).collect();
     let static_twist = (rel[..end]
         .iter()
@@ -766,13 +813,6 @@ fn identify_relative(
 
     // Reference pose error per component: the static scatter per component over sqrt(m).
     let e0 = static_rms / (3.0 * end as f64).sqrt();
-    let used_mask: Vec<bool> = rotvecs
-        .iter()
-        .map(|r| {
-            let th = r.norm();
-            th >= options.min_angle_rad && th > 0.0
-        })
-        .collect();
     let accuracy = quality::accuracy(&quality::Samples {
         rotvecs: &rotvecs,
         angles: &angles,
@@ -853,6 +893,121 @@ fn run_madgwick(
         out.push(*q);
     }
     Ok(out)
+}
+
+/// One sensor's orientations, sample by sample.
+type Orientations = Vec<UnitQuaternion<f64>>;
+
+/// One sensor's filter input for [`run_madgwick_pair`].
+struct FilterInput<'a> {
+    samples: &'a RawSamples,
+    bias: Vector3<f64>,
+    initial: UnitQuaternion<f64>,
+    accel_field: &'static str,
+}
+
+/// One step of the Madgwick filter without magnetometer: the formulas of
+/// `ahrs::Madgwick::update_imu` written out on plain numbers (`q` as nalgebra stores it: x, y, z,
+/// w), each normalisation one division, so that two filters' steps overlap in the processor.
+/// `false` when the accelerometer reads zero (the filter refuses the sample).
+#[inline(always)]
+fn madgwick_imu_step(q: &mut [f64; 4], g: &Vector3<f64>, a: &Vector3<f64>, beta: f64, dt: f64) -> bool {
+    let n = a.norm();
+    if n <= 0.0 {
+        return false;
+    }
+    let inv = 1.0 / n;
+    let (ax, ay, az) = (a.x * inv, a.y * inv, a.z * inv);
+    let [q0, q1, q2, q3] = *q;
+    // Gravity residual and its gradient J^T F, in the order (w, x, y, z).
+    let f0 = 2.0 * (q0 * q2 - q3 * q1) - ax;
+    let f1 = 2.0 * (q3 * q0 + q1 * q2) - ay;
+    let f2 = 2.0 * (0.5 - q0 * q0 - q1 * q1) - az;
+    let s = [
+        -2.0 * q1 * f0 + 2.0 * q0 * f1,
+        2.0 * q2 * f0 + 2.0 * q3 * f1 - 4.0 * q0 * f2,
+        -2.0 * q3 * f0 + 2.0 * q2 * f1 - 4.0 * q1 * f2,
+        2.0 * q0 * f0 + 2.0 * q1 * f1,
+    ];
+    let sn = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2] + s[3] * s[3]).sqrt();
+    // No gradient: the gyroscope alone, as the crate does.
+    let k = if sn > 0.0 { beta / sn } else { 0.0 };
+    // q * (0, g) / 2 - beta * step.
+    let dw = 0.5 * -(q0 * g.x + q1 * g.y + q2 * g.z) - k * s[0];
+    let dx = 0.5 * (q3 * g.x + (q1 * g.z - q2 * g.y)) - k * s[1];
+    let dy = 0.5 * (q3 * g.y + (q2 * g.x - q0 * g.z)) - k * s[2];
+    let dz = 0.5 * (q3 * g.z + (q0 * g.y - q1 * g.x)) - k * s[3];
+    let (x, y, z, w) = (q0 + dx * dt, q1 + dy * dt, q2 + dz * dt, q3 + dw * dt);
+    let inv = 1.0 / (x * x + y * y + z * z + w * w).sqrt();
+    *q = [x * inv, y * inv, z * inv, w * inv];
+    true
+}
+
+/// [`run_madgwick`] for two sensors in one loop: the filters are independent, so the processor
+/// overlaps their dependency chains. The proximal filter's error wins, as if run first.
+fn run_madgwick_pair(
+    proximal: &FilterInput,
+    distal: &FilterInput,
+    sample_rate_hz: f64,
+    gain: f64,
+    use_mag: bool,
+) -> Result<(Orientations, Orientations), CalibrationError> {
+    let (sp, sd) = (proximal.samples, distal.samples);
+    if use_mag {
+        let p = run_madgwick(
+            sp,
+            &proximal.bias,
+            sample_rate_hz,
+            gain,
+            proximal.initial,
+            true,
+            proximal.accel_field,
+        )?;
+        let d = run_madgwick(
+            sd,
+            &distal.bias,
+            sample_rate_hz,
+            gain,
+            distal.initial,
+            true,
+            distal.accel_field,
+        )?;
+        return Ok((p, d));
+    }
+    let dt = 1.0 / sample_rate_hz;
+    let coords = |q: &UnitQuaternion<f64>| -> [f64; 4] { q.coords.into() };
+    let (mut qp, mut qd) = (coords(&proximal.initial), coords(&distal.initial));
+    let quaternion = |c: &[f64; 4]| UnitQuaternion::new_unchecked(Quaternion::from(Vector4::from(*c)));
+    // Both lengths were checked against the timestamps.
+    let n = sp.gyro_rad_s.len().min(sd.gyro_rad_s.len());
+    let (mut out_p, mut out_d) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let refused = |field: &'static str, i: usize| {
+        input(
+            field,
+            format!("sample {i}: Madgwick filter refused it (AccelerometerNormZero)"),
+        )
+    };
+    let mut distal_error = None;
+    for i in 0..n {
+        let g = sp.gyro_rad_s[i] - proximal.bias;
+        if !madgwick_imu_step(&mut qp, &g, &sp.accel_m_s2[i], gain, dt) {
+            return Err(refused(proximal.accel_field, i));
+        }
+        out_p.push(quaternion(&qp));
+        if distal_error.is_some() {
+            continue;
+        }
+        let g = sd.gyro_rad_s[i] - distal.bias;
+        if madgwick_imu_step(&mut qd, &g, &sd.accel_m_s2[i], gain, dt) {
+            out_d.push(quaternion(&qd));
+        } else {
+            distal_error = Some(refused(distal.accel_field, i));
+        }
+    }
+    match distal_error {
+        Some(e) => Err(e),
+        None => Ok((out_p, out_d)),
+    }
 }
 
 /// Orientations (sensor -> world) of one sensor from raw samples, by the Madgwick filter.
@@ -944,6 +1099,18 @@ impl RelativeHeading {
         let delta = self.delta_rad + self.drift_rad_s * (t - self.at_s);
         UnitQuaternion::from_axis_angle(&Vector3::z_axis(), delta)
     }
+
+    /// [`Self::rotation`] at each of `timestamps_s`: without drift one rotation, computed once.
+    fn rotations<'a>(&'a self, timestamps_s: &'a [f64]) -> impl Iterator<Item = UnitQuaternion<f64>> + 'a {
+        let fixed = self.rotation(self.at_s);
+        timestamps_s.iter().map(move |&t| {
+            if self.drift_rad_s == 0.0 {
+                fixed
+            } else {
+                self.rotation(t)
+            }
+        })
+    }
 }
 
 /// Blocks of the recording whose headings are found separately (drift and standard error).
@@ -1024,13 +1191,34 @@ impl HeadingProblem {
         [q0[0] / norm, -q0[1] / norm, -q0[2] / norm, -q0[3] / norm]
     }
 
+    /// `samples` with the rotation of `drift` folded in, into `out`: `c A + s B` at the heading
+    /// `delta + drift (t - t_static)` is `cos(delta / 2) A' + sin(delta / 2) B'` with
+    /// `A' = cos(b) A + sin(b) B`, `B' = cos(b) B - sin(b) A`, `b = drift (t - t_static) / 2`; so
+    /// [`Self::cost`] of the folded samples at drift 0 needs no trigonometry per sample.
+    fn fold(&self, drift: f64, samples: &[Pair], out: &mut Vec<Pair>) {
+        out.clear();
+        out.extend(samples.iter().map(|(a, b, t)| {
+            let (s, c) = (0.5 * drift * (t - self.t_static)).sin_cos();
+            (
+                std::array::from_fn(|j| c * a[j] + s * b[j]),
+                std::array::from_fn(|j| c * b[j] - s * a[j]),
+                *t,
+            )
+        }));
+    }
+
     /// Off-axis energy with the reference at heading `reference` and sample i at
     /// `delta + drift (t_i - t_static)`.
     fn cost(&self, reference: f64, delta: f64, drift: f64, samples: &[Pair]) -> f64 {
         let q0_inv = self.reference_inv(reference);
         let mut m = [0.0f64; 6];
+        let fixed = (0.5 * delta).sin_cos();
         for (a, b, t) in samples {
-            let (s, c) = (0.5 * (delta + drift * (t - self.t_static))).sin_cos();
+            let (s, c) = if drift == 0.0 {
+                fixed
+            } else {
+                (0.5 * (delta + drift * (t - self.t_static))).sin_cos()
+            };
             let mut q = [0.0; 4];
             for j in 0..4 {
                 q[j] = c * a[j] + s * b[j];
@@ -1165,9 +1353,15 @@ pub fn relative_heading(
     let (mut x, mut y) = (delta, 0.0);
     let mut fxy = c0;
     let mut hessian = nalgebra::Matrix2::zeros();
+    // The samples folded at the drifts y, y + h and y - h (buffers reused).
+    let (mut at_y, mut at_yp, mut at_ym) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..12 {
-        let (fxp, fxm, fyp, fym) = (f(x + h, y), f(x - h, y), f(x, y + h), f(x, y - h));
-        let (fpp, fpm, fmp, fmm) = (f(x + h, y + h), f(x + h, y - h), f(x - h, y + h), f(x - h, y - h));
+        problem.fold(y / duration, samples, &mut at_y);
+        problem.fold((y + h) / duration, samples, &mut at_yp);
+        problem.fold((y - h) / duration, samples, &mut at_ym);
+        let c = |x: f64, folded: &[Pair]| cost(x, x, 0.0, folded);
+        let (fxp, fxm, fyp, fym) = (c(x + h, &at_y), c(x - h, &at_y), c(x, &at_yp), c(x, &at_ym));
+        let (fpp, fpm, fmp, fmm) = (c(x + h, &at_yp), c(x + h, &at_ym), c(x - h, &at_yp), c(x - h, &at_ym));
         let g = nalgebra::Vector2::new((fxp - fxm) / (2.0 * h), (fyp - fym) / (2.0 * h));
         hessian = nalgebra::Matrix2::new(
             (fxp - 2.0 * fxy + fxm) / (h * h),
@@ -1217,10 +1411,12 @@ pub fn relative_heading(
     //    every block to it when the heading is unobservable.)
     let len = samples.len().div_ceil(HEADING_BLOCKS).max(1);
     let wrap = |d: f64| (d + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
-    let residuals: Vec<f64> = samples
+    let mut folded = Vec::new();
+    problem.fold(drift, samples, &mut folded);
+    let residuals: Vec<f64> = folded
         .chunks(len)
         .map(|block| {
-            let d = minimise(|d| cost(d, d, drift, block), reference - 30.0 * DEG, 13, 5.0 * DEG);
+            let d = minimise(|d| cost(d, d, 0.0, block), reference - 30.0 * DEG, 13, 5.0 * DEG);
             wrap(d - reference)
         })
         .collect();
@@ -1249,8 +1445,9 @@ pub fn relative_heading(
     })
 }
 
-/// The minimum of `f` on the grid `start + k step`, `k < points`, refined by golden section within
-/// one step either side.
+/// The minimum of `f` on the grid `start + k step`, `k < points`, refined within one step either
+/// side by golden section with parabolic steps (Brent's method: where the cost is smooth, a few
+/// evaluations instead of twenty), to within 1e-5.
 fn minimise(f: impl Fn(f64) -> f64, start: f64, points: usize, step: f64) -> f64 {
     let (mut best, mut best_cost) = (start, f64::INFINITY);
     for k in 0..points {
@@ -1262,25 +1459,65 @@ fn minimise(f: impl Fn(f64) -> f64, start: f64, points: usize, step: f64) -> f64
         }
     }
     let (mut lo, mut hi) = (best - step, best + step);
-    let phi = 0.5 * (5f64.sqrt() - 1.0);
-    let (mut x1, mut x2) = (hi - phi * (hi - lo), lo + phi * (hi - lo));
-    let (mut f1, mut f2) = (f(x1), f(x2));
-    while hi - lo > 1e-5 {
-        if f1 < f2 {
-            hi = x2;
-            x2 = x1;
-            f2 = f1;
-            x1 = hi - phi * (hi - lo);
-            f1 = f(x1);
+    // Brent (Numerical Recipes' `brent`), absolute tolerance.
+    const GOLD: f64 = 0.381_966_011_250_105;
+    const TOL: f64 = 2.5e-6;
+    let (mut x, mut w, mut v) = (best, best, best);
+    let (mut fx, mut fw, mut fv) = (best_cost, best_cost, best_cost);
+    let (mut d, mut e) = (0.0f64, 0.0f64);
+    for _ in 0..100 {
+        let xm = 0.5 * (lo + hi);
+        if (x - xm).abs() <= 2.0 * TOL - 0.5 * (hi - lo) {
+            break;
+        }
+        let mut golden = true;
+        if e.abs() > TOL {
+            let r = (x - w) * (fx - fv);
+            let q = (x - v) * (fx - fw);
+            let mut p = (x - v) * q - (x - w) * r;
+            let mut q = 2.0 * (q - r);
+            if q > 0.0 {
+                p = -p;
+            }
+            q = q.abs();
+            let previous = e;
+            e = d;
+            if p.abs() < (0.5 * q * previous).abs() && p > q * (lo - x) && p < q * (hi - x) {
+                d = p / q;
+                let u = x + d;
+                if u - lo < 2.0 * TOL || hi - u < 2.0 * TOL {
+                    d = TOL.copysign(xm - x);
+                }
+                golden = false;
+            }
+        }
+        if golden {
+            e = if x >= xm { lo - x } else { hi - x };
+            d = GOLD * e;
+        }
+        let u = if d.abs() >= TOL { x + d } else { x + TOL.copysign(d) };
+        let fu = f(u);
+        if fu <= fx {
+            if u >= x {
+                lo = x;
+            } else {
+                hi = x;
+            }
+            (v, fv, w, fw, x, fx) = (w, fw, x, fx, u, fu);
         } else {
-            lo = x1;
-            x1 = x2;
-            f1 = f2;
-            x2 = lo + phi * (hi - lo);
-            f2 = f(x2);
+            if u < x {
+                lo = u;
+            } else {
+                hi = u;
+            }
+            if fu <= fw || w == x {
+                (v, fv, w, fw) = (w, fw, u, fu);
+            } else if fu <= fv || v == x || v == w {
+                (v, fv) = (u, fu);
+            }
         }
     }
-    0.5 * (lo + hi)
+    x
 }
 
 fn wxyz(q: &Quaternion<f64>) -> [f64; 4] {
@@ -1411,27 +1648,24 @@ pub fn identify_axis_raw(
         };
         initial_orientation(&a, m.as_ref())
     };
-    let filters = |use_mag: bool| -> Result<_, CalibrationError> {
-        Ok((
-            run_madgwick(
-                prox,
-                &bias_p,
-                rate,
-                gain,
-                init(prox, use_mag),
-                use_mag,
-                "chunks[].raw[].proximal.accel_m_s2",
-            )?,
-            run_madgwick(
-                dist,
-                &bias_d,
-                rate,
-                gain,
-                init(dist, use_mag),
-                use_mag,
-                "chunks[].raw[].distal.accel_m_s2",
-            )?,
-        ))
+    let filters = |use_mag: bool| {
+        run_madgwick_pair(
+            &FilterInput {
+                samples: prox,
+                bias: bias_p,
+                initial: init(prox, use_mag),
+                accel_field: "chunks[].raw[].proximal.accel_m_s2",
+            },
+            &FilterInput {
+                samples: dist,
+                bias: bias_d,
+                initial: init(dist, use_mag),
+                accel_field: "chunks[].raw[].distal.accel_m_s2",
+            },
+            rate,
+            gain,
+            use_mag,
+        )
     };
     let (mut pq, mut dq) = filters(false)?;
     let heading = match relative_heading(ts, &pq, &dq, &mp, &md, end) {
@@ -1444,29 +1678,42 @@ pub fn identify_axis_raw(
     };
     let md_inv = md.inverse();
     // Sensor-frame relative orientation (distal sensor -> proximal sensor) and the segments'.
-    let sensor_rel: Vec<UnitQuaternion<f64>> = pq
-        .iter()
-        .zip(&dq)
-        .zip(ts)
-        .map(|((p, d), &t)| match &heading {
-            Some(h) => p.inverse() * h.rotation(t) * d,
-            None => p.inverse() * d,
-        })
-        .collect();
-    let rel: Vec<UnitQuaternion<f64>> = sensor_rel.iter().map(|q| mp * q * md_inv).collect();
-    let core = identify_relative(ts, &rel, end, options)?;
+    let sensor_rel: Vec<UnitQuaternion<f64>> = match &heading {
+        Some(h) => pq
+            .iter()
+            .zip(&dq)
+            .zip(h.rotations(ts))
+            .map(|((p, d), z)| p.inverse() * z * d)
+            .collect(),
+        None => pq.iter().zip(&dq).map(|(p, d)| p.inverse() * d).collect(),
+    };
+    // Without mountings the segments' relative orientation is the sensors' (a product with the
+    // identity is exact), so no second copy is made.
+    let identity = UnitQuaternion::identity();
+    let core = if mp == identity && md == identity {
+        identify_relative(ts, &sensor_rel, end, options)?
+    } else {
+        let rel: Vec<UnitQuaternion<f64>> = sensor_rel.iter().map(|q| mp * q * md_inv).collect();
+        identify_relative(ts, &rel, end, options)?
+    };
     let axis = core.estimate.axis;
 
     // The independent estimate from the rates, started from the orientation path's axis.
-    let w1: Vec<Vector3<f64>> = prox.gyro_rad_s[end..].iter().map(|g| g - bias_p).collect();
-    let w2: Vec<Vector3<f64>> = dist.gyro_rad_s[end..].iter().map(|g| g - bias_d).collect();
+    let (w1, w2) = (&prox.gyro_rad_s[end..], &dist.gyro_rad_s[end..]);
     // The proximal axis is only determined when the proximal sensor turned well beyond its noise.
-    let energy = w1.iter().map(|w| w.norm_squared()).sum::<f64>() / w1.len().max(1) as f64;
+    let energy = w1.iter().map(|g| (g - bias_p).norm_squared()).sum::<f64>() / w1.len().max(1) as f64;
     let excited = energy > 0.0 && energy >= GYRO_MIN_EXCITATION * noise_p * noise_p;
     let j1 = mp.inverse() * axis;
     let j2 = sensor_rel[end].inverse() * j1;
-    let gyro = fit_hinge_gyro_from(&w1, &w2, Some((j1.into_inner(), j2.into_inner())), GYRO_RESTART_RAD)
-        .map(|fit| gyro_estimate(&fit, excited, &sensor_rel[end..], &mp, &axis));
+    let gyro = fit_hinge_gyro_debiased(
+        w1,
+        &bias_p,
+        w2,
+        &bias_d,
+        Some((j1.into_inner(), j2.into_inner())),
+        GYRO_RESTART_RAD,
+    )
+    .map(|fit| gyro_estimate(&fit, excited, &sensor_rel[end..], &mp, &axis));
     let heading_sigma = heading.map_or(0.0, |h| h.std_rad);
     let disagreement = gyro
         .as_ref()
