@@ -8,7 +8,6 @@ pub mod convert;
 pub mod error;
 pub mod kinematics;
 pub mod methods;
-pub mod metrics_cache;
 pub mod model_convert;
 pub mod models;
 pub mod oversize;
@@ -18,11 +17,8 @@ pub mod patients;
 pub mod progress;
 pub mod sessions;
 pub mod streams;
-pub mod tam_normal;
 
 /// `metrics_cache` names it here until the progress use cases move into the service.
-pub use crate::service::bounded_cache;
-
 use std::future::Future;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -32,9 +28,9 @@ use tracing::Instrument;
 
 use crate::domain::PatientId;
 use crate::service::models::ModelService;
+use crate::service::progress::{MetricsCache, MetricsReader};
 use crate::store::{PatientRepository, RecordingRepository, SessionRepository};
 use error::{ApiError, ApiResult};
-use metrics_cache::MetricsCache;
 use page_token::PageTokens;
 use streams::StreamSlots;
 
@@ -111,8 +107,8 @@ pub struct AppState {
 
 impl AppState {
     /// What session metrics are read and graded from.
-    pub fn metrics_reader(&self) -> tam_normal::MetricsReader<'_> {
-        tam_normal::MetricsReader {
+    pub fn metrics_reader(&self) -> MetricsReader<'_> {
+        MetricsReader {
             patients: self.patients.as_ref(),
             sessions: self.sessions.as_ref(),
             cache: &self.metrics,

@@ -20,7 +20,7 @@ pub struct Models {
 }
 
 /// For `api::progress` until it moves into the service: the wire text check lives in `convert`.
-pub(super) use super::convert::bounded_text;
+use super::convert::bounded_text;
 
 #[tonic::async_trait]
 impl ModelService for Models {

@@ -7,5 +7,6 @@ pub mod clock;
 pub mod error;
 pub mod model_cache;
 pub mod models;
+pub mod progress;
 
 pub use error::{ServiceError, ServiceResult};
