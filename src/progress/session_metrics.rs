@@ -7,7 +7,7 @@
 //!
 //! The other hand as the TAM normal is not known at close: which hand is affected is a property
 //! of the patient that can change after a session closed. [`graded_tam`] grades a stored finger
-//! against it when the metrics are read (src/api/tam_normal.rs chooses the normal).
+//! against it when the metrics are read (src/service/progress/tam_normal.rs chooses the normal).
 
 use serde::{Deserialize, Serialize};
 
