@@ -642,7 +642,7 @@ fn seed_fraction(start: u32, v: usize) -> f64 {
 /// Solves `a x = b` in place for the leading `n x n` block (symmetric positive definite);
 /// false when the factorisation breaks down. Up to 3 x 3 (a single finger's usual problem) by
 /// cofactors, which needs one division instead of Cholesky's chain of square roots.
-fn cholesky_solve<const M: usize>(a: &mut [[f64; M]; M], b: &mut [f64; M], n: usize) -> bool {
+pub(super) fn cholesky_solve<const M: usize>(a: &mut [[f64; M]; M], b: &mut [f64; M], n: usize) -> bool {
     if n <= 3 {
         return small_solve(a, b, n);
     }

@@ -62,6 +62,7 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use super::chain::MAX_CHAIN;
 use super::coupling::Modality;
 use super::fk::{HandPose, MAX_COORDINATES};
+use super::ik::cholesky_solve;
 use super::joint::{Finger, JOINT_COUNT, JointAngles, JointId};
 use super::model::HandModel;
 use super::rom::RomViolation;
@@ -1164,45 +1165,6 @@ fn umeyama(
     }
     let r = Rotation3::from_matrix_unchecked(r);
     (r, my - r * mp * s, s)
-}
-
-/// Solves `a x = b` in place for the leading `n x n` block (symmetric positive definite) by
-/// Cholesky; false when the factorisation breaks down.
-fn cholesky_solve(a: &mut [[f64; NV]; NV], b: &mut [f64; NV], n: usize) -> bool {
-    for j in 0..n {
-        let mut d = a[j][j];
-        for k in 0..j {
-            d -= a[j][k] * a[j][k];
-        }
-        if !(d.is_finite() && d > 0.0) {
-            return false;
-        }
-        let d = d.sqrt();
-        a[j][j] = d;
-        let inv = 1.0 / d;
-        for i in j + 1..n {
-            let mut s = a[i][j];
-            for k in 0..j {
-                s -= a[i][k] * a[j][k];
-            }
-            a[i][j] = s * inv;
-        }
-    }
-    for i in 0..n {
-        let mut s = b[i];
-        for k in 0..i {
-            s -= a[i][k] * b[k];
-        }
-        b[i] = s / a[i][i];
-    }
-    for i in (0..n).rev() {
-        let mut s = b[i];
-        for k in i + 1..n {
-            s -= a[k][i] * b[k];
-        }
-        b[i] = s / a[i][i];
-    }
-    true
 }
 
 #[cfg(test)]
