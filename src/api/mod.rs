@@ -15,6 +15,7 @@ pub mod page_token;
 pub mod paging;
 pub mod patients;
 pub mod progress;
+pub mod session_convert;
 pub mod sessions;
 pub mod streams;
 

@@ -5,8 +5,10 @@
 pub mod bounded_cache;
 pub mod clock;
 pub mod error;
+pub mod ingest;
 pub mod model_cache;
 pub mod models;
 pub mod progress;
+pub mod sessions;
 
 pub use error::{ServiceError, ServiceResult};
