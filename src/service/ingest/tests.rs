@@ -7,11 +7,13 @@ use crate::service::sessions::tests::{chunk_at, fixture};
 
 /// The field and code of a field error.
 fn field_of(e: &ServiceError) -> (&str, &str) {
-    match e {
-        ServiceError::Field(f) => (f.field.as_str(), f.code),
-        ServiceError::Conflict { field, code, .. } => (field.as_str(), code),
-        other => panic!("not a field error: {other:?}"),
+    if let ServiceError::Conflict { field, code, .. } = e {
+        return (field.as_str(), code);
     }
+    let ServiceError::Field(f) = e else {
+        panic!("not a field error: {e:?}");
+    };
+    (f.field.as_str(), f.code)
 }
 
 #[tokio::test]

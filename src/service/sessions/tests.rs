@@ -295,10 +295,10 @@ pub(crate) async fn record(f: &Fixture, r: &SessionRecord, chunks: u64, amplitud
 }
 
 fn store_error(e: ServiceError) -> StoreError {
-    match e {
-        ServiceError::Store(s) => s,
-        other => panic!("not a store error: {other:?}"),
-    }
+    let ServiceError::Store(s) = e else {
+        panic!("not a store error: {e:?}");
+    };
+    s
 }
 
 #[tokio::test]
