@@ -270,6 +270,19 @@ mod tests {
         }
     }
 
+    /// Creates a right-hand version of the fixture's patient and names it.
+    async fn created_right_version(f: &Fixture) -> ModelVersionName {
+        let created = f
+            .service
+            .create(&f.caller, f.patient, spec(Side::Right, 0.18), change("v"), None)
+            .await
+            .expect("created");
+        ModelVersionName {
+            patient: f.patient,
+            version: created.version,
+        }
+    }
+
     fn spec(side: Side, hand_length_m: f64) -> ModelSpec {
         ModelSpec::from_hand_length(
             side,
@@ -377,15 +390,7 @@ mod tests {
     #[tokio::test]
     async fn a_cache_hit_serves_the_model_built_on_the_miss() {
         let f = fixture().await;
-        let created = f
-            .service
-            .create(&f.caller, f.patient, spec(Side::Right, 0.18), change("v"), None)
-            .await
-            .expect("created");
-        let name = ModelVersionName {
-            patient: f.patient,
-            version: created.version,
-        };
+        let name = created_right_version(&f).await;
         let clinic = f.caller.clinic;
         assert!(f.service.cache().is_empty());
         let first = f.service.load(clinic, name).await.expect("built on the miss");
@@ -414,15 +419,7 @@ mod tests {
     #[tokio::test]
     async fn another_clinics_cached_model_is_not_served() {
         let f = fixture().await;
-        let created = f
-            .service
-            .create(&f.caller, f.patient, spec(Side::Right, 0.18), change("v"), None)
-            .await
-            .expect("created");
-        let name = ModelVersionName {
-            patient: f.patient,
-            version: created.version,
-        };
+        let name = created_right_version(&f).await;
         f.service.load(f.caller.clinic, name).await.expect("cached");
         let other = ClinicId::from_uuid(uuid::Uuid::from_u128(99));
         let e = f.service.load(other, name).await.expect_err("not this clinic's");

@@ -458,6 +458,15 @@ mod tests {
         (dir, store, clinic, patient)
     }
 
+    fn reader<'a>(store: &'a SqliteStore, cache: &'a MetricsCache) -> MetricsReader<'a> {
+        MetricsReader {
+            patients: store,
+            sessions: store,
+            cache,
+            max_sessions: 10,
+        }
+    }
+
     fn query(patient: PatientId) -> ProgressQuery {
         ProgressQuery {
             field_prefix: "query.",
@@ -484,12 +493,7 @@ mod tests {
     async fn a_patient_without_sessions_has_empty_series_a_chart_and_a_report() {
         let (_dir, store, clinic, patient) = fresh().await;
         let cache = MetricsCache::default();
-        let reader = MetricsReader {
-            patients: &store,
-            sessions: &store,
-            cache: &cache,
-            max_sessions: 10,
-        };
+        let reader = reader(&store, &cache);
         let mut q = query(patient);
         q.metrics = vec![MetricSelector::session(MetricKind::Sparc)];
         let p = progress(reader, clinic, &q).await.expect("progress");
@@ -510,12 +514,7 @@ mod tests {
     async fn queries_and_sizes_are_checked_before_the_store_is_read() {
         let (_dir, store, clinic, patient) = fresh().await;
         let cache = MetricsCache::default();
-        let reader = MetricsReader {
-            patients: &store,
-            sessions: &store,
-            cache: &cache,
-            max_sessions: 10,
-        };
+        let reader = reader(&store, &cache);
         let mut q = query(patient);
         q.start_after = Some(2);
         q.start_before = Some(1);
