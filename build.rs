@@ -17,6 +17,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("cargo:rerun-if-changed=migrations");
     let fds = protox::compile(files, ["proto"])?;
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
+    // Unlink what an earlier run wrote instead of overwriting it in place: a target directory
+    // copied with hard links (`cp -al`) then keeps its own generated files.
+    for entry in std::fs::read_dir(&out)? {
+        let path = entry?.path();
+        if path.is_file() {
+            std::fs::remove_file(&path)?;
+        }
+    }
     std::fs::write(
         out.join("handmodel_descriptor.bin"),
         prost::Message::encode_to_vec(&fds),
