@@ -8,30 +8,18 @@ use tonic::{Request, Response, Status, Streaming};
 use super::auth::{context, key_watch};
 use super::convert::{bounded_text, joint, joint_to_proto, side, side_to_proto, timestamp};
 use super::error::{ApiError, ApiResult};
-use super::model_convert::{Accepted, identification_to_proto, kept_identification, version_to_proto};
+use super::model_convert::{identification_to_proto, kept_identification, version_to_proto};
 use super::paging::{page_size, split_page};
 use super::streams::StreamClock;
 use super::{AppState, record_patient, rpc};
-use crate::calibration::identify::{
-    AxisEstimate, ConcernKind, IdentifyOptions, OrientationRecording, Quality, RawRecording, RawSamples,
-    check_gyro_units, identify_axis, identify_axis_raw,
-};
+use crate::calibration::identify::{IdentifyOptions, OrientationRecording, RawRecording, RawSamples};
 use crate::calibration::recording::{RecordingKind, RecordingSamples};
-use crate::calibration::scaling::{build_model_with_rules, coefficients_source};
-use crate::domain::{
-    AxisOverride, CalibrationQuality, CalibrationRecord, ClinicId, ConcernKindRecord, ConcernRecord, GyroRecord,
-    HAND_LENGTH_DEFINITION, ModelVersionName, PatientId, Provenance, RecordingId, RecordingName, RequestId, UnitQuat,
-};
-use crate::kinematics::model::HandModel;
-use crate::kinematics::segment_frame::override_from_segment_axis;
+use crate::domain::{ModelVersionName, PatientId, RecordingId, RecordingName, RequestId, UnitQuat};
 use crate::kinematics::{JointId, Side};
 use crate::proto;
 use crate::proto::calibration_service_server::CalibrationService;
-use crate::service::clock::now_micros;
-use crate::service::models::recorded_rules;
-use crate::store::{
-    Created, ModelVersionRecord, NewModelVersion, NewRecording, RecordingCursor, RecordingRecord, StoreError,
-};
+use crate::service::calibration::{Accepted, Applied, Apply, Calibrations, Identified, Upload};
+use crate::store::{RecordingCursor, RecordingRecord};
 
 pub struct Calibration {
     pub state: Arc<AppState>,
@@ -293,14 +281,6 @@ fn recording_to_proto(r: &RecordingRecord) -> ApiResult<proto::Recording> {
     })
 }
 
-/// The joint's anatomical limits the range check uses: the default model's (rad).
-fn anatomical_limits(joint: JointId) -> (f64, f64) {
-    static LIMITS: std::sync::OnceLock<crate::kinematics::rom::JointLimits> = std::sync::OnceLock::new();
-    LIMITS
-        .get_or_init(|| HandModel::default_median_male().limits().clone())
-        .anatomical[joint.index()]
-}
-
 fn identify_options(field: &str, o: Option<&proto::IdentifyOptions>) -> ApiResult<(IdentifyOptions, bool)> {
     let o = o.cloned().unwrap_or_default();
     let static_s = if o.static_s == 0.0 {
@@ -349,156 +329,9 @@ fn identify_options(field: &str, o: Option<&proto::IdentifyOptions>) -> ApiResul
     ))
 }
 
-fn axis_array(v: &Unit<Vector3<f64>>) -> [f64; 3] {
-    [v.x, v.y, v.z]
-}
-
-/// What a calibration version keeps of its identification (all but the trajectory).
-fn calibration_record(name: &RecordingName, joint: JointId, e: &AxisEstimate, accepted: Accepted) -> CalibrationRecord {
-    CalibrationRecord {
-        recording: name.name(),
-        joint,
-        axis: axis_array(&e.axis),
-        spread_max_rad: e.spread_max_rad,
-        spread_rms_rad: e.spread_rms_rad,
-        angle_min_rad: e.angle_min_rad,
-        angle_max_rad: e.angle_max_rad,
-        samples_used: e.samples_used as u64,
-        samples_dropped: e.samples_dropped as u64,
-        quality: match e.quality {
-            Quality::Good => CalibrationQuality::Good,
-            Quality::Acceptable => CalibrationQuality::Acceptable,
-            Quality::Poor => CalibrationQuality::Poor,
-        },
-        gyro: e.gyro.as_ref().map(|g| GyroRecord {
-            axis: axis_array(&g.axis),
-            residual_rms_rad_s: g.residual_rms_rad_s,
-            agreement_rad: g.agreement_rad,
-            proximal_via_orientation: g.proximal_via_orientation,
-            sigma_rad: g.sigma_rad,
-            starts: g.starts as u32,
-        }),
-        axis_uncertainty_95_rad: e.axis_uncertainty_95_rad,
-        spread_noise_95_rad: e.spread_noise_95_rad,
-        concerns: e
-            .concerns
-            .iter()
-            .map(|c| ConcernRecord {
-                kind: match c.kind {
-                    ConcernKind::EstimatorsDisagree => ConcernKindRecord::EstimatorsDisagree,
-                    ConcernKind::AxisFarFromDefault => ConcernKindRecord::AxisFarFromDefault,
-                    ConcernKind::RangeBeyondLimits => ConcernKindRecord::RangeBeyondLimits,
-                },
-                message: c.message.clone(),
-            })
-            .collect(),
-        accepted_poor: accepted.poor,
-        accepted_implausible: accepted.implausible,
-    }
-}
-
-/// The answer of the ApplyCalibration that `request_id` made from `recording`, if it made one:
-/// its version and the identification kept with it (no trajectory: the samples may be gone). A
-/// request_id that made something else is REQUEST_ID_REUSED.
-async fn replayed_calibration(
-    state: &AppState,
-    clinic: ClinicId,
-    recording: &RecordingName,
-    request_id: uuid::Uuid,
-) -> ApiResult<Option<proto::ApplyCalibrationResponse>> {
-    let Some(first) = state
-        .model_service
-        .version_of_request(clinic, recording.patient, RequestId(request_id))
-        .await?
-    else {
-        return Ok(None);
-    };
-    match &first.provenance.calibration {
-        Some(c) if c.recording == recording.name() => Ok(Some(proto::ApplyCalibrationResponse {
-            version: Some(version_to_proto(&first)),
-            identification: Some(kept_identification(c)),
-        })),
-        Some(_) => Err(StoreError::RequestIdReused(request_id).into()),
-        // A CreateModelVersion's version, or a calibration stored before versions kept their
-        // identification: nothing to answer from.
-        None => Ok(None),
-    }
-}
-
-/// A replayed create must be this call's: a version that keeps a calibration of another
-/// recording was made by another call with the same request_id.
-fn check_replay_is_of(
-    recording: &RecordingName,
-    request_id: uuid::Uuid,
-    created: &Created<ModelVersionRecord>,
-) -> ApiResult<()> {
-    if !created.replayed {
-        return Ok(());
-    }
-    match &created.record.provenance.calibration {
-        Some(c) if c.recording != recording.name() => Err(StoreError::RequestIdReused(request_id).into()),
-        _ => Ok(()),
-    }
-}
-
-/// Whether ApplyCalibration may apply `e`: a POOR verdict needs `accept_poor`, an implausibility
-/// concern `accept_implausible`. Returns which of them the application needed.
-fn check_applicable(e: &AxisEstimate, accept_poor: bool, accept_implausible: bool) -> ApiResult<Accepted> {
-    let poor = e.quality == Quality::Poor;
-    if poor && !accept_poor {
-        return Err(ApiError::Precondition {
-            field: "accept_poor".to_owned(),
-            code: "CALIBRATION_POOR",
-            reason: format!(
-                "the identification is POOR (95 % axis uncertainty {:.1} deg, more than {:.0} deg); record again, or set accept_poor to apply it anyway",
-                e.axis_uncertainty_95_rad.to_degrees(),
-                crate::calibration::quality::ACCEPTABLE_MAX_UNCERTAINTY_RAD.to_degrees()
-            ),
-        });
-    }
-    let implausible = e.concerns.iter().find(|c| c.kind.is_implausibility());
-    if let Some(c) = implausible
-        && !accept_implausible
-    {
-        return Err(ApiError::Precondition {
-            field: "accept_implausible".to_owned(),
-            code: match c.kind {
-                ConcernKind::AxisFarFromDefault => "AXIS_FAR_FROM_DEFAULT",
-                // Only implausibilities get here; the estimators' disagreement is not one.
-                ConcernKind::RangeBeyondLimits | ConcernKind::EstimatorsDisagree => "RANGE_BEYOND_LIMITS",
-            },
-            reason: format!("{}; set accept_implausible to apply it anyway", c.message),
-        });
-    }
-    Ok(Accepted {
-        poor,
-        implausible: implausible.is_some(),
-    })
-}
-
-/// A stored recording of the clinic's patient, decoded: its record, joint and samples.
-async fn load_recording(
-    state: &AppState,
-    clinic: ClinicId,
-    name: &RecordingName,
-) -> ApiResult<(RecordingRecord, JointId, RecordingSamples)> {
-    let (record, samples) = state
-        .recordings
-        .get_recording_samples(clinic, name.patient, name.recording)
-        .await?;
-    let joint = record.joint;
-    Ok((record, joint, samples))
-}
-
-/// Identification off the async workers (10,000 samples take milliseconds).
-async fn identify(samples: RecordingSamples, options: IdentifyOptions) -> ApiResult<AxisEstimate> {
-    tokio::task::spawn_blocking(move || match &samples {
-        RecordingSamples::Orientation(r) => identify_axis(r, &options),
-        RecordingSamples::Raw(r) => identify_axis_raw(r, &options),
-    })
-    .await
-    .map_err(|e| ApiError::internal("identification task", e))?
-    .map_err(ApiError::RecordingUnfit)
+/// The calibration use cases over the server's stores.
+fn calibrations(state: &AppState) -> Calibrations<'_> {
+    Calibrations::new(state.recordings.as_ref(), &state.model_service)
 }
 
 #[tonic::async_trait]
@@ -572,32 +405,14 @@ impl CalibrationService for Calibration {
                 collecting.add_chunk(&chunk, &at)?;
                 sequence += 1;
             }
-            let samples = collecting.into_samples();
-            if let RecordingSamples::Raw(r) = &samples {
-                for (field, sensor) in [
-                    ("chunks[].raw[].proximal.gyro_rad_s", &r.proximal),
-                    ("chunks[].raw[].distal.gyro_rad_s", &r.distal),
-                ] {
-                    check_gyro_units(field, &r.timestamps_s, &sensor.gyro_rad_s).map_err(ApiError::RecordingUnfit)?;
-                }
-            }
-            if samples.len() < 2 {
-                return Err(ApiError::field(
-                    "chunks",
-                    "TOO_FEW_SAMPLES",
-                    format!("{} samples; at least 2", samples.len()),
-                ));
-            }
-            let new = NewRecording {
+            let upload = Upload {
+                patient: h.patient,
+                request_id: h.request_id,
                 joint: h.joint,
                 side: h.side,
-                samples,
+                samples: collecting.into_samples(),
             };
-            let created = self
-                .state
-                .recordings
-                .create_recording(&ctx.caller, h.patient, new, h.request_id.map(|r| r.0))
-                .await?;
+            let created = calibrations(&self.state).upload(&ctx.caller, upload).await?;
             recording_to_proto(&created.record)
         })
         .await
@@ -611,11 +426,7 @@ impl CalibrationService for Calibration {
             let ctx = context(&req)?;
             let name = RecordingName::parse("name", &req.get_ref().name)?;
             record_patient(&name.patient);
-            let record = self
-                .state
-                .recordings
-                .get_recording(ctx.caller.clinic, name.patient, name.recording)
-                .await?;
+            let record = calibrations(&self.state).get(ctx.caller.clinic, name).await?;
             recording_to_proto(&record)
         })
         .await
@@ -646,10 +457,8 @@ impl CalibrationService for Calibration {
                     id: RecordingId::from_uuid(uuid::Uuid::try_parse(id).map_err(|_| ApiError::BadPageToken)?),
                 })
             };
-            let rows = self
-                .state
-                .recordings
-                .list_recordings(ctx.caller.clinic, patient, before, limit + 1)
+            let rows = calibrations(&self.state)
+                .list(ctx.caller.clinic, patient, before, limit + 1)
                 .await?;
             let (rows, next_page_token) = split_page(rows, limit, |last| {
                 self.state
@@ -669,10 +478,7 @@ impl CalibrationService for Calibration {
             let ctx = context(&req)?;
             let name = RecordingName::parse("name", &req.get_ref().name)?;
             record_patient(&name.patient);
-            self.state
-                .recordings
-                .delete_recording(&ctx.caller, name.patient, name.recording)
-                .await?;
+            calibrations(&self.state).delete(&ctx.caller, name).await?;
             Ok(())
         })
         .await
@@ -688,15 +494,12 @@ impl CalibrationService for Calibration {
             let name = RecordingName::parse("name", &r.name)?;
             record_patient(&name.patient);
             let (options, trajectory) = identify_options("options", r.options.as_ref())?;
-            let (_, joint, samples) = load_recording(&self.state, ctx.caller.clinic, &name).await?;
-            let options = IdentifyOptions {
-                anatomical_limits_rad: Some(anatomical_limits(joint)),
-                ..options
-            };
-            let estimate = identify(samples, options).await?;
+            let Identified { recording, estimate } = calibrations(&self.state)
+                .identify(ctx.caller.clinic, name, options)
+                .await?;
             Ok(identification_to_proto(
                 name.name(),
-                joint,
+                recording.joint,
                 &estimate,
                 trajectory,
                 Accepted::default(),
@@ -711,120 +514,46 @@ impl CalibrationService for Calibration {
     ) -> Result<Response<proto::ApplyCalibrationResponse>, Status> {
         rpc("ApplyCalibration", async {
             let ctx = context(&req)?;
-            let clinic = ctx.caller.clinic;
             let r = req.into_inner();
-            let name = RecordingName::parse("recording", &r.recording)?;
-            record_patient(&name.patient);
+            let recording = RecordingName::parse("recording", &r.recording)?;
+            record_patient(&recording.patient);
             let request_id = RequestId::parse_optional("request_id", &r.request_id)?;
             let changed_by = bounded_text("changed_by", r.changed_by)?;
             let (options, trajectory) = identify_options("options", r.options.as_ref())?;
-            let base_name = if r.base_version.is_empty() {
+            let base = if r.base_version.is_empty() {
                 None
             } else {
-                let base = ModelVersionName::parse("base_version", &r.base_version)?;
-                if base.patient != name.patient {
-                    return Err(ApiError::field(
-                        "base_version",
-                        "PATIENT_MISMATCH",
-                        "names a version of another patient than the recording's",
-                    ));
-                }
-                Some(base)
+                Some(ModelVersionName::parse("base_version", &r.base_version)?)
             };
-            let (record, joint, samples) = match (load_recording(&self.state, clinic, &name).await, request_id) {
-                (Ok(found), _) => found,
-                // A retry whose recording was deleted after the first call made its version:
-                // answer what that call made (from the version's provenance).
-                (Err(missing @ ApiError::Store(StoreError::RecordingNotFound { .. })), Some(id)) => {
-                    return replayed_calibration(&self.state, clinic, &name, id.0)
-                        .await?
-                        .ok_or(missing);
-                }
-                (Err(e), _) => return Err(e),
-            };
-            let base = match base_name {
-                Some(b) => self.state.model_service.get(clinic, b).await?,
-                None => {
-                    self.state
-                        .model_service
-                        .latest(clinic, name.patient, record.side)
-                        .await?
-                }
-            };
-            if base.side != record.side {
-                return Err(ApiError::Precondition {
-                    field: "base_version".to_owned(),
-                    code: "SIDE_MISMATCH",
-                    reason: format!(
-                        "the recording is of the {} hand, the version of the {}",
-                        record.side.as_str(),
-                        base.side.as_str()
-                    ),
-                });
-            }
-            let options = IdentifyOptions {
-                anatomical_limits_rad: Some(anatomical_limits(joint)),
-                ..options
-            };
-            let estimate = identify(samples, options).await?;
-            let accepted = check_applicable(&estimate, r.accept_poor, r.accept_implausible)?;
-            // The new version keeps the base's geometry rules: only this joint's axis changes.
-            let rules = recorded_rules(&base.provenance)?;
-            // The new spec: the base with this joint's axis replaced.
-            let mut spec = base.spec;
-            spec.axis_overrides.retain(|o| o.joint != joint);
-            let mut right = spec.clone();
-            right.side = Side::Right;
-            let (right_model, _) =
-                build_model_with_rules(&right, rules).map_err(|e| ApiError::CorruptModel(e.to_string()))?;
-            let local = override_from_segment_axis(&right_model, joint, record.side, &estimate.axis)
-                .map_err(|e| ApiError::CorruptModel(e.to_string()))?;
-            spec.axis_overrides.push(AxisOverride {
-                joint,
-                axis: local.into(),
-            });
-            let (_, segments) = build_model_with_rules(&spec, rules).map_err(|e| ApiError::Precondition {
-                field: "recording".to_owned(),
-                code: "AXIS_NOT_APPLICABLE",
-                reason: format!("the identified axis does not fit the model: {}", e.field),
-            })?;
-            let provenance = Provenance {
-                scaling_method: spec.scaling_method,
-                coefficients: coefficients_source(spec.scaling_method).to_owned(),
-                segments,
+            let apply = Apply {
+                recording,
+                request_id,
                 changed_by,
-                reason: format!(
-                    "calibration of {} from {} on version {} (axis {:.4}, {:.4}, {:.4} in the segment frame)",
-                    joint.name(),
-                    name.name(),
-                    base.version,
-                    estimate.axis.x,
-                    estimate.axis.y,
-                    estimate.axis.z
-                ),
-                created_at: now_micros(),
-                hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
-                calibration: Some(calibration_record(&name, joint, &estimate, accepted)),
-                geometry_rules: rules.number(),
+                options,
+                base,
+                accept_poor: r.accept_poor,
+                accept_implausible: r.accept_implausible,
             };
-            let new = NewModelVersion { spec, provenance };
-            let created = self
-                .state
-                .model_service
-                .create_version(&ctx.caller, name.patient, new, request_id)
-                .await?;
-            if let Some(id) = request_id {
-                check_replay_is_of(&name, id.0, &created)?;
-            }
-            Ok(proto::ApplyCalibrationResponse {
-                version: Some(version_to_proto(&created.record)),
-                identification: Some(identification_to_proto(
-                    name.name(),
+            Ok(match calibrations(&self.state).apply(&ctx.caller, apply).await? {
+                Applied::Identified {
+                    version,
                     joint,
-                    &estimate,
-                    trajectory,
+                    estimate,
                     accepted,
-                )),
+                } => proto::ApplyCalibrationResponse {
+                    version: Some(version_to_proto(&version)),
+                    identification: Some(identification_to_proto(
+                        recording.name(),
+                        joint,
+                        &estimate,
+                        trajectory,
+                        accepted,
+                    )),
+                },
+                Applied::Replayed { version, kept } => proto::ApplyCalibrationResponse {
+                    version: Some(version_to_proto(&version)),
+                    identification: Some(kept_identification(&kept)),
+                },
             })
         })
         .await

@@ -8,6 +8,7 @@ use crate::calibration::identify::{AxisEstimate, Concern, ConcernKind, GyroEstim
 use crate::domain::{CalibrationQuality, CalibrationRecord, ConcernKindRecord, ModelVersionName};
 use crate::kinematics::JointId;
 use crate::proto;
+use crate::service::calibration::Accepted;
 use crate::store::ModelVersionRecord;
 
 pub fn version_to_proto(r: &ModelVersionRecord) -> proto::ModelVersion {
@@ -99,13 +100,6 @@ pub fn identification_to_proto(
         accepted_poor: accepted.poor,
         accepted_implausible: accepted.implausible,
     }
-}
-
-/// What ApplyCalibration's request overrode (in a version's provenance only).
-#[derive(Debug, Clone, Copy, Default)]
-pub struct Accepted {
-    pub poor: bool,
-    pub implausible: bool,
 }
 
 fn concern_kind_to_proto(k: ConcernKind) -> proto::CalibrationConcernKind {

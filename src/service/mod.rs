@@ -3,6 +3,7 @@
 //! prost or the generated proto types.
 
 pub mod bounded_cache;
+pub mod calibration;
 pub mod clock;
 pub mod error;
 pub mod model_cache;

@@ -9,7 +9,8 @@ use super::error::{ServiceError, ServiceResult};
 use super::model_cache::{LoadedModel, ModelCache};
 use crate::calibration::scaling::{build_model, build_model_with_rules, coefficients_source};
 use crate::domain::{
-    Caller, ClinicId, HAND_LENGTH_DEFINITION, ModelSpec, ModelVersionName, PatientId, Provenance, RequestId,
+    CalibrationRecord, Caller, ClinicId, HAND_LENGTH_DEFINITION, ModelSpec, ModelVersionName, PatientId, Provenance,
+    RequestId, SegmentLength,
 };
 use crate::kinematics::{GeometryRules, Side};
 use crate::store::{Created, ModelRepository, ModelVersionRecord, NewModelVersion};
@@ -71,17 +72,7 @@ impl ModelService {
         request_id: Option<RequestId>,
     ) -> ServiceResult<ModelVersionRecord> {
         let (_, segments) = build_model(&spec).map_err(|e| e.within(SPEC_FIELD))?;
-        let provenance = Provenance {
-            scaling_method: spec.scaling_method,
-            coefficients: coefficients_source(spec.scaling_method).to_owned(),
-            segments,
-            changed_by: change.changed_by,
-            reason: change.reason,
-            created_at: now_micros(),
-            hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
-            calibration: None,
-            geometry_rules: GeometryRules::CURRENT.number(),
-        };
+        let provenance = provenance(&spec, segments, GeometryRules::CURRENT, change, None);
         let new = NewModelVersion { spec, provenance };
         Ok(self.create_version(caller, patient, new, request_id).await?.record)
     }
@@ -190,6 +181,28 @@ pub fn inline_model(clinic: ClinicId, spec: ModelSpec) -> Result<Arc<LoadedModel
         spec,
         model,
     }))
+}
+
+/// The provenance of a new version of `spec`, made now: built by `rules` into `segments`, and
+/// for a calibration the identification behind it.
+pub fn provenance(
+    spec: &ModelSpec,
+    segments: Vec<SegmentLength>,
+    rules: GeometryRules,
+    change: Change,
+    calibration: Option<CalibrationRecord>,
+) -> Provenance {
+    Provenance {
+        scaling_method: spec.scaling_method,
+        coefficients: coefficients_source(spec.scaling_method).to_owned(),
+        segments,
+        changed_by: change.changed_by,
+        reason: change.reason,
+        created_at: now_micros(),
+        hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
+        calibration,
+        geometry_rules: rules.number(),
+    }
 }
 
 /// The geometry rules a stored version was built with (its provenance records them).
