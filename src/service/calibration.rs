@@ -460,3 +460,423 @@ fn calibration_record(name: &RecordingName, joint: JointId, e: &AxisEstimate, ac
         accepted_implausible: accepted.implausible,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use nalgebra::Vector3;
+
+    use super::*;
+    use crate::calibration::synth::{SynthOptions, orientation_recording};
+    use crate::domain::{AffectedHands, ApiKeyId, HandLength, ModelSpec, Role};
+    use crate::kinematics::segment_frame::segment_frame;
+    use crate::store::sqlite::SqliteStore;
+    use crate::store::{NewPatient, PatientRepository, TenancyRepository};
+
+    const JOINT: JointId = JointId::IndexPIP;
+
+    struct Fixture {
+        _dir: tempfile::TempDir,
+        store: Arc<SqliteStore>,
+        models: ModelService,
+        caller: Caller,
+        patient: PatientId,
+    }
+
+    impl Fixture {
+        fn service(&self) -> Calibrations<'_> {
+            Calibrations::new(self.store.as_ref(), &self.models)
+        }
+    }
+
+    fn caller_of(clinic: ClinicId) -> Caller {
+        Caller {
+            clinic,
+            key: ApiKeyId::from_uuid(uuid::Uuid::from_u128(7)),
+            role: Role::ReadWrite,
+            method: "Test",
+        }
+    }
+
+    /// The use cases over a fresh SQLite store in a temp dir, with one clinic and one patient
+    /// who has a right-hand model (version 1).
+    async fn fixture() -> Fixture {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Arc::new(
+            SqliteStore::open(&dir.path().join("calibration.db"))
+                .await
+                .expect("opens"),
+        );
+        let clinic = store.create_clinic("North").await.expect("clinic");
+        let caller = caller_of(clinic.id);
+        let patient = store
+            .create_patient(
+                &caller,
+                NewPatient {
+                    clinic_reference: "P-1".to_owned(),
+                    dominant_side: Some(Side::Right),
+                    affected_hands: Some(AffectedHands::Right),
+                },
+                None,
+            )
+            .await
+            .expect("patient")
+            .record
+            .id;
+        let models = ModelService::new(store.clone(), 16);
+        let spec = ModelSpec::from_hand_length(
+            Side::Right,
+            HandLength::parse("hand_length_m", 0.185).expect("a valid hand length"),
+        );
+        models
+            .create(&caller, patient, spec, Change::default(), None)
+            .await
+            .expect("base version");
+        Fixture {
+            _dir: dir,
+            store,
+            models,
+            caller,
+            patient,
+        }
+    }
+
+    /// The PIP axis Zhu et al. identified, in the proximal segment frame.
+    fn pip_axis() -> Unit<Vector3<f64>> {
+        Unit::new_normalize(Vector3::new(0.998, 0.024, 0.061))
+    }
+
+    fn upload_of(f: &Fixture, options: &SynthOptions, request_id: Option<u128>) -> Upload {
+        Upload {
+            patient: f.patient,
+            request_id: request_id.map(|r| RequestId(uuid::Uuid::from_u128(r))),
+            joint: JOINT,
+            side: Side::Right,
+            samples: RecordingSamples::Orientation(orientation_recording(options)),
+        }
+    }
+
+    async fn stored(f: &Fixture, options: &SynthOptions) -> RecordingName {
+        let created = f
+            .service()
+            .upload(&f.caller, upload_of(f, options, None))
+            .await
+            .expect("stored");
+        RecordingName {
+            patient: f.patient,
+            recording: created.record.id,
+        }
+    }
+
+    /// The api's defaults.
+    fn options() -> IdentifyOptions {
+        IdentifyOptions {
+            static_s: 1.0,
+            min_angle_rad: 5f64.to_radians(),
+            default_axis: Unit::new_unchecked(Vector3::x()),
+            reference_angle_rad: None,
+            anatomical_limits_rad: None,
+        }
+    }
+
+    fn apply_of(recording: RecordingName, request_id: Option<u128>) -> Apply {
+        Apply {
+            recording,
+            request_id: request_id.map(|r| RequestId(uuid::Uuid::from_u128(r))),
+            changed_by: "therapist".to_owned(),
+            options: options(),
+            base: None,
+            accept_poor: false,
+            accept_implausible: false,
+        }
+    }
+
+    fn assert_precondition(e: &ServiceError, want_field: &str, want_code: &str) {
+        assert!(
+            matches!(e, ServiceError::Precondition { field, code, .. } if field == want_field && *code == want_code),
+            "{e:?}"
+        );
+    }
+
+    #[tokio::test]
+    async fn an_upload_is_stored_once_per_request_id() {
+        let f = fixture().await;
+        let synth = SynthOptions::new(1, pip_axis());
+        let first = f
+            .service()
+            .upload(&f.caller, upload_of(&f, &synth, Some(5)))
+            .await
+            .expect("stored");
+        assert!(!first.replayed);
+        assert_eq!((first.record.joint, first.record.side), (JOINT, Side::Right));
+        assert_eq!(first.record.sample_count, 1000);
+        let again = f
+            .service()
+            .upload(&f.caller, upload_of(&f, &synth, Some(5)))
+            .await
+            .expect("replayed");
+        assert!(again.replayed);
+        assert_eq!(again.record, first.record);
+        let listed = f
+            .service()
+            .list(f.caller.clinic, f.patient, None, 10)
+            .await
+            .expect("listed");
+        assert_eq!(listed, vec![first.record.clone()]);
+        let name = RecordingName {
+            patient: f.patient,
+            recording: first.record.id,
+        };
+        assert_eq!(
+            f.service().get(f.caller.clinic, name).await.expect("read"),
+            first.record
+        );
+        // One sample cannot be identified.
+        let mut one = upload_of(&f, &synth, None);
+        if let RecordingSamples::Orientation(r) = &mut one.samples {
+            r.timestamps_s.truncate(1);
+            r.proximal.truncate(1);
+            r.distal.truncate(1);
+        }
+        let e = f.service().upload(&f.caller, one).await.expect_err("too few");
+        assert!(
+            matches!(&e, ServiceError::Field(fe) if fe.field == SAMPLES_FIELD && fe.code == "TOO_FEW_SAMPLES"),
+            "{e:?}"
+        );
+        f.service().delete(&f.caller, name).await.expect("deleted");
+        let e = f.service().get(f.caller.clinic, name).await.expect_err("gone");
+        assert!(
+            matches!(e, ServiceError::Store(StoreError::RecordingNotFound { .. })),
+            "{e:?}"
+        );
+    }
+
+    #[tokio::test]
+    async fn identify_finds_the_axis_of_a_synthetic_recording() {
+        let f = fixture().await;
+        let name = stored(&f, &SynthOptions::new(2, pip_axis())).await;
+        let Identified { recording, estimate } = f
+            .service()
+            .identify(f.caller.clinic, name, options())
+            .await
+            .expect("identified");
+        assert_eq!(recording.joint, JOINT);
+        let error = estimate.axis.dot(&pip_axis()).clamp(-1.0, 1.0).acos();
+        assert!(error < 2f64.to_radians(), "{} deg off", error.to_degrees());
+        assert_eq!(estimate.quality, Quality::Good);
+        assert!(estimate.concerns.is_empty(), "{:?}", estimate.concerns);
+    }
+
+    #[tokio::test]
+    async fn apply_stores_a_version_turning_about_the_identified_axis_and_a_replay_answers_it() {
+        let f = fixture().await;
+        let clinic = f.caller.clinic;
+        let name = stored(&f, &SynthOptions::new(3, pip_axis())).await;
+        let applied = f
+            .service()
+            .apply(&f.caller, apply_of(name, Some(9)))
+            .await
+            .expect("applied");
+        let Applied::Identified {
+            version,
+            joint,
+            estimate,
+            accepted,
+        } = &applied
+        else {
+            panic!("identified by this call: {applied:?}");
+        };
+        assert_eq!((version.version, *joint, *accepted), (2, JOINT, Accepted::default()));
+        let kept = version.provenance.calibration.as_ref().expect("identification kept");
+        assert_eq!(kept.recording, name.name());
+        assert_eq!(kept.axis, [estimate.axis.x, estimate.axis.y, estimate.axis.z]);
+        assert!(
+            version.provenance.reason.contains("on version 1"),
+            "{}",
+            version.provenance.reason
+        );
+        // The new version's joint turns about the identified axis in the base's segment frame.
+        let at = |v| ModelVersionName {
+            patient: f.patient,
+            version: v,
+        };
+        let base = f.models.load(clinic, at(1)).await.expect("base");
+        let calibrated = f.models.load(clinic, at(2)).await.expect("calibrated");
+        let i = JOINT.position_in_chain();
+        let in_hand = calibrated.model.chain(JOINT.finger()).neutral_axis(i).0;
+        let in_segment = segment_frame(&base.model, JOINT).expect("frame").transpose() * in_hand;
+        assert!(
+            (in_segment - estimate.axis.into_inner()).norm() < 1e-9,
+            "{in_segment:?} against {:?}",
+            estimate.axis
+        );
+        // A retry answers the same version and stores nothing.
+        let again = f
+            .service()
+            .apply(&f.caller, apply_of(name, Some(9)))
+            .await
+            .expect("replayed");
+        assert_eq!(again.version(), version);
+        // Also once the recording is gone: from what the version keeps.
+        f.service().delete(&f.caller, name).await.expect("deleted");
+        let replayed = f
+            .service()
+            .apply(&f.caller, apply_of(name, Some(9)))
+            .await
+            .expect("replayed");
+        let Applied::Replayed {
+            version: first,
+            kept: from,
+        } = &replayed
+        else {
+            panic!("replayed from the version: {replayed:?}");
+        };
+        assert_eq!((first, from), (version, kept));
+        let all = f.models.list(clinic, f.patient, None, None, 10).await.expect("listed");
+        assert_eq!(all.len(), 2);
+        // Without a request_id the deleted recording is not found.
+        let e = f
+            .service()
+            .apply(&f.caller, apply_of(name, None))
+            .await
+            .expect_err("gone");
+        assert!(
+            matches!(e, ServiceError::Store(StoreError::RecordingNotFound { .. })),
+            "{e:?}"
+        );
+    }
+
+    #[tokio::test]
+    async fn a_request_id_of_another_calibration_is_reused() {
+        let f = fixture().await;
+        let first = stored(&f, &SynthOptions::new(4, pip_axis())).await;
+        let second = stored(&f, &SynthOptions::new(5, pip_axis())).await;
+        f.service()
+            .apply(&f.caller, apply_of(first, Some(11)))
+            .await
+            .expect("applied");
+        let e = f
+            .service()
+            .apply(&f.caller, apply_of(second, Some(11)))
+            .await
+            .expect_err("another recording");
+        assert!(
+            matches!(e, ServiceError::Store(StoreError::RequestIdReused(_))),
+            "{e:?}"
+        );
+    }
+
+    #[tokio::test]
+    async fn poor_and_implausible_estimates_are_applied_only_when_accepted() {
+        let f = fixture().await;
+        let clinic = f.caller.clinic;
+        let mut poor = SynthOptions::new(81, pip_axis());
+        poor.samples = 400;
+        poor.range_rad = 20f64.to_radians();
+        poor.orientation_noise_rad = 4f64.to_radians();
+        let poor = stored(&f, &poor).await;
+        let e = f
+            .service()
+            .apply(&f.caller, apply_of(poor, None))
+            .await
+            .expect_err("poor");
+        assert_precondition(&e, "accept_poor", "CALIBRATION_POOR");
+        let mut accepting = apply_of(poor, None);
+        accepting.accept_poor = true;
+        let applied = f.service().apply(&f.caller, accepting).await.expect("accepted");
+        let kept = applied.version().provenance.calibration.as_ref().expect("kept");
+        assert!(kept.accepted_poor && !kept.accepted_implausible, "{kept:?}");
+
+        let tilted = Unit::new_normalize(Vector3::new(60f64.to_radians().cos(), 60f64.to_radians().sin(), 0.0));
+        let far = stored(&f, &SynthOptions::new(83, tilted)).await;
+        let e = f
+            .service()
+            .apply(&f.caller, apply_of(far, None))
+            .await
+            .expect_err("far");
+        assert_precondition(&e, "accept_implausible", "AXIS_FAR_FROM_DEFAULT");
+        let mut accepting = apply_of(far, None);
+        accepting.accept_implausible = true;
+        let applied = f.service().apply(&f.caller, accepting).await.expect("accepted");
+        let kept = applied.version().provenance.calibration.as_ref().expect("kept");
+        assert!(kept.accepted_implausible, "{kept:?}");
+        // Only the two accepted calls stored a version.
+        let all = f.models.list(clinic, f.patient, None, None, 10).await.expect("listed");
+        assert_eq!(all.iter().map(|v| v.version).collect::<Vec<_>>(), vec![3, 2, 1]);
+    }
+
+    #[tokio::test]
+    async fn a_base_of_another_patient_or_side_is_refused() {
+        let f = fixture().await;
+        let name = stored(&f, &SynthOptions::new(6, pip_axis())).await;
+        let mut other = apply_of(name, None);
+        other.base = Some(ModelVersionName {
+            patient: PatientId::from_uuid(uuid::Uuid::from_u128(3)),
+            version: 1,
+        });
+        let e = f.service().apply(&f.caller, other).await.expect_err("another patient");
+        assert!(
+            matches!(&e, ServiceError::Field(fe) if fe.field == "base_version" && fe.code == "PATIENT_MISMATCH"),
+            "{e:?}"
+        );
+        let spec = ModelSpec::from_hand_length(
+            Side::Left,
+            HandLength::parse("hand_length_m", 0.18).expect("a valid hand length"),
+        );
+        let left = f
+            .models
+            .create(&f.caller, f.patient, spec, Change::default(), None)
+            .await
+            .expect("left");
+        let mut on_left = apply_of(name, None);
+        on_left.base = Some(ModelVersionName {
+            patient: f.patient,
+            version: left.version,
+        });
+        let e = f.service().apply(&f.caller, on_left).await.expect_err("other side");
+        assert_precondition(&e, "base_version", "SIDE_MISMATCH");
+    }
+
+    #[tokio::test]
+    async fn another_clinic_never_sees_the_recording() {
+        let f = fixture().await;
+        let name = stored(&f, &SynthOptions::new(7, pip_axis())).await;
+        let other = f.store.create_clinic("South").await.expect("clinic");
+        let stranger = caller_of(other.id);
+        let not_found = |e: ServiceError| {
+            assert!(
+                matches!(
+                    e,
+                    ServiceError::Store(StoreError::PatientNotFound(_) | StoreError::RecordingNotFound { .. })
+                ),
+                "{e:?}"
+            );
+        };
+        let s = f.service();
+        not_found(s.get(other.id, name).await.expect_err("get"));
+        not_found(s.identify(other.id, name, options()).await.expect_err("identify"));
+        not_found(s.apply(&stranger, apply_of(name, None)).await.expect_err("apply"));
+        not_found(
+            s.apply(&stranger, apply_of(name, Some(13)))
+                .await
+                .expect_err("apply replay"),
+        );
+        not_found(s.delete(&stranger, name).await.expect_err("delete"));
+        let listed = s.list(other.id, f.patient, None, 10).await;
+        match listed {
+            Ok(rows) => assert!(rows.is_empty(), "{rows:?}"),
+            Err(e) => not_found(e),
+        }
+        // Still there for its own clinic.
+        s.get(f.caller.clinic, name).await.expect("own clinic");
+    }
+
+    #[tokio::test]
+    async fn a_panicking_worker_is_an_internal_error() {
+        let e = on_worker("test task", || -> u32 { panic!("on purpose") })
+            .await
+            .expect_err("panicked");
+        assert!(matches!(&e, ServiceError::Internal { what: "test task", .. }), "{e:?}");
+    }
+}
