@@ -322,7 +322,7 @@ fn identify_options(field: &str, o: Option<&proto::IdentifyOptions>) -> ApiResul
             min_angle_rad,
             default_axis: Unit::new_unchecked(Vector3::x()),
             reference_angle_rad: o.reference_angle_rad,
-            // Set per joint once the recording is loaded.
+            // Set per joint by the service once the recording is loaded.
             anatomical_limits_rad: None,
         },
         o.include_trajectory,
