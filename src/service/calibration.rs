@@ -469,10 +469,10 @@ mod tests {
 
     use super::*;
     use crate::calibration::synth::{SynthOptions, orientation_recording};
-    use crate::domain::{AffectedHands, ApiKeyId, HandLength, ModelSpec, Role};
+    use crate::domain::{AffectedHands, HandLength, ModelSpec};
     use crate::kinematics::segment_frame::segment_frame;
+    use crate::service::test_support::{fresh_store, new_clinic, new_patient, spec_185};
     use crate::store::sqlite::SqliteStore;
-    use crate::store::{NewPatient, PatientRepository, TenancyRepository};
 
     const JOINT: JointId = JointId::IndexPIP;
 
@@ -490,47 +490,15 @@ mod tests {
         }
     }
 
-    fn caller_of(clinic: ClinicId) -> Caller {
-        Caller {
-            clinic,
-            key: ApiKeyId::from_uuid(uuid::Uuid::from_u128(7)),
-            role: Role::ReadWrite,
-            method: "Test",
-        }
-    }
-
     /// The use cases over a fresh SQLite store in a temp dir, with one clinic and one patient
     /// who has a right-hand model (version 1).
     async fn fixture() -> Fixture {
-        let dir = tempfile::tempdir().expect("temp dir");
-        let store = Arc::new(
-            SqliteStore::open(&dir.path().join("calibration.db"))
-                .await
-                .expect("opens"),
-        );
-        let clinic = store.create_clinic("North").await.expect("clinic");
-        let caller = caller_of(clinic.id);
-        let patient = store
-            .create_patient(
-                &caller,
-                NewPatient {
-                    clinic_reference: "P-1".to_owned(),
-                    dominant_side: Some(Side::Right),
-                    affected_hands: Some(AffectedHands::Right),
-                },
-                None,
-            )
-            .await
-            .expect("patient")
-            .record
-            .id;
+        let (dir, store) = fresh_store().await;
+        let caller = new_clinic(&store, "North").await;
+        let patient = new_patient(&store, &caller, Some(Side::Right), Some(AffectedHands::Right)).await;
         let models = ModelService::new(store.clone(), 16);
-        let spec = ModelSpec::from_hand_length(
-            Side::Right,
-            HandLength::parse("hand_length_m", 0.185).expect("a valid hand length"),
-        );
         models
-            .create(&caller, patient, spec, Change::default(), None)
+            .create(&caller, patient, spec_185(Side::Right), Change::default(), None)
             .await
             .expect("base version");
         Fixture {
@@ -842,8 +810,7 @@ mod tests {
     async fn another_clinic_never_sees_the_recording() {
         let f = fixture().await;
         let name = stored(&f, &SynthOptions::new(7, pip_axis())).await;
-        let other = f.store.create_clinic("South").await.expect("clinic");
-        let stranger = caller_of(other.id);
+        let stranger = new_clinic(&f.store, "South").await;
         let not_found = |e: ServiceError| {
             assert!(
                 matches!(
@@ -854,8 +821,12 @@ mod tests {
             );
         };
         let s = f.service();
-        not_found(s.get(other.id, name).await.expect_err("get"));
-        not_found(s.identify(other.id, name, options()).await.expect_err("identify"));
+        not_found(s.get(stranger.clinic, name).await.expect_err("get"));
+        not_found(
+            s.identify(stranger.clinic, name, options())
+                .await
+                .expect_err("identify"),
+        );
         not_found(s.apply(&stranger, apply_of(name, None)).await.expect_err("apply"));
         not_found(
             s.apply(&stranger, apply_of(name, Some(13)))
@@ -863,7 +834,7 @@ mod tests {
                 .expect_err("apply replay"),
         );
         not_found(s.delete(&stranger, name).await.expect_err("delete"));
-        let listed = s.list(other.id, f.patient, None, 10).await;
+        let listed = s.list(stranger.clinic, f.patient, None, 10).await;
         match listed {
             Ok(rows) => assert!(rows.is_empty(), "{rows:?}"),
             Err(e) => not_found(e),

@@ -11,5 +11,7 @@ pub mod model_cache;
 pub mod models;
 pub mod progress;
 pub mod sessions;
+#[cfg(test)]
+pub(crate) mod test_support;
 
 pub use error::{ServiceError, ServiceResult};

@@ -239,9 +239,9 @@ fn load_record(clinic: ClinicId, r: ModelVersionRecord) -> ServiceResult<Arc<Loa
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::domain::{AffectedHands, ApiKeyId, HandLength, Role};
-    use crate::store::sqlite::SqliteStore;
-    use crate::store::{NewPatient, PatientRepository, StoreError, TenancyRepository};
+    use crate::domain::{AffectedHands, HandLength};
+    use crate::service::test_support::{fresh_store, new_clinic, new_patient};
+    use crate::store::StoreError;
 
     struct Fixture {
         _dir: tempfile::TempDir,
@@ -252,32 +252,12 @@ mod tests {
 
     /// A service over a fresh SQLite store in a temp dir, with one clinic and one patient.
     async fn fixture() -> Fixture {
-        let dir = tempfile::tempdir().expect("temp dir");
-        let store = SqliteStore::open(&dir.path().join("models.db")).await.expect("opens");
-        let clinic = store.create_clinic("North").await.expect("clinic");
-        let caller = Caller {
-            clinic: clinic.id,
-            key: ApiKeyId::from_uuid(uuid::Uuid::from_u128(7)),
-            role: Role::ReadWrite,
-            method: "Test",
-        };
-        let patient = store
-            .create_patient(
-                &caller,
-                NewPatient {
-                    clinic_reference: "P-1".to_owned(),
-                    dominant_side: Some(Side::Right),
-                    affected_hands: Some(AffectedHands::Left),
-                },
-                None,
-            )
-            .await
-            .expect("patient")
-            .record
-            .id;
+        let (dir, store) = fresh_store().await;
+        let caller = new_clinic(&store, "North").await;
+        let patient = new_patient(&store, &caller, Some(Side::Right), Some(AffectedHands::Left)).await;
         Fixture {
             _dir: dir,
-            service: ModelService::new(Arc::new(store), 16),
+            service: ModelService::new(store, 16),
             caller,
             patient,
         }

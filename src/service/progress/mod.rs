@@ -429,33 +429,17 @@ pub async fn report(reader: MetricsReader<'_>, clinic: ClinicId, q: &ProgressQue
 
 #[cfg(test)]
 mod tests {
-    use super::*;
-    use crate::domain::{ApiKeyId, Caller, Role};
-    use crate::store::sqlite::SqliteStore;
-    use crate::store::{NewPatient, PatientRepository, TenancyRepository};
+    use std::sync::Arc;
 
-    async fn fresh() -> (tempfile::TempDir, SqliteStore, ClinicId, PatientId) {
-        let dir = tempfile::tempdir().expect("temp dir");
-        let store = SqliteStore::open(&dir.path().join("t.db")).await.expect("opens");
-        let clinic = store.create_clinic("North").await.expect("clinic").id;
-        let caller = Caller {
-            clinic,
-            key: ApiKeyId::new_random(),
-            role: Role::ReadWrite,
-            method: "test",
-        };
-        let new = NewPatient {
-            clinic_reference: "P-1".to_owned(),
-            dominant_side: None,
-            affected_hands: None,
-        };
-        let patient = store
-            .create_patient(&caller, new, None)
-            .await
-            .expect("patient")
-            .record
-            .id;
-        (dir, store, clinic, patient)
+    use super::*;
+    use crate::service::test_support::{fresh_store, new_clinic, new_patient};
+    use crate::store::sqlite::SqliteStore;
+
+    async fn fresh() -> (tempfile::TempDir, Arc<SqliteStore>, ClinicId, PatientId) {
+        let (dir, store) = fresh_store().await;
+        let caller = new_clinic(&store, "North").await;
+        let patient = new_patient(&store, &caller, None, None).await;
+        (dir, store, caller.clinic, patient)
     }
 
     fn reader<'a>(store: &'a SqliteStore, cache: &'a MetricsCache) -> MetricsReader<'a> {

@@ -6,16 +6,15 @@ use std::sync::{Arc, Mutex};
 use async_trait::async_trait;
 
 use super::*;
-use crate::domain::{AffectedHands, ApiKeyId, HandLength, ModelSpec, Role, SessionId};
+use crate::domain::{AffectedHands, SessionId};
 use crate::kinematics::JOINT_COUNT;
 use crate::service::ServiceError;
 use crate::service::ingest::Chunk;
 use crate::service::models::Change;
 use crate::service::progress::MetricsCache;
+use crate::service::test_support::{fresh_store, new_clinic, new_patient, spec_185};
 use crate::store::sqlite::SqliteStore;
-use crate::store::{
-    AppendOutcome, ClosedSessionKey, Created, NewChunk, NewPatient, PatientRepository, TenancyRepository,
-};
+use crate::store::{AppendOutcome, ClosedSessionKey, Created, NewChunk};
 
 /// Closes that lose their race against a chunk: each close first has the next of these chunks
 /// appended (as if another stream stored it while the metrics were computed).
@@ -221,35 +220,14 @@ impl Fixture {
 /// A service over a fresh SQLite store: one clinic with a patient (right hand dominant, left
 /// affected) with a model of each hand, and a second clinic.
 pub(crate) async fn fixture() -> Fixture {
-    let dir = tempfile::tempdir().expect("temp dir");
-    let store = Arc::new(SqliteStore::open(&dir.path().join("sessions.db")).await.expect("opens"));
-    let caller_of = |clinic| Caller {
-        clinic,
-        key: ApiKeyId::from_uuid(uuid::Uuid::from_u128(7)),
-        role: Role::ReadWrite,
-        method: "Test",
-    };
-    let caller = caller_of(store.create_clinic("North").await.expect("clinic").id);
-    let stranger = caller_of(store.create_clinic("South").await.expect("clinic").id);
-    let patient = store
-        .create_patient(
-            &caller,
-            NewPatient {
-                clinic_reference: "P-1".to_owned(),
-                dominant_side: Some(Side::Right),
-                affected_hands: Some(AffectedHands::Left),
-            },
-            None,
-        )
-        .await
-        .expect("patient")
-        .record
-        .id;
+    let (dir, store) = fresh_store().await;
+    let caller = new_clinic(&store, "North").await;
+    let stranger = new_clinic(&store, "South").await;
+    let patient = new_patient(&store, &caller, Some(Side::Right), Some(AffectedHands::Left)).await;
     let models = ModelService::new(store.clone(), 16);
     for side in [Side::Right, Side::Left] {
-        let spec = ModelSpec::from_hand_length(side, HandLength::parse("hand_length_m", 0.185).expect("length"));
         models
-            .create(&caller, patient, spec, Change::default(), None)
+            .create(&caller, patient, spec_185(side), Change::default(), None)
             .await
             .expect("model");
     }
