@@ -1,7 +1,9 @@
 //! Server configuration: command-line flags of `serve`, each also settable by environment.
 
+use std::fmt;
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::str::FromStr;
 use std::time::Duration;
 
 use clap::{Args, ValueEnum};
@@ -17,9 +19,17 @@ pub struct ServeConfig {
     /// Address to listen on (port 0 picks a free port).
     #[arg(long, env = "HANDMODEL_LISTEN", default_value = "127.0.0.1:50051")]
     pub listen: SocketAddr,
-    /// SQLite database file; created and migrated on first start.
+    /// The database: a SQLite file (a path or a `sqlite:` URL; created and migrated on first
+    /// start) or a PostgreSQL server (`postgres://user:password@host/db`; migrated at start under
+    /// the migration lock, so several replicas may start at once; needs --key-file).
     #[arg(long, env = "HANDMODEL_DATABASE", default_value = "./handmodel.db")]
-    pub database: PathBuf,
+    pub database: Database,
+    /// PostgreSQL only: the URL of the role that owns the schema (runs the migrations, creates the
+    /// first clinic, looks up API keys and server secrets). Default: --database. The service's
+    /// own queries always use --database, whose role row-level security applies to
+    /// (docs/postgres.md).
+    #[arg(long, env = "HANDMODEL_DATABASE_OWNER")]
+    pub database_owner: Option<PostgresUrl>,
     /// Log format.
     #[arg(long, env = "HANDMODEL_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
@@ -57,7 +67,7 @@ pub struct ServeConfig {
     #[arg(long, env = "HANDMODEL_SHUTDOWN_GRACE_S", default_value_t = 10)]
     pub shutdown_grace_s: u64,
     /// File the first start writes the first clinic's API key to (owner-only, 0600).
-    /// Default: the database path with `.key` appended.
+    /// Default: the database path with `.key` appended; required with PostgreSQL.
     #[arg(long, env = "HANDMODEL_KEY_FILE")]
     pub key_file: Option<PathBuf>,
     /// Milliseconds a looked-up API key is trusted before it is read again; a revocation takes
@@ -124,7 +134,8 @@ impl ServeConfig {
     pub fn for_tests(database: PathBuf) -> ServeConfig {
         ServeConfig {
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
-            database,
+            database: Database::Sqlite(database),
+            database_owner: None,
             log_format: LogFormat::Text,
             log_level: "warn".to_owned(),
             max_message_bytes: 16 * 1024 * 1024,
@@ -153,13 +164,133 @@ impl ServeConfig {
         }
     }
 
-    /// Where the first start writes the first API key.
-    pub fn key_file_path(&self) -> PathBuf {
-        self.key_file.clone().unwrap_or_else(|| {
-            let mut path = self.database.clone().into_os_string();
-            path.push(".key");
-            PathBuf::from(path)
-        })
+    /// Where the first start writes the first API key: --key-file, or beside a SQLite file
+    /// (`None` for PostgreSQL without --key-file, which the start refuses).
+    pub fn key_file_path(&self) -> Option<PathBuf> {
+        match (&self.key_file, &self.database) {
+            (Some(path), Database::Sqlite(_) | Database::Postgres(_)) => Some(path.clone()),
+            (None, Database::Sqlite(database)) => {
+                let mut path = database.clone().into_os_string();
+                path.push(".key");
+                Some(PathBuf::from(path))
+            }
+            (None, Database::Postgres(_)) => None,
+        }
+    }
+}
+
+/// Where the data lives, parsed once from `--database`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Database {
+    /// A SQLite file (a plain path, or `sqlite:PATH` / `sqlite://PATH`).
+    Sqlite(PathBuf),
+    /// A PostgreSQL server.
+    Postgres(PostgresUrl),
+}
+
+/// A `postgres://` or `postgresql://` URL. Its password never appears in `Debug` or `Display`.
+#[derive(Clone, PartialEq, Eq)]
+pub struct PostgresUrl(String);
+
+impl PostgresUrl {
+    /// The URL as given (with its password), for the connection only.
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+
+    /// The URL with its password replaced by `***`.
+    pub fn redacted(&self) -> String {
+        let Some((scheme, rest)) = self.0.split_once("://") else {
+            return self.0.clone();
+        };
+        // userinfo ends at the last '@' before the first '/' of the path.
+        let authority_end = rest.find('/').unwrap_or(rest.len());
+        let (authority, path) = rest.split_at(authority_end);
+        match authority.rsplit_once('@') {
+            Some((userinfo, host)) => match userinfo.split_once(':') {
+                Some((user, _password)) => format!("{scheme}://{user}:***@{host}{path}"),
+                None => format!("{scheme}://{userinfo}@{host}{path}"),
+            },
+            None => self.0.clone(),
+        }
+    }
+}
+
+impl fmt::Debug for PostgresUrl {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_tuple("PostgresUrl").field(&self.redacted()).finish()
+    }
+}
+
+impl fmt::Display for PostgresUrl {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.redacted())
+    }
+}
+
+/// A `--database` value that is not a usable path or URL.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DatabaseParseError {
+    #[error("--database: empty")]
+    Empty,
+    #[error("--database: {0:?} has no path after 'sqlite:'")]
+    EmptySqlitePath(String),
+    #[error("--database: {0:?}: query parameters of a sqlite: URL are not supported (the server sets its own)")]
+    SqliteParameters(String),
+    #[error("--database: {url} is not a PostgreSQL URL: {reason}")]
+    Postgres { url: String, reason: String },
+}
+
+impl FromStr for PostgresUrl {
+    type Err = DatabaseParseError;
+
+    fn from_str(text: &str) -> Result<PostgresUrl, DatabaseParseError> {
+        let url = PostgresUrl(text.to_owned());
+        if !(text.starts_with("postgres://") || text.starts_with("postgresql://")) {
+            return Err(DatabaseParseError::Postgres {
+                url: url.redacted(),
+                reason: "it does not start with postgres:// or postgresql://".to_owned(),
+            });
+        }
+        // Checked once here, so that a typo fails at the command line, not at the first query.
+        sqlx::postgres::PgConnectOptions::from_str(text).map_err(|e| DatabaseParseError::Postgres {
+            url: url.redacted(),
+            reason: e.to_string(),
+        })?;
+        Ok(url)
+    }
+}
+
+impl FromStr for Database {
+    type Err = DatabaseParseError;
+
+    fn from_str(text: &str) -> Result<Database, DatabaseParseError> {
+        if text.is_empty() {
+            return Err(DatabaseParseError::Empty);
+        }
+        if text.starts_with("postgres://") || text.starts_with("postgresql://") {
+            return text.parse().map(Database::Postgres);
+        }
+        if let Some(rest) = text.strip_prefix("sqlite:") {
+            let path = rest.strip_prefix("//").unwrap_or(rest);
+            if path.is_empty() {
+                return Err(DatabaseParseError::EmptySqlitePath(text.to_owned()));
+            }
+            if path.contains('?') {
+                return Err(DatabaseParseError::SqliteParameters(text.to_owned()));
+            }
+            return Ok(Database::Sqlite(PathBuf::from(path)));
+        }
+        Ok(Database::Sqlite(PathBuf::from(text)))
+    }
+}
+
+impl fmt::Display for Database {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Database::Sqlite(path) => write!(f, "{}", path.display()),
+            Database::Postgres(url) => write!(f, "{url}"),
+        }
     }
 }
 
@@ -213,6 +344,47 @@ mod tests {
         );
         // A limit of 0 would refuse every progress query.
         assert!(parse(&["--max-progress-sessions", "0"]).is_err());
+    }
+
+    #[test]
+    fn database_is_a_path_a_sqlite_url_or_a_postgres_url() {
+        let db = |args: &[&str]| parse(args).map(|c| c.database);
+        assert_eq!(db(&[]).ok(), Some(Database::Sqlite(PathBuf::from("./handmodel.db"))));
+        assert_eq!(
+            db(&["--database", "/data/h.db"]).ok(),
+            Some(Database::Sqlite(PathBuf::from("/data/h.db")))
+        );
+        assert_eq!(
+            db(&["--database", "sqlite:rel/h.db"]).ok(),
+            Some(Database::Sqlite(PathBuf::from("rel/h.db")))
+        );
+        assert_eq!(
+            db(&["--database", "sqlite:///abs/h.db"]).ok(),
+            Some(Database::Sqlite(PathBuf::from("/abs/h.db")))
+        );
+        assert!(db(&["--database", "sqlite:"]).is_err());
+        assert!(db(&["--database", "sqlite:h.db?mode=ro"]).is_err());
+        let pg = db(&["--database", "postgres://app:s3cret@db.example:5432/handmodel"]).expect("parses");
+        let Database::Postgres(url) = &pg else {
+            panic!("not postgres: {pg:?}");
+        };
+        assert_eq!(url.expose(), "postgres://app:s3cret@db.example:5432/handmodel");
+        // The password is never printed.
+        assert_eq!(pg.to_string(), "postgres://app:***@db.example:5432/handmodel");
+        assert!(!format!("{pg:?}").contains("s3cret"));
+        assert!(db(&["--database", "postgresql://h/db"]).is_ok());
+        assert!(db(&["--database", "postgres://h:notaport/db"]).is_err());
+        assert!(db(&["--database", ""]).is_err());
+    }
+
+    #[test]
+    fn the_key_file_is_beside_a_sqlite_file_and_must_be_given_for_postgres() {
+        let c = parse(&["--database", "/d/h.db"]).expect("parses");
+        assert_eq!(c.key_file_path(), Some(PathBuf::from("/d/h.db.key")));
+        let c = parse(&["--database", "postgres://h/db"]).expect("parses");
+        assert_eq!(c.key_file_path(), None);
+        let c = parse(&["--database", "postgres://h/db", "--key-file", "/k"]).expect("parses");
+        assert_eq!(c.key_file_path(), Some(PathBuf::from("/k")));
     }
 
     #[test]

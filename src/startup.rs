@@ -20,7 +20,7 @@ use crate::api::patients::Patients;
 use crate::api::sessions::Sessions;
 use crate::api::streams::StreamSlots;
 use crate::api::{AppState, Limits};
-use crate::config::{ServeConfig, optional_seconds};
+use crate::config::{Database, ServeConfig, optional_seconds};
 use crate::domain::{ApiKeyToken, Role};
 use crate::proto;
 use crate::proto::calibration_service_server::CalibrationServiceServer;
@@ -31,8 +31,9 @@ use crate::proto::patient_service_server::PatientServiceServer;
 use crate::proto::session_service_server::SessionServiceServer;
 use crate::service::models::ModelService;
 use crate::service::progress::MetricsCache;
+use crate::store::postgres::PgStore;
 use crate::store::sqlite::SqliteStore;
-use crate::store::{NewApiKey, SecretRepository, StoreError, TenancyRepository};
+use crate::store::{NewApiKey, Store, StoreError, TenancyRepository};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StartupError {
@@ -48,6 +49,10 @@ pub enum StartupError {
     ReadFile { path: PathBuf, source: std::io::Error },
     #[error("cannot write the first API key to {path}: {source}")]
     KeyFile { path: PathBuf, source: std::io::Error },
+    #[error("--key-file is required with a PostgreSQL --database (where the first start writes the first API key)")]
+    KeyFileRequired,
+    #[error("--database-owner is for a PostgreSQL --database only")]
+    OwnerWithoutPostgres,
 }
 
 /// Writes the key to a file only its owner can read or write (mode 0600, also when the file
@@ -69,6 +74,62 @@ fn write_key_file(path: &Path, key: &str) -> std::io::Result<()> {
     file.sync_all()
 }
 
+/// The first clinic's read-write key, as stored.
+fn first_key(token: &ApiKeyToken) -> NewApiKey {
+    NewApiKey {
+        id: token.id,
+        digest: token.digest(),
+        role: Role::ReadWrite,
+        label: "first start".to_owned(),
+    }
+}
+
+/// On a PostgreSQL database without API keys, creates the first clinic and its key under the
+/// bootstrap lock and writes the key file while holding it: of replicas starting at once only
+/// the one that creates the clinic writes a key file, and a key file that cannot be written
+/// rolls the bootstrap back. Returns the file's path when it did.
+async fn bootstrap_first_key_postgres(store: &PgStore, key_file: &Path) -> Result<Option<PathBuf>, StartupError> {
+    if !store.list_api_keys(None).await?.is_empty() {
+        return Ok(None);
+    }
+    let token = ApiKeyToken::generate();
+    let written = std::sync::Mutex::new(None);
+    let result = store
+        .bootstrap_then("default", first_key(&token), || {
+            let outcome = write_key_file(key_file, &token.reveal());
+            let failed = outcome.is_err();
+            if let Ok(mut slot) = written.lock() {
+                *slot = Some(outcome);
+            }
+            if failed {
+                Err(StoreError::Corrupt("the key file could not be written".to_owned()))
+            } else {
+                Ok(())
+            }
+        })
+        .await;
+    let file_outcome = written.into_inner().ok().flatten();
+    match (result, file_outcome) {
+        (Ok(Some(clinic)), _) => {
+            tracing::info!(clinic = %clinic.id, key = %token.id, path = %key_file.display(),
+                "first start: created the first clinic; its API key is in the key file");
+            Ok(Some(key_file.to_owned()))
+        }
+        (Ok(None), _) => Ok(None), // another replica bootstrapped first; it wrote its key file
+        (Err(_), Some(Err(source))) => Err(StartupError::KeyFile {
+            path: key_file.to_owned(),
+            source,
+        }),
+        (Err(e), written) => {
+            // The commit failed after the file was written: its key is not stored.
+            if matches!(written, Some(Ok(()))) {
+                let _ = std::fs::remove_file(key_file);
+            }
+            Err(e.into())
+        }
+    }
+}
+
 /// On a database without API keys (the first start), creates the first clinic and its
 /// read-write key, and writes the key to `key_file`. Returns the file's path when it did.
 async fn bootstrap_first_key(store: &SqliteStore, key_file: &Path) -> Result<Option<PathBuf>, StartupError> {
@@ -81,13 +142,7 @@ async fn bootstrap_first_key(store: &SqliteStore, key_file: &Path) -> Result<Opt
         path: key_file.to_owned(),
         source,
     })?;
-    let key = NewApiKey {
-        id: token.id,
-        digest: token.digest(),
-        role: Role::ReadWrite,
-        label: "first start".to_owned(),
-    };
-    match store.bootstrap("default", key).await? {
+    match store.bootstrap("default", first_key(&token)).await? {
         Some(clinic) => {
             tracing::info!(clinic = %clinic.id, key = %token.id, path = %key_file.display(),
                 "first start: created the first clinic; its API key is in the key file");
@@ -119,7 +174,7 @@ fn tls_config(config: &ServeConfig) -> Result<Option<ServerTlsConfig>, StartupEr
 /// A bound, ready server: its address, and the future that serves until `shutdown` resolves.
 pub struct Application {
     pub addr: SocketAddr,
-    pub store: SqliteStore,
+    pub store: Store,
     /// Where this start wrote the first API key (first start only).
     pub first_key_file: Option<PathBuf>,
     listener: TcpListener,
@@ -133,16 +188,31 @@ impl Application {
     /// Opens (creating and migrating) the database and binds the listener.
     pub async fn build(config: ServeConfig) -> Result<Application, StartupError> {
         let tls = tls_config(&config)?;
-        let options = crate::store::sqlite::StoreOptions {
-            synchronous_full: config.synchronous_full,
-            ..Default::default()
+        let key_file = config.key_file_path().ok_or(StartupError::KeyFileRequired)?;
+        let (store, first_key_file) = match &config.database {
+            Database::Sqlite(path) => {
+                if config.database_owner.is_some() {
+                    return Err(StartupError::OwnerWithoutPostgres);
+                }
+                let options = crate::store::sqlite::StoreOptions {
+                    synchronous_full: config.synchronous_full,
+                    ..Default::default()
+                };
+                let store = SqliteStore::open_with(path, options).await?;
+                let first = bootstrap_first_key(&store, &key_file).await?;
+                (Store::Sqlite(store), first)
+            }
+            Database::Postgres(url) => {
+                let owner = config.database_owner.as_ref().map(|o| o.expose());
+                let store = PgStore::connect(url.expose(), owner).await?;
+                let first = bootstrap_first_key_postgres(&store, &key_file).await?;
+                (Store::Postgres(store), first)
+            }
         };
-        let store = SqliteStore::open_with(&config.database, options).await?;
-        let first_key_file = bootstrap_first_key(&store, &config.key_file_path()).await?;
-        let key = store.secret("page_tokens").await?;
-        let store_arc = Arc::new(store.clone());
+        let store_arc = store.repositories();
+        let key = store_arc.secret("page_tokens").await?;
         let auth = Arc::new(Authenticator::new(
-            store_arc.clone(),
+            store_arc.clone() as Arc<dyn TenancyRepository>,
             AuthSettings {
                 key_cache_ttl: Duration::from_millis(config.key_cache_ttl_ms),
                 rate_per_key: NonZeroU32::new(config.rate_limit_per_key),

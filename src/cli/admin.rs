@@ -1,5 +1,6 @@
 //! `handmodel admin ...`: clinics, API keys, the audit trail and backups, run against the
-//! database file (safe while the server runs: every change is one short transaction).
+//! database (a SQLite file or a PostgreSQL URL of the owner role; safe while the server runs:
+//! every change is one short transaction).
 
 use std::path::{Path, PathBuf};
 
@@ -7,15 +8,18 @@ use clap::{Subcommand, ValueEnum};
 use uuid::Uuid;
 
 use super::error::CliError;
+use crate::config::Database;
 use crate::domain::{ApiKeyId, ApiKeyToken, ClinicId, Role};
+use crate::store::postgres::PgStore;
 use crate::store::sqlite::SqliteStore;
-use crate::store::{ApiKeyRecord, NewApiKey, StoreError, TenancyRepository};
+use crate::store::{ApiKeyRecord, NewApiKey, Store, StoreError, TenancyRepository};
 
 #[derive(Debug, clap::Args)]
 pub struct AdminArgs {
-    /// SQLite file of the server (the server may be running).
+    /// The server's database (the server may be running): a SQLite file (a path or a `sqlite:`
+    /// URL) or a PostgreSQL URL, of the owner role (docs/postgres.md).
     #[arg(long, env = "HANDMODEL_DATABASE", default_value = "./handmodel.db")]
-    pub database: PathBuf,
+    pub database: Database,
     #[command(subcommand)]
     pub command: AdminCommand,
 }
@@ -72,8 +76,9 @@ pub enum AdminCommand {
         #[arg(long, default_value_t = 1000)]
         limit: u32,
     },
-    /// Write a consistent copy of the database to OUT_PATH (VACUUM INTO; safe while the server
-    /// runs). OUT_PATH must not exist and must not contain a single quote.
+    /// Write a consistent copy of the SQLite database to OUT_PATH (VACUUM INTO; safe while the
+    /// server runs). OUT_PATH must not exist and must not contain a single quote. PostgreSQL:
+    /// use pg_dump (docs/postgres.md).
     Backup {
         /// The new backup file.
         out_path: PathBuf,
@@ -145,17 +150,24 @@ fn write_new_secret_file(path: &Path, text: &str) -> std::io::Result<()> {
 /// Runs one admin command; the text to print on success.
 pub async fn run(args: &AdminArgs) -> Result<String, CliError> {
     if let AdminCommand::Backup { out_path } = &args.command {
-        return backup(&args.database, out_path).await;
+        return match &args.database {
+            Database::Sqlite(path) => backup(path, out_path).await,
+            Database::Postgres(_) => Err(CliError::Input(
+                "backup: on PostgreSQL use pg_dump -Fc (docs/postgres.md, backup and restore)".to_owned(),
+            )),
+        };
     }
-    let store = SqliteStore::open(&args.database)
-        .await
-        .map_err(|e| CliError::Failure(format!("cannot open {}: {e}", args.database.display())))?;
-    let out = run_on(&store, &args.command).await;
+    let store = match &args.database {
+        Database::Sqlite(path) => SqliteStore::open(path).await.map(Store::Sqlite),
+        Database::Postgres(url) => PgStore::connect(url.expose(), None).await.map(Store::Postgres),
+    }
+    .map_err(|e| CliError::Failure(format!("cannot open {}: {e}", args.database)))?;
+    let out = run_on(&*store.repositories(), &args.command).await;
     store.close().await;
     out
 }
 
-async fn run_on(store: &SqliteStore, command: &AdminCommand) -> Result<String, CliError> {
+async fn run_on(store: &dyn TenancyRepository, command: &AdminCommand) -> Result<String, CliError> {
     match command {
         AdminCommand::CreateClinic { name } => {
             if name.trim().is_empty() || name.len() > 200 {

@@ -49,7 +49,7 @@ pub fn serve(config: ServeConfig) -> ExitCode {
             // The path only, never the key.
             println!("first start: the first clinic's API key is in {}", path.display());
         }
-        tracing::info!(addr = %app.addr, database = %config.database.display(), "serving handmodel.v1");
+        tracing::info!(addr = %app.addr, database = %config.database, "serving handmodel.v1");
         app.run_until(shutdown_signal()).await
     });
     match result {

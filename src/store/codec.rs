@@ -355,7 +355,7 @@ pub(crate) mod tests {
         UnitQuaternion::from_euler_angles(a, 0.5 * a, -a)
     }
 
-    fn orientation() -> RecordingSamples {
+    pub(crate) fn orientation() -> RecordingSamples {
         RecordingSamples::Orientation(OrientationRecording {
             timestamps_s: vec![0.0, 0.01, 0.02],
             proximal: vec![q(0.1), q(0.2), q(0.3)],

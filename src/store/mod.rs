@@ -1,10 +1,17 @@
-//! Persistence behind repository traits. The SQL stays portable (plain SQL-92 plus
-//! `INSERT ... ON CONFLICT`-free upserts done in transactions), so a PostgreSQL implementation of
-//! the same traits can follow; SQLite (embedded, bundled) is the default.
+//! Persistence behind repository traits, with two implementations: SQLite (embedded, bundled;
+//! the default, one server process per file) and PostgreSQL (`store::postgres`: several replicas
+//! on one database server, row-level security per clinic). Both decode into the same row types
+//! and records and share `store::codec`; [`Store`] is the backend-neutral handle the server
+//! holds.
 
 pub mod backup;
 pub mod codec;
+#[cfg(test)]
+mod contract;
+pub mod postgres;
 pub mod sqlite;
+
+use std::sync::Arc;
 
 use async_trait::async_trait;
 use uuid::Uuid;
@@ -57,6 +64,51 @@ pub enum StoreError {
     Database(#[from] sqlx::Error),
     #[error("migration error: {0}")]
     Migration(#[from] sqlx::migrate::MigrateError),
+}
+
+/// Every repository of one store (for a caller that needs all of them, e.g. the contract
+/// tests); an `Arc<dyn Repositories>` converts to the `Arc<dyn ...Repository>` of each trait.
+pub trait Repositories:
+    PatientRepository + ModelRepository + SecretRepository + TenancyRepository + RecordingRepository + SessionRepository
+{
+}
+
+impl<T> Repositories for T where
+    T: PatientRepository
+        + ModelRepository
+        + SecretRepository
+        + TenancyRepository
+        + RecordingRepository
+        + SessionRepository
+{
+}
+
+/// The backend-neutral store handle: an enum over the two implementations (cheap to clone).
+/// The service holds `Arc<dyn ...Repository>` of the concrete store ([`Store::repositories`]),
+/// so a call on the hot paths (session append, model load) is one dynamic dispatch, as it was
+/// with SQLite alone, with no match per call.
+#[derive(Debug, Clone)]
+pub enum Store {
+    Sqlite(sqlite::SqliteStore),
+    Postgres(postgres::PgStore),
+}
+
+impl Store {
+    /// All repositories of the concrete store, behind one `Arc`.
+    pub fn repositories(&self) -> Arc<dyn Repositories> {
+        match self {
+            Store::Sqlite(s) => Arc::new(s.clone()),
+            Store::Postgres(s) => Arc::new(s.clone()),
+        }
+    }
+
+    /// Closes the connection pools.
+    pub async fn close(&self) {
+        match self {
+            Store::Sqlite(s) => s.close().await,
+            Store::Postgres(s) => s.close().await,
+        }
+    }
 }
 
 /// Microseconds since the Unix epoch (UTC).

@@ -1,28 +1,34 @@
 //! The `idempotency_keys` table: what an earlier create with the same request id made.
 
 use sqlx::Row;
-use sqlx::sqlite::{SqliteExecutor, SqliteRow};
+use sqlx::sqlite::SqliteExecutor;
 use uuid::Uuid;
 
 use super::{parse_uuid, uuid_text, version_from_db};
 use crate::domain::{ClinicId, PatientId, RecordingId, SessionId};
 use crate::store::{Micros, StoreError};
 
-const KIND_CREATE_PATIENT: &str = "create_patient";
-const KIND_CREATE_MODEL_VERSION: &str = "create_model_version";
-const KIND_CREATE_RECORDING: &str = "create_recording";
-const KIND_START_SESSION: &str = "start_session";
+pub(in crate::store) const KIND_CREATE_PATIENT: &str = "create_patient";
+pub(in crate::store) const KIND_CREATE_MODEL_VERSION: &str = "create_model_version";
+pub(in crate::store) const KIND_CREATE_RECORDING: &str = "create_recording";
+pub(in crate::store) const KIND_START_SESSION: &str = "start_session";
 
 /// What an `idempotency_keys` row points at.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum IdempotentResult {
+pub(in crate::store) enum IdempotentResult {
     Patient(PatientId),
     ModelVersion { patient: PatientId, version: u32 },
     Recording { patient: PatientId, recording: RecordingId },
     Session { patient: PatientId, session: SessionId },
 }
 
-fn idempotent_result_from_row(row: &SqliteRow) -> Result<IdempotentResult, StoreError> {
+pub(in crate::store) fn idempotent_result_from_row<R: Row>(row: &R) -> Result<IdempotentResult, StoreError>
+where
+    for<'c> &'c str: sqlx::ColumnIndex<R>,
+    for<'r> String: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+    for<'r> Option<String>: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+    for<'r> Option<i64>: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+{
     let kind: String = row.try_get("kind")?;
     let patient_id: String = row.try_get("patient_id")?;
     let patient = PatientId::from_uuid(parse_uuid(&patient_id, "idempotency_keys.patient_id")?);

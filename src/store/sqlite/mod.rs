@@ -29,20 +29,20 @@ use super::{Micros, StoreError};
 use crate::domain::{ApiKeyId, Caller, ClinicId, PatientId, RecordingId, SessionId};
 use crate::kinematics::Side;
 
-mod idempotency;
-mod models;
-mod patients;
-mod recordings;
+pub(in crate::store) mod idempotency;
+pub(in crate::store) mod models;
+pub(in crate::store) mod patients;
+pub(in crate::store) mod recordings;
 mod secrets;
-mod sessions;
-mod tenancy;
+pub(in crate::store) mod sessions;
+pub(in crate::store) mod tenancy;
 #[cfg(test)]
 mod tests;
 
 use idempotency::{IdempotentResult, fetch_idempotency_key, insert_idempotency_key};
 
 /// The migrations in `migrations/`, embedded at build time (build.rs reruns when they change).
-static MIGRATOR: Migrator = sqlx::migrate!("./migrations");
+static MIGRATOR: Migrator = sqlx::migrate!("./migrations/sqlite");
 
 /// How long a connection waits for another connection's write lock before failing with
 /// SQLITE_BUSY.
@@ -250,7 +250,7 @@ impl SqliteStore {
 // Conversions between rows and records. Nothing read from the database is unwrapped: a value
 // that does not parse is `StoreError::Corrupt`.
 
-fn now_micros() -> Micros {
+pub(in crate::store) fn now_micros() -> Micros {
     match SystemTime::now().duration_since(UNIX_EPOCH) {
         Ok(since) => i64::try_from(since.as_micros()).unwrap_or(i64::MAX),
         Err(before) => i64::try_from(before.duration().as_micros()).map_or(i64::MIN, |micros| -micros),
@@ -258,7 +258,7 @@ fn now_micros() -> Micros {
 }
 
 /// A UUID or a typed id, as the store keeps it.
-trait StoredId: Copy {
+pub(in crate::store) trait StoredId: Copy {
     fn uuid(self) -> Uuid;
 }
 
@@ -281,22 +281,22 @@ macro_rules! stored_ids {
 stored_ids!(PatientId, RecordingId, SessionId, ClinicId, ApiKeyId);
 
 /// The stored form of an id: lowercase hyphenated, so that text order is the UUID byte order.
-fn uuid_text(id: impl StoredId) -> String {
+pub(in crate::store) fn uuid_text(id: impl StoredId) -> String {
     id.uuid().hyphenated().to_string()
 }
 
-fn parse_uuid(text: &str, column: &str) -> Result<Uuid, StoreError> {
+pub(in crate::store) fn parse_uuid(text: &str, column: &str) -> Result<Uuid, StoreError> {
     Uuid::parse_str(text).map_err(|error| StoreError::Corrupt(format!("{column}: {text:?} is not a UUID ({error})")))
 }
 
-fn side_text(side: Side) -> &'static str {
+pub(in crate::store) fn side_text(side: Side) -> &'static str {
     match side {
         Side::Right => "right",
         Side::Left => "left",
     }
 }
 
-fn parse_side(text: &str, column: &str) -> Result<Side, StoreError> {
+pub(in crate::store) fn parse_side(text: &str, column: &str) -> Result<Side, StoreError> {
     match text {
         "right" => Ok(Side::Right),
         "left" => Ok(Side::Left),
@@ -306,7 +306,7 @@ fn parse_side(text: &str, column: &str) -> Result<Side, StoreError> {
     }
 }
 
-fn version_from_db(value: i64, column: &str) -> Result<u32, StoreError> {
+pub(in crate::store) fn version_from_db(value: i64, column: &str) -> Result<u32, StoreError> {
     u32::try_from(value).map_err(|_| StoreError::Corrupt(format!("{column}: {value} is not a model version")))
 }
 

@@ -15,7 +15,7 @@ use crate::store::{Created, ModelRepository, ModelVersionRecord, NewModelVersion
 
 /// The columns of `select_model_versions!`, as stored.
 #[derive(sqlx::FromRow)]
-struct ModelVersionRow {
+pub(in crate::store) struct ModelVersionRow {
     patient_id: String,
     version: i64,
     side: String,

@@ -13,7 +13,7 @@ use super::{
 use crate::domain::{AffectedHands, Caller, ClinicId, PatientId};
 use crate::store::{Created, NewPatient, PatientCursor, PatientPatch, PatientRecord, PatientRepository, StoreError};
 
-fn affected_hands_text(a: AffectedHands) -> &'static str {
+pub(in crate::store) fn affected_hands_text(a: AffectedHands) -> &'static str {
     match a {
         AffectedHands::Right => "right",
         AffectedHands::Left => "left",
@@ -21,7 +21,7 @@ fn affected_hands_text(a: AffectedHands) -> &'static str {
     }
 }
 
-fn parse_affected_hands(text: &str) -> Result<AffectedHands, StoreError> {
+pub(in crate::store) fn parse_affected_hands(text: &str) -> Result<AffectedHands, StoreError> {
     match text {
         "right" => Ok(AffectedHands::Right),
         "left" => Ok(AffectedHands::Left),
@@ -32,11 +32,11 @@ fn parse_affected_hands(text: &str) -> Result<AffectedHands, StoreError> {
     }
 }
 
-fn revision_from_db(value: i64) -> Result<u64, StoreError> {
+pub(in crate::store) fn revision_from_db(value: i64) -> Result<u64, StoreError> {
     u64::try_from(value).map_err(|_| StoreError::Corrupt(format!("patients.revision: {value} is negative")))
 }
 
-fn revision_to_db(revision: u64) -> Result<i64, StoreError> {
+pub(in crate::store) fn revision_to_db(revision: u64) -> Result<i64, StoreError> {
     i64::try_from(revision).map_err(|_| StoreError::Encode {
         column: "patients.revision",
         reason: format!("{revision} overflows"),
@@ -45,7 +45,7 @@ fn revision_to_db(revision: u64) -> Result<i64, StoreError> {
 
 /// The columns of `select_patients!`, as stored.
 #[derive(sqlx::FromRow)]
-struct PatientRow {
+pub(in crate::store) struct PatientRow {
     id: String,
     clinic_reference: String,
     dominant_side: Option<String>,

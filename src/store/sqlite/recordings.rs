@@ -29,7 +29,7 @@ macro_rules! select_recordings {
 
 /// The columns of `select_recordings!`, as stored.
 #[derive(sqlx::FromRow)]
-struct RecordingRow {
+pub(in crate::store) struct RecordingRow {
     id: String,
     patient_id: String,
     joint: String,
@@ -43,10 +43,10 @@ struct RecordingRow {
 
 /// A recording's row with its sample blob.
 #[derive(sqlx::FromRow)]
-struct RecordingWithSamplesRow {
+pub(in crate::store) struct RecordingWithSamplesRow {
     #[sqlx(flatten)]
-    record: RecordingRow,
-    samples: Vec<u8>,
+    pub(in crate::store) record: RecordingRow,
+    pub(in crate::store) samples: Vec<u8>,
 }
 
 impl TryFrom<RecordingRow> for RecordingRecord {

@@ -32,19 +32,19 @@ macro_rules! select_sessions {
     };
 }
 
-fn non_negative(value: i64, column: &str) -> Result<u64, StoreError> {
+pub(in crate::store) fn non_negative(value: i64, column: &str) -> Result<u64, StoreError> {
     u64::try_from(value).map_err(|_| StoreError::Corrupt(format!("{column}: {value}")))
 }
 
 /// A counter to write to `column`.
-fn to_db(value: u64, column: &'static str) -> Result<i64, StoreError> {
+pub(in crate::store) fn to_db(value: u64, column: &'static str) -> Result<i64, StoreError> {
     i64::try_from(value).map_err(|_| StoreError::Encode {
         column,
         reason: format!("{value} exceeds the database range"),
     })
 }
 
-fn parse_state(state: &str) -> Result<bool, StoreError> {
+pub(in crate::store) fn parse_state(state: &str) -> Result<bool, StoreError> {
     match state {
         "open" => Ok(false),
         "closed" => Ok(true),
@@ -52,13 +52,13 @@ fn parse_state(state: &str) -> Result<bool, StoreError> {
     }
 }
 
-fn session_id(text: &str, column: &str) -> Result<SessionId, StoreError> {
+pub(in crate::store) fn session_id(text: &str, column: &str) -> Result<SessionId, StoreError> {
     parse_uuid(text, column).map(SessionId::from_uuid)
 }
 
 /// The columns of `select_sessions!`, as stored.
 #[derive(sqlx::FromRow)]
-struct SessionRow {
+pub(in crate::store) struct SessionRow {
     id: String,
     patient_id: String,
     model_version: i64,
@@ -124,11 +124,11 @@ async fn fetch_session<'e>(
 /// What appending to a session reads and updates of it (no JSON column: appending is the ingest
 /// hot path).
 #[derive(sqlx::FromRow)]
-struct SessionProgressRow {
-    state: String,
-    next_seq: i64,
-    sample_count: i64,
-    last_t_s: Option<f64>,
+pub(in crate::store) struct SessionProgressRow {
+    pub(in crate::store) state: String,
+    pub(in crate::store) next_seq: i64,
+    pub(in crate::store) sample_count: i64,
+    pub(in crate::store) last_t_s: Option<f64>,
 }
 
 struct SessionProgress {
@@ -255,12 +255,12 @@ impl ClosedSessionsQuery<'_> {
 
 /// The columns `closed_session_keys` reads.
 #[derive(sqlx::FromRow)]
-struct ClosedSessionKeyRow {
-    id: String,
-    start_time: i64,
-    closed_at: Option<i64>,
-    modality: String,
-    exercise: String,
+pub(in crate::store) struct ClosedSessionKeyRow {
+    pub(in crate::store) id: String,
+    pub(in crate::store) start_time: i64,
+    pub(in crate::store) closed_at: Option<i64>,
+    pub(in crate::store) modality: String,
+    pub(in crate::store) exercise: String,
 }
 
 /// Binds the values of the conditions [`FilterSql`] wrote, in order (to a `query` or a
