@@ -164,18 +164,25 @@ impl ServeConfig {
         }
     }
 
-    /// Where the first start writes the first API key: --key-file, or beside a SQLite file
-    /// (`None` for PostgreSQL without --key-file, which the start refuses).
-    pub fn key_file_path(&self) -> Option<PathBuf> {
+    /// Where the first start writes the first API key: --key-file, or beside a SQLite file (the
+    /// database path with `.key` appended). PostgreSQL needs --key-file ([`Self::requires_key_file`]);
+    /// without it this is an empty path, which the start refuses before using it.
+    pub fn key_file_path(&self) -> PathBuf {
         match (&self.key_file, &self.database) {
-            (Some(path), Database::Sqlite(_) | Database::Postgres(_)) => Some(path.clone()),
+            (Some(path), Database::Sqlite(_) | Database::Postgres(_)) => path.clone(),
             (None, Database::Sqlite(database)) => {
                 let mut path = database.clone().into_os_string();
                 path.push(".key");
-                Some(PathBuf::from(path))
+                PathBuf::from(path)
             }
-            (None, Database::Postgres(_)) => None,
+            (None, Database::Postgres(_)) => PathBuf::new(),
         }
+    }
+
+    /// True when the start must refuse: a PostgreSQL database without --key-file (replicas have
+    /// no database file to put the key beside).
+    pub fn requires_key_file(&self) -> bool {
+        matches!(self.database, Database::Postgres(_)) && self.key_file.is_none()
     }
 }
 
@@ -380,11 +387,14 @@ mod tests {
     #[test]
     fn the_key_file_is_beside_a_sqlite_file_and_must_be_given_for_postgres() {
         let c = parse(&["--database", "/d/h.db"]).expect("parses");
-        assert_eq!(c.key_file_path(), Some(PathBuf::from("/d/h.db.key")));
+        assert_eq!(
+            (c.key_file_path(), c.requires_key_file()),
+            (PathBuf::from("/d/h.db.key"), false)
+        );
         let c = parse(&["--database", "postgres://h/db"]).expect("parses");
-        assert_eq!(c.key_file_path(), None);
+        assert!(c.requires_key_file());
         let c = parse(&["--database", "postgres://h/db", "--key-file", "/k"]).expect("parses");
-        assert_eq!(c.key_file_path(), Some(PathBuf::from("/k")));
+        assert_eq!((c.key_file_path(), c.requires_key_file()), (PathBuf::from("/k"), false));
     }
 
     #[test]

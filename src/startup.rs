@@ -188,7 +188,10 @@ impl Application {
     /// Opens (creating and migrating) the database and binds the listener.
     pub async fn build(config: ServeConfig) -> Result<Application, StartupError> {
         let tls = tls_config(&config)?;
-        let key_file = config.key_file_path().ok_or(StartupError::KeyFileRequired)?;
+        if config.requires_key_file() {
+            return Err(StartupError::KeyFileRequired);
+        }
+        let key_file = config.key_file_path();
         let (store, first_key_file) = match &config.database {
             Database::Sqlite(path) => {
                 if config.database_owner.is_some() {

@@ -1431,3 +1431,151 @@ mod sqlite {
 mod postgres {
     all_contract_tests!(super::Backend::Postgres);
 }
+
+/// Row-level security, as the service role sees it: without a clinic set nothing is visible, and
+/// with one set a query without any clinic filter returns that clinic's rows only.
+#[tokio::test]
+async fn postgres_row_level_security_hides_other_clinics_from_the_service_role() {
+    let Some(f) = Backend::Postgres.fresh().await else {
+        return;
+    };
+    let Raw::Postgres(pg) = &f.raw else {
+        panic!("a PostgreSQL fixture");
+    };
+    let app = pg.app_pool();
+    let (superuser, bypass): (bool, bool) =
+        sqlx::query_as("SELECT rolsuper, rolbypassrls FROM pg_roles WHERE rolname = current_user")
+            .fetch_one(app)
+            .await
+            .unwrap();
+    if superuser || bypass {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "CI=true: HANDMODEL_TEST_POSTGRES_APP_URL must name a role without SUPERUSER and BYPASSRLS"
+        );
+        println!("skipped: the service role bypasses row-level security (set HANDMODEL_TEST_POSTGRES_APP_URL)");
+        return;
+    }
+    let store = f.store.clone();
+    let theirs = store.create_clinic("theirs").await.unwrap().id;
+    let them = Caller { clinic: theirs, ..me() };
+    for caller in [me(), them] {
+        let patient = store
+            .create_patient(&caller, new_patient("P"), Some(Uuid::new_v4()))
+            .await
+            .unwrap()
+            .record
+            .id;
+        store
+            .create_model_version(&caller, patient, new_model(Side::Right, "a"), None)
+            .await
+            .unwrap();
+        let session = store
+            .start_session(&caller, patient, new_session(1), None)
+            .await
+            .unwrap()
+            .record
+            .id;
+        store
+            .append_chunk(&caller, patient, session, chunk_at(0, 0.0))
+            .await
+            .unwrap();
+        store
+            .create_recording(
+                &caller,
+                patient,
+                NewRecording {
+                    joint: JointId::IndexPIP,
+                    side: Side::Right,
+                    samples: codec::tests::orientation(),
+                },
+                None,
+            )
+            .await
+            .unwrap();
+    }
+    // Past row-level security (the owner): both clinics' rows are there.
+    for table in super::postgres::TENANT_TABLES {
+        let all = f.count(&format!("SELECT COUNT(*) FROM {table}"), &[]).await;
+        assert!(all >= 2, "{table}: {all} rows");
+    }
+    let count = |sql: String, clinic: Option<ClinicId>| async move {
+        let mut tx = app.begin().await.unwrap();
+        if let Some(clinic) = clinic {
+            sqlx::query("SELECT set_config('app.clinic_id', $1, true)")
+                .bind(uuid_text(clinic))
+                .execute(&mut *tx)
+                .await
+                .unwrap();
+        }
+        let n: i64 = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
+            .fetch_one(&mut *tx)
+            .await
+            .unwrap();
+        tx.rollback().await.unwrap();
+        n
+    };
+    for table in super::postgres::TENANT_TABLES {
+        // No clinic set: nothing at all.
+        assert_eq!(count(format!("SELECT COUNT(*) FROM {table}"), None).await, 0, "{table}");
+        // A clinic set and no filter in the query: that clinic's rows only.
+        let ours = count(format!("SELECT COUNT(*) FROM {table}"), Some(me().clinic)).await;
+        let owner_ours = match table {
+            "patients" | "idempotency_keys" | "audit_log" => {
+                f.count(
+                    &format!("SELECT COUNT(*) FROM {table} WHERE clinic_id = ?"),
+                    &[&uuid_text(CLINIC)],
+                )
+                .await
+            }
+            "session_chunks" => {
+                f.count(
+                    "SELECT COUNT(*) FROM session_chunks c JOIN sessions s ON s.id = c.session_id \
+                     JOIN patients p ON p.id = s.patient_id WHERE p.clinic_id = ?",
+                    &[&uuid_text(CLINIC)],
+                )
+                .await
+            }
+            other => {
+                f.count(
+                    &format!(
+                        "SELECT COUNT(*) FROM {other} t JOIN patients p ON p.id = t.patient_id WHERE p.clinic_id = ?"
+                    ),
+                    &[&uuid_text(CLINIC)],
+                )
+                .await
+            }
+        };
+        assert!(ours >= 1, "{table}");
+        assert_eq!(
+            ours, owner_ours,
+            "{table}: the service role sees exactly the clinic's rows"
+        );
+        let other_clinic = count(format!("SELECT COUNT(*) FROM {table}"), Some(ClinicId::new_random())).await;
+        assert_eq!(other_clinic, 0, "{table}");
+    }
+    // A row of another clinic cannot be written under ours.
+    let mut tx = app.begin().await.unwrap();
+    sqlx::query("SELECT set_config('app.clinic_id', $1, true)")
+        .bind(uuid_text(CLINIC))
+        .execute(&mut *tx)
+        .await
+        .unwrap();
+    let written = sqlx::query(
+        "INSERT INTO patients (id, clinic_id, clinic_reference, created_at, updated_at, revision) \
+         VALUES ($1, $2, 'x', 0, 0, 0)",
+    )
+    .bind(uuid_text(PatientId::new_random()))
+    .bind(uuid_text(theirs))
+    .execute(&mut *tx)
+    .await;
+    assert!(written.is_err(), "row-level security refuses the insert");
+    drop(tx);
+    // The tenancy tables are not the service role's at all.
+    for table in ["api_keys", "clinics", "server_secrets"] {
+        let read = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT * FROM {table}")))
+            .fetch_all(app)
+            .await;
+        assert!(read.is_err(), "{table} readable by the service role");
+    }
+}

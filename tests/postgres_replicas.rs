@@ -1,0 +1,173 @@
+//! Two `handmodel serve` replicas on one PostgreSQL database (docs/postgres.md): they start at
+//! once (the migrations run once, under sqlx's migration lock, and exactly one replica creates
+//! the first clinic and writes its key file), and they answer as one service: a create's
+//! request_id replayed on the other replica returns the first result, and an etag conflict
+//! across replicas is refused as on one.
+//!
+//! Needs `HANDMODEL_TEST_POSTGRES_URL` (and, for the service role, `HANDMODEL_TEST_POSTGRES_APP_URL`;
+//! `scripts/ci/postgres.sh` sets both); without it the test prints a line and passes, except
+//! under `CI=true`, where it fails.
+
+use handmodel::client::{AuthChannel, BearerAuth};
+use handmodel::config::{Database, ServeConfig};
+use handmodel::proto;
+use handmodel::proto::patient_service_client::PatientServiceClient;
+use handmodel::startup::Application;
+use tonic::Code;
+use tonic::transport::Channel;
+
+/// `url` with its database name replaced by `database` (the test URLs carry no parameters).
+fn with_database(url: &str, database: &str) -> String {
+    match url.rsplit_once('/') {
+        Some((server, _)) => format!("{server}/{database}"),
+        None => url.to_owned(),
+    }
+}
+
+/// (owner URL, service role URL) of a fresh database; `None` without a test server.
+async fn fresh_database() -> Option<(String, String)> {
+    let Ok(owner) = std::env::var("HANDMODEL_TEST_POSTGRES_URL") else {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "CI=true but HANDMODEL_TEST_POSTGRES_URL is not set (scripts/ci/postgres.sh starts a server)"
+        );
+        println!("skipped: HANDMODEL_TEST_POSTGRES_URL is not set (the replica tests need a PostgreSQL server)");
+        return None;
+    };
+    let app = std::env::var("HANDMODEL_TEST_POSTGRES_APP_URL").unwrap_or_else(|_| owner.clone());
+    let name = format!("hm_replicas_{}", uuid::Uuid::new_v4().simple());
+    let admin = sqlx::PgPool::connect(&owner).await.expect("test server reachable");
+    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}")))
+        .execute(&admin)
+        .await
+        .expect("CREATE DATABASE");
+    admin.close().await;
+    Some((with_database(&owner, &name), with_database(&app, &name)))
+}
+
+struct Replica {
+    channel: Channel,
+    first_key_file: Option<std::path::PathBuf>,
+    stop: tokio::sync::oneshot::Sender<()>,
+    server: tokio::task::JoinHandle<Result<(), handmodel::startup::StartupError>>,
+}
+
+impl Replica {
+    fn patients(&self, key: &str) -> PatientServiceClient<AuthChannel> {
+        PatientServiceClient::with_interceptor(self.channel.clone(), BearerAuth::new(key).expect("header-safe"))
+    }
+}
+
+async fn start(owner: &str, app: &str, key_file: std::path::PathBuf) -> Replica {
+    let mut config = ServeConfig::for_tests(std::path::PathBuf::new());
+    config.database = app.parse::<Database>().expect("service URL");
+    config.database_owner = Some(owner.parse().expect("owner URL"));
+    config.key_file = Some(key_file);
+    let built = Application::build(config).await.expect("replica builds");
+    let addr = built.addr;
+    let first_key_file = built.first_key_file.clone();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(built.run_until(async {
+        let _ = stopped.await;
+    }));
+    let channel = Channel::from_shared(format!("http://{addr}"))
+        .expect("uri")
+        .connect()
+        .await
+        .expect("connects");
+    Replica {
+        channel,
+        first_key_file,
+        stop,
+        server,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn two_replicas_start_at_once_and_answer_as_one_service() {
+    let Some((owner, app)) = fresh_database().await else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("temp dir");
+    let (key_a, key_b) = (dir.path().join("a.key"), dir.path().join("b.key"));
+    // Both start at once on the empty database.
+    let (a, b) = tokio::join!(start(&owner, &app, key_a.clone()), start(&owner, &app, key_b.clone()));
+    let written: Vec<_> = [&a, &b].iter().filter_map(|r| r.first_key_file.clone()).collect();
+    assert_eq!(
+        written.len(),
+        1,
+        "exactly one replica created the first clinic: {written:?}"
+    );
+    assert_eq!(
+        [key_a.exists(), key_b.exists()].iter().filter(|e| **e).count(),
+        1,
+        "one key file"
+    );
+    let key = std::fs::read_to_string(&written[0])
+        .expect("key file")
+        .trim()
+        .to_owned();
+
+    // A create on A, replayed on B with the same request_id: the first result.
+    let request_id = uuid::Uuid::new_v4().to_string();
+    let create = |reference: &str| proto::CreatePatientRequest {
+        request_id: request_id.clone(),
+        patient: Some(proto::Patient {
+            clinic_reference: reference.to_owned(),
+            ..Default::default()
+        }),
+    };
+    let first = a
+        .patients(&key)
+        .create_patient(create("P-1"))
+        .await
+        .expect("creates")
+        .into_inner();
+    let replay = b
+        .patients(&key)
+        .create_patient(create("P-other"))
+        .await
+        .expect("replays")
+        .into_inner();
+    assert_eq!(replay, first);
+
+    // An update on A with the etag; the same (now stale) etag on B is ABORTED.
+    let update = |etag: &str, reference: &str| proto::UpdatePatientRequest {
+        patient: Some(proto::Patient {
+            name: first.name.clone(),
+            clinic_reference: reference.to_owned(),
+            etag: etag.to_owned(),
+            ..Default::default()
+        }),
+        update_mask: Some(prost_types::FieldMask {
+            paths: vec!["clinic_reference".to_owned()],
+        }),
+    };
+    let updated = a
+        .patients(&key)
+        .update_patient(update(&first.etag, "P-1b"))
+        .await
+        .expect("updates")
+        .into_inner();
+    let stale = b
+        .patients(&key)
+        .update_patient(update(&first.etag, "P-1c"))
+        .await
+        .expect_err("stale etag");
+    assert_eq!(stale.code(), Code::Aborted, "{stale:?}");
+    // B reads what A wrote.
+    let read = b
+        .patients(&key)
+        .get_patient(proto::GetPatientRequest {
+            name: first.name.clone(),
+        })
+        .await
+        .expect("reads")
+        .into_inner();
+    assert_eq!(read, updated);
+
+    for replica in [a, b] {
+        let _ = replica.stop.send(());
+        replica.server.await.expect("joins").expect("replica stops cleanly");
+    }
+}
