@@ -8,6 +8,12 @@
 //! `scripts/ci/postgres.sh` sets both); without it the test prints a line and passes, except
 //! under `CI=true`, where it fails.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a panic is the failed test with its message"
+)]
+
 use handmodel::client::{AuthChannel, BearerAuth};
 use handmodel::config::{Database, ServeConfig};
 use handmodel::proto;
