@@ -3,12 +3,15 @@
 # Run:    docker run --rm -p 50051:50051 -v handmodel-data:/data handmodel
 # The SQLite database lives in the /data volume; the server listens on 0.0.0.0:50051 and logs to
 # stderr. Configuration is by the HANDMODEL_* environment variables (`handmodel serve --help`).
+# PostgreSQL instead (several replicas): HANDMODEL_DATABASE=postgres://..., HANDMODEL_DATABASE_OWNER
+# and HANDMODEL_KEY_FILE (e.g. in the /keys volume); compose.yaml and docs/postgres.md.
 
 # ---- build: the release binary (proto compiled by the pure-Rust protox, SQLite bundled) ----
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
 COPY Cargo.toml Cargo.lock build.rs ./
 COPY proto ./proto
+# Both backends' migrations (migrations/sqlite/, migrations/postgres/), embedded in the binary.
 COPY migrations ./migrations
 COPY benches ./benches
 COPY src ./src
@@ -29,8 +32,8 @@ LABEL org.opencontainers.image.title="handmodel" \
 RUN groupadd --system --gid 10001 handmodel \
     && useradd --system --uid 10001 --gid handmodel --home-dir /data --no-create-home \
        --shell /usr/sbin/nologin handmodel \
-    && mkdir -p /data \
-    && chown handmodel:handmodel /data
+    && mkdir -p /data /keys \
+    && chown handmodel:handmodel /data /keys
 COPY --from=build /out/handmodel /usr/local/bin/handmodel
 # NO_COLOR: plain log lines (no ANSI colours) for docker logs and log collectors.
 ENV HANDMODEL_DATABASE=/data/handmodel.db \

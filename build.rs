@@ -14,7 +14,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "proto/handmodel/v1/clinic.proto",
     ];
     println!("cargo:rerun-if-changed=proto");
+    // A directory is scanned whole (its subfolders too); the two backends' folders are named as
+    // well, so that `sqlx::migrate!` of each picks up a new or changed migration.
     println!("cargo:rerun-if-changed=migrations");
+    println!("cargo:rerun-if-changed=migrations/sqlite");
+    println!("cargo:rerun-if-changed=migrations/postgres");
     let fds = protox::compile(files, ["proto"])?;
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(

@@ -128,8 +128,12 @@ impl PgStore {
             .connect_with(owner)
             .await?;
         // sqlx holds pg_advisory_lock while it migrates: replicas starting at once wait for the
-        // first, then find nothing left to apply.
-        MIGRATOR.run(&owner_pool).await?;
+        // first, then find nothing left to apply. Migrations a newer release applied are not an
+        // error here (unlike SQLite's single server): the PostgreSQL migrations are additive, so a
+        // replica one release behind keeps serving during a rolling upgrade.
+        let mut migrator = Migrator::with_migrations(MIGRATOR.iter().cloned().collect());
+        migrator.set_ignore_missing(true);
+        migrator.run(&owner_pool).await?;
         if app_user != owner_user {
             grant_service_role(&owner_pool, &app_user).await?;
         }

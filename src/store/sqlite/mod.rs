@@ -41,7 +41,8 @@ mod tests;
 
 use idempotency::{IdempotentResult, fetch_idempotency_key, insert_idempotency_key};
 
-/// The migrations in `migrations/`, embedded at build time (build.rs reruns when they change).
+/// The migrations in `migrations/sqlite/`, embedded at build time (build.rs reruns when they
+/// change).
 static MIGRATOR: Migrator = sqlx::migrate!("./migrations/sqlite");
 
 /// How long a connection waits for another connection's write lock before failing with
