@@ -9,7 +9,8 @@ use super::error::{ServiceError, ServiceResult};
 use super::model_cache::{LoadedModel, ModelCache};
 use crate::calibration::scaling::{build_model, build_model_with_rules, coefficients_source};
 use crate::domain::{
-    Caller, ClinicId, HAND_LENGTH_DEFINITION, ModelSpec, ModelVersionName, PatientId, Provenance, RequestId,
+    CalibrationRecord, Caller, ClinicId, HAND_LENGTH_DEFINITION, ModelSpec, ModelVersionName, PatientId, Provenance,
+    RequestId, SegmentLength,
 };
 use crate::kinematics::{GeometryRules, Side};
 use crate::store::{Created, ModelRepository, ModelVersionRecord, NewModelVersion};
@@ -71,17 +72,7 @@ impl ModelService {
         request_id: Option<RequestId>,
     ) -> ServiceResult<ModelVersionRecord> {
         let (_, segments) = build_model(&spec).map_err(|e| e.within(SPEC_FIELD))?;
-        let provenance = Provenance {
-            scaling_method: spec.scaling_method,
-            coefficients: coefficients_source(spec.scaling_method).to_owned(),
-            segments,
-            changed_by: change.changed_by,
-            reason: change.reason,
-            created_at: now_micros(),
-            hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
-            calibration: None,
-            geometry_rules: GeometryRules::CURRENT.number(),
-        };
+        let provenance = provenance(&spec, segments, GeometryRules::CURRENT, change, None);
         let new = NewModelVersion { spec, provenance };
         Ok(self.create_version(caller, patient, new, request_id).await?.record)
     }
@@ -192,6 +183,28 @@ pub fn inline_model(clinic: ClinicId, spec: ModelSpec) -> Result<Arc<LoadedModel
     }))
 }
 
+/// The provenance of a new version of `spec`, made now: built by `rules` into `segments`, and
+/// for a calibration the identification behind it.
+pub fn provenance(
+    spec: &ModelSpec,
+    segments: Vec<SegmentLength>,
+    rules: GeometryRules,
+    change: Change,
+    calibration: Option<CalibrationRecord>,
+) -> Provenance {
+    Provenance {
+        scaling_method: spec.scaling_method,
+        coefficients: coefficients_source(spec.scaling_method).to_owned(),
+        segments,
+        changed_by: change.changed_by,
+        reason: change.reason,
+        created_at: now_micros(),
+        hand_length_definition: HAND_LENGTH_DEFINITION.to_owned(),
+        calibration,
+        geometry_rules: rules.number(),
+    }
+}
+
 /// The geometry rules a stored version was built with (its provenance records them).
 pub fn recorded_rules(p: &Provenance) -> ServiceResult<GeometryRules> {
     GeometryRules::from_number(p.geometry_rules).ok_or_else(|| {
@@ -267,6 +280,19 @@ mod tests {
             service: ModelService::new(Arc::new(store), 16),
             caller,
             patient,
+        }
+    }
+
+    /// Creates a right-hand version of the fixture's patient and names it.
+    async fn created_right_version(f: &Fixture) -> ModelVersionName {
+        let created = f
+            .service
+            .create(&f.caller, f.patient, spec(Side::Right, 0.18), change("v"), None)
+            .await
+            .expect("created");
+        ModelVersionName {
+            patient: f.patient,
+            version: created.version,
         }
     }
 
@@ -377,15 +403,7 @@ mod tests {
     #[tokio::test]
     async fn a_cache_hit_serves_the_model_built_on_the_miss() {
         let f = fixture().await;
-        let created = f
-            .service
-            .create(&f.caller, f.patient, spec(Side::Right, 0.18), change("v"), None)
-            .await
-            .expect("created");
-        let name = ModelVersionName {
-            patient: f.patient,
-            version: created.version,
-        };
+        let name = created_right_version(&f).await;
         let clinic = f.caller.clinic;
         assert!(f.service.cache().is_empty());
         let first = f.service.load(clinic, name).await.expect("built on the miss");
@@ -414,15 +432,7 @@ mod tests {
     #[tokio::test]
     async fn another_clinics_cached_model_is_not_served() {
         let f = fixture().await;
-        let created = f
-            .service
-            .create(&f.caller, f.patient, spec(Side::Right, 0.18), change("v"), None)
-            .await
-            .expect("created");
-        let name = ModelVersionName {
-            patient: f.patient,
-            version: created.version,
-        };
+        let name = created_right_version(&f).await;
         f.service.load(f.caller.clinic, name).await.expect("cached");
         let other = ClinicId::from_uuid(uuid::Uuid::from_u128(99));
         let e = f.service.load(other, name).await.expect_err("not this clinic's");
