@@ -64,6 +64,9 @@ pub const TENANT_TABLES: [&str; 7] = [
 /// The key of the advisory lock the bootstrap (first clinic and key) holds.
 const BOOTSTRAP_LOCK: i64 = 0x686d_626f_6f74; // "hmboot"
 
+/// The key of the advisory lock the grants to the service role are made under.
+const GRANT_LOCK: i64 = 0x686d_6772_6e74; // "hmgrnt"
+
 /// Options of [`PgStore::connect_with`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PgStoreOptions {
@@ -216,6 +219,12 @@ async fn grant_service_role(owner: &PgPool, app_user: &str) -> Result<(), StoreE
     }
     let role = quote_identifier(app_user);
     let mut tx = owner.begin().await?;
+    // Replicas starting at once would update the same ACLs concurrently, which PostgreSQL answers
+    // with "tuple concurrently updated": one at a time.
+    sqlx::query("SELECT pg_advisory_xact_lock($1)")
+        .bind(GRANT_LOCK)
+        .execute(&mut *tx)
+        .await?;
     sqlx::query(AssertSqlSafe(format!("GRANT USAGE ON SCHEMA public TO {role}")))
         .execute(&mut *tx)
         .await?;
