@@ -5,6 +5,7 @@
 pub mod bounded_cache;
 pub mod clock;
 pub mod error;
+pub mod live;
 pub mod model_cache;
 pub mod models;
 pub mod progress;

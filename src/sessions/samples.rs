@@ -441,7 +441,7 @@ impl SampleConverter {
 /// The couplings `child = K parent + B` that give unsensed joints from sensed ones, in an order
 /// in which every parent is known before its child: a chain (index MCP -> middle MCP -> middle
 /// PIP -> middle DIP in the index exercise) is followed to its end, not one level deep.
-fn derivation_order(couplings: &[Coupling], sensed: u32) -> Vec<(JointId, JointId, f64, f64)> {
+pub fn derivation_order(couplings: &[Coupling], sensed: u32) -> Vec<(JointId, JointId, f64, f64)> {
     let mut known = sensed;
     let mut order = Vec::new();
     loop {
