@@ -342,7 +342,7 @@ fn ik_input(m: &ModalityModel, field: &str, p: Option<&proto::IkProblem>) -> Api
     Ok(IkInput { targets, seed })
 }
 
-fn ik_options(o: Option<&proto::IkOptions>) -> ApiResult<IkOptions> {
+pub(super) fn ik_options(o: Option<&proto::IkOptions>) -> ApiResult<IkOptions> {
     let mut out = IkOptions::default();
     let Some(o) = o else { return Ok(out) };
     let positive = |field: &str, v: f64, default: f64| -> ApiResult<f64> {
@@ -690,6 +690,19 @@ impl KinematicsService for Kinematics {
             );
             Ok(stream)
         })
+        .await
+    }
+
+    type StreamKinematicsStream = super::kinematics_stream::StreamKinematicsStream;
+
+    async fn stream_kinematics(
+        &self,
+        req: Request<tonic::Streaming<proto::StreamKinematicsRequest>>,
+    ) -> Result<Response<Self::StreamKinematicsStream>, Status> {
+        rpc(
+            "StreamKinematics",
+            super::kinematics_stream::open(self.state.clone(), req),
+        )
         .await
     }
 

@@ -50,6 +50,7 @@ pub const METHODS: &[Method] = methods![
     "KinematicsService" / "BatchForwardKinematics": Read,
     "KinematicsService" / "BatchInverseKinematics": Read,
     "KinematicsService" / "Workspace": Read,
+    "KinematicsService" / "StreamKinematics": Read,
     "CalibrationService" / "UploadRecording": Write,
     "CalibrationService" / "GetRecording": Read,
     "CalibrationService" / "ListRecordings": Read,
