@@ -17,6 +17,7 @@ mod geometry;
 mod helpers;
 mod report;
 mod sessions;
+mod stream;
 mod tam_normal;
 mod validation;
 
