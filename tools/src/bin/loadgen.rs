@@ -23,6 +23,16 @@
 //! grid on an inline uniform 174 mm model (which is the default model the targets come from):
 //! wall time from sending to the last streamed message, statuses and the largest residual.
 //!
+//! Measurement 3, live streams (KinematicsService.StreamKinematics, on an inline uniform 174 mm
+//! model): one stream at a time replays a smooth 90 Hz trajectory as fast as it is answered,
+//! keeping up to `--stream-window` frames unanswered, for `--stream-seconds` per input (joint
+//! angles -> tips, fingertip targets -> whole-hand IK, random targets, MediaPipe landmarks ->
+//! fit), and reports answers/s and the frames dropped (expected 0). Then `--streams` streams send
+//! `--stream-hz` frames a second each (joint angles) for `--stream-seconds`: p50/p99 of the
+//! server's compute per frame and of the end-to-end time (client send to answer received), and
+//! the drops. The in-process server allows that many streams per clinic; an external one needs
+//! `--max-streams-per-clinic`.
+//!
 //! A summary is printed, then one JSON line (the last line of stdout).
 
 use std::path::PathBuf;
@@ -95,6 +105,21 @@ struct Args {
     /// Skip the batch IK measurement.
     #[arg(long)]
     skip_batch: bool,
+    /// Skip the live-stream measurements.
+    #[arg(long)]
+    skip_stream: bool,
+    /// Seconds per live-stream measurement.
+    #[arg(long, default_value_t = 5.0)]
+    stream_seconds: f64,
+    /// Frames a throughput stream keeps unanswered.
+    #[arg(long, default_value_t = 64)]
+    stream_window: u64,
+    /// Concurrent streams of the fixed-rate measurement.
+    #[arg(long, default_value_t = 64)]
+    streams: usize,
+    /// Frames per second of each fixed-rate stream.
+    #[arg(long, default_value_t = 120.0)]
+    stream_hz: f64,
     /// In-process server only: tracing filter for the process ("off" for no subscriber). The
     /// default matches `handmodel serve`.
     #[arg(long, default_value = "info")]
@@ -114,8 +139,14 @@ fn main() -> ExitCode {
         || args.seconds <= 0.0
         || !args.warmup.is_finite()
         || args.warmup < 0.0
+        || !(args.stream_seconds.is_finite() && args.stream_seconds > 0.0)
+        || !(args.stream_hz.is_finite() && args.stream_hz > 0.0)
+        || args.streams == 0
+        || args.stream_window == 0
     {
-        eprintln!("loadgen: --concurrency and --channels must be >= 1, --seconds > 0, --warmup >= 0");
+        eprintln!(
+            "loadgen: --concurrency, --channels, --streams and --stream-window must be >= 1, --seconds, --stream-seconds and --stream-hz > 0, --warmup >= 0"
+        );
         return ExitCode::from(2);
     }
     let threads = args.threads;
@@ -173,6 +204,8 @@ async fn run(args: Args) -> Result<bool, BoxError> {
             // As `handmodel serve` (the tests' 0 reads the key from the database on every call);
             // the rate limit stays off, as in `for_tests`.
             config.key_cache_ttl_ms = 2_000;
+            // The fixed-rate stream measurement opens `--streams` streams of one clinic.
+            config.max_streams_per_clinic = config.max_streams_per_clinic.max(args.streams);
             let key_file = config.key_file_path();
             let app = Application::build(config).await?;
             if app.first_key_file.is_none() {
@@ -284,6 +317,27 @@ async fn run(args: Args) -> Result<bool, BoxError> {
         ok &= b.errors == 0 && b.results == PAPER_GRID_LEN as u64;
         report.insert("batch_ik".into(), b.json());
         report.insert("batch_wall_ok".into(), json!(b.wall_ms <= 1500.0));
+    }
+
+    if !args.skip_stream {
+        let channel = endpoint.connect().await?;
+        let mut phases = Vec::new();
+        for input in [
+            LiveKind::JointAngles,
+            LiveKind::Fingertips,
+            LiveKind::RandomFingertips,
+            LiveKind::Landmarks,
+        ] {
+            let t = stream_throughput(&channel, &auth, input, args.stream_seconds, args.stream_window).await?;
+            println!("  {}", t.line());
+            ok &= t.error.is_none();
+            phases.push(t.json());
+        }
+        report.insert("stream_throughput".into(), json!(phases));
+        let r = fixed_rate(&endpoint, &auth, args.streams, args.stream_hz, args.stream_seconds).await?;
+        println!("  {}", r.line());
+        ok &= r.errors == 0;
+        report.insert("stream_fixed_rate".into(), r.json());
     }
 
     // "ok": every call answered without error (the targets are reported separately).
@@ -761,4 +815,434 @@ async fn batch_ik(channel: Channel, auth: BearerAuth) -> Result<BatchStats, BoxE
     }
     s.wall_ms = t0.elapsed().as_secs_f64() * 1e3;
     Ok(s)
+}
+
+// ---------------------------------------------------------------------------------------------
+// live streams
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum LiveKind {
+    JointAngles,
+    Fingertips,
+    RandomFingertips,
+    Landmarks,
+}
+
+impl LiveKind {
+    fn name(self) -> &'static str {
+        match self {
+            LiveKind::JointAngles => "stream joint angles -> tips",
+            LiveKind::Fingertips => "stream fingertips -> IK (smooth)",
+            LiveKind::RandomFingertips => "stream fingertips -> IK (random)",
+            LiveKind::Landmarks => "stream MediaPipe 21 -> fit",
+        }
+    }
+}
+
+/// The default model (what an inline uniform 174 mm spec builds).
+fn live_model_ref() -> Option<proto::ModelRef> {
+    Some(proto::ModelRef {
+        source: Some(proto::model_ref::Source::InlineSpec(proto::ModelSpec {
+            side: proto::Side::Right as i32,
+            hand_length_m: 0.174,
+            scaling_method: proto::ScalingMethod::Uniform as i32,
+            ..Default::default()
+        })),
+    })
+}
+
+/// Frame `k` of a smooth 90 Hz trajectory (1 Hz movements over the middle 60 % of each range), or
+/// of random poses.
+fn live_pose(
+    model: &HandModel,
+    k: usize,
+    random: Option<&mut rand::rngs::StdRng>,
+) -> handmodel::kinematics::JointAngles {
+    use rand::Rng as _;
+    let m = model.modality(Modality::Circular);
+    let t = k as f64 / 90.0;
+    let mut rng = random;
+    let q: Vec<f64> = m
+        .bounds()
+        .iter()
+        .enumerate()
+        .map(|(c, b)| {
+            let (lo, hi) = (b.lower.value, b.upper.value);
+            let u = match rng.as_deref_mut() {
+                Some(r) => r.random_range(0.05..0.95),
+                None => 0.5 + 0.3 * (std::f64::consts::TAU * t + 0.7 * c as f64).sin(),
+            };
+            lo + (hi - lo) * u
+        })
+        .collect();
+    m.resolved().joint_angles(&q)
+}
+
+/// The start and `n` frames of one input kind.
+fn live_frames(kind: LiveKind, n: usize) -> (proto::StreamKinematicsStart, Vec<proto::stream_frame::Input>) {
+    use handmodel::kinematics::landmarks::LandmarkLayout;
+    use proto::stream_frame::Input;
+    use rand::SeedableRng as _;
+    let model = HandModel::default_median_male();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let input = match kind {
+        LiveKind::JointAngles => proto::StreamInput::JointAngles,
+        LiveKind::Fingertips | LiveKind::RandomFingertips => proto::StreamInput::Fingertips,
+        LiveKind::Landmarks => proto::StreamInput::MediapipeHands,
+    };
+    let start = proto::StreamKinematicsStart {
+        model: live_model_ref(),
+        input: input as i32,
+        fingertips: match kind {
+            LiveKind::Fingertips | LiveKind::RandomFingertips => {
+                Finger::ALL.iter().map(|f| finger_to_proto(*f)).collect()
+            }
+            LiveKind::JointAngles | LiveKind::Landmarks => Vec::new(),
+        },
+        include_tips: kind == LiveKind::JointAngles,
+        include_coordinates: kind != LiveKind::JointAngles,
+        ..Default::default()
+    };
+    let frames = (0..n)
+        .map(|k| {
+            let theta = live_pose(&model, k, (kind == LiveKind::RandomFingertips).then_some(&mut rng));
+            match kind {
+                LiveKind::JointAngles => Input::JointAngles(proto::JointAngleFrame {
+                    values_rad: theta.0.to_vec(),
+                }),
+                LiveKind::Fingertips | LiveKind::RandomFingertips => Input::Fingertips(proto::FingertipFrame {
+                    positions_m: Finger::ALL
+                        .iter()
+                        .flat_map(|f| {
+                            let p = model.tip_position(*f, &theta);
+                            [p.x, p.y, p.z]
+                        })
+                        .collect(),
+                }),
+                LiveKind::Landmarks => {
+                    let layout = LandmarkLayout::MediaPipeHands;
+                    let pose = model.forward(&theta);
+                    Input::Skeleton(proto::SkeletonFrame {
+                        points: layout.points(&pose)[..layout.count()]
+                            .iter()
+                            .flat_map(|p| [p.x, p.y + 0.1, p.z + 0.4])
+                            .collect(),
+                        weights: Vec::new(),
+                    })
+                }
+            }
+        })
+        .collect();
+    (start, frames)
+}
+
+fn live_request(seq: u64, input: proto::stream_frame::Input) -> proto::StreamKinematicsRequest {
+    proto::StreamKinematicsRequest {
+        message: Some(proto::stream_kinematics_request::Message::Frame(proto::StreamFrame {
+            seq,
+            device_time_s: seq as f64 / 90.0,
+            input: Some(input),
+        })),
+    }
+}
+
+/// Opens a stream with `start`; its sender and answers, after the ready message.
+async fn open_live(
+    channel: &Channel,
+    auth: &BearerAuth,
+    start: proto::StreamKinematicsStart,
+    buffer: usize,
+) -> Result<
+    (
+        tokio::sync::mpsc::Sender<proto::StreamKinematicsRequest>,
+        tonic::Streaming<proto::StreamKinematicsResponse>,
+    ),
+    BoxError,
+> {
+    let (tx, rx) = tokio::sync::mpsc::channel(buffer);
+    tx.send(proto::StreamKinematicsRequest {
+        message: Some(proto::stream_kinematics_request::Message::Start(start)),
+    })
+    .await?;
+    let mut answers = KinematicsServiceClient::new(authed(channel, auth))
+        .stream_kinematics(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    match answers.message().await? {
+        Some(m) if m.ready.is_some() => Ok((tx, answers)),
+        other => Err(format!("expected the stream's ready message, got {other:?}").into()),
+    }
+}
+
+struct Throughput {
+    kind: LiveKind,
+    answers: u64,
+    fps: f64,
+    dropped: u64,
+    max_residual: f64,
+    error: Option<String>,
+}
+
+impl Throughput {
+    fn line(&self) -> String {
+        let mut s = format!(
+            "{:<34} {:>9.0} frames/s  ({} answers)  dropped {}  max residual {:.2e}",
+            self.kind.name(),
+            self.fps,
+            self.answers,
+            self.dropped,
+            self.max_residual
+        );
+        if let Some(e) = &self.error {
+            s.push_str(&format!(" (error: {e})"));
+        }
+        s
+    }
+
+    fn json(&self) -> serde_json::Value {
+        json!({
+            "input": self.kind.name(),
+            "answers": self.answers,
+            "frames_per_s": self.fps,
+            "dropped": self.dropped,
+            "max_residual": self.max_residual,
+            "error": self.error,
+        })
+    }
+}
+
+/// One stream replaying `kind`'s frames as fast as they are answered, `window` unanswered.
+async fn stream_throughput(
+    channel: &Channel,
+    auth: &BearerAuth,
+    kind: LiveKind,
+    seconds: f64,
+    window: u64,
+) -> Result<Throughput, BoxError> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    let (start, frames) = live_frames(kind, 900);
+    let (tx, mut answers) = open_live(channel, auth, start, window as usize + 1).await?;
+    // Frames answered or dropped: the sender keeps sent - done <= window.
+    let done = Arc::new(AtomicU64::new(0));
+    let wake = Arc::new(tokio::sync::Notify::new());
+    let stop = Instant::now() + Duration::from_secs_f64(seconds);
+    let sender = {
+        let (done, wake) = (done.clone(), wake.clone());
+        tokio::spawn(async move {
+            let mut seq = 0u64;
+            while Instant::now() < stop {
+                while seq - done.load(Ordering::Acquire) >= window {
+                    let notified = wake.notified();
+                    if seq - done.load(Ordering::Acquire) < window {
+                        break;
+                    }
+                    notified.await;
+                }
+                let input = frames[seq as usize % frames.len()].clone();
+                if tx.send(live_request(seq, input)).await.is_err() {
+                    break;
+                }
+                seq += 1;
+            }
+            // Dropping the sender half-closes the stream: the server answers what is queued.
+        })
+    };
+    let t0 = Instant::now();
+    let mut t = Throughput {
+        kind,
+        answers: 0,
+        fps: 0.0,
+        dropped: 0,
+        max_residual: 0.0,
+        error: None,
+    };
+    loop {
+        match answers.message().await {
+            Ok(Some(m)) => {
+                let mut n = 0;
+                for a in &m.answers {
+                    n += 1 + u64::from(a.dropped_frames);
+                    t.dropped += u64::from(a.dropped_frames);
+                    t.max_residual = t.max_residual.max(a.residual);
+                }
+                t.answers += m.answers.len() as u64;
+                done.fetch_add(n, Ordering::AcqRel);
+                wake.notify_one();
+            }
+            Ok(None) => break,
+            Err(e) => {
+                t.error = Some(format!("{:?}: {}", e.code(), e.message()));
+                break;
+            }
+        }
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    t.fps = t.answers as f64 / wall;
+    let _ = sender.await;
+    Ok(t)
+}
+
+struct FixedRate {
+    streams: usize,
+    hz: f64,
+    answers: u64,
+    dropped: u64,
+    errors: u64,
+    first_error: Option<String>,
+    compute_p50_us: f64,
+    compute_p99_us: f64,
+    e2e_p50_us: f64,
+    e2e_p99_us: f64,
+    e2e_max_us: f64,
+}
+
+impl FixedRate {
+    fn line(&self) -> String {
+        let mut s = format!(
+            "{} streams x {:.0} Hz joint angles: {} answers, dropped {}, server compute p50 {:.1} us p99 {:.1} us (target <= 1000), end to end p50 {:.0} us p99 {:.0} us (target <= 5000) max {:.0} us, errors {}",
+            self.streams,
+            self.hz,
+            self.answers,
+            self.dropped,
+            self.compute_p50_us,
+            self.compute_p99_us,
+            self.e2e_p50_us,
+            self.e2e_p99_us,
+            self.e2e_max_us,
+            self.errors
+        );
+        if let Some(e) = &self.first_error {
+            s.push_str(&format!(" (first: {e})"));
+        }
+        s
+    }
+
+    fn json(&self) -> serde_json::Value {
+        json!({
+            "streams": self.streams,
+            "hz": self.hz,
+            "answers": self.answers,
+            "dropped": self.dropped,
+            "errors": self.errors,
+            "compute_p50_us": self.compute_p50_us,
+            "compute_p99_us": self.compute_p99_us,
+            "e2e_p50_us": self.e2e_p50_us,
+            "e2e_p99_us": self.e2e_p99_us,
+            "e2e_max_us": self.e2e_max_us,
+            "compute_p99_ok": self.compute_p99_us <= 1000.0,
+            "e2e_p99_ok": self.e2e_p99_us <= 5000.0,
+        })
+    }
+}
+
+/// `streams` streams (two hands of streams / 2 patients) sending joint angles at `hz` each.
+async fn fixed_rate(
+    endpoint: &Endpoint,
+    auth: &BearerAuth,
+    streams: usize,
+    hz: f64,
+    seconds: f64,
+) -> Result<FixedRate, BoxError> {
+    let channel = endpoint.connect().await?;
+    let (mut start, frames) = live_frames(LiveKind::JointAngles, 900);
+    start.include_tips = true;
+    let frames = Arc::new(frames);
+    let mut tasks = Vec::with_capacity(streams);
+    for s in 0..streams {
+        let (tx, mut answers) = open_live(&channel, auth, start.clone(), 64).await?;
+        let frames = frames.clone();
+        tasks.push(tokio::spawn(async move {
+            let n = (seconds * hz) as usize;
+            // Send instants by seq, filled by the sender before the frame leaves.
+            let sent: Arc<Vec<std::sync::OnceLock<Instant>>> =
+                Arc::new((0..n).map(|_| std::sync::OnceLock::new()).collect());
+            let sender = {
+                let sent = sent.clone();
+                tokio::spawn(async move {
+                    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / hz));
+                    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+                    // Spread the streams over the period.
+                    tokio::time::sleep(Duration::from_secs_f64(s as f64 / hz / streams as f64)).await;
+                    for k in 0..n {
+                        tick.tick().await;
+                        let _ = sent[k].set(Instant::now());
+                        if tx
+                            .send(live_request(k as u64, frames[k % frames.len()].clone()))
+                            .await
+                            .is_err()
+                        {
+                            break;
+                        }
+                    }
+                })
+            };
+            let mut compute = Vec::with_capacity(n);
+            let mut e2e = Vec::with_capacity(n);
+            let mut dropped = 0u64;
+            let mut error = None;
+            loop {
+                match answers.message().await {
+                    Ok(Some(m)) => {
+                        let now = Instant::now();
+                        for a in &m.answers {
+                            dropped += u64::from(a.dropped_frames);
+                            compute.push((a.server_compute_s * 1e9) as u64);
+                            if let Some(t) = sent.get(a.seq as usize).and_then(|c| c.get()) {
+                                e2e.push(now.duration_since(*t).as_nanos() as u64);
+                            }
+                        }
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        error = Some(format!("{:?}: {}", e.code(), e.message()));
+                        break;
+                    }
+                }
+            }
+            let _ = sender.await;
+            (compute, e2e, dropped, error)
+        }));
+    }
+    let mut compute = Vec::new();
+    let mut e2e = Vec::new();
+    let mut r = FixedRate {
+        streams,
+        hz,
+        answers: 0,
+        dropped: 0,
+        errors: 0,
+        first_error: None,
+        compute_p50_us: 0.0,
+        compute_p99_us: 0.0,
+        e2e_p50_us: 0.0,
+        e2e_p99_us: 0.0,
+        e2e_max_us: 0.0,
+    };
+    for t in tasks {
+        match t.await {
+            Ok((c, e, d, err)) => {
+                compute.extend(c);
+                e2e.extend(e);
+                r.dropped += d;
+                if let Some(err) = err {
+                    r.errors += 1;
+                    r.first_error.get_or_insert(err);
+                }
+            }
+            Err(e) => {
+                r.errors += 1;
+                r.first_error.get_or_insert_with(|| format!("stream task failed: {e}"));
+            }
+        }
+    }
+    compute.sort_unstable();
+    e2e.sort_unstable();
+    let us = |ns: u64| ns as f64 / 1e3;
+    r.answers = e2e.len() as u64;
+    r.compute_p50_us = us(quantile(&compute, 0.50));
+    r.compute_p99_us = us(quantile(&compute, 0.99));
+    r.e2e_p50_us = us(quantile(&e2e, 0.50));
+    r.e2e_p99_us = us(quantile(&e2e, 0.99));
+    r.e2e_max_us = us(e2e.last().copied().unwrap_or(0));
+    Ok(r)
 }
