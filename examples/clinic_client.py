@@ -2,7 +2,8 @@
 """A small handmodel client in Python: the calls a clinic's software makes, one function per step.
 
 It creates a patient, builds a hand model from a measured hand length, asks forward and inverse
-kinematics, uploads an IMU calibration recording and applies it (a new model version), records
+kinematics, streams a recorded data-glove trajectory through live kinematics (printing each
+frame's latency), uploads an IMU calibration recording and applies it (a new model version), records
 three therapy sessions and closes them, reads the patient's progress and saves the progress chart
 as an SVG file. Copy it, and keep the functions you need.
 
@@ -293,6 +294,73 @@ def inverse_kinematics(pb, api: Api, version, target):
     return ik
 
 
+def read_glove_trajectory(path: Path):
+    """The frames of a glove recording: (t_s, 24 joint angles in JointId order) per CSV row."""
+    frames = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if not line or line.startswith("#") or line.startswith("t_s"):
+            continue
+        values = [float(x) for x in line.split(",")]
+        frames.append((values[0], values[1:]))
+    return frames
+
+
+def stream_glove(pb, api: Api, version, path: Path, every: int):
+    """Live kinematics: one bidirectional stream for the hand. The first message names the model
+    (resolved once for the whole stream) and what the frames carry; then each glove frame goes
+    out at its recorded time (90 Hz) and its answer, the fingertips of the patient's model, comes
+    back with the frame's seq. The latency printed is the client's: from sending the frame to
+    receiving its answer; the server's own compute time is in the answer."""
+    import threading
+    import time
+
+    frames = read_glove_trajectory(path)
+    sent_at = {}
+    done = threading.Event()
+
+    def requests():
+        yield pb.StreamKinematicsRequest(start=pb.StreamKinematicsStart(
+            model=pb.ModelRef(version=version.name), modality=pb.MODALITY_CIRCULAR,
+            input=pb.STREAM_INPUT_JOINT_ANGLES, include_tips=True))
+        t0 = time.perf_counter()
+        for seq, (t_s, angles) in enumerate(frames):
+            delay = t0 + t_s - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            sent_at[seq] = time.perf_counter()
+            yield pb.StreamKinematicsRequest(frame=pb.StreamFrame(
+                seq=seq, device_time_s=t_s, joint_angles=pb.JointAngleFrame(values_rad=angles)))
+        # Half-close once every answer is in: the server then ends the stream with OK.
+        done.wait(STREAM_TIMEOUT_S)
+
+    latencies, dropped, flagged = [], 0, 0
+    answers = api.kinematics.StreamKinematics(requests(), timeout=STREAM_TIMEOUT_S)
+    for message in answers:
+        if message.HasField("ready"):
+            say("live", f"streaming {len(frames)} glove frames at 90 Hz with {message.ready.model_version}")
+            continue
+        now = time.perf_counter()
+        for a in message.answers:
+            latency_ms = (now - sent_at[a.seq]) * 1e3
+            latencies.append(latency_ms)
+            dropped += a.dropped_frames
+            flagged += a.outside_safe != 0
+            if a.seq % every == 0:
+                x, y, z = a.tip_poses[0:3]  # index tip, hand frame
+                say("live", f"frame {a.seq:3d} t {a.device_time_s:5.3f} s: index tip ({x:.4f}, {y:.4f}, {z:.4f}) m, "
+                            f"latency {latency_ms:.2f} ms (server compute {a.server_compute_s * 1e6:.1f} us)")
+        if len(latencies) + dropped >= len(frames):
+            done.set()
+    done.set()
+    latencies.sort()
+    if len(latencies) + dropped != len(frames):
+        raise RuntimeError(f"{len(latencies)} answers and {dropped} drops for {len(frames)} frames")
+    p50 = latencies[len(latencies) // 2]
+    p99 = latencies[min(len(latencies) - 1, math.ceil(0.99 * len(latencies)) - 1)]
+    say("live", f"{len(latencies)} frames answered, {dropped} dropped, {flagged} outside the safe range: "
+                f"latency p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {latencies[-1]:.2f} ms")
+
+
 def show_out_of_range_refusal(pb, api: Api, version):
     """A pose outside the range of motion is refused with OUT_OF_RANGE, naming the joint and the
     limit; the ErrorInfo reason (JOINT_OUT_OF_ROM) is what a program should test. (Set
@@ -453,6 +521,7 @@ def run(pb, api: Api, args):
     target = next(t for t in fk.tips if t.finger == pb.FINGER_INDEX).pose.position
     inverse_kinematics(pb, api, v1, target)
     show_out_of_range_refusal(pb, api, v1)
+    stream_glove(pb, api, v1, args.glove, args.print_every)
 
     recording = upload_recording(pb, api, patient, args.recording)
     identification = identify_axis(pb, api, recording)
@@ -494,6 +563,9 @@ def parse_args(argv):
     ap.add_argument("--proto-dir", type=Path, default=HERE.parent / "proto", help="the repository's proto/ directory")
     ap.add_argument("--recording", type=Path, default=HERE / "recording_index_pip.jsonl",
                     help="the calibration recording to upload (JSON lines of UploadRecordingRequest chunks)")
+    ap.add_argument("--glove", type=Path, default=HERE / "glove_fist_90hz.csv",
+                    help="the glove trajectory to stream (CSV: t_s and 24 joint angles per row)")
+    ap.add_argument("--print-every", type=int, default=15, help="print every Nth frame's answer and latency")
     ap.add_argument("--reference", default="EXAMPLE-0001", help="the patient's clinic reference")
     ap.add_argument("--hand-length-m", type=float, default=0.185, help="measured hand length, metres")
     ap.add_argument("--chart", type=Path, default=Path("progress.svg"), help="where to save the SVG chart")
@@ -504,6 +576,10 @@ def parse_args(argv):
         ap.error("--tls-client-cert needs --tls-ca")
     if not args.recording.is_file():
         ap.error(f"--recording {args.recording}: no such file")
+    if not args.glove.is_file():
+        ap.error(f"--glove {args.glove}: no such file")
+    if args.print_every < 1:
+        ap.error("--print-every must be >= 1")
     return args
 
 

@@ -1,10 +1,8 @@
 //! `KinematicsService`: FK, IK, their batch forms (answers streamed in chunks) and workspace.
 
-use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
 
-use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
 use super::auth::{KeyWatch, RequestContext, context, key_watch};
@@ -16,7 +14,6 @@ use super::error::{ApiError, ApiResult};
 use super::streams::{Outbound, StreamClock, StreamSlot, answers};
 use super::{AppState, record_patient, rpc};
 use crate::domain::{ClinicId, ModelVersionName, PatientId};
-use crate::kinematics::ik::MAX_ORIENTATION_WEIGHT;
 use crate::kinematics::workspace::{WorkspaceError, WorkspaceOptions, WorkspacePoint, sample_workspace};
 use crate::kinematics::{
     Finger, HandModel, IkOptions, IkSolution, IkStatus, IkTarget, JOINT_COUNT, JointAngles, JointId, Modality,
@@ -29,14 +26,14 @@ use crate::service::models::{ModelRef, inline_model};
 
 /// IK targets farther than this from the hand origin are malformed, not merely unreachable.
 pub const MAX_TARGET_DISTANCE_M: f64 = 1.0;
-/// Largest IK iteration budget a request may ask for.
-pub const MAX_IK_ITERATIONS: u32 = 10_000;
+pub use super::kinematics_options::MAX_IK_ITERATIONS;
+use super::kinematics_options::ik_options;
 
 pub struct Kinematics {
     pub state: Arc<AppState>,
 }
 
-pub(super) type ResultStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+pub(super) use super::kinematics_stream::ResultStream;
 
 /// The model a kinematics request names, and the version name to report ("" when inline).
 /// The request field is always `model`. The version name is reported for `latest` only (the
@@ -342,61 +339,6 @@ fn ik_input(m: &ModalityModel, field: &str, p: Option<&proto::IkProblem>) -> Api
     Ok(IkInput { targets, seed })
 }
 
-pub(super) fn ik_options(o: Option<&proto::IkOptions>) -> ApiResult<IkOptions> {
-    let mut out = IkOptions::default();
-    let Some(o) = o else { return Ok(out) };
-    let positive = |field: &str, v: f64, default: f64| -> ApiResult<f64> {
-        if v == 0.0 {
-            Ok(default)
-        } else if v.is_finite() && v > 0.0 {
-            Ok(v)
-        } else {
-            Err(ApiError::field(
-                field,
-                "OPTION_INVALID",
-                format!("{v} must be finite and positive (0 for the default)"),
-            ))
-        }
-    };
-    out.position_tolerance = positive(
-        "options.position_tolerance_m",
-        o.position_tolerance_m,
-        out.position_tolerance,
-    )?;
-    out.orientation_tolerance = positive(
-        "options.orientation_tolerance_rad",
-        o.orientation_tolerance_rad,
-        out.orientation_tolerance,
-    )?;
-    out.orientation_weight = positive(
-        "options.orientation_weight_m_per_rad",
-        o.orientation_weight_m_per_rad,
-        out.orientation_weight,
-    )?;
-    if out.orientation_weight > MAX_ORIENTATION_WEIGHT {
-        return Err(ApiError::field(
-            "options.orientation_weight_m_per_rad",
-            "OPTION_INVALID",
-            format!(
-                "{} is over the limit of {MAX_ORIENTATION_WEIGHT} m/rad",
-                out.orientation_weight
-            ),
-        ));
-    }
-    match o.max_iterations {
-        0 => {}
-        n if n <= MAX_IK_ITERATIONS => out.max_iterations = n,
-        n => {
-            return Err(ApiError::field(
-                "options.max_iterations",
-                "OPTION_INVALID",
-                format!("{n} is over the limit of {MAX_IK_ITERATIONS}"),
-            ));
-        }
-    }
-    Ok(out)
-}
-
 fn ik_answer(
     model: &HandModel,
     m: &ModalityModel,
@@ -693,7 +635,7 @@ impl KinematicsService for Kinematics {
         .await
     }
 
-    type StreamKinematicsStream = super::kinematics_stream::StreamKinematicsStream;
+    type StreamKinematicsStream = super::kinematics_stream::ResultStream<proto::StreamKinematicsResponse>;
 
     async fn stream_kinematics(
         &self,

@@ -14,17 +14,19 @@
 //! not pay a thread hand-off per frame.
 
 use std::collections::VecDeque;
+use std::pin::Pin;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use nalgebra::UnitQuaternion;
 use tokio::sync::Notify;
-use tonic::{Request, Streaming};
+use tokio_stream::Stream;
+use tonic::{Request, Status, Streaming};
 
 use super::auth::{context, key_watch};
 use super::convert::{finger, joint_to_proto, modality, model_spec, side};
 use super::error::{ApiError, ApiResult};
-use super::kinematics::{ResultStream, ik_options};
+use super::kinematics_options::ik_options;
 use super::streams::{Outbound, StreamClock, answers};
 use super::{AppState, record_patient};
 use crate::domain::{ClinicId, ModelVersionName, PatientId, UnitQuat};
@@ -45,6 +47,9 @@ use crate::sessions::imu::Segment;
 const OUTBOUND_MESSAGES: usize = 4;
 /// Most frame answers in one message (a burst of queued frames is answered in a few messages).
 pub const MAX_ANSWERS_PER_MESSAGE: usize = 256;
+
+/// A streamed answer (the kinematics services' streaming return type).
+pub type ResultStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
 pub type StreamKinematicsStream = ResultStream<proto::StreamKinematicsResponse>;
 

@@ -7,6 +7,7 @@ pub mod clinic;
 pub mod convert;
 pub mod error;
 pub mod kinematics;
+pub mod kinematics_options;
 pub mod kinematics_stream;
 pub mod methods;
 pub mod model_convert;
