@@ -358,6 +358,34 @@ async fn invoke(c: &Client, method: &str, names: &Names, by: ModelBy) -> Result<
                 .into_inner();
             drain(stream).await.map(drop)
         }
+        "StreamKinematics" => {
+            use proto::stream_kinematics_request::Message;
+            let messages = vec![
+                proto::StreamKinematicsRequest {
+                    message: Some(Message::Start(proto::StreamKinematicsStart {
+                        model,
+                        input: proto::StreamInput::JointAngles as i32,
+                        include_tips: true,
+                        ..Default::default()
+                    })),
+                },
+                proto::StreamKinematicsRequest {
+                    message: Some(Message::Frame(proto::StreamFrame {
+                        seq: 0,
+                        device_time_s: 0.0,
+                        input: Some(proto::stream_frame::Input::JointAngles(proto::JointAngleFrame {
+                            values_rad: vec![0.0; 24],
+                        })),
+                    })),
+                },
+            ];
+            let stream = c
+                .kinematics()
+                .stream_kinematics(tokio_stream::iter(messages))
+                .await?
+                .into_inner();
+            drain(stream).await.map(drop)
+        }
         "UploadRecording" => c
             .calibration()
             .upload_recording(tokio_stream::iter(hinge_upload(
@@ -580,6 +608,7 @@ async fn walk_as_another_clinic(other: &Client, owned: &Names) {
         "BatchForwardKinematics",
         "BatchInverseKinematics",
         "Workspace",
+        "StreamKinematics",
         "UploadRecording",
         "GetRecording",
         "ListRecordings",
@@ -1601,6 +1630,7 @@ async fn streams_are_capped_per_clinic() {
         "BatchForwardKinematics",
         "BatchInverseKinematics",
         "Workspace",
+        "StreamKinematics",
         "UploadRecording",
     ] {
         let e = invoke(&a, method, &names, ModelBy::Version)
@@ -1616,6 +1646,7 @@ async fn streams_are_capped_per_clinic() {
         "BatchForwardKinematics",
         "BatchInverseKinematics",
         "Workspace",
+        "StreamKinematics",
         "UploadRecording",
     ] {
         invoke(&b, method, &b_names, ModelBy::Version)
