@@ -17,6 +17,7 @@ pub mod page_token;
 pub mod paging;
 pub mod patients;
 pub mod progress;
+pub mod session_convert;
 pub mod sessions;
 pub mod streams;
 
