@@ -7,6 +7,7 @@ pub mod calibration;
 pub mod clock;
 pub mod error;
 pub mod ingest;
+pub mod live;
 pub mod model_cache;
 pub mod models;
 pub mod progress;
