@@ -182,6 +182,57 @@ pub struct Application {
     auth: Arc<Authenticator>,
     tls: Option<ServerTlsConfig>,
     config: ServeConfig,
+    /// With PostgreSQL: evicts what other replicas deleted (ends with the application).
+    deletions: Option<DeletionTask>,
+}
+
+/// The task of [`evict_deletions`], aborted when dropped.
+struct DeletionTask(Option<tokio::task::JoinHandle<()>>);
+
+impl DeletionTask {
+    /// Aborts the task and waits until it is gone (and its connection back in the pool).
+    async fn stop(mut self) {
+        if let Some(handle) = self.0.take() {
+            handle.abort();
+            let _ = handle.await;
+        }
+    }
+}
+
+impl Drop for DeletionTask {
+    fn drop(&mut self) {
+        if let Some(handle) = &self.0 {
+            handle.abort();
+        }
+    }
+}
+
+/// Drops from this replica's caches what any replica deleted (docs/postgres.md, "Caches"). A
+/// cached model is also checked against the store on every hit and progress lists its sessions
+/// from the store, so this bounds memory, not correctness: a deletion whose notification was
+/// lost (the listening connection dropped) empties both caches instead.
+async fn evict_deletions(mut listener: crate::store::postgres::DeletionListener, state: Arc<AppState>) {
+    use crate::store::postgres::Deletion;
+    loop {
+        match listener.next().await {
+            Ok(Deletion::Patient(patient)) => {
+                state.model_service.forget_patient(patient);
+                state.metrics.forget_patient(patient);
+            }
+            Ok(Deletion::Session { patient, session }) => state.metrics.forget_session(patient, session),
+            Ok(Deletion::Unknown) => {
+                tracing::warn!("deletion notifications may have been missed: emptying the model and metrics caches");
+                state.model_service.forget_all();
+                state.metrics.forget_all();
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "listening for deletions failed: emptying the caches, retrying in 1 s");
+                state.model_service.forget_all();
+                state.metrics.forget_all();
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+        }
+    }
 }
 
 impl Application {
@@ -227,7 +278,11 @@ impl Application {
             patients: store_arc.clone(),
             recordings: store_arc.clone(),
             sessions: store_arc.clone(),
-            model_service: ModelService::new(store_arc, config.model_cache),
+            model_service: match &store {
+                Store::Sqlite(_) => ModelService::new(store_arc, config.model_cache),
+                // Other replicas write this store: a cached model is checked before it is served.
+                Store::Postgres(_) => ModelService::new(store_arc, config.model_cache).checking_cache_hits(),
+            },
             metrics: MetricsCache::default(),
             tokens: PageTokens::new(key),
             limits: Limits {
@@ -242,6 +297,13 @@ impl Application {
             },
             streams: StreamSlots::new(config.max_streams_per_clinic),
         });
+        let deletions = match &store {
+            Store::Sqlite(_) => None,
+            Store::Postgres(pg) => Some(DeletionTask(Some(tokio::spawn(evict_deletions(
+                pg.listen_deletions().await?,
+                state.clone(),
+            ))))),
+        };
         let listener = TcpListener::bind(config.listen)
             .await
             .map_err(|source| StartupError::Bind {
@@ -261,6 +323,7 @@ impl Application {
             auth,
             tls,
             config,
+            deletions,
         })
     }
 
@@ -291,6 +354,7 @@ impl Application {
         let state = self.state;
         let streams = state.streams.clone();
         let store = self.store;
+        let deletions = self.deletions;
         let patients = PatientServiceServer::new(Patients { state: state.clone() }).max_decoding_message_size(max);
         let models = ModelServiceServer::new(Models { state: state.clone() }).max_decoding_message_size(max);
         let calibration =
@@ -348,6 +412,11 @@ impl Application {
                 let _ = stop_rx.await;
                 tokio::time::sleep(grace).await;
             } => tracing::warn!("grace period over; stopping with calls in flight"),
+        }
+        // The listener holds a connection of the store's pool: it goes first (closing a pool
+        // waits for its connections to come back).
+        if let Some(task) = deletions {
+            task.stop().await;
         }
         // Closing the pool checkpoints the WAL into the database file, so a stopped server
         // leaves one self-contained file behind.

@@ -17,6 +17,8 @@
 use handmodel::client::{AuthChannel, BearerAuth};
 use handmodel::config::{Database, ServeConfig};
 use handmodel::proto;
+use handmodel::proto::kinematics_service_client::KinematicsServiceClient;
+use handmodel::proto::model_service_client::ModelServiceClient;
 use handmodel::proto::patient_service_client::PatientServiceClient;
 use handmodel::startup::Application;
 use tonic::Code;
@@ -61,6 +63,19 @@ struct Replica {
 impl Replica {
     fn patients(&self, key: &str) -> PatientServiceClient<AuthChannel> {
         PatientServiceClient::with_interceptor(self.channel.clone(), BearerAuth::new(key).expect("header-safe"))
+    }
+
+    fn models(&self, key: &str) -> ModelServiceClient<AuthChannel> {
+        ModelServiceClient::with_interceptor(self.channel.clone(), BearerAuth::new(key).expect("header-safe"))
+    }
+
+    fn kinematics(&self, key: &str) -> KinematicsServiceClient<AuthChannel> {
+        KinematicsServiceClient::with_interceptor(self.channel.clone(), BearerAuth::new(key).expect("header-safe"))
+    }
+
+    async fn stop(self) {
+        let _ = self.stop.send(());
+        self.server.await.expect("joins").expect("replica stops cleanly");
     }
 }
 
@@ -176,4 +191,96 @@ async fn two_replicas_start_at_once_and_answer_as_one_service() {
         let _ = replica.stop.send(());
         replica.server.await.expect("joins").expect("replica stops cleanly");
     }
+}
+
+/// Two replicas started on a fresh database, and the first clinic's key.
+async fn two_replicas(dir: &std::path::Path) -> Option<(Replica, Replica, String)> {
+    let (owner, app) = fresh_database().await?;
+    let (a, b) = tokio::join!(
+        start(&owner, &app, dir.join("a.key")),
+        start(&owner, &app, dir.join("b.key"))
+    );
+    let written = a
+        .first_key_file
+        .clone()
+        .or_else(|| b.first_key_file.clone())
+        .expect("a key file");
+    let key = std::fs::read_to_string(written).expect("key file").trim().to_owned();
+    Some((a, b, key))
+}
+
+fn fk_request(version: &str) -> proto::ForwardKinematicsRequest {
+    proto::ForwardKinematicsRequest {
+        model: Some(proto::ModelRef {
+            source: Some(proto::model_ref::Source::Version(version.to_owned())),
+        }),
+        modality: 0,
+        input: Some(proto::PoseInput {
+            angles: Some(proto::pose_input::Angles::Q(proto::Coordinates { values: vec![] })),
+        }),
+        clamp: false,
+        include_joint_frames: false,
+        include_joint_angles: false,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_patient_deleted_on_one_replica_is_not_served_from_the_others_model_cache() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let Some((a, b, key)) = two_replicas(dir.path()).await else {
+        return;
+    };
+    for round in 0..3 {
+        let patient = a
+            .patients(&key)
+            .create_patient(proto::CreatePatientRequest {
+                request_id: String::new(),
+                patient: Some(proto::Patient {
+                    clinic_reference: format!("P-cache-{round}"),
+                    ..Default::default()
+                }),
+            })
+            .await
+            .expect("creates")
+            .into_inner();
+        let version = a
+            .models(&key)
+            .create_model_version(proto::CreateModelVersionRequest {
+                parent: patient.name.clone(),
+                request_id: String::new(),
+                spec: Some(proto::ModelSpec {
+                    side: 1,
+                    hand_length_m: 0.185,
+                    ..Default::default()
+                }),
+                changed_by: "replica test".to_owned(),
+                reason: "replica test".to_owned(),
+            })
+            .await
+            .expect("creates a version")
+            .into_inner();
+        // B builds and caches the model (twice: the second is a cache hit).
+        for _ in 0..2 {
+            b.kinematics(&key)
+                .forward_kinematics(fk_request(&version.name))
+                .await
+                .expect("B serves the model");
+        }
+        a.patients(&key)
+            .delete_patient(proto::DeletePatientRequest {
+                name: patient.name.clone(),
+                etag: String::new(),
+            })
+            .await
+            .expect("deletes on A");
+        // At once, before any notification can be counted on: B refuses.
+        let gone = b
+            .kinematics(&key)
+            .forward_kinematics(fk_request(&version.name))
+            .await
+            .expect_err("B must not serve a deleted patient's cached model");
+        assert_eq!(gone.code(), Code::NotFound, "{gone:?}");
+    }
+    a.stop().await;
+    b.stop().await;
 }

@@ -50,6 +50,11 @@ impl ModelCache {
         self.entries.forget(|(p, _)| *p == patient);
     }
 
+    /// Drops everything (after deletions may have gone unheard: see `startup`'s listener).
+    pub fn forget_all(&self) {
+        self.entries.forget(|_| true);
+    }
+
     pub fn len(&self) -> usize {
         self.entries.len()
     }

@@ -35,6 +35,10 @@ pub struct Change {
 pub struct ModelService {
     repo: Arc<dyn ModelRepository>,
     cache: ModelCache,
+    /// Whether a cache hit is checked against the store before it is served: on a store shared
+    /// by replicas, another replica may have deleted the patient (its notification evicts the
+    /// entry here too, but only some time after the delete returned).
+    check_hits: bool,
 }
 
 /// The field of a create request that holds the spec: a spec that does not build is refused
@@ -47,7 +51,15 @@ impl ModelService {
         ModelService {
             repo,
             cache: ModelCache::new(cache_capacity),
+            check_hits: false,
         }
+    }
+
+    /// Checks every cache hit against the store ([`ModelRepository::check_model_version`])
+    /// before serving it: for a store that other replicas write.
+    pub fn checking_cache_hits(mut self) -> ModelService {
+        self.check_hits = true;
+        self
     }
 
     /// The cache of built versions.
@@ -58,6 +70,11 @@ impl ModelService {
     /// Drops a deleted patient's built versions (after the deletion committed).
     pub fn forget_patient(&self, patient: PatientId) {
         self.cache.forget_patient(patient);
+    }
+
+    /// Drops every built version (deletions may have gone unheard).
+    pub fn forget_all(&self) {
+        self.cache.forget_all();
     }
 
     /// Stores the patient's next version of a validated spec, built by the current geometry
@@ -141,6 +158,7 @@ impl ModelService {
         if let Some(m) = self.cache.get(name.patient, name.version)
             && m.clinic == clinic
         {
+            self.check_hit(clinic, name).await?;
             return Ok(m);
         }
         let read_at = self.cache.generation();
@@ -160,11 +178,31 @@ impl ModelService {
                 let name = ModelVersionName { patient, version };
                 // The store answered for this clinic, so the cached build of that version is its
                 // own; a cache miss reads and builds the version once (versions are immutable).
+                // (That answer also checked the patient still exists: no `check_hit` here.)
                 let loaded = match self.cache.get(patient, version) {
                     Some(m) => m,
                     None => self.load(clinic, name).await?,
                 };
                 Ok((loaded, name))
+            }
+        }
+    }
+}
+
+impl ModelService {
+    /// With [`checking_cache_hits`](Self::checking_cache_hits): the store's answer that the
+    /// cached version is still there; a deleted patient's entries go and the error is returned.
+    async fn check_hit(&self, clinic: ClinicId, name: ModelVersionName) -> ServiceResult<()> {
+        if !self.check_hits {
+            return Ok(());
+        }
+        match self.repo.check_model_version(clinic, name.patient, name.version).await {
+            Ok(()) => Ok(()),
+            Err(e) => {
+                if matches!(e, crate::store::StoreError::PatientNotFound(_)) {
+                    self.cache.forget_patient(name.patient);
+                }
+                Err(e.into())
             }
         }
     }

@@ -238,6 +238,13 @@ pub trait ModelRepository: Send + Sync {
         patient: PatientId,
         version: u32,
     ) -> Result<ModelVersionRecord, StoreError>;
+    /// `Ok` when a version read earlier is still stored for the clinic, else the error
+    /// [`get_model_version`](Self::get_model_version) would answer. A replica on a shared store
+    /// asks this before it serves a cached build (another replica may have deleted the patient).
+    /// The default reads the version; a backend may answer more cheaply.
+    async fn check_model_version(&self, clinic: ClinicId, patient: PatientId, version: u32) -> Result<(), StoreError> {
+        self.get_model_version(clinic, patient, version).await.map(|_| ())
+    }
     /// The highest version of one side (`NoModelForSide` when there is none; `PatientNotFound`
     /// when the patient does not exist).
     async fn latest_model_version(

@@ -50,6 +50,11 @@ impl<M> MetricsCache<M> {
         self.entries.forget(|(p, s, _)| (*p, *s) == (patient, session));
     }
 
+    /// Drops everything (after deletions may have gone unheard: see `startup`'s listener).
+    pub fn forget_all(&self) {
+        self.entries.forget(|_| true);
+    }
+
     pub fn len(&self) -> usize {
         self.entries.len()
     }

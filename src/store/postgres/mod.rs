@@ -40,6 +40,9 @@ use super::sqlite::uuid_text;
 use super::{Micros, StoreError};
 use crate::domain::{Caller, ClinicId, PatientId};
 
+pub use deletions::{DELETIONS_CHANNEL, Deletion, DeletionListener};
+
+mod deletions;
 mod models;
 mod patients;
 mod recordings;

@@ -187,6 +187,19 @@ impl ModelRepository for PgStore {
         }
     }
 
+    /// Versions are deleted only with their patient (and a cached version was read once), so
+    /// the patient's row answers: one indexed lookup instead of the version's JSON.
+    async fn check_model_version(&self, clinic: ClinicId, patient: PatientId, _version: u32) -> Result<(), StoreError> {
+        let mut tx = self.begin_clinic(clinic).await?;
+        let exists = patient_exists(&mut *tx, clinic, patient, Lock::None).await?;
+        tx.commit().await?;
+        if exists {
+            Ok(())
+        } else {
+            Err(StoreError::PatientNotFound(patient))
+        }
+    }
+
     async fn latest_model_version(
         &self,
         clinic: ClinicId,

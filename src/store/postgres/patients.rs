@@ -5,7 +5,8 @@ use sqlx::postgres::PgExecutor;
 use uuid::Uuid;
 
 use super::{
-    IdempotentResult, Lock, PgStore, fetch_idempotency_key, insert_audit, insert_idempotency_key, lock_request_id,
+    Deletion, IdempotentResult, Lock, PgStore, deletions, fetch_idempotency_key, insert_audit, insert_idempotency_key,
+    lock_request_id,
 };
 use crate::domain::{Caller, ClinicId, PatientId};
 use crate::store::sqlite::patients::{PatientRow, affected_hands_text, revision_from_db, revision_to_db};
@@ -258,6 +259,7 @@ impl PatientRepository for PgStore {
             .execute(&mut *tx)
             .await?;
         insert_audit(&mut *tx, caller, &id.name(), None, now_micros()).await?;
+        deletions::notify(&mut *tx, Deletion::Patient(id)).await?;
         tx.commit().await?;
         Ok(())
     }

@@ -6,7 +6,8 @@ use sqlx::postgres::PgRow;
 use uuid::Uuid;
 
 use super::{
-    IdempotentResult, Lock, PgStore, begin_create_under_patient, insert_audit, insert_idempotency_key, patient_exists,
+    Deletion, IdempotentResult, Lock, PgStore, begin_create_under_patient, deletions, insert_audit,
+    insert_idempotency_key, patient_exists,
 };
 use crate::domain::{Caller, ClinicId, PatientId, SessionId};
 use crate::progress::SessionMetrics;
@@ -629,6 +630,7 @@ impl SessionRepository for PgStore {
             now_micros(),
         )
         .await?;
+        deletions::notify(&mut *tx, Deletion::Session { patient, session }).await?;
         tx.commit().await?;
         Ok(())
     }
