@@ -193,8 +193,8 @@ async fn two_replicas_start_at_once_and_answer_as_one_service() {
     }
 }
 
-/// Two replicas started on a fresh database, and the first clinic's key.
-async fn two_replicas(dir: &std::path::Path) -> Option<(Replica, Replica, String)> {
+/// Two replicas started on a fresh database, the first clinic's key and the owner URL.
+async fn two_replicas(dir: &std::path::Path) -> Option<(Replica, Replica, String, String)> {
     let (owner, app) = fresh_database().await?;
     let (a, b) = tokio::join!(
         start(&owner, &app, dir.join("a.key")),
@@ -206,7 +206,7 @@ async fn two_replicas(dir: &std::path::Path) -> Option<(Replica, Replica, String
         .or_else(|| b.first_key_file.clone())
         .expect("a key file");
     let key = std::fs::read_to_string(written).expect("key file").trim().to_owned();
-    Some((a, b, key))
+    Some((a, b, key, owner))
 }
 
 fn fk_request(version: &str) -> proto::ForwardKinematicsRequest {
@@ -227,10 +227,14 @@ fn fk_request(version: &str) -> proto::ForwardKinematicsRequest {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_patient_deleted_on_one_replica_is_not_served_from_the_others_model_cache() {
     let dir = tempfile::tempdir().expect("temp dir");
-    let Some((a, b, key)) = two_replicas(dir.path()).await else {
+    let Some((a, b, key, owner)) = two_replicas(dir.path()).await else {
         return;
     };
-    for round in 0..3 {
+    let operator = sqlx::PgPool::connect(&owner).await.expect("owner connects");
+    // Rounds 0-2 delete through A (which notifies B); round 3 deletes the row behind both
+    // replicas' backs, as if B had missed the notification: B must still refuse, because it
+    // checks a cached model against the table before serving it.
+    for round in 0..4 {
         let patient = a
             .patients(&key)
             .create_patient(proto::CreatePatientRequest {
@@ -266,13 +270,23 @@ async fn a_patient_deleted_on_one_replica_is_not_served_from_the_others_model_ca
                 .await
                 .expect("B serves the model");
         }
-        a.patients(&key)
-            .delete_patient(proto::DeletePatientRequest {
-                name: patient.name.clone(),
-                etag: String::new(),
-            })
-            .await
-            .expect("deletes on A");
+        if round < 3 {
+            a.patients(&key)
+                .delete_patient(proto::DeletePatientRequest {
+                    name: patient.name.clone(),
+                    etag: String::new(),
+                })
+                .await
+                .expect("deletes on A");
+        } else {
+            let id = patient.name.trim_start_matches("patients/");
+            let deleted = sqlx::query("DELETE FROM patients WHERE id = $1")
+                .bind(id)
+                .execute(&operator)
+                .await
+                .expect("deletes without a notification");
+            assert_eq!(deleted.rows_affected(), 1);
+        }
         // At once, before any notification can be counted on: B refuses.
         let gone = b
             .kinematics(&key)
@@ -281,6 +295,7 @@ async fn a_patient_deleted_on_one_replica_is_not_served_from_the_others_model_ca
             .expect_err("B must not serve a deleted patient's cached model");
         assert_eq!(gone.code(), Code::NotFound, "{gone:?}");
     }
+    operator.close().await;
     a.stop().await;
     b.stop().await;
 }
