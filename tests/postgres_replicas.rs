@@ -79,11 +79,15 @@ impl Replica {
     }
 }
 
+/// `--key-cache-ttl-ms` of every replica here.
+const KEY_CACHE_TTL_MS: u64 = 300;
+
 async fn start(owner: &str, app: &str, key_file: std::path::PathBuf) -> Replica {
     let mut config = ServeConfig::for_tests(std::path::PathBuf::new());
     config.database = app.parse::<Database>().expect("service URL");
     config.database_owner = Some(owner.parse().expect("owner URL"));
     config.key_file = Some(key_file);
+    config.key_cache_ttl_ms = KEY_CACHE_TTL_MS;
     let built = Application::build(config).await.expect("replica builds");
     let addr = built.addr;
     let first_key_file = built.first_key_file.clone();
@@ -296,6 +300,42 @@ async fn a_patient_deleted_on_one_replica_is_not_served_from_the_others_model_ca
         assert_eq!(gone.code(), Code::NotFound, "{gone:?}");
     }
     operator.close().await;
+    a.stop().await;
+    b.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_key_revoked_on_one_replica_is_refused_by_the_other_within_the_key_cache_ttl() {
+    use handmodel::store::TenancyRepository;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let Some((a, b, key, owner)) = two_replicas(dir.path()).await else {
+        return;
+    };
+    let list = || proto::ListPatientsRequest {
+        page_size: 10,
+        page_token: String::new(),
+    };
+    // Both replicas have the key cached.
+    for replica in [&a, &b] {
+        replica.patients(&key).list_patients(list()).await.expect("key works");
+    }
+    // The operator revokes it (what `handmodel admin revoke-key` does) against the shared store.
+    let store = handmodel::store::postgres::PgStore::connect(&owner, None)
+        .await
+        .expect("operator store");
+    let keys = store.list_api_keys(None).await.expect("keys");
+    assert_eq!(keys.len(), 1);
+    store.revoke_api_key(keys[0].id).await.expect("revokes");
+    store.close().await;
+    tokio::time::sleep(std::time::Duration::from_millis(KEY_CACHE_TTL_MS + 200)).await;
+    for replica in [&a, &b] {
+        let refused = replica
+            .patients(&key)
+            .list_patients(list())
+            .await
+            .expect_err("a revoked key is refused after the key cache TTL");
+        assert_eq!(refused.code(), Code::Unauthenticated, "{refused:?}");
+    }
     a.stop().await;
     b.stop().await;
 }
