@@ -1579,3 +1579,94 @@ async fn postgres_row_level_security_hides_other_clinics_from_the_service_role()
         assert!(read.is_err(), "{table} readable by the service role");
     }
 }
+
+/// Two replicas (two stores on one database) receive the same seq of one session at once: one
+/// stores it, the other is answered `Exists` with the stored chunk, so the service replies with
+/// the replay ack when its content is identical and CHUNK_CONFLICT (ABORTED) when it differs;
+/// nothing is stored twice or interleaved.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn postgres_the_same_seq_from_two_replicas_at_once_is_stored_once() {
+    let Some((owner, app)) = fresh_postgres_database().await else {
+        return;
+    };
+    let (app, owner) = match app {
+        Some(app) => (app, Some(owner)),
+        None => (owner, None),
+    };
+    let a = PgStore::connect_with(app.clone(), owner.clone(), PgStoreOptions::default())
+        .await
+        .unwrap();
+    let b = PgStore::connect_with(app, owner, PgStoreOptions::default())
+        .await
+        .unwrap();
+    sqlx::query("INSERT INTO clinics (id, name, created_at) VALUES ($1, 'test', 0)")
+        .bind(uuid_text(CLINIC))
+        .execute(a.owner_pool())
+        .await
+        .unwrap();
+    let patient = add_patient_with_right_model(&a, "P-1", "a").await;
+    let caller = me();
+    for round in 0..10 {
+        let s = a
+            .start_session(&me(), patient, new_session(round * 1000), None)
+            .await
+            .unwrap()
+            .record
+            .id;
+        // Identical content on both.
+        let (ra, rb) = tokio::join!(
+            a.append_chunk(&caller, patient, s, chunk_at(0, 0.0)),
+            b.append_chunk(&caller, patient, s, chunk_at(0, 0.0))
+        );
+        let mut outcomes = [ra.unwrap(), rb.unwrap()];
+        outcomes.sort_by_key(|o| matches!(o, AppendOutcome::Exists { .. }));
+        assert_eq!(
+            outcomes,
+            [
+                AppendOutcome::Stored {
+                    session_sample_count: 10
+                },
+                AppendOutcome::Exists {
+                    data: chunk_at(0, 0.0).data,
+                    session_sample_count: 10
+                }
+            ],
+            "round {round}"
+        );
+        // Different content for the next seq.
+        let mut different = chunk_at(1, 0.1);
+        different.data = vec![9; 16];
+        let (ra, rb) = tokio::join!(
+            a.append_chunk(&caller, patient, s, chunk_at(1, 0.1)),
+            b.append_chunk(&caller, patient, s, different.clone())
+        );
+        let (ra, rb) = (ra.unwrap(), rb.unwrap());
+        let stored = match (&ra, &rb) {
+            (
+                AppendOutcome::Stored {
+                    session_sample_count: 20,
+                },
+                AppendOutcome::Exists { data, .. },
+            ) => {
+                assert_eq!(data, &chunk_at(1, 0.1).data, "B is shown A's chunk: a conflict");
+                chunk_at(1, 0.1).data
+            }
+            (
+                AppendOutcome::Exists { data, .. },
+                AppendOutcome::Stored {
+                    session_sample_count: 20,
+                },
+            ) => {
+                assert_eq!(data, &different.data, "A is shown B's chunk: a conflict");
+                different.data.clone()
+            }
+            other => panic!("round {round}: one store and one Exists expected, got {other:?}"),
+        };
+        let chunks = a.read_chunks(me().clinic, patient, s, 0, 10).await.unwrap();
+        assert_eq!(chunks, vec![(0, chunk_at(0, 0.0).data), (1, stored)], "round {round}");
+        let record = b.get_session(me().clinic, patient, s).await.unwrap();
+        assert_eq!(record.sample_count, 20, "round {round}");
+    }
+    a.close().await;
+    b.close().await;
+}
