@@ -19,7 +19,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use nalgebra::UnitQuaternion;
-use tokio::sync::Notify;
+use tokio::sync::{Notify, mpsc};
 use tokio_stream::Stream;
 use tonic::{Request, Status, Streaming};
 
@@ -27,16 +27,17 @@ use super::auth::{context, key_watch};
 use super::convert::{finger, joint_to_proto, modality, model_spec, side};
 use super::error::{ApiError, ApiResult};
 use super::kinematics_options::ik_options;
+use super::session_convert::session_name;
 use super::streams::{Outbound, StreamClock, answers};
 use super::{AppState, record_patient};
-use crate::domain::{ClinicId, ModelVersionName, PatientId, UnitQuat};
+use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, SessionName, UnitQuat};
 use crate::kinematics::landmarks::LandmarkLayout;
 use crate::kinematics::{Finger, Frame};
 use crate::proto;
 use crate::proto::stream_kinematics_request::Message;
 use crate::service::live::{
     DEFAULT_MAX_QUEUED_FRAMES, FrameData, LiveAnswer, LiveInput, LiveModel, LiveOutputs, LiveSolver, LiveSpec,
-    MAX_QUEUED_FRAMES, RawFrame, default_fingertip_ik_options,
+    MAX_QUEUED_FRAMES, RawFrame, TEE_CHUNK_AGE, Tee, TeeAck, TeeSample, TeeStream, default_fingertip_ik_options,
 };
 use crate::service::model_cache::LoadedModel;
 use crate::service::models::{ModelRef, inline_model};
@@ -47,6 +48,11 @@ use crate::sessions::imu::Segment;
 const OUTBOUND_MESSAGES: usize = 4;
 /// Most frame answers in one message (a burst of queued frames is answered in a few messages).
 pub const MAX_ANSWERS_PER_MESSAGE: usize = 256;
+/// With a tee: frames held beyond `max_queued_frames` (their answers dropped, still to be
+/// recorded) before the reader stops reading.
+const TEE_EXTRA_FRAMES: usize = 256;
+/// With a tee: worker batches waiting for the recorder before the worker waits.
+const TEE_MESSAGES: usize = 4;
 
 /// A streamed answer (the kinematics services' streaming return type).
 pub type ResultStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
@@ -59,6 +65,8 @@ struct Queued {
     device_time: f64,
     received: Instant,
     data: FrameData,
+    /// Still to be answered (with a tee a frame whose answer is dropped stays, to be recorded).
+    answer: bool,
 }
 
 /// What the reader hands the worker, in the client's order. Frames, the common case, sit in
@@ -80,6 +88,8 @@ struct QueueState {
     items: VecDeque<Item>,
     /// Frames among `items`.
     frames: usize,
+    /// Frames among `items` still to be answered (all of them without a tee).
+    answerable: usize,
     /// Frames dropped since the worker last took frames.
     dropped: u32,
     /// The worker has ended: the reader stops.
@@ -90,7 +100,12 @@ struct QueueState {
 struct Queue {
     state: Mutex<QueueState>,
     ready: Notify,
+    /// Room for the reader again (with a tee).
+    room: Notify,
+    /// Frames still to be answered at most.
     limit: usize,
+    /// With a tee: frames held at most (answered or not); the reader waits for room past it.
+    tee_capacity: Option<usize>,
 }
 
 impl Queue {
@@ -98,27 +113,59 @@ impl Queue {
         self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
-    /// Queues a frame, dropping the oldest waiting frame at the limit. `false` once the worker
-    /// has ended.
+    /// With a tee, waits until the queue has room for a frame (flow control: the reader stops
+    /// reading while recording lags). Returns at once without a tee or once the worker has ended.
+    async fn room(&self) {
+        let Some(capacity) = self.tee_capacity else {
+            return;
+        };
+        loop {
+            let notified = self.room.notified();
+            {
+                let s = self.lock();
+                if s.closed || s.frames < capacity {
+                    return;
+                }
+            }
+            notified.await;
+        }
+    }
+
+    /// Queues a frame, dropping the oldest waiting frame at the limit (with a tee, only its
+    /// answer: the frame stays to be recorded). `false` once the worker has ended.
     fn push_frame(&self, seq: u64, device_time: f64, received: Instant, data: FrameData) -> bool {
         let mut s = self.lock();
         if s.closed {
             return false;
         }
-        if s.frames >= self.limit
-            && let Some(i) = s.items.iter().position(|i| matches!(i, Item::Frame(_)))
-            && s.items.remove(i).is_some()
-        {
-            s.frames -= 1;
-            s.dropped = s.dropped.saturating_add(1);
+        if s.answerable >= self.limit {
+            if self.tee_capacity.is_some() {
+                if let Some(Item::Frame(f)) = s
+                    .items
+                    .iter_mut()
+                    .find(|i| matches!(i, Item::Frame(Queued { answer: true, .. })))
+                {
+                    f.answer = false;
+                    s.answerable -= 1;
+                    s.dropped = s.dropped.saturating_add(1);
+                }
+            } else if let Some(i) = s.items.iter().position(|i| matches!(i, Item::Frame(_)))
+                && s.items.remove(i).is_some()
+            {
+                s.frames -= 1;
+                s.answerable -= 1;
+                s.dropped = s.dropped.saturating_add(1);
+            }
         }
         s.items.push_back(Item::Frame(Queued {
             seq,
             device_time,
             received,
             data,
+            answer: true,
         }));
         s.frames += 1;
+        s.answerable += 1;
         drop(s);
         self.ready.notify_one();
         true
@@ -130,14 +177,17 @@ impl Queue {
             // Past the deadline or with a revoked key nothing more is computed.
             s.items.clear();
             s.frames = 0;
+            s.answerable = 0;
         }
         s.items.push_back(item);
         drop(s);
         self.ready.notify_one();
+        self.room.notify_one();
     }
 
     fn close(&self) {
         self.lock().closed = true;
+        self.room.notify_one();
     }
 }
 
@@ -146,6 +196,7 @@ struct Start {
     model: LiveModel,
     spec: LiveSpec,
     limit: usize,
+    tee: Option<SessionName>,
 }
 
 fn live_model(clinic: ClinicId, r: Option<&proto::ModelRef>) -> ApiResult<LiveModel> {
@@ -181,13 +232,11 @@ fn segment(field: &str, v: i32) -> ApiResult<Segment> {
 }
 
 fn start(clinic: ClinicId, s: &proto::StreamKinematicsStart) -> ApiResult<Start> {
-    if !s.tee_session.is_empty() {
-        return Err(ApiError::Precondition {
-            field: "start.tee_session".to_owned(),
-            code: "TEE_NOT_AVAILABLE",
-            reason: "recording a live stream into a session is not available yet; leave it empty and record with SessionService.RecordSamples".to_owned(),
-        });
-    }
+    let tee = if s.tee_session.is_empty() {
+        None
+    } else {
+        Some(session_name("start.tee_session", &s.tee_session)?)
+    };
     let modality = modality("start.modality", s.modality)?;
     let kind = match proto::StreamInput::try_from(s.input) {
         Ok(proto::StreamInput::Unspecified) => {
@@ -312,6 +361,7 @@ fn start(clinic: ClinicId, s: &proto::StreamKinematicsStart) -> ApiResult<Start>
             ik,
         },
         limit,
+        tee,
     })
 }
 
@@ -324,6 +374,7 @@ fn ready(solver: &LiveSolver, limit: usize, reloaded: bool) -> proto::StreamKine
             reloaded,
         }),
         answers: Vec::new(),
+        recorded: Vec::new(),
     }
 }
 
@@ -343,9 +394,9 @@ pub async fn open(
     };
     let inbound = req.into_inner();
     let (out, answers) = answers(slot, clock.clone(), OUTBOUND_MESSAGES);
-    let clinic = ctx.caller.clinic;
+    let caller = ctx.caller;
     tokio::spawn(async move {
-        let result = run(state, clinic, inbound, clock, &out).await;
+        let result = run(state, caller, inbound, clock, &out).await;
         out.finish("StreamKinematics", result);
     });
     Ok(Box::pin(answers))
@@ -353,7 +404,7 @@ pub async fn open(
 
 async fn run(
     state: Arc<AppState>,
-    clinic: ClinicId,
+    caller: Caller,
     mut inbound: Streaming<proto::StreamKinematicsRequest>,
     clock: StreamClock,
     out: &Outbound<proto::StreamKinematicsResponse>,
@@ -369,26 +420,144 @@ async fn run(
             "the first message of the stream must be a start",
         ));
     };
+    let clinic = caller.clinic;
     let started = Instant::now();
-    let Start { model, spec, limit } = start(clinic, &s)?;
+    let Start {
+        model,
+        spec,
+        limit,
+        tee,
+    } = start(clinic, &s)?;
     let (loaded, version) = model.resolve(&state.model_service, clinic).await?;
+    let tee = match tee {
+        None => None,
+        Some(name) => Some(
+            Tee::open(
+                state.sessions.clone(),
+                &state.model_service,
+                caller,
+                name,
+                state.limits.max_samples_per_chunk,
+                TeeStream {
+                    model: &loaded,
+                    version: version.as_ref(),
+                    input: &spec.input,
+                },
+            )
+            .await?,
+        ),
+    };
     let solver = LiveSolver::new(loaded, version, spec.clone())?;
     if !out.send(ready(&solver, limit, false)).await? {
         return Ok(());
     }
+    let tee_capacity = tee.as_ref().map(|_| limit + TEE_EXTRA_FRAMES);
     let queue = Arc::new(Queue {
         state: Mutex::new(QueueState {
-            items: VecDeque::with_capacity(limit + 4),
+            items: VecDeque::with_capacity(tee_capacity.unwrap_or(limit) + 4),
             ..QueueState::default()
         }),
         ready: Notify::new(),
+        room: Notify::new(),
         limit,
+        tee_capacity,
     });
     let reader = tokio::spawn(read(state, clinic, inbound, clock, queue.clone(), model, spec));
-    let result = work(solver, &queue, out, started, limit).await;
+    let result = match tee {
+        None => work(solver, &queue, out, started, limit, None).await,
+        Some(tee) => {
+            let (tx, rx) = mpsc::channel(TEE_MESSAGES);
+            let worker = work(solver, &queue, out, started, limit, Some(tx));
+            let recorder = record(tee, rx, out);
+            tokio::pin!(worker, recorder);
+            let mut worked: Option<ApiResult<()>> = None;
+            loop {
+                tokio::select! {
+                    w = &mut worker, if worked.is_none() => {
+                        if let Err(e @ (ApiError::DeadlineExceeded | ApiError::Unauthenticated(_))) = w {
+                            // Nothing more is written past the deadline or with a revoked key.
+                            break Err(e);
+                        }
+                        worked = Some(w);
+                    }
+                    r = &mut recorder => {
+                        // The recorder ends after the worker (its channel closed) or on an error.
+                        break r.and(worked.unwrap_or(Ok(())));
+                    }
+                }
+            }
+        }
+    };
     queue.close();
     reader.abort();
     result
+}
+
+/// Records the worker's solved frames into the tee's session: chunks of up to
+/// [`crate::service::live::TEE_FRAMES_PER_CHUNK`] frames, committed when full, when the oldest
+/// pending frame is [`TEE_CHUNK_AGE`] old or when the worker ends; each commit acknowledged in the
+/// answer stream. A full channel stops the worker (flow control, nothing is dropped).
+async fn record(
+    mut tee: Tee,
+    mut rx: mpsc::Receiver<Vec<TeeSample>>,
+    out: &Outbound<proto::StreamKinematicsResponse>,
+) -> ApiResult<()> {
+    let mut acks = Vec::new();
+    let mut oldest: Option<tokio::time::Instant> = None;
+    loop {
+        let next = match oldest {
+            None => rx.recv().await,
+            Some(at) => match tokio::time::timeout_at(at + TEE_CHUNK_AGE, rx.recv()).await {
+                Ok(next) => next,
+                Err(_) => {
+                    tee.flush(&mut acks).await?;
+                    oldest = None;
+                    send_acks(out, &mut acks).await?;
+                    continue;
+                }
+            },
+        };
+        let Some(samples) = next else {
+            tee.flush(&mut acks).await?;
+            send_acks(out, &mut acks).await?;
+            return Ok(());
+        };
+        for sample in samples {
+            tee.push(sample, &mut acks).await?;
+        }
+        if tee.pending() == 0 {
+            oldest = None;
+        } else if oldest.is_none() {
+            oldest = Some(tokio::time::Instant::now());
+        }
+        send_acks(out, &mut acks).await?;
+    }
+}
+
+async fn send_acks(out: &Outbound<proto::StreamKinematicsResponse>, acks: &mut Vec<TeeAck>) -> ApiResult<()> {
+    if acks.is_empty() {
+        return Ok(());
+    }
+    let recorded = acks
+        .drain(..)
+        .map(|a| proto::StreamTeeAck {
+            chunk_seq: a.chunk_seq,
+            first_frame_seq: a.first_frame_seq,
+            last_frame_seq: a.last_frame_seq,
+            frames: a.frames,
+            replayed: a.replayed,
+            session_sample_count: a.session_sample_count,
+            outside_anatomical: a.outside_anatomical,
+            outside_safe: a.outside_safe,
+        })
+        .collect();
+    out.send(proto::StreamKinematicsResponse {
+        ready: None,
+        answers: Vec::new(),
+        recorded,
+    })
+    .await?;
+    Ok(())
 }
 
 /// Converts and queues the client's messages until its stream ends or fails.
@@ -401,8 +570,12 @@ async fn read(
     model: LiveModel,
     spec: LiveSpec,
 ) {
+    let tee = queue.tee_capacity.is_some();
     let mut last_seq: Option<u64> = None;
+    let mut last_time: Option<f64> = None;
     let end = loop {
+        // With a tee, nothing more is read while the queue is full (recording lags).
+        queue.room().await;
         let message = match clock.next(&mut inbound).await {
             Ok(None) => break Ok(()),
             Ok(Some(Ok(m))) => m,
@@ -412,9 +585,10 @@ async fn read(
         match message.message {
             Some(Message::Frame(f)) => {
                 let received = Instant::now();
-                match frame(&spec, &f, last_seq) {
+                match frame(&spec, &f, last_seq, tee.then_some(last_time).flatten()) {
                     Ok(data) => {
                         last_seq = Some(f.seq);
+                        last_time = Some(f.device_time_s);
                         if !queue.push_frame(f.seq, f.device_time_s, received, data) {
                             return;
                         }
@@ -445,7 +619,14 @@ async fn read(
     queue.push(Item::End(end));
 }
 
-fn frame(spec: &LiveSpec, f: &proto::StreamFrame, last_seq: Option<u64>) -> ApiResult<FrameData> {
+/// One frame, checked; `last_time` (with a tee) is the previous frame's device time, which this
+/// one's must follow.
+fn frame(
+    spec: &LiveSpec,
+    f: &proto::StreamFrame,
+    last_seq: Option<u64>,
+    last_time: Option<f64>,
+) -> ApiResult<FrameData> {
     use proto::stream_frame::Input;
     if let Some(last) = last_seq
         && f.seq <= last
@@ -461,6 +642,18 @@ fn frame(spec: &LiveSpec, f: &proto::StreamFrame, last_seq: Option<u64>) -> ApiR
             "frame.device_time_s",
             "VALUE_NOT_FINITE",
             format!("{} is not finite", f.device_time_s),
+        ));
+    }
+    if let Some(last) = last_time
+        && f.device_time_s <= last
+    {
+        return Err(ApiError::field(
+            "frame.device_time_s",
+            "TIME_NOT_INCREASING",
+            format!(
+                "{} s is not after the previous frame's {last} s (a tee records it as a sample time)",
+                f.device_time_s
+            ),
         ));
     }
     let raw = match &f.input {
@@ -490,6 +683,8 @@ struct Solved {
     started: Instant,
     compute: f64,
     dropped: u32,
+    /// Answered (else only recorded: its answer was dropped).
+    wanted: bool,
     answer: LiveAnswer,
 }
 
@@ -522,6 +717,7 @@ fn solve_batch(batch: &mut Batch, first_dropped: u32, deadline: Option<Instant>)
             started: now,
             compute: 0.0,
             dropped: 0,
+            wanted: true,
             answer: LiveAnswer::default(),
         });
     }
@@ -537,6 +733,7 @@ fn solve_batch(batch: &mut Batch, first_dropped: u32, deadline: Option<Instant>)
         s.started = started;
         s.compute = started.elapsed().as_secs_f64();
         s.dropped = if k == 0 { first_dropped } else { 0 };
+        s.wanted = f.answer;
         *count = k + 1;
     }
     Ok(())
@@ -549,6 +746,7 @@ async fn work(
     out: &Outbound<proto::StreamKinematicsResponse>,
     started: Instant,
     limit: usize,
+    tee: Option<mpsc::Sender<Vec<TeeSample>>>,
 ) -> ApiResult<()> {
     let inline = matches!(solver.spec().input, LiveInput::JointAngles | LiveInput::Imu(_));
     let outputs = solver.spec().outputs;
@@ -559,6 +757,8 @@ async fn work(
         count: 0,
     });
     let mut dropped_total: u64 = 0;
+    // Answers dropped and not yet reported (with a tee, a batch may answer none of its frames).
+    let mut carried: u32 = 0;
     loop {
         // Take the frames at the head of the queue, or the item after them.
         let (dropped, next) = loop {
@@ -571,8 +771,14 @@ async fn work(
                 while b.frames.len() < MAX_ANSWERS_PER_MESSAGE && matches!(s.items.front(), Some(Item::Frame(_))) {
                     if let Some(Item::Frame(f)) = s.items.pop_front() {
                         s.frames -= 1;
+                        if f.answer {
+                            s.answerable -= 1;
+                        }
                         b.frames.push(f);
                     }
+                }
+                if !b.frames.is_empty() {
+                    queue.room.notify_one();
                 }
                 let next = if b.frames.is_empty() { s.items.pop_front() } else { None };
                 if !b.frames.is_empty() || next.is_some() {
@@ -622,16 +828,41 @@ async fn work(
         let Some(b) = batch.as_mut() else {
             return Err(ApiError::internal("live stream worker", "the batch was lost"));
         };
+        // Every frame solved is recorded (answered or not), before its answer waits for the client.
+        if let Some(tx) = &tee
+            && b.count > 0
+        {
+            let samples = b.solved[..b.count]
+                .iter()
+                .map(|s| TeeSample {
+                    seq: s.seq,
+                    t_s: s.device_time,
+                    theta: s.answer.theta,
+                })
+                .collect();
+            if tx.send(samples).await.is_err() {
+                // The recorder has ended (with its error).
+                return Ok(());
+            }
+        }
         // The answers of the frames solved before an error go out first.
         let mut answers = Vec::with_capacity(b.count);
-        for s in &b.solved[..b.count] {
+        for s in &mut b.solved[..b.count] {
             dropped_total += u64::from(s.dropped);
-            answers.push(answer_to_proto(s, outputs, started, dropped_total));
+            carried = carried.saturating_add(s.dropped);
+            if s.wanted {
+                s.dropped = std::mem::take(&mut carried);
+                answers.push(answer_to_proto(s, outputs, started, dropped_total));
+            }
         }
         b.frames.clear();
         if !answers.is_empty()
             && !out
-                .send(proto::StreamKinematicsResponse { ready: None, answers })
+                .send(proto::StreamKinematicsResponse {
+                    ready: None,
+                    answers,
+                    recorded: Vec::new(),
+                })
                 .await?
         {
             return Ok(());

@@ -18,17 +18,20 @@ use std::time::Duration;
 use nalgebra::{UnitQuaternion, Vector3};
 
 use super::error::{ServiceError, ServiceResult};
+use super::ingest::{Chunk, IngestSession};
 use super::model_cache::LoadedModel;
 use super::models::{ModelRef, ModelService};
-use crate::domain::{ClinicId, ModelVersionName, QuaternionError, UnitQuat};
+use crate::domain::{Caller, ClinicId, ModelVersionName, QuaternionError, SessionName, UnitQuat};
 use crate::kinematics::fk::HandPose;
 use crate::kinematics::landmarks::{FitStart, LandmarkError, LandmarkFitter, LandmarkLayout, MAX_LANDMARKS};
 use crate::kinematics::{
     Finger, Frame, HandModel, IkOptions, IkStatus, IkTarget, JOINT_COUNT, JointAngles, JointId, MAX_COORDINATES,
     Modality,
 };
+use crate::sessions::chunk::{self, ChunkData};
 use crate::sessions::imu::{ImuLayout, MAX_SENSORS, Segment};
-use crate::sessions::samples::{derivation_order, limit_flags};
+use crate::sessions::samples::{SampleKind, derivation_order, limit_flags};
+use crate::store::{SessionRepository, StoreError};
 
 /// Unprocessed frames a stream holds unless its start asks otherwise.
 pub const DEFAULT_MAX_QUEUED_FRAMES: usize = 64;
@@ -659,6 +662,289 @@ fn skeleton_error(e: LandmarkError) -> ServiceError {
 /// A duration as seconds (for the answers' timings).
 pub fn seconds(d: Duration) -> f64 {
     d.as_secs_f64()
+}
+
+/// Frames in one tee chunk at most.
+pub const TEE_FRAMES_PER_CHUNK: usize = 64;
+/// A tee chunk is written at the latest this long after its first frame arrived.
+pub const TEE_CHUNK_AGE: Duration = Duration::from_millis(100);
+
+/// What a tee records from: the stream's model (and its stored version) and its input kind.
+#[derive(Clone, Copy)]
+pub struct TeeStream<'a> {
+    pub model: &'a LoadedModel,
+    pub version: Option<&'a ModelVersionName>,
+    pub input: &'a LiveInput,
+}
+
+/// One frame to record: its seq, its device time (the sample's time) and its joint angles.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TeeSample {
+    pub seq: u64,
+    pub t_s: f64,
+    pub theta: JointAngles,
+}
+
+/// A committed (or replayed) run of frames: which session chunk holds them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TeeAck {
+    pub chunk_seq: u64,
+    pub first_frame_seq: u64,
+    pub last_frame_seq: u64,
+    pub frames: u32,
+    pub replayed: bool,
+    pub session_sample_count: u64,
+    pub outside_anatomical: u32,
+    pub outside_safe: u32,
+}
+
+/// Resent frames matched against one stored chunk, not yet acknowledged.
+struct ReplayRun {
+    chunk_seq: u64,
+    data: ChunkData,
+    /// (first, last, frames, outside_anatomical, outside_safe) of the run, once it has a frame.
+    run: Option<(u64, u64, u32, u32, u32)>,
+}
+
+/// The tee of a live stream into an open session of the same patient and side: frames grouped
+/// into chunks of at most [`TEE_FRAMES_PER_CHUNK`] and recorded through [`IngestSession`] (the
+/// same checks, group commit and commit-before-ack as RecordSamples).
+///
+/// The seq -> chunk mapping: the frames recorded by this stream go, in order, into the
+/// session's next chunk seqs; a chunk holds consecutive frames and closes when full, when the
+/// caller flushes it (its age, the stream's end). A frame at or before the session's last sample
+/// stored when the tee opened is a resend after a reconnect: it is matched by its time against
+/// the stored chunk that holds it and acknowledged as replayed with that chunk's seq, so any
+/// resend of acknowledged frames is an idempotent replay whatever chunks the first recording
+/// made.
+pub struct Tee {
+    ingest: IngestSession,
+    sessions: Arc<dyn SessionRepository>,
+    clinic: ClinicId,
+    /// Resent frames must be bit for bit the stored samples (measured joint angles); derived
+    /// angles (IK, IMU, fits) keep their first recording.
+    exact: bool,
+    max_frames: usize,
+    /// The session's last stored sample time when the tee opened: frames up to it are resends.
+    stored_until: Option<f64>,
+    replay: Option<ReplayRun>,
+    pending: Vec<TeeSample>,
+}
+
+impl Tee {
+    /// Opens the clinic's session `name` as the tee of `stream`. Refused (field "start.tee_session") unless the session is open, of the model's
+    /// patient and side, and records joint angles.
+    pub async fn open(
+        sessions: Arc<dyn SessionRepository>,
+        models: &ModelService,
+        caller: Caller,
+        name: SessionName,
+        max_samples_per_chunk: usize,
+        stream: TeeStream<'_>,
+    ) -> ServiceResult<Tee> {
+        let TeeStream {
+            model: stream_model,
+            version: stream_version,
+            input,
+        } = stream;
+        const FIELD: &str = "start.tee_session";
+        let precondition = |code: &'static str, reason: String| ServiceError::Precondition {
+            field: FIELD.to_owned(),
+            code,
+            reason,
+        };
+        let Some(version) = stream_version else {
+            return Err(precondition(
+                "PATIENT_MISMATCH",
+                "an inline model has no patient: tee with a stored model version".to_owned(),
+            ));
+        };
+        let ingest = IngestSession::open(sessions.clone(), models, caller, name, max_samples_per_chunk).await?;
+        let record = ingest.record();
+        if record.closed {
+            return Err(precondition(
+                "SESSION_CLOSED",
+                format!("session {} is closed", record.id),
+            ));
+        }
+        if name.patient != version.patient {
+            return Err(precondition(
+                "PATIENT_MISMATCH",
+                format!(
+                    "the session is patient {}'s, the stream's model patient {}'s",
+                    name.patient, version.patient
+                ),
+            ));
+        }
+        let side = stream_model.model.side();
+        if record.side != side {
+            return Err(precondition(
+                "SIDE_MISMATCH",
+                format!(
+                    "the session records the {} hand, the stream's model is the {side} hand",
+                    record.side
+                ),
+            ));
+        }
+        if record.layout.kind != SampleKind::JointAngles {
+            return Err(precondition(
+                "SAMPLE_LAYOUT_MISMATCH",
+                format!(
+                    "the session records {:?} samples; a stream records joint angles (start a JOINT_ANGLES session)",
+                    record.layout.kind
+                ),
+            ));
+        }
+        let stored_until = record.last_t_s;
+        Ok(Tee {
+            ingest,
+            sessions,
+            clinic: caller.clinic,
+            exact: matches!(input, LiveInput::JointAngles),
+            max_frames: TEE_FRAMES_PER_CHUNK.min(max_samples_per_chunk).max(1),
+            stored_until,
+            replay: None,
+            pending: Vec::with_capacity(TEE_FRAMES_PER_CHUNK),
+        })
+    }
+
+    /// Frames waiting for their chunk's commit.
+    pub fn pending(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Records one frame: the acks of what this committed or replayed (a full chunk, a finished
+    /// replay run), in order, added to `acks`.
+    pub async fn push(&mut self, sample: TeeSample, acks: &mut Vec<TeeAck>) -> ServiceResult<()> {
+        if self.stored_until.is_some_and(|until| sample.t_s <= until) {
+            return self.replayed(sample, acks).await;
+        }
+        self.end_replay(acks);
+        self.pending.push(sample);
+        if self.pending.len() >= self.max_frames {
+            self.flush(acks).await?;
+        }
+        Ok(())
+    }
+
+    /// Commits the pending frames as one chunk (and acknowledges a replay run).
+    pub async fn flush(&mut self, acks: &mut Vec<TeeAck>) -> ServiceResult<()> {
+        self.end_replay(acks);
+        let (Some(first), Some(last)) = (self.pending.first().copied(), self.pending.last().copied()) else {
+            return Ok(());
+        };
+        let n = self.pending.len();
+        let mut t_s = Vec::with_capacity(n);
+        let mut values = Vec::with_capacity(n * JOINT_COUNT);
+        for s in self.pending.drain(..) {
+            t_s.push(s.t_s);
+            values.extend_from_slice(&s.theta.0);
+        }
+        let chunk = Chunk {
+            seq: self.ingest.record().next_seq,
+            t_s,
+            values,
+        };
+        let ack = self.ingest.append_one(chunk).await?;
+        acks.push(TeeAck {
+            chunk_seq: ack.seq,
+            first_frame_seq: first.seq,
+            last_frame_seq: last.seq,
+            frames: n as u32,
+            replayed: ack.replayed,
+            session_sample_count: ack.session_sample_count,
+            outside_anatomical: ack.outside_anatomical,
+            outside_safe: ack.outside_safe,
+        });
+        Ok(())
+    }
+
+    fn end_replay(&mut self, acks: &mut Vec<TeeAck>) {
+        if let Some(r) = self.replay.as_mut()
+            && let Some((first, last, frames, anatomical, safe)) = r.run.take()
+        {
+            acks.push(TeeAck {
+                chunk_seq: r.chunk_seq,
+                first_frame_seq: first,
+                last_frame_seq: last,
+                frames,
+                replayed: true,
+                session_sample_count: self.ingest.record().sample_count,
+                outside_anatomical: anatomical,
+                outside_safe: safe,
+            });
+        }
+    }
+
+    /// A resent frame: found in the stored chunk that holds its time, never stored again.
+    async fn replayed(&mut self, sample: TeeSample, acks: &mut Vec<TeeAck>) -> ServiceResult<()> {
+        let conflict = |reason: String| ServiceError::Conflict {
+            field: "frame".to_owned(),
+            code: "CHUNK_CONFLICT",
+            reason,
+        };
+        let holds = |d: &ChunkData| {
+            d.t.first().is_some_and(|t0| *t0 <= sample.t_s) && d.t.last().is_some_and(|t1| sample.t_s <= *t1)
+        };
+        if !self.replay.as_ref().is_some_and(|r| holds(&r.data)) {
+            self.end_replay(acks);
+            // Resends start near the end: search the stored chunks backwards.
+            let name = self.ingest.name();
+            let mut seq = self.ingest.record().next_seq;
+            let mut found = None;
+            while let Some(s) = seq.checked_sub(1) {
+                seq = s;
+                let stored = self
+                    .sessions
+                    .get_chunk(self.clinic, name.patient, name.session, s)
+                    .await?
+                    .ok_or_else(|| StoreError::Corrupt(format!("session {} lacks chunk {s}", name.session)))?;
+                let data = chunk::decode(&stored).map_err(|e| StoreError::Corrupt(format!("chunk {s}: {e}")))?;
+                if data.t.first().is_some_and(|t0| *t0 <= sample.t_s) {
+                    found = Some(ReplayRun {
+                        chunk_seq: s,
+                        data,
+                        run: None,
+                    });
+                    break;
+                }
+            }
+            self.replay = found;
+        }
+        let Some(r) = self.replay.as_mut() else {
+            return Err(conflict(format!(
+                "frame {} at {} s is before every stored sample of the session",
+                sample.seq, sample.t_s
+            )));
+        };
+        let Some(i) = r.data.t.iter().position(|t| t.to_bits() == sample.t_s.to_bits()) else {
+            return Err(conflict(format!(
+                "frame {} at {} s is at or before the session's last stored sample but matches none",
+                sample.seq, sample.t_s
+            )));
+        };
+        if self.exact {
+            let stored = r.data.values.get(i * JOINT_COUNT..(i + 1) * JOINT_COUNT);
+            let same = stored.is_some_and(|v| {
+                v.iter()
+                    .zip(sample.theta.0.iter())
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+            });
+            if !same {
+                return Err(conflict(format!(
+                    "frame {} at {} s was stored before with other joint angles (chunk {})",
+                    sample.seq, sample.t_s, r.chunk_seq
+                )));
+            }
+        }
+        let anatomical = u32::from(r.data.outside_anatomical.get(i).is_some_and(|m| *m != 0));
+        let safe = u32::from(r.data.outside_safe.get(i).is_some_and(|m| *m != 0));
+        r.run = Some(match r.run {
+            None => (sample.seq, sample.seq, 1, anatomical, safe),
+            Some((first, _, n, a, s)) => (first, sample.seq, n + 1, a + anatomical, s + safe),
+        });
+        Ok(())
+    }
 }
 
 #[cfg(test)]

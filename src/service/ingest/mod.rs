@@ -20,11 +20,12 @@ pub mod open;
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use crate::domain::{Caller, SessionName};
+use crate::service::model_cache::LoadedModel;
 use crate::service::models::ModelService;
 use crate::service::{ServiceError, ServiceResult};
 use crate::sessions::chunk::{self, ChunkData};
 use crate::sessions::samples::{SampleConverter, SampleKind};
-use crate::store::{AppendOutcome, NewChunk, SessionRepository, StoreError};
+use crate::store::{AppendOutcome, NewChunk, SessionRecord, SessionRepository, StoreError};
 use errors::{chunk_conflict, layout_error, sample_error};
 use open::OpenSession;
 
@@ -136,6 +137,17 @@ impl IngestSession {
     /// Values per sample of this session.
     pub fn sample_width(&self) -> u32 {
         self.open.record.sample_width
+    }
+
+    /// What this handle knows of the stored session (its seq and sample count follow its own
+    /// commits).
+    pub fn record(&self) -> &SessionRecord {
+        &self.open.record
+    }
+
+    /// The model the session records with.
+    pub fn loaded(&self) -> &Arc<LoadedModel> {
+        &self.open.loaded
     }
 
     /// One chunk in its own transaction (or replayed).
