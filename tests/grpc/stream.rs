@@ -526,9 +526,9 @@ async fn bad_starts_and_bad_frames_end_the_stream_with_the_field_and_reason() {
                 tee_session: format!("{patient}/sessions/00000000-0000-4000-8000-000000000000"),
                 ..base()
             },
-            Code::FailedPrecondition,
-            "start.tee_session",
-            "TEE_NOT_AVAILABLE",
+            Code::NotFound,
+            "00000000-0000-4000-8000-000000000000",
+            "SESSION_NOT_FOUND",
         ),
         (
             proto::StreamKinematicsStart {
@@ -662,4 +662,320 @@ async fn a_revoked_key_ends_its_live_stream() {
     assert!(revoked.elapsed() < Duration::from_secs(10), "ended by the revocation");
     drop(tx);
     store.close().await;
+}
+
+/// Everything a stream answers until it ends OK: the frame answers and the tee's acks.
+async fn drain(answers: &mut Answers) -> (Vec<proto::StreamFrameAnswer>, Vec<proto::StreamTeeAck>) {
+    let (mut frames, mut acks) = (Vec::new(), Vec::new());
+    while let Some(m) = tokio::time::timeout(Duration::from_secs(60), answers.message())
+        .await
+        .expect("in time")
+        .expect("no error")
+    {
+        assert!(m.ready.is_none(), "no ready after the start: {m:?}");
+        assert!(m.answers.is_empty() != m.recorded.is_empty(), "answers or acks: {m:?}");
+        frames.extend(m.answers);
+        acks.extend(m.recorded);
+    }
+    (frames, acks)
+}
+
+/// A JOINT_ANGLES session of `patient`'s right hand.
+async fn joint_session(app: &TestApp, patient: &str) -> String {
+    app.start_session(start_request(patient, KIND_JOINT_ANGLES)).await.name
+}
+
+/// The session's stored samples: (t_s, the 24 joint angles of each sample as stored).
+async fn stored(app: &TestApp, session: &str) -> (Vec<f64>, Vec<f64>) {
+    let mut chunks = app
+        .sessions()
+        .stream_session_samples(proto::StreamSessionSamplesRequest {
+            name: session.to_owned(),
+            from_seq: 0,
+        })
+        .await
+        .expect("the samples")
+        .into_inner();
+    let (mut t, mut values) = (Vec::new(), Vec::new());
+    let mut seq = 0;
+    while let Some(c) = chunks.message().await.expect("a chunk") {
+        assert_eq!(c.seq, seq, "chunks in seq order");
+        seq += 1;
+        assert!(c.t_s.len() <= 64, "a tee chunk holds 64 frames at most");
+        t.extend(c.t_s);
+        values.extend(c.values);
+    }
+    (t, values)
+}
+
+/// The acks cover the frames `seqs` in order, new chunks at consecutive chunk seqs from `first_chunk`.
+#[track_caller]
+fn acks_cover(acks: &[proto::StreamTeeAck], seqs: &[u64], first_chunk: u64) {
+    let mut covered = Vec::new();
+    let mut chunk = first_chunk;
+    for a in acks.iter().filter(|a| !a.replayed) {
+        assert_eq!(a.chunk_seq, chunk, "{a:?}");
+        chunk += 1;
+        let run: Vec<u64> = seqs
+            .iter()
+            .copied()
+            .filter(|s| (a.first_frame_seq..=a.last_frame_seq).contains(s))
+            .collect();
+        assert_eq!(run.len(), a.frames as usize, "{a:?}");
+        covered.extend(run);
+    }
+    assert_eq!(covered, seqs, "every frame acknowledged once, in order");
+}
+
+#[tokio::test]
+async fn teed_landmark_frames_are_recorded_as_the_fitted_joint_angles() {
+    let app = TestApp::spawn().await;
+    let (patient, _, model) = patient_with_model(&app, "L-0021", 0.18).await;
+    let session = joint_session(&app, &patient).await;
+    let mut first = start(latest(&patient), proto::StreamInput::MediapipeHands);
+    first.tee_session = session.clone();
+    first.max_queued_frames = 4096;
+    let (tx, mut answers) = open(&app, first).await;
+    ready(&mut answers).await;
+    let tracker = nalgebra::Isometry3::identity();
+    let n = 150u64;
+    for k in 0..n {
+        let (_, theta) = pose(&model, 0.05 * k as f64);
+        let points = skeleton(&model, LandmarkLayout::MediaPipeHands, &theta, &tracker, 1.0);
+        tx.send(frame(
+            k,
+            Input::Skeleton(proto::SkeletonFrame {
+                points,
+                weights: Vec::new(),
+            }),
+        ))
+        .await
+        .unwrap();
+    }
+    drop(tx);
+    let (frames, acks) = drain(&mut answers).await;
+    assert_eq!(frames.len() as u64, n, "nothing dropped with a queue of 4,096");
+    let seqs: Vec<u64> = (0..n).collect();
+    acks_cover(&acks, &seqs, 0);
+    assert_eq!(acks.last().map(|a| a.session_sample_count), Some(n));
+
+    let (t, values) = stored(&app, &session).await;
+    let expected_t: Vec<f64> = (0..n).map(|k| k as f64 / 90.0).collect();
+    assert_eq!(t, expected_t, "the device times are the sample times");
+    let expected: Vec<f64> = frames.iter().flat_map(|a| a.joint_angles_rad.clone()).collect();
+    assert_eq!(values.len(), n as usize * JOINTS);
+    assert!(
+        values.iter().zip(&expected).all(|(a, b)| a.to_bits() == b.to_bits()),
+        "the session holds the stream's fitted angles bit for bit"
+    );
+    let s = app.get_session(&session).await;
+    assert_eq!(s.sample_count, n);
+}
+
+#[tokio::test]
+async fn a_teed_flood_into_a_tiny_queue_drops_answers_but_records_every_frame() {
+    let app = TestApp::spawn().await;
+    let (patient, _, model) = patient_with_model(&app, "L-0022", 0.18).await;
+    let session = joint_session(&app, &patient).await;
+    let mut first = start(latest(&patient), proto::StreamInput::MediapipeHands);
+    first.tee_session = session.clone();
+    first.max_queued_frames = 2;
+    let (tx, mut answers) = open(&app, first).await;
+    ready(&mut answers).await;
+    let tracker = nalgebra::Isometry3::identity();
+    let n = 1500u64;
+    let frames: Vec<_> = (0..n)
+        .map(|k| {
+            let (_, theta) = pose(&model, 0.7 * k as f64);
+            let points = skeleton(&model, LandmarkLayout::MediaPipeHands, &theta, &tracker, 1.0);
+            frame(
+                k,
+                Input::Skeleton(proto::SkeletonFrame {
+                    points,
+                    weights: Vec::new(),
+                }),
+            )
+        })
+        .collect();
+    let sender = tokio::spawn(async move {
+        for f in frames {
+            tx.send(f).await.unwrap();
+        }
+    });
+    let (answered, acks) = drain(&mut answers).await;
+    sender.await.unwrap();
+    let mut dropped = 0u64;
+    for a in &answered {
+        dropped += u64::from(a.dropped_frames);
+        assert_eq!(a.dropped_total, dropped);
+    }
+    assert!(answered.windows(2).all(|w| w[0].seq < w[1].seq), "seq order");
+    assert_eq!(answered.len() as u64 + dropped, n, "every frame answered or counted");
+    assert!(dropped > 0, "a flood of slow fits into a queue of 2 drops answers");
+    let seqs: Vec<u64> = (0..n).collect();
+    acks_cover(&acks, &seqs, 0);
+
+    let (t, values) = stored(&app, &session).await;
+    assert_eq!(t.len() as u64, n, "every frame recorded, answered or not");
+    assert_eq!(t, (0..n).map(|k| k as f64 / 90.0).collect::<Vec<_>>());
+    for a in &answered {
+        let k = a.seq as usize;
+        assert!(
+            values[k * JOINTS..(k + 1) * JOINTS]
+                .iter()
+                .zip(&a.joint_angles_rad)
+                .all(|(x, y)| x.to_bits() == y.to_bits()),
+            "frame {k}: the stored angles are the answer's"
+        );
+    }
+}
+
+#[tokio::test]
+async fn a_reconnect_that_resends_acknowledged_frames_stores_them_once() {
+    let app = TestApp::spawn().await;
+    let (patient, _, model) = patient_with_model(&app, "L-0023", 0.18).await;
+    let session = joint_session(&app, &patient).await;
+    let theta = |k: u64| pose(&model, 0.1 * k as f64).1;
+    let teed = |s: &str| {
+        let mut first = start(latest(&patient), proto::StreamInput::JointAngles);
+        first.tee_session = s.to_owned();
+        first.max_queued_frames = 4096;
+        first
+    };
+
+    // The first connection records frames 0..100 and ends.
+    let (tx, mut answers) = open(&app, teed(&session)).await;
+    ready(&mut answers).await;
+    for k in 0..100 {
+        tx.send(frame(k, angles(&theta(k)))).await.unwrap();
+    }
+    drop(tx);
+    let (_, acks) = drain(&mut answers).await;
+    acks_cover(&acks, &(0..100).collect::<Vec<_>>(), 0);
+    let chunks = acks.len() as u64;
+    let last_ack = acks.last().copied().expect("acks");
+    assert_eq!(last_ack.last_frame_seq, 99);
+
+    // The second resends from the start of an acknowledged chunk well before its last ack, then goes on.
+    let from = acks[1].first_frame_seq;
+    let (tx, mut answers) = open(&app, teed(&session)).await;
+    ready(&mut answers).await;
+    for k in from..160 {
+        tx.send(frame(k, angles(&theta(k)))).await.unwrap();
+    }
+    drop(tx);
+    let (answered, acks) = drain(&mut answers).await;
+    assert_eq!(answered.len() as u64, 160 - from, "resent frames are answered too");
+    let replayed: Vec<_> = acks.iter().filter(|a| a.replayed).collect();
+    assert_eq!(replayed.first().map(|a| a.first_frame_seq), Some(from));
+    assert_eq!(replayed.last().map(|a| a.last_frame_seq), Some(99));
+    assert_eq!(
+        replayed.iter().map(|a| u64::from(a.frames)).sum::<u64>(),
+        100 - from,
+        "every resent frame acknowledged as replayed"
+    );
+    assert!(
+        replayed.iter().all(|a| a.chunk_seq >= 1 && a.chunk_seq < chunks),
+        "{replayed:?}"
+    );
+    acks_cover(&acks, &(100..160).collect::<Vec<_>>(), chunks);
+
+    let (t, values) = stored(&app, &session).await;
+    assert_eq!(
+        t,
+        (0..160).map(|k| k as f64 / 90.0).collect::<Vec<_>>(),
+        "each sample stored once"
+    );
+    let expected: Vec<f64> = (0..160).flat_map(|k| theta(k).0).collect();
+    assert_eq!(values, expected);
+
+    // A resend with other angles than the stored ones is a conflict; nothing is stored.
+    let (tx, mut answers) = open(&app, teed(&session)).await;
+    ready(&mut answers).await;
+    tx.send(frame(150, angles(&theta(3)))).await.unwrap();
+    assert_error(&end_of(&mut answers).await, Code::Aborted, "frame", "CHUNK_CONFLICT");
+    assert_eq!(app.get_session(&session).await.sample_count, 160);
+}
+
+#[tokio::test]
+async fn a_tee_into_a_session_that_does_not_fit_is_refused() {
+    let app = TestApp::spawn().await;
+    let (patient, _, _) = patient_with_model(&app, "L-0024", 0.18).await;
+    let (other, _, _) = patient_with_model(&app, "L-0025", 0.18).await;
+    app.create_model(&patient, spec(LEFT, 0.18)).await;
+    let others = joint_session(&app, &other).await;
+    let closed = joint_session(&app, &patient).await;
+    app.sessions()
+        .close_session(proto::CloseSessionRequest { name: closed.clone() })
+        .await
+        .expect("closed");
+    let left = app
+        .start_session(proto::StartSessionRequest {
+            side: LEFT,
+            ..start_request(&patient, KIND_JOINT_ANGLES)
+        })
+        .await
+        .name;
+    let tips = app
+        .start_session(proto::StartSessionRequest {
+            fingertips: vec![2],
+            ..start_request(&patient, KIND_FINGERTIPS)
+        })
+        .await
+        .name;
+    let cases = [
+        (others, "PATIENT_MISMATCH"),
+        (closed, "SESSION_CLOSED"),
+        (left, "SIDE_MISMATCH"),
+        (tips, "SAMPLE_LAYOUT_MISMATCH"),
+    ];
+    for (session, reason) in cases {
+        let mut first = start(latest(&patient), proto::StreamInput::JointAngles);
+        first.tee_session = session;
+        let (_tx, mut answers) = open(&app, first).await;
+        assert_error(
+            &end_of(&mut answers).await,
+            Code::FailedPrecondition,
+            "start.tee_session",
+            reason,
+        );
+    }
+
+    // Another clinic's session is not found, as a missing one.
+    let mine = joint_session(&app, &patient).await;
+    let (_, key) = app.new_clinic("Clinic Tee", Role::ReadWrite).await;
+    let theirs = app.client_as(&key);
+    let their_patient = theirs
+        .patients()
+        .create_patient(proto::CreatePatientRequest {
+            request_id: String::new(),
+            patient: Some(proto::Patient {
+                clinic_reference: "T-0001".to_owned(),
+                ..Default::default()
+            }),
+        })
+        .await
+        .expect("their patient")
+        .into_inner()
+        .name;
+    theirs
+        .models()
+        .create_model_version(proto::CreateModelVersionRequest {
+            parent: their_patient.clone(),
+            request_id: String::new(),
+            spec: Some(spec(RIGHT, 0.18)),
+            changed_by: "test".to_owned(),
+            reason: "integration test".to_owned(),
+        })
+        .await
+        .expect("their model");
+    let mut first = start(latest(&their_patient), proto::StreamInput::JointAngles);
+    first.tee_session = mine;
+    let (_tx, mut answers) = open_as(&theirs, first).await;
+    let status = end_of(&mut answers).await;
+    assert_eq!(status.code(), Code::NotFound, "{status:?}");
+    assert!(
+        status.message().contains("patient") || status.message().contains("session"),
+        "{status:?}"
+    );
 }
