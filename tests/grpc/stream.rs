@@ -712,10 +712,8 @@ async fn stored(app: &TestApp, session: &str) -> (Vec<f64>, Vec<f64>) {
 #[track_caller]
 fn acks_cover(acks: &[proto::StreamTeeAck], seqs: &[u64], first_chunk: u64) {
     let mut covered = Vec::new();
-    let mut chunk = first_chunk;
-    for a in acks.iter().filter(|a| !a.replayed) {
+    for (chunk, a) in (first_chunk..).zip(acks.iter().filter(|a| !a.replayed)) {
         assert_eq!(a.chunk_seq, chunk, "{a:?}");
-        chunk += 1;
         let run: Vec<u64> = seqs
             .iter()
             .copied()
