@@ -13,10 +13,15 @@ use super::{AppState, record_patient, rpc};
 use crate::domain::{ClinicReference, PatientId, RequestId};
 use crate::proto;
 use crate::proto::patient_service_server::PatientService;
+use crate::service::patients::Patients as PatientUseCases;
 use crate::store::{NewPatient, PatientCursor, PatientPatch, PatientRecord};
 
 pub struct Patients {
     pub state: Arc<AppState>,
+}
+
+fn use_cases(state: &AppState) -> PatientUseCases<'_> {
+    PatientUseCases::new(state.patients.as_ref(), &state.model_service, &state.metrics)
 }
 
 pub fn patient_to_proto(r: &PatientRecord) -> proto::Patient {
@@ -57,10 +62,8 @@ impl PatientService for Patients {
             let clinic_reference = ClinicReference::parse("patient.clinic_reference", &patient.clinic_reference)?;
             let dominant_side = optional_side("patient.dominant_side", patient.dominant_side)?;
             let affected_hands = optional_affected_hands("patient.affected_hands", patient.affected_hands)?;
-            let created = self
-                .state
-                .patients
-                .create_patient(
+            let created = use_cases(&self.state)
+                .create(
                     &ctx.caller,
                     NewPatient {
                         clinic_reference: clinic_reference.as_str().to_owned(),
@@ -82,7 +85,7 @@ impl PatientService for Patients {
             let id = PatientId::parse_name("name", &req.get_ref().name)?;
             record_patient(&id);
             Ok(patient_to_proto(
-                &self.state.patients.get_patient(ctx.caller.clinic, id).await?,
+                &use_cases(&self.state).get(ctx.caller.clinic, id).await?,
             ))
         })
         .await
@@ -112,11 +115,7 @@ impl PatientService for Patients {
                 })
             };
             // One extra row tells whether another page follows.
-            let rows = self
-                .state
-                .patients
-                .list_patients(ctx.caller.clinic, after, limit + 1)
-                .await?;
+            let rows = use_cases(&self.state).list(ctx.caller.clinic, after, limit + 1).await?;
             let (rows, next_page_token) = split_page(rows, limit, |last| {
                 let cursor = format!("{}:{}", last.created_at, last.id);
                 self.state.tokens.encode(&scope, &cursor)
@@ -173,11 +172,7 @@ impl PatientService for Patients {
                 }
             }
             Ok(patient_to_proto(
-                &self
-                    .state
-                    .patients
-                    .update_patient(&ctx.caller, id, revision, patch)
-                    .await?,
+                &use_cases(&self.state).update(&ctx.caller, id, revision, patch).await?,
             ))
         })
         .await
@@ -194,9 +189,7 @@ impl PatientService for Patients {
             } else {
                 Some(parse_etag("etag", &etag)?)
             };
-            self.state.patients.delete_patient(&ctx.caller, id, expected).await?;
-            self.state.model_service.forget_patient(id);
-            self.state.metrics.forget_patient(id);
+            use_cases(&self.state).delete(&ctx.caller, id, expected).await?;
             Ok(())
         })
         .await

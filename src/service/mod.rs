@@ -10,6 +10,7 @@ pub mod ingest;
 pub mod live;
 pub mod model_cache;
 pub mod models;
+pub mod patients;
 pub mod progress;
 pub mod sessions;
 #[cfg(test)]
