@@ -151,6 +151,7 @@ check_run() {
   expect "$out" "^progress +index TAM: 3 sessions, baseline [0-9.]+ %, change \+[0-9.]+ %, trend \+[0-9.]+ %/week$" \
     1 "the progress, rising"
   expect "$out" "^chart +.*progress-$1.svg \([0-9]+ bytes, 1 series\)$" 1 "the saved chart"
+  expect "$out" "^live +180 frames answered, 0 dropped, " 1 "every glove frame answered over StreamKinematics"
   [[ "$(tail -n 1 "$out")" == "done" ]] || fail "example-$1.out: the last line is not 'done'"
   [[ -s "$chart" ]] || fail "no chart file $chart"
   "$python" - "$chart" <<'EOF' || fail "$chart is not an SVG document"
