@@ -30,7 +30,7 @@ use super::kinematics_options::ik_options;
 use super::session_convert::session_name;
 use super::streams::{Outbound, StreamClock, answers};
 use super::{AppState, record_patient};
-use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, SessionName, UnitQuat};
+use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId, Role, SessionName, UnitQuat};
 use crate::kinematics::landmarks::LandmarkLayout;
 use crate::kinematics::{Finger, Frame};
 use crate::proto;
@@ -431,6 +431,12 @@ async fn run(
     let (loaded, version) = model.resolve(&state.model_service, clinic).await?;
     let tee = match tee {
         None => None,
+        // The stream is a read; recording through it is a write.
+        Some(_) if caller.role == Role::ReadOnly => {
+            return Err(ApiError::PermissionDenied {
+                method: "StreamKinematics with start.tee_session",
+            });
+        }
         Some(name) => Some(
             Tee::open(
                 state.sessions.clone(),
@@ -940,5 +946,81 @@ fn answer_to_proto(s: &Solved, outputs: LiveOutputs, started: Instant, dropped_t
                 cold_start: k.cold_start,
             }
         }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kinematics::JointAngles;
+
+    fn queue(limit: usize, tee_capacity: Option<usize>) -> Queue {
+        Queue {
+            state: Mutex::new(QueueState::default()),
+            ready: Notify::new(),
+            room: Notify::new(),
+            limit,
+            tee_capacity,
+        }
+    }
+
+    fn push(q: &Queue, seq: u64) -> bool {
+        q.push_frame(
+            seq,
+            seq as f64,
+            Instant::now(),
+            FrameData::JointAngles(JointAngles::ZERO),
+        )
+    }
+
+    #[tokio::test]
+    async fn with_a_tee_the_queue_drops_answers_not_frames_and_the_reader_waits_for_room() {
+        let q = queue(1, Some(3));
+        for seq in 0..3 {
+            assert!(push(&q, seq));
+            // Room until the capacity is reached.
+            let roomy = tokio::time::timeout(std::time::Duration::from_millis(20), q.room())
+                .await
+                .is_ok();
+            assert_eq!(roomy, seq < 2, "frame {seq}");
+        }
+        {
+            let s = q.lock();
+            assert_eq!((s.frames, s.answerable, s.dropped), (3, 1, 2));
+            let answered: Vec<bool> = s
+                .items
+                .iter()
+                .filter_map(|i| match i {
+                    Item::Frame(f) => Some(f.answer),
+                    Item::Reload(..) | Item::End(_) => None,
+                })
+                .collect();
+            assert_eq!(
+                answered,
+                [false, false, true],
+                "only the newest frame is still answered"
+            );
+        }
+        // The worker takes a frame: the reader may read again.
+        let waiting = q.room();
+        {
+            let mut s = q.lock();
+            s.items.pop_front();
+            s.frames -= 1;
+        }
+        q.room.notify_one();
+        tokio::time::timeout(std::time::Duration::from_secs(5), waiting)
+            .await
+            .expect("room again");
+    }
+
+    #[test]
+    fn without_a_tee_the_oldest_frame_is_dropped() {
+        let q = queue(2, None);
+        for seq in 0..5 {
+            assert!(push(&q, seq));
+        }
+        let s = q.lock();
+        assert_eq!((s.frames, s.answerable, s.dropped), (2, 2, 3));
     }
 }

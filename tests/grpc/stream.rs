@@ -939,8 +939,19 @@ async fn a_tee_into_a_session_that_does_not_fit_is_refused() {
         );
     }
 
-    // Another clinic's session is not found, as a missing one.
+    // A tee is a write: a read-only key may stream but not record.
     let mine = joint_session(&app, &patient).await;
+    let store = app.store().await;
+    let read_only = app.new_key(&store, app.clinic_of(&app.key).await, Role::ReadOnly).await;
+    store.close().await;
+    let mut first = start(latest(&patient), proto::StreamInput::JointAngles);
+    first.tee_session = mine.clone();
+    let (_tx, mut answers) = open_as(&app.client_as(&read_only), first).await;
+    let status = end_of(&mut answers).await;
+    assert_eq!(status.code(), Code::PermissionDenied, "{status:?}");
+    assert_eq!(app.get_session(&mine).await.sample_count, 0);
+
+    // Another clinic's session is not found, as a missing one.
     let (_, key) = app.new_clinic("Clinic Tee", Role::ReadWrite).await;
     let theirs = app.client_as(&key);
     let their_patient = theirs
