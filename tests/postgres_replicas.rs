@@ -1,8 +1,10 @@
 //! Two `handmodel serve` replicas on one PostgreSQL database (docs/postgres.md): they start at
 //! once (the migrations run once, under sqlx's migration lock, and exactly one replica creates
 //! the first clinic and writes its key file), and they answer as one service: a create's
-//! request_id replayed on the other replica returns the first result, and an etag conflict
-//! across replicas is refused as on one.
+//! request_id replayed on the other replica returns the first result, an etag conflict
+//! across replicas is refused as on one, a patient deleted on one replica is refused at once by
+//! the other's model cache (even when its notification is lost), and a revoked key is refused by
+//! both within `--key-cache-ttl-ms`.
 //!
 //! Needs `HANDMODEL_TEST_POSTGRES_URL` (and, for the service role, `HANDMODEL_TEST_POSTGRES_APP_URL`;
 //! `scripts/ci/postgres.sh` sets both); without it the test prints a line and passes, except
