@@ -70,7 +70,7 @@ impl PatientService for Patients {
                         dominant_side,
                         affected_hands,
                     },
-                    request_id.map(|r| r.0),
+                    request_id,
                 )
                 .await?;
             record_patient(&created.record.id);

@@ -141,9 +141,17 @@ fn parse_uuid(field: &str, s: &str) -> Result<Uuid, FieldError> {
 
 /// A client's idempotency key: a UUID when given.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct RequestId(pub Uuid);
+pub struct RequestId(Uuid);
 
 impl RequestId {
+    pub fn from_uuid(id: Uuid) -> RequestId {
+        RequestId(id)
+    }
+
+    pub fn as_uuid(self) -> Uuid {
+        self.0
+    }
+
     /// Empty means no key.
     pub fn parse_optional(field: &str, s: &str) -> Result<Option<RequestId>, FieldError> {
         if s.is_empty() {

@@ -136,7 +136,7 @@ impl<'a> Calibrations<'a> {
         let new = NewRecording { joint, side, samples };
         Ok(self
             .recordings
-            .create_recording(caller, patient, new, request_id.map(|r| r.0))
+            .create_recording(caller, patient, new, request_id)
             .await?)
     }
 
@@ -277,7 +277,7 @@ impl<'a> Calibrations<'a> {
                 kept: c.clone(),
                 version: first,
             })),
-            Some(_) => Err(StoreError::RequestIdReused(request_id.0).into()),
+            Some(_) => Err(StoreError::RequestIdReused(request_id.as_uuid()).into()),
             // A CreateModelVersion's version, or a calibration stored before versions kept their
             // identification: nothing to answer from.
             None => Ok(None),
@@ -361,7 +361,7 @@ fn check_replay_is_of(
         return Ok(());
     }
     match &created.record.provenance.calibration {
-        Some(c) if c.recording != recording.name() => Err(StoreError::RequestIdReused(request_id.0).into()),
+        Some(c) if c.recording != recording.name() => Err(StoreError::RequestIdReused(request_id.as_uuid()).into()),
         _ => Ok(()),
     }
 }
@@ -518,7 +518,7 @@ mod tests {
     fn upload_of(f: &Fixture, options: &SynthOptions, request_id: Option<u128>) -> Upload {
         Upload {
             patient: f.patient,
-            request_id: request_id.map(|r| RequestId(uuid::Uuid::from_u128(r))),
+            request_id: request_id.map(|r| RequestId::from_uuid(uuid::Uuid::from_u128(r))),
             joint: JOINT,
             side: Side::Right,
             samples: RecordingSamples::Orientation(orientation_recording(options)),
@@ -551,7 +551,7 @@ mod tests {
     fn apply_of(recording: RecordingName, request_id: Option<u128>) -> Apply {
         Apply {
             recording,
-            request_id: request_id.map(|r| RequestId(uuid::Uuid::from_u128(r))),
+            request_id: request_id.map(|r| RequestId::from_uuid(uuid::Uuid::from_u128(r))),
             changed_by: "therapist".to_owned(),
             options: options(),
             base: None,

@@ -103,10 +103,7 @@ impl ModelService {
         new: NewModelVersion,
         request_id: Option<RequestId>,
     ) -> ServiceResult<Created<ModelVersionRecord>> {
-        Ok(self
-            .repo
-            .create_model_version(caller, patient, new, request_id.map(|r| r.0))
-            .await?)
+        Ok(self.repo.create_model_version(caller, patient, new, request_id).await?)
     }
 
     /// The version a create with `request_id` stored for the patient, if one did.
@@ -116,10 +113,7 @@ impl ModelService {
         patient: PatientId,
         request_id: RequestId,
     ) -> ServiceResult<Option<ModelVersionRecord>> {
-        Ok(self
-            .repo
-            .model_version_of_request(clinic, patient, request_id.0)
-            .await?)
+        Ok(self.repo.model_version_of_request(clinic, patient, request_id).await?)
     }
 
     pub async fn get(&self, clinic: ClinicId, name: ModelVersionName) -> ServiceResult<ModelVersionRecord> {
@@ -364,7 +358,7 @@ mod tests {
     #[tokio::test]
     async fn a_replay_with_the_same_request_id_answers_the_first_version() {
         let f = fixture().await;
-        let id = Some(RequestId(uuid::Uuid::from_u128(42)));
+        let id = Some(RequestId::from_uuid(uuid::Uuid::from_u128(42)));
         let first = f
             .service
             .create(&f.caller, f.patient, spec(Side::Left, 0.18), change("once"), id)
@@ -384,7 +378,11 @@ mod tests {
         assert_eq!(all.len(), 1);
         let found = f
             .service
-            .version_of_request(f.caller.clinic, f.patient, RequestId(uuid::Uuid::from_u128(42)))
+            .version_of_request(
+                f.caller.clinic,
+                f.patient,
+                RequestId::from_uuid(uuid::Uuid::from_u128(42)),
+            )
             .await
             .expect("looked up");
         assert_eq!(found, Some(first));

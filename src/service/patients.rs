@@ -2,12 +2,10 @@
 //! delete. A delete also drops the patient's built models and session metrics from this
 //! process's caches, so nothing of the patient is served after the delete returns.
 
-use uuid::Uuid;
-
 use super::error::ServiceResult;
 use super::models::ModelService;
 use super::progress::MetricsCache;
-use crate::domain::{Caller, ClinicId, PatientId};
+use crate::domain::{Caller, ClinicId, PatientId, RequestId};
 use crate::store::{Created, NewPatient, PatientCursor, PatientPatch, PatientRecord, PatientRepository};
 
 /// The patient use cases over the patient store and the caches a delete must empty.
@@ -27,7 +25,7 @@ impl<'a> Patients<'a> {
         &self,
         caller: &Caller,
         new: NewPatient,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> ServiceResult<Created<PatientRecord>> {
         Ok(self.store.create_patient(caller, new, request_id).await?)
     }
@@ -92,7 +90,7 @@ mod tests {
         let patients = Patients::new(store.as_ref(), &models, &metrics);
         let caller = new_clinic(&store, "North").await;
         let stranger = new_clinic(&store, "South").await;
-        let request = Some(Uuid::from_u128(5));
+        let request = Some(RequestId::from_uuid(uuid::Uuid::from_u128(5)));
         let first = patients
             .create(&caller, new_patient("P-1"), request)
             .await

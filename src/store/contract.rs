@@ -19,12 +19,18 @@ use uuid::Uuid;
 use super::postgres::{PgStore, PgStoreOptions};
 use super::sqlite::{SqliteStore, uuid_text};
 use super::*;
-use crate::domain::{AffectedHands, ApiKeyId, ApiKeyToken, Caller, ClinicId, PatientId, RecordingId, Role, SessionId};
+use crate::domain::{
+    AffectedHands, ApiKeyId, ApiKeyToken, Caller, ClinicId, PatientId, RecordingId, RequestId, Role, SessionId,
+};
 use crate::kinematics::{JointId, Modality, Side};
 use crate::store::codec;
 
 /// The clinic (and key) the tests act as; `fresh` creates it.
 const CLINIC: Uuid = Uuid::from_u128(0x0c11_41c0_0000_4000_8000_0000_0000_0001);
+
+fn new_request() -> RequestId {
+    RequestId::from_uuid(Uuid::new_v4())
+}
 
 fn me() -> Caller {
     Caller {
@@ -361,7 +367,7 @@ pub(crate) async fn create_get_and_list_in_pages(backend: Backend) {
 pub(crate) async fn idempotent_create_patient(backend: Backend) {
     let Some(f) = backend.fresh().await else { return };
     let store = f.store.clone();
-    let request = Uuid::new_v4();
+    let request = new_request();
     let first = store
         .create_patient(&me(), new_patient("P-1"), Some(request))
         .await
@@ -378,7 +384,7 @@ pub(crate) async fn idempotent_create_patient(backend: Backend) {
     assert_eq!(rows, 1);
     // Another request id creates another patient.
     let other = store
-        .create_patient(&me(), new_patient("P-1"), Some(Uuid::new_v4()))
+        .create_patient(&me(), new_patient("P-1"), Some(new_request()))
         .await
         .unwrap();
     assert_ne!(other.record.id, first.record.id);
@@ -387,7 +393,7 @@ pub(crate) async fn idempotent_create_patient(backend: Backend) {
 pub(crate) async fn idempotent_create_model_version_and_reused_request_ids(backend: Backend) {
     let Some(f) = backend.fresh().await else { return };
     let store = f.store.clone();
-    let patient_request = Uuid::new_v4();
+    let patient_request = new_request();
     let patient = store
         .create_patient(&me(), new_patient("P-1"), Some(patient_request))
         .await
@@ -396,7 +402,7 @@ pub(crate) async fn idempotent_create_model_version_and_reused_request_ids(backe
         .id;
     let other = add_patient(&*store, "P-2").await;
 
-    let model_request = Uuid::new_v4();
+    let model_request = new_request();
     let first = store
         .create_model_version(&me(), patient, new_model(Side::Right, "a"), Some(model_request))
         .await
@@ -415,16 +421,16 @@ pub(crate) async fn idempotent_create_model_version_and_reused_request_ids(backe
     let reused = store
         .create_model_version(&me(), patient, new_model(Side::Right, "c"), Some(patient_request))
         .await;
-    assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == patient_request));
+    assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == patient_request.as_uuid()));
     let reused = store
         .create_patient(&me(), new_patient("P-3"), Some(model_request))
         .await;
-    assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == model_request));
+    assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == model_request.as_uuid()));
     // A model version request id of another patient.
     let reused = store
         .create_model_version(&me(), other, new_model(Side::Right, "d"), Some(model_request))
         .await;
-    assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == model_request));
+    assert!(matches!(reused, Err(StoreError::RequestIdReused(id)) if id == model_request.as_uuid()));
 
     // Nothing was written by the refused requests.
     assert_eq!(f.counts(patient).await, [1, 1, 2]);
@@ -495,20 +501,20 @@ pub(crate) async fn delete_cascades_and_leaves_others_alone(backend: Backend) {
     let Some(f) = backend.fresh().await else { return };
     let store = f.store.clone();
     let doomed = store
-        .create_patient(&me(), new_patient("P-1"), Some(Uuid::new_v4()))
+        .create_patient(&me(), new_patient("P-1"), Some(new_request()))
         .await
         .unwrap()
         .record
         .id;
     let kept = store
-        .create_patient(&me(), new_patient("P-2"), Some(Uuid::new_v4()))
+        .create_patient(&me(), new_patient("P-2"), Some(new_request()))
         .await
         .unwrap()
         .record
         .id;
     for (patient, side) in [(doomed, Side::Right), (doomed, Side::Left), (kept, Side::Left)] {
         store
-            .create_model_version(&me(), patient, new_model(side, "x"), Some(Uuid::new_v4()))
+            .create_model_version(&me(), patient, new_model(side, "x"), Some(new_request()))
             .await
             .unwrap();
         store
@@ -642,7 +648,7 @@ pub(crate) async fn no_model_for_side_versus_patient_not_found(backend: Backend)
         Err(StoreError::PatientNotFound(_))
     ));
     let create = store
-        .create_model_version(&me(), ghost, new_model(Side::Right, "x"), Some(Uuid::new_v4()))
+        .create_model_version(&me(), ghost, new_model(Side::Right, "x"), Some(new_request()))
         .await;
     assert!(matches!(create, Err(StoreError::PatientNotFound(id)) if id == ghost));
     let keys: i64 = f.count("SELECT COUNT(*) FROM idempotency_keys", &[]).await;
@@ -660,7 +666,7 @@ pub(crate) async fn concurrent_model_versions_are_consecutive(backend: Backend) 
                 let side = if i % 2 == 0 { Side::Right } else { Side::Left };
                 let mut versions = Vec::new();
                 for j in 0..5 {
-                    let request = (j % 2 == 0).then(Uuid::new_v4);
+                    let request = (j % 2 == 0).then(new_request);
                     let created = store
                         .create_model_version(&me(), patient, new_model(side, &format!("{i}-{j}")), request)
                         .await
@@ -684,7 +690,7 @@ pub(crate) async fn concurrent_model_versions_are_consecutive(backend: Backend) 
 pub(crate) async fn concurrent_idempotent_creates_make_one_patient(backend: Backend) {
     let Some(f) = backend.fresh().await else { return };
     let store = f.store.clone();
-    let request = Uuid::new_v4();
+    let request = new_request();
     let tasks: Vec<_> = (0..8)
         .map(|i| {
             let store = store.clone();
@@ -871,7 +877,7 @@ pub(crate) async fn tenancy_clinics_keys_bootstrap_and_audit(backend: Backend) {
         method: "Audit",
     };
     let a = store
-        .create_patient(&caller(clinic.id), new_patient("A"), Some(Uuid::new_v4()))
+        .create_patient(&caller(clinic.id), new_patient("A"), Some(new_request()))
         .await
         .unwrap()
         .record;
@@ -927,7 +933,7 @@ pub(crate) async fn recordings_round_trip_page_replay_and_delete(backend: Backen
         side: Side::Right,
         samples: codec::tests::orientation(),
     };
-    let request = Uuid::new_v4();
+    let request = new_request();
     let first = store
         .create_recording(&me(), patient, new(), Some(request))
         .await
@@ -951,7 +957,7 @@ pub(crate) async fn recordings_round_trip_page_replay_and_delete(backend: Backen
     // The same request id for another kind of create is a reuse.
     assert!(matches!(
         store.create_model_version(&me(), patient, new_model(Side::Right, "x"), Some(request)).await,
-        Err(StoreError::RequestIdReused(r)) if r == request
+        Err(StoreError::RequestIdReused(r)) if r == request.as_uuid()
     ));
 
     let mut ids = vec![id];
@@ -1033,7 +1039,7 @@ pub(crate) async fn sessions_start_list_filter_close_and_delete(backend: Backend
     let Some(f) = backend.fresh().await else { return };
     let store = f.store.clone();
     let patient = add_patient_with_right_model(&*store, "P-1", "a").await;
-    let request = Uuid::new_v4();
+    let request = new_request();
     let first = store
         .start_session(&me(), patient, new_session(100), Some(request))
         .await
@@ -1296,7 +1302,7 @@ pub(crate) async fn another_clinic_sees_nothing_and_changes_nothing(backend: Bac
         .unwrap()
         .record
         .id;
-    let request = Uuid::new_v4();
+    let request = new_request();
     let mine = store
         .create_patient(&me(), new_patient("P-2"), Some(request))
         .await
@@ -1461,7 +1467,7 @@ async fn postgres_row_level_security_hides_other_clinics_from_the_service_role()
     let them = Caller { clinic: theirs, ..me() };
     for caller in [me(), them] {
         let patient = store
-            .create_patient(&caller, new_patient("P"), Some(Uuid::new_v4()))
+            .create_patient(&caller, new_patient("P"), Some(new_request()))
             .await
             .unwrap()
             .record

@@ -17,6 +17,7 @@ use async_trait::async_trait;
 use uuid::Uuid;
 
 use crate::calibration::recording::{RecordingHeader, RecordingKind, RecordingSamples};
+use crate::domain::RequestId;
 use crate::domain::{
     AffectedHands, ApiKeyId, Caller, ClinicId, ModelSpec, PatientId, Provenance, RecordingId, Role, SecretDigest,
     SessionId,
@@ -185,7 +186,7 @@ pub trait PatientRepository: Send + Sync {
         &self,
         caller: &Caller,
         new: NewPatient,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<PatientRecord>, StoreError>;
     async fn get_patient(&self, clinic: ClinicId, id: PatientId) -> Result<PatientRecord, StoreError>;
     /// The clinic's patients after `after` in (created_at, id) order, at most `limit`.
@@ -221,7 +222,7 @@ pub trait ModelRepository: Send + Sync {
         caller: &Caller,
         patient: PatientId,
         new: NewModelVersion,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<ModelVersionRecord>, StoreError>;
     /// The version that a create with `request_id` stored for `patient`, if one did: a retry looks
     /// before it redoes work whose inputs may be gone since. `RequestIdReused` when the id made
@@ -230,7 +231,7 @@ pub trait ModelRepository: Send + Sync {
         &self,
         clinic: ClinicId,
         patient: PatientId,
-        request_id: Uuid,
+        request_id: RequestId,
     ) -> Result<Option<ModelVersionRecord>, StoreError>;
     async fn get_model_version(
         &self,
@@ -385,7 +386,7 @@ pub trait RecordingRepository: Send + Sync {
         caller: &Caller,
         patient: PatientId,
         new: NewRecording,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<RecordingRecord>, StoreError>;
     /// The recording's metadata (its samples are not read).
     async fn get_recording(
@@ -503,7 +504,7 @@ pub trait SessionRepository: Send + Sync {
         caller: &Caller,
         patient: PatientId,
         new: NewSession,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<SessionRecord>, StoreError>;
     async fn get_session(
         &self,

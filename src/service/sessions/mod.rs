@@ -108,10 +108,7 @@ impl SessionService<'_> {
             sample_width: converter.width() as u32,
             start_time: s.start_time,
         };
-        let created = self
-            .sessions
-            .start_session(caller, patient, new, s.request_id.map(|r| r.0))
-            .await?;
+        let created = self.sessions.start_session(caller, patient, new, s.request_id).await?;
         self.graded(clinic, created.record).await
     }
 

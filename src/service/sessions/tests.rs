@@ -36,7 +36,7 @@ impl SessionRepository for RacingStore {
         caller: &Caller,
         patient: PatientId,
         new: NewSession,
-        request_id: Option<uuid::Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<SessionRecord>, StoreError> {
         self.inner.start_session(caller, patient, new, request_id).await
     }
@@ -282,7 +282,7 @@ fn store_error(e: ServiceError) -> StoreError {
 #[tokio::test]
 async fn a_start_replayed_with_its_request_id_answers_the_first_session() {
     let f = fixture().await;
-    let request_id = Some(RequestId(uuid::Uuid::from_u128(42)));
+    let request_id = Some(RequestId::from_uuid(uuid::Uuid::from_u128(42)));
     let first = f.start(Side::Right, request_id).await;
     assert!(!first.closed);
     assert_eq!(

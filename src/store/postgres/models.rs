@@ -2,12 +2,12 @@
 
 use async_trait::async_trait;
 use sqlx::postgres::PgExecutor;
-use uuid::Uuid;
 
 use super::{
     IdempotentResult, Lock, PgStore, begin_create_under_patient, fetch_idempotency_key, insert_audit,
     insert_idempotency_key, patient_exists,
 };
+use crate::domain::RequestId;
 use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId};
 use crate::kinematics::Side;
 use crate::store::codec;
@@ -66,8 +66,9 @@ impl ModelRepository for PgStore {
         caller: &Caller,
         patient: PatientId,
         new: NewModelVersion,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<ModelVersionRecord>, StoreError> {
+        let request_id = request_id.map(RequestId::as_uuid);
         let clinic = caller.clinic;
         let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
             IdempotentResult::ModelVersion { patient, version } => Some((patient, version)),
@@ -147,8 +148,9 @@ impl ModelRepository for PgStore {
         &self,
         clinic: ClinicId,
         patient: PatientId,
-        request_id: Uuid,
+        request_id: RequestId,
     ) -> Result<Option<ModelVersionRecord>, StoreError> {
+        let request_id = request_id.as_uuid();
         let mut tx = self.begin_clinic(clinic).await?;
         let version = match fetch_idempotency_key(&mut *tx, clinic, request_id).await? {
             None => return Ok(None),

@@ -2,12 +2,12 @@
 
 use async_trait::async_trait;
 use sqlx::postgres::PgExecutor;
-use uuid::Uuid;
 
 use super::{
     Deletion, IdempotentResult, Lock, PgStore, deletions, fetch_idempotency_key, insert_audit, insert_idempotency_key,
     lock_request_id,
 };
+use crate::domain::RequestId;
 use crate::domain::{Caller, ClinicId, PatientId};
 use crate::store::sqlite::patients::{PatientRow, affected_hands_text, revision_from_db, revision_to_db};
 use crate::store::sqlite::{now_micros, side_text, uuid_text};
@@ -50,8 +50,9 @@ impl PatientRepository for PgStore {
         &self,
         caller: &Caller,
         new: NewPatient,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<PatientRecord>, StoreError> {
+        let request_id = request_id.map(RequestId::as_uuid);
         let clinic = caller.clinic;
         let mut tx = self.begin_clinic(clinic).await?;
         if let Some(request_id) = request_id {

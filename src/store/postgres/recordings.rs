@@ -1,12 +1,12 @@
 //! PostgreSQL implementation of [`RecordingRepository`].
 
 use async_trait::async_trait;
-use uuid::Uuid;
 
 use super::{
     IdempotentResult, Lock, PgStore, begin_create_under_patient, insert_audit, insert_idempotency_key, patient_exists,
 };
 use crate::calibration::recording::RecordingSamples;
+use crate::domain::RequestId;
 use crate::domain::{Caller, ClinicId, PatientId, RecordingId};
 use crate::store::codec;
 use crate::store::sqlite::recordings::{RecordingRow, RecordingWithSamplesRow, recording_resource};
@@ -90,8 +90,9 @@ impl RecordingRepository for PgStore {
         caller: &Caller,
         patient: PatientId,
         new: NewRecording,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<RecordingRecord>, StoreError> {
+        let request_id = request_id.map(RequestId::as_uuid);
         let clinic = caller.clinic;
         let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
             IdempotentResult::Recording { patient, recording } => Some((patient, recording)),

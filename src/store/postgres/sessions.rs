@@ -3,12 +3,12 @@
 use async_trait::async_trait;
 use sqlx::Row;
 use sqlx::postgres::PgRow;
-use uuid::Uuid;
 
 use super::{
     Deletion, IdempotentResult, Lock, PgStore, begin_create_under_patient, deletions, insert_audit,
     insert_idempotency_key, patient_exists,
 };
+use crate::domain::RequestId;
 use crate::domain::{Caller, ClinicId, PatientId, SessionId};
 use crate::progress::SessionMetrics;
 use crate::store::codec;
@@ -266,8 +266,9 @@ impl SessionRepository for PgStore {
         caller: &Caller,
         patient: PatientId,
         new: NewSession,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<SessionRecord>, StoreError> {
+        let request_id = request_id.map(RequestId::as_uuid);
         let clinic = caller.clinic;
         let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
             IdempotentResult::Session { patient, session } => Some((patient, session)),

@@ -2,12 +2,12 @@
 
 use async_trait::async_trait;
 use sqlx::sqlite::SqliteExecutor;
-use uuid::Uuid;
 
 use super::{
     IdempotentResult, SqliteStore, begin_create_under_patient, fetch_idempotency_key, insert_audit,
     insert_idempotency_key, now_micros, parse_side, parse_uuid, patient_exists, side_text, uuid_text, version_from_db,
 };
+use crate::domain::RequestId;
 use crate::domain::{Caller, ClinicId, ModelVersionName, PatientId};
 use crate::kinematics::Side;
 use crate::store::codec;
@@ -85,8 +85,9 @@ impl ModelRepository for SqliteStore {
         caller: &Caller,
         patient: PatientId,
         new: NewModelVersion,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<ModelVersionRecord>, StoreError> {
+        let request_id = request_id.map(RequestId::as_uuid);
         let clinic = caller.clinic;
         let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
             IdempotentResult::ModelVersion { patient, version } => Some((patient, version)),
@@ -166,8 +167,9 @@ impl ModelRepository for SqliteStore {
         &self,
         clinic: ClinicId,
         patient: PatientId,
-        request_id: Uuid,
+        request_id: RequestId,
     ) -> Result<Option<ModelVersionRecord>, StoreError> {
+        let request_id = request_id.as_uuid();
         let version = match fetch_idempotency_key(&self.pool, clinic, request_id).await? {
             None => return Ok(None),
             Some(IdempotentResult::ModelVersion {

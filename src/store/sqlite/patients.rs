@@ -4,12 +4,12 @@ use std::sync::atomic::Ordering;
 
 use async_trait::async_trait;
 use sqlx::sqlite::SqliteExecutor;
-use uuid::Uuid;
 
 use super::{
     BEGIN_IMMEDIATE, IdempotentResult, SqliteStore, fetch_idempotency_key, insert_audit, insert_idempotency_key,
     now_micros, parse_side, parse_uuid, side_text, uuid_text,
 };
+use crate::domain::RequestId;
 use crate::domain::{AffectedHands, Caller, ClinicId, PatientId};
 use crate::store::{Created, NewPatient, PatientCursor, PatientPatch, PatientRecord, PatientRepository, StoreError};
 
@@ -106,8 +106,9 @@ impl PatientRepository for SqliteStore {
         &self,
         caller: &Caller,
         new: NewPatient,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<PatientRecord>, StoreError> {
+        let request_id = request_id.map(RequestId::as_uuid);
         let clinic = caller.clinic;
         let mut tx = self.writer.begin_with(BEGIN_IMMEDIATE).await?;
         if let Some(request_id) = request_id

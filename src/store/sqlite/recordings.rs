@@ -1,13 +1,13 @@
 //! SQLite implementation of [`RecordingRepository`].
 
 use async_trait::async_trait;
-use uuid::Uuid;
 
 use super::{
     BEGIN_IMMEDIATE, IdempotentResult, SqliteStore, begin_create_under_patient, insert_audit, insert_idempotency_key,
     now_micros, parse_side, parse_uuid, patient_exists, side_text, uuid_text,
 };
 use crate::calibration::recording::RecordingSamples;
+use crate::domain::RequestId;
 use crate::domain::{Caller, ClinicId, PatientId, RecordingId};
 use crate::store::codec;
 use crate::store::{Created, NewRecording, RecordingCursor, RecordingRecord, RecordingRepository, StoreError};
@@ -136,8 +136,9 @@ impl RecordingRepository for SqliteStore {
         caller: &Caller,
         patient: PatientId,
         new: NewRecording,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<RecordingRecord>, StoreError> {
+        let request_id = request_id.map(RequestId::as_uuid);
         let clinic = caller.clinic;
         let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
             IdempotentResult::Recording { patient, recording } => Some((patient, recording)),

@@ -3,12 +3,12 @@
 use async_trait::async_trait;
 use sqlx::Row;
 use sqlx::sqlite::SqliteRow;
-use uuid::Uuid;
 
 use super::{
     BEGIN_IMMEDIATE, IdempotentResult, SqliteStore, begin_create_under_patient, insert_audit, insert_idempotency_key,
     now_micros, parse_side, parse_uuid, patient_exists, side_text, uuid_text, version_from_db,
 };
+use crate::domain::RequestId;
 use crate::domain::{Caller, ClinicId, PatientId, SessionId};
 use crate::progress::SessionMetrics;
 use crate::store::codec;
@@ -317,8 +317,9 @@ impl SessionRepository for SqliteStore {
         caller: &Caller,
         patient: PatientId,
         new: NewSession,
-        request_id: Option<Uuid>,
+        request_id: Option<RequestId>,
     ) -> Result<Created<SessionRecord>, StoreError> {
+        let request_id = request_id.map(RequestId::as_uuid);
         let clinic = caller.clinic;
         let (mut tx, replay) = begin_create_under_patient(self, clinic, patient, request_id, |first| match first {
             IdempotentResult::Session { patient, session } => Some((patient, session)),
