@@ -4,7 +4,8 @@
 //! request_id replayed on the other replica returns the first result, an etag conflict
 //! across replicas is refused as on one, a patient deleted on one replica is refused at once by
 //! the other's model cache (even when its notification is lost), and a revoked key is refused by
-//! both within `--key-cache-ttl-ms`.
+//! both within `--key-cache-ttl-ms`. A `pg_dump` of a served database restored with `pg_restore` into
+//! another serves the same data to the same key (docs/postgres.md).
 //!
 //! Needs `HANDMODEL_TEST_POSTGRES_URL` (and, for the service role, `HANDMODEL_TEST_POSTGRES_APP_URL`;
 //! `scripts/ci/postgres.sh` sets both); without it the test prints a line and passes, except
@@ -340,4 +341,107 @@ async fn a_key_revoked_on_one_replica_is_refused_by_the_other_within_the_key_cac
     }
     a.stop().await;
     b.stop().await;
+}
+
+/// Runs a PostgreSQL client tool (on PATH wherever the server's tools are) and fails the test
+/// with its output when it fails.
+fn run_tool(tool: &str, args: &[&str]) {
+    let out = std::process::Command::new(tool)
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("{tool} runs: {e}"));
+    assert!(
+        out.status.success(),
+        "{tool} {args:?}: {}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_pg_dump_restored_with_pg_restore_serves_the_same_data_to_the_same_key() {
+    let Some((owner, app)) = fresh_database().await else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("temp dir");
+    let source = start(&owner, &app, dir.path().join("first.key")).await;
+    let key = std::fs::read_to_string(source.first_key_file.clone().expect("the first start writes a key"))
+        .expect("key file")
+        .trim()
+        .to_owned();
+    let patient = source
+        .patients(&key)
+        .create_patient(proto::CreatePatientRequest {
+            request_id: String::new(),
+            patient: Some(proto::Patient {
+                clinic_reference: "P-backup".to_owned(),
+                ..Default::default()
+            }),
+        })
+        .await
+        .expect("creates")
+        .into_inner();
+    let version = source
+        .models(&key)
+        .create_model_version(proto::CreateModelVersionRequest {
+            parent: patient.name.clone(),
+            request_id: String::new(),
+            spec: Some(proto::ModelSpec {
+                side: 1,
+                hand_length_m: 0.185,
+                ..Default::default()
+            }),
+            changed_by: "backup test".to_owned(),
+            reason: "backup test".to_owned(),
+        })
+        .await
+        .expect("creates a version")
+        .into_inner();
+    let tips = source
+        .kinematics(&key)
+        .forward_kinematics(fk_request(&version.name))
+        .await
+        .expect("FK")
+        .into_inner();
+    source.stop().await;
+
+    // The commands of docs/postgres.md: a custom-format dump, a new database, a restore.
+    let dump = dir.path().join("handmodel.dump");
+    let dump_path = dump.to_str().expect("a UTF-8 temp path");
+    run_tool("pg_dump", &["-Fc", "-d", &owner, "-f", dump_path]);
+    let restored_name = format!("hm_restored_{}", uuid::Uuid::new_v4().simple());
+    let admin = sqlx::PgPool::connect(&owner).await.expect("owner connects");
+    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {restored_name}")))
+        .execute(&admin)
+        .await
+        .expect("CREATE DATABASE");
+    admin.close().await;
+    let (restored_owner, restored_app) = (
+        with_database(&owner, &restored_name),
+        with_database(&app, &restored_name),
+    );
+    run_tool("pg_restore", &["--no-owner", "-d", &restored_owner, dump_path]);
+
+    let restored = start(&restored_owner, &restored_app, dir.path().join("second.key")).await;
+    assert!(
+        restored.first_key_file.is_none(),
+        "the restored database has its clinic: no new first clinic"
+    );
+    let got = restored
+        .patients(&key)
+        .get_patient(proto::GetPatientRequest {
+            name: patient.name.clone(),
+        })
+        .await
+        .expect("the original key reads the restored patient")
+        .into_inner();
+    assert_eq!(got, patient);
+    let restored_tips = restored
+        .kinematics(&key)
+        .forward_kinematics(fk_request(&version.name))
+        .await
+        .expect("FK on the restored version")
+        .into_inner();
+    assert_eq!(restored_tips, tips);
+    restored.stop().await;
 }
