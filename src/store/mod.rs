@@ -4,6 +4,7 @@
 //! and records and share `store::codec`; [`Store`] is the backend-neutral handle the server
 //! holds.
 
+pub mod append;
 pub mod backup;
 pub mod codec;
 #[cfg(test)]

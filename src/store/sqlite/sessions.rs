@@ -11,6 +11,7 @@ use super::{
 use crate::domain::RequestId;
 use crate::domain::{Caller, ClinicId, PatientId, SessionId};
 use crate::progress::SessionMetrics;
+use crate::store::append::{SessionCounters, counters_after};
 use crate::store::codec;
 use crate::store::{
     AppendOutcome, ClosedSessionKey, Created, NewChunk, NewSession, SessionCursor, SessionFilter, SessionRecord,
@@ -515,23 +516,16 @@ impl SessionRepository for SqliteStore {
             return Err(StoreError::SessionClosed(session));
         }
         let (session_id, resource) = (uuid_text(session), session_resource(patient, session));
-        let (mut next_seq, mut sample_count, mut last_t_s) = (current.next_seq, current.sample_count, current.last_t_s);
+        let after = counters_after(
+            SessionCounters {
+                next_seq: current.next_seq,
+                sample_count: current.sample_count,
+                last_t_s: current.last_t_s,
+            },
+            &chunks,
+        )?;
         let now = now_micros();
         for chunk in &chunks {
-            if chunk.seq != next_seq {
-                return Err(StoreError::SeqGap {
-                    expected: next_seq,
-                    got: chunk.seq,
-                });
-            }
-            if let Some(last) = last_t_s
-                && chunk.first_t_s <= last
-            {
-                return Err(StoreError::SampleTimeNotIncreasing {
-                    last_t_s: last,
-                    first_t_s: chunk.first_t_s,
-                });
-            }
             sqlx::query("INSERT INTO session_chunks (session_id, seq, sample_count, data) VALUES (?, ?, ?, ?)")
                 .bind(session_id.as_str())
                 .bind(to_db(chunk.seq, "session_chunks.seq")?)
@@ -541,20 +535,17 @@ impl SessionRepository for SqliteStore {
                 .await?;
             // One audit row per chunk, as when each chunk had its own transaction.
             insert_audit(&mut *tx, caller, &resource, None, now).await?;
-            next_seq += 1;
-            sample_count += u64::from(chunk.sample_count);
-            last_t_s = Some(chunk.last_t_s);
         }
         sqlx::query("UPDATE sessions SET next_seq = ?, sample_count = ?, last_t_s = ? WHERE id = ?")
-            .bind(to_db(next_seq, "sessions.next_seq")?)
-            .bind(to_db(sample_count, "sessions.sample_count")?)
-            .bind(last_t_s)
+            .bind(to_db(after.next_seq, "sessions.next_seq")?)
+            .bind(to_db(after.sample_count, "sessions.sample_count")?)
+            .bind(after.last_t_s)
             .bind(session_id.as_str())
             .execute(&mut *tx)
             .await?;
         tx.commit().await?;
         Ok(AppendOutcome::Stored {
-            session_sample_count: sample_count,
+            session_sample_count: after.sample_count,
         })
     }
 
